@@ -1,0 +1,34 @@
+"""The ``flightctl`` command line (typer).
+
+Each command lives in its own module with a ``register(app)`` function, so that a command's
+imports (matplotlib, pymavlink, pyulog) load only when the command is registered.
+"""
+
+from __future__ import annotations
+
+import importlib
+
+import typer
+
+app = typer.Typer(
+    name="flightctl",
+    help="RM-ISMC velocity control for multirotors: design, simulate, identify, fly.",
+    no_args_is_help=True,
+    add_completion=False,
+    pretty_exceptions_enable=False,
+)
+
+# module path of each command group; every module exposes register(app)
+_COMMAND_MODULES = (
+    "flightctl.commands.design_cmd",
+    "flightctl.ident.command",
+)
+
+for _name in _COMMAND_MODULES:
+    try:
+        _module = importlib.import_module(_name)
+    except ModuleNotFoundError as _exc:
+        if _exc.name != _name:
+            raise
+        continue  # a command group not built yet
+    _module.register(app)

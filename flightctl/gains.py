@@ -1,0 +1,308 @@
+"""Gains files: load, validate and write the TOML files in ``gains/``.
+
+A gains file holds the fitted velocity model (the paper's Table 1) and the tunables of every
+controller (Table 2). Loading checks every field (presence, type, sign, range) and the
+stability of the reference model, and refuses a bad file with a one-line :class:`GainsError`
+that names the file and the field, e.g.::
+
+    gains/x.toml: [model] t_att_s must be > 0 (got -0.27)
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import tomllib
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import tomli_w
+
+
+class GainsError(ValueError):
+    """A gains file is missing, malformed or describes an unusable design (one line)."""
+
+
+@dataclass(frozen=True)
+class ModelParams:
+    """Velocity model of eq. (5)-(6).
+
+    ``c_v`` enters the dynamics as ``-2 C_v / m`` (1/s) on the acceleration state.
+    """
+
+    mass_kg: float
+    gravity_mps2: float
+    k_att: float
+    t_att_s: float
+    c_v: float
+    t_d_s: float
+
+
+@dataclass(frozen=True)
+class ReferenceModelParams:
+    """``A_m = [[k0, 0, 0], [k1, k2, k3], [0, 1, 0]]`` of eq. (11); all k negative."""
+
+    k_m: tuple[float, float, float, float]
+
+
+@dataclass(frozen=True)
+class IsmcParams:
+    """Sliding surface ``S`` (1x4), switching gain ``c``, boundary ``delta``, output limit."""
+
+    s: tuple[float, float, float, float]
+    c: float
+    delta: float
+    u_max_rad: float
+
+
+@dataclass(frozen=True)
+class KalmanParams:
+    """Input noise variance ``q`` and measurement noise variances ``r`` on [theta, v_d]."""
+
+    q: float
+    r: tuple[float, float]
+
+
+@dataclass(frozen=True)
+class PidParams:
+    """Method A: PID on the velocity error ``v - r`` (Table 2 gains are negative)."""
+
+    kp: float
+    ki: float
+    kd: float
+    derivative_on_measurement: bool
+
+
+@dataclass(frozen=True)
+class LqrIsmcParams:
+    """Method B of ref. [28]: switching gain ``rho``, LQR weights ``r_l`` and diag ``q_l``."""
+
+    rho: float
+    r_l: float
+    q_l: tuple[float, float, float]
+
+
+@dataclass(frozen=True)
+class EnvelopeParams:
+    """The flight envelope the design must cover: top speed and payload (mass) range."""
+
+    max_speed_mps: float
+    mass_range_kg: tuple[float, float]
+
+
+@dataclass(frozen=True)
+class Gains:
+    """Everything a gains file holds."""
+
+    name: str
+    description: str
+    loop_rate_hz: float
+    model: ModelParams
+    reference_model: ReferenceModelParams
+    ismc: IsmcParams
+    kalman: KalmanParams
+    pid: PidParams
+    lqr_ismc: LqrIsmcParams
+    envelope: EnvelopeParams
+
+    @property
+    def dt_s(self) -> float:
+        """Controller period (s)."""
+        return 1.0 / self.loop_rate_hz
+
+    def with_model(self, **changes: float) -> "Gains":
+        """A copy with some model parameters replaced (e.g. ``mass_kg=7.96``)."""
+        return dataclasses.replace(self, model=dataclasses.replace(self.model, **changes))
+
+
+# Field rules: (name, kind, check) with kind "float", "bool", "str" or "floatN" for a list
+# of N floats, and check one of "pos" (> 0), "nonneg" (>= 0), "neg" (< 0), "any".
+_SCHEMA: dict[str, tuple[type, list[tuple[str, str, str]]]] = {
+    "meta": (
+        dict,
+        [("name", "str", "any"), ("description", "str", "any"), ("loop_rate_hz", "float", "pos")],
+    ),
+    "model": (
+        ModelParams,
+        [
+            ("mass_kg", "float", "pos"),
+            ("gravity_mps2", "float", "pos"),
+            ("k_att", "float", "pos"),
+            ("t_att_s", "float", "pos"),
+            ("c_v", "float", "nonneg"),
+            ("t_d_s", "float", "pos"),
+        ],
+    ),
+    "reference_model": (ReferenceModelParams, [("k_m", "float4", "neg")]),
+    "ismc": (
+        IsmcParams,
+        [
+            ("s", "float4", "any"),
+            ("c", "float", "pos"),
+            ("delta", "float", "pos"),
+            ("u_max_rad", "float", "pos"),
+        ],
+    ),
+    "kalman": (KalmanParams, [("q", "float", "pos"), ("r", "float2", "pos")]),
+    "pid": (
+        PidParams,
+        [
+            ("kp", "float", "any"),
+            ("ki", "float", "any"),
+            ("kd", "float", "any"),
+            ("derivative_on_measurement", "bool", "any"),
+        ],
+    ),
+    "lqr_ismc": (
+        LqrIsmcParams,
+        [("rho", "float", "nonneg"), ("r_l", "float", "pos"), ("q_l", "float3", "nonneg")],
+    ),
+    "envelope": (
+        EnvelopeParams,
+        [("max_speed_mps", "float", "pos"), ("mass_range_kg", "float2", "pos")],
+    ),
+}
+
+# Physically sensible ranges: values outside are typos, not airframes.
+_RANGES: dict[tuple[str, str], tuple[float, float]] = {
+    ("meta", "loop_rate_hz"): (1.0, 1000.0),
+    ("model", "mass_kg"): (0.05, 500.0),
+    ("model", "gravity_mps2"): (1.0, 30.0),
+    ("model", "k_att"): (0.1, 10.0),
+    ("model", "t_att_s"): (0.005, 5.0),
+    ("model", "t_d_s"): (0.001, 2.0),
+    ("ismc", "u_max_rad"): (0.01, 1.2),
+    ("envelope", "max_speed_mps"): (0.1, 50.0),
+}
+
+_CHECK_TEXT = {"pos": "> 0", "nonneg": ">= 0", "neg": "< 0"}
+
+
+def _fail(src: str, section: str, field: str, why: str) -> GainsError:
+    return GainsError(f"{src}: [{section}] {field} {why}")
+
+
+def _number(src: str, section: str, field: str, value: Any) -> float:
+    # bool is an int in Python; a gain of `true` is a typo, not 1.0
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise _fail(src, section, field, f"must be a number (got {value!r})")
+    if not math.isfinite(value):
+        raise _fail(src, section, field, f"must be finite (got {value!r})")
+    return float(value)
+
+
+def _field(src: str, section: str, field: str, kind: str, check: str, value: Any) -> Any:
+    if kind == "str":
+        if not isinstance(value, str):
+            raise _fail(src, section, field, f"must be a string (got {value!r})")
+        return value
+    if kind == "bool":
+        if not isinstance(value, bool):
+            raise _fail(src, section, field, f"must be true or false (got {value!r})")
+        return value
+    if kind == "float":
+        values = [_number(src, section, field, value)]
+    else:
+        n = int(kind[len("float"):])
+        if not isinstance(value, list) or len(value) != n:
+            raise _fail(src, section, field, f"must be a list of {n} numbers (got {value!r})")
+        values = [_number(src, section, f"{field}[{i}]", v) for i, v in enumerate(value)]
+    ok = {"pos": lambda x: x > 0, "nonneg": lambda x: x >= 0, "neg": lambda x: x < 0}
+    if check in ok:
+        for i, x in enumerate(values):
+            if not ok[check](x):
+                name = field if kind == "float" else f"{field}[{i}]"
+                raise _fail(src, section, name, f"must be {_CHECK_TEXT[check]} (got {x:g})")
+    lo_hi = _RANGES.get((section, field))
+    if lo_hi is not None:
+        lo, hi = lo_hi
+        for x in values:
+            if not lo <= x <= hi:
+                raise _fail(src, section, field, f"must be in [{lo:g}, {hi:g}] (got {x:g})")
+    return values[0] if kind == "float" else tuple(values)
+
+
+def gains_from_dict(doc: dict[str, Any], src: str = "<gains>") -> Gains:
+    """Validate a parsed gains document and build :class:`Gains`; raises :class:`GainsError`."""
+    if not isinstance(doc, dict):
+        raise GainsError(f"{src}: not a TOML table")
+    unknown = sorted(set(doc) - set(_SCHEMA))
+    if unknown:
+        raise GainsError(f"{src}: unknown section [{unknown[0]}]")
+    parts: dict[str, Any] = {}
+    for section, (cls, fields) in _SCHEMA.items():
+        table = doc.get(section)
+        if not isinstance(table, dict):
+            raise GainsError(f"{src}: missing section [{section}]")
+        names = {f for f, _, _ in fields}
+        extra = sorted(set(table) - names)
+        if extra:
+            raise _fail(src, section, extra[0], "is not a known field")
+        values = {}
+        for field, kind, check in fields:
+            if field not in table:
+                raise _fail(src, section, field, "is missing")
+            values[field] = _field(src, section, field, kind, check, table[field])
+        parts[section] = values if cls is dict else cls(**values)
+    meta = parts.pop("meta")
+    gains = Gains(**meta, **parts)
+    _check_design_sanity(gains, src)
+    return gains
+
+
+def _check_design_sanity(gains: Gains, src: str) -> None:
+    k0, k1, k2, k3 = gains.reference_model.k_m
+    a_m = np.array([[k0, 0.0, 0.0], [k1, k2, k3], [0.0, 1.0, 0.0]])
+    poles = np.linalg.eigvals(a_m)
+    if np.max(poles.real) >= 0.0:
+        raise _fail(src, "reference_model", "k_m", f"gives an unstable A_m (poles {poles.round(3).tolist()})")
+    lo, hi = gains.envelope.mass_range_kg
+    if lo > hi:
+        raise _fail(src, "envelope", "mass_range_kg", f"must be [low, high] (got [{lo:g}, {hi:g}])")
+    if gains.ismc.s[3] == 0.0:
+        # S B_s = s0 K/T + s1 g K/T; the integral weight is what makes it integral SMC
+        raise _fail(src, "ismc", "s[3]", "must be non-zero (integral term of the sliding surface)")
+
+
+def load_gains(path: str | Path) -> Gains:
+    """Read and validate a gains TOML file; raises :class:`GainsError` with a one-line reason."""
+    path = Path(path)
+    src = str(path)
+    try:
+        text = path.read_bytes().decode("utf-8")
+    except FileNotFoundError:
+        raise GainsError(f"{src}: no such file") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise GainsError(f"{src}: cannot read ({exc.__class__.__name__})") from None
+    try:
+        doc = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise GainsError(f"{src}: not valid TOML ({exc})") from None
+    return gains_from_dict(doc, src)
+
+
+def gains_to_dict(gains: Gains) -> dict[str, Any]:
+    """The TOML document of ``gains`` (inverse of :func:`gains_from_dict`)."""
+
+    def table(obj: Any) -> dict[str, Any]:
+        return {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(obj).items()}
+
+    return {
+        "meta": {"name": gains.name, "description": gains.description, "loop_rate_hz": gains.loop_rate_hz},
+        "model": table(gains.model),
+        "reference_model": table(gains.reference_model),
+        "ismc": table(gains.ismc),
+        "kalman": table(gains.kalman),
+        "pid": table(gains.pid),
+        "lqr_ismc": table(gains.lqr_ismc),
+        "envelope": table(gains.envelope),
+    }
+
+
+def dump_gains(gains: Gains, path: str | Path, header: str = "") -> None:
+    """Write ``gains`` as a TOML file (``header`` lines become leading comments)."""
+    text = tomli_w.dumps(gains_to_dict(gains))
+    comments = "".join(f"# {line}\n" for line in header.splitlines())
+    Path(path).write_text(comments + text, encoding="utf-8")
