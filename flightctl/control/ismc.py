@@ -1,0 +1,70 @@
+"""RM-ISMC: reference-model integral sliding mode control, eq. (15)-(23) (corrected).
+
+With ``e = X3 - X_m`` (the paper prints X_m - X3; with that sign the loop diverges, see
+paper-notes.md) and ``e_i`` the integral of ``v - v_m``::
+
+    sigma = S e_s,            e_s = [e_theta, e_a, e_v, e_i]                  eq. (18)
+    u_eq  = -(S B_s)^-1 S A_s e_s + K2 X3 + K1 r                              eq. (20)
+    u_sw  = -c (S B_s)^-1 sigma / (|sigma| + delta)                           eq. (21)-(22)
+    u     = sat(u_eq + u_sw, u_max)                                           eq. (23)
+
+The integral is frozen while the output is saturated and integrating would deepen it.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from flightctl.control.base import AxisCommand, clip, integrate_unless_winding
+from flightctl.control.reference_model import ReferenceModelState
+
+
+class RmIsmc:
+    """One horizontal axis of RM-ISMC; state is the reference model and the error integral."""
+
+    def __init__(
+        self,
+        phi_m: np.ndarray,
+        gamma_m: np.ndarray,
+        k1: float,
+        k2: np.ndarray,
+        s: np.ndarray,
+        s_as: np.ndarray,
+        sb: float,
+        c: float,
+        delta: float,
+        u_max_rad: float,
+        dt_s: float,
+    ):
+        self.reference = ReferenceModelState(phi_m, gamma_m)
+        self.k1, self.k2 = float(k1), np.asarray(k2, float)
+        self.s, self.s_as, self.sb = np.asarray(s, float), np.asarray(s_as, float), float(sb)
+        self.c, self.delta, self.u_max_rad, self.dt_s = float(c), float(delta), float(u_max_rad), float(dt_s)
+        self.e_i = 0.0
+
+    @classmethod
+    def from_design(cls, design) -> "RmIsmc":
+        ref, srf, g = design.reference, design.surface, design.gains
+        return cls(ref.phi_m, ref.gamma_m, ref.k1, ref.k2, srf.s, srf.s_as, srf.sb, srf.c, srf.delta,
+                   g.ismc.u_max_rad, design.dt_s)
+
+    def reset(self, x_m0: np.ndarray | None = None) -> None:
+        self.reference.reset(x_m0)
+        self.e_i = 0.0
+
+    def step(self, estimate: np.ndarray, target_mps: float) -> AxisCommand:
+        x3 = np.asarray(estimate[:3], dtype=float)
+        x_m = self.reference.x.copy()
+        e_s = np.empty(4)
+        e_s[:3] = x3 - x_m
+        e_s[3] = self.e_i
+        sigma = float(self.s @ e_s)
+        u_eq = -float(self.s_as @ e_s) / self.sb + float(self.k2 @ x3) + self.k1 * target_mps
+        u_sw = -self.c / self.sb * sigma / (abs(sigma) + self.delta)
+        u = u_eq + u_sw
+        u_lim = clip(u, self.u_max_rad)
+        # du/de_i = -c/(S B_s) f'(sigma) s3 with f' > 0: only its sign matters here
+        du_de_i = -self.s[3] / self.sb
+        self.e_i = integrate_unless_winding(self.e_i, self.dt_s * e_s[2], du_de_i, u, u_lim)
+        self.reference.advance(target_mps)
+        return AxisCommand(u_lim, u, float(x_m[2]), x_m, sigma)

@@ -1,0 +1,359 @@
+"""Offline design: the paper's steps 2-4 from a gains file.
+
+Step 2, eq. (7)-(9): steady-state Kalman gain from the discrete algebraic Riccati equation.
+Step 3, eq. (10)-(14): reference model ``A_m``, ``K1``, ``B_m = B3 K1`` and ``K2`` (least squares).
+Step 4, eq. (15)-(23): the extended error system ``A_s, B_s`` and the sliding surface ``S``.
+Method B (ref. [28], eq. 26-27): LQR gain ``F`` and ``G = (B^T B)^-1 B^T``.
+
+Everything here is pure numpy/scipy and runs once, offline; the 50 Hz loop only uses the
+matrices collected in :class:`Design`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import scipy.linalg
+
+from flightctl.gains import Gains, ModelParams
+from flightctl.model import DiscreteModel, LinearModel, discretise, velocity_model, zoh
+
+# Table 2's printed F for Method B, kept to show next to ours (it cannot be reproduced from
+# the printed weights: see lqr_ismc_gain).
+PAPER_LQR_F = (-0.0233, 0.0398, 0.0913)
+
+
+@dataclass(frozen=True)
+class ReferenceModel:
+    """Eq. (10)-(14): ``X_m' = A_m X_m + B_m r``, ``v_m = C_m X_m`` with ``X_m = [theta_m, a_m, v_m]``.
+
+    ``phi_m, gamma_m`` are its ZOH discretisation for a target held over one period.
+    ``residual`` is the Frobenius norm of ``B3 K2 - (A_m - A3)``: eq. (12) has no exact
+    solution because B3 is a single column.
+    """
+
+    a_m: np.ndarray
+    b_m: np.ndarray
+    c_m: np.ndarray
+    k1: float
+    k2: np.ndarray
+    residual: float
+    phi_m: np.ndarray
+    gamma_m: np.ndarray
+
+    def steady_state(self, r_mps: float) -> np.ndarray:
+        """``X_m`` at rest for a constant target: ``-A_m^-1 B_m r``."""
+        return -np.linalg.solve(self.a_m, self.b_m[:, 0]) * r_mps
+
+
+@dataclass(frozen=True)
+class SlidingSurface:
+    """Eq. (17)-(22): ``sigma = S e_s`` on ``e_s = [e_theta, e_a, e_v, e_i]`` (e = X3 - X_m).
+
+    ``sb = S B_s`` (scalar), ``s_as = S A_s`` (the row that u_eq needs), ``authority_rad`` the
+    largest correction the bounded switch can add beyond u_eq, ``c / |S B_s|``.
+    """
+
+    s: np.ndarray
+    a_s: np.ndarray
+    b_s: np.ndarray
+    sb: float
+    s_as: np.ndarray
+    c: float
+    delta: float
+    poles: np.ndarray
+
+    @property
+    def authority_rad(self) -> float:
+        return self.c / abs(self.sb)
+
+
+@dataclass(frozen=True)
+class LqrIsmcDesign:
+    """Method B: ``u = -F E - rho (G B)^-1 sign(sigma_r)``, E = X3 - [0, 0, r]."""
+
+    f: np.ndarray  # 1x3 on [theta, a, v]
+    f_reduced: np.ndarray  # 1x2 on [theta, v], the well-posed design
+    g: np.ndarray  # 1x3, (B^T B)^-1 B^T
+    rho: float
+
+
+@dataclass(frozen=True)
+class AuthorityCheck:
+    """Switching authority against the steady-state attitude demand over the envelope."""
+
+    authority_rad: float
+    max_speed_mps: float
+    masses_kg: tuple[float, ...]
+    demand_rad: tuple[float, ...]  # attitude target the vehicle needs at max speed, per mass
+    miss_rad: tuple[float, ...]  # what u_eq alone misses of that demand, per mass
+    suggested_c: float
+
+    @property
+    def ok(self) -> bool:
+        return max(abs(m) for m in self.miss_rad) < self.authority_rad
+
+
+@dataclass(frozen=True)
+class Design:
+    """Everything the runtime and the simulations need, derived from one gains file."""
+
+    gains: Gains
+    model: LinearModel
+    discrete: DiscreteModel
+    reference: ReferenceModel
+    surface: SlidingSurface
+    kalman_m: np.ndarray  # 4x2 innovation gain M of eq. (9)
+    kalman_p: np.ndarray  # 4x4 steady-state prior covariance
+    lqr: LqrIsmcDesign
+    authority: AuthorityCheck
+    warnings: tuple[str, ...] = field(default=())
+
+    @property
+    def dt_s(self) -> float:
+        return self.discrete.dt_s
+
+
+def reference_model_matrix(k_m: tuple[float, float, float, float]) -> np.ndarray:
+    """Eq. (11): ``A_m = [[k0, 0, 0], [k1, k2, k3], [0, 1, 0]]`` (k negative)."""
+    k0, k1, k2, k3 = k_m
+    return np.array([[k0, 0.0, 0.0], [k1, k2, k3], [0.0, 1.0, 0.0]])
+
+
+REFERENCE_OUTPUT = np.array([[0.0, 0.0, 1.0]])  # C_m: the reference velocity
+
+
+def reference_gains(
+    a3: np.ndarray, b3: np.ndarray, a_m: np.ndarray, c_m: np.ndarray
+) -> tuple[float, np.ndarray, float]:
+    """Eq. (12)-(14): ``K1 = -(C_m A_m^-1 B3)^-1`` and ``K2 = pinv(B3) (A_m - A3)``.
+
+    Returns (K1, K2 as a length-3 vector, residual of eq. (12)). Table 2 swaps the labels:
+    the scalar is K1 and the 1x3 vector is K2 (paper-notes.md).
+    """
+    k1 = -1.0 / (c_m @ np.linalg.solve(a_m, b3)).item()
+    target = a_m - a3
+    k2 = np.linalg.pinv(b3) @ target
+    residual = float(np.linalg.norm(b3 @ k2 - target))
+    return k1, k2[0], residual
+
+
+def build_reference_model(model: LinearModel, k_m, dt_s: float) -> ReferenceModel:
+    a_m = reference_model_matrix(k_m)
+    k1, k2, residual = reference_gains(model.a3, model.b3, a_m, REFERENCE_OUTPUT)
+    b_m = model.b3 * k1
+    phi_m, gamma_m = zoh(a_m, b_m, dt_s)
+    return ReferenceModel(a_m, b_m, REFERENCE_OUTPUT.copy(), k1, k2, residual, phi_m, gamma_m)
+
+
+def sliding_system(a_m: np.ndarray, c_m: np.ndarray, b3: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Eq. (17): ``A_s = [[A_m, 0], [C_m, 0]]``, ``B_s = [B3; 0]``."""
+    a_s = np.zeros((4, 4))
+    a_s[:3, :3] = a_m
+    a_s[3, :3] = c_m[0]
+    b_s = np.zeros((4, 1))
+    b_s[:3] = b3
+    return a_s, b_s
+
+
+def sliding_poles(a_s: np.ndarray, b_s: np.ndarray, s: np.ndarray) -> np.ndarray:
+    """Poles of the motion on ``sigma = 0`` under the equivalent control.
+
+    ``e_s' = (I - B_s (S B_s)^-1 S) A_s e_s``; one eigenvalue is the sigma direction itself
+    (exactly 0, since sigma' = 0 under u_eq), the other three are the sliding dynamics.
+    """
+    sb = float(s @ b_s[:, 0])
+    a_eq = a_s - b_s @ (s[None, :] @ a_s) / sb
+    poles = np.linalg.eigvals(a_eq)
+    # drop the structural zero (the sigma direction)
+    order = np.argsort(np.abs(poles))
+    return np.sort_complex(poles[order[1:]])
+
+
+def build_surface(reference: ReferenceModel, model: LinearModel, s, c: float, delta: float) -> SlidingSurface:
+    s_vec = np.asarray(s, dtype=float)
+    a_s, b_s = sliding_system(reference.a_m, reference.c_m, model.b3)
+    sb = float(s_vec @ b_s[:, 0])
+    if abs(sb) < 1e-9:
+        raise ValueError("S B_s is zero: the sliding surface does not see the input")
+    return SlidingSurface(s_vec, a_s, b_s, sb, s_vec @ a_s, c, delta, sliding_poles(a_s, b_s, s_vec))
+
+
+def kalman_gain(dm: DiscreteModel, q: float, r: tuple[float, float]) -> tuple[np.ndarray, np.ndarray]:
+    """Eq. (7)-(9): steady-state innovation gain ``M = P H^T (H P H^T + R)^-1``.
+
+    ``P`` solves the DARE for ``X[k+1] = Phi X + Gamma u + Gamma w`` with ``E[w^2] = q`` and
+    measurement noise ``R = diag(r)`` on [theta, v_d] (section 4.2: R = [0.1, 10]).
+    """
+    rr = np.diag(r)
+    qq = dm.gamma @ dm.gamma.T * q
+    try:
+        p = scipy.linalg.solve_discrete_are(dm.phi.T, dm.h.T, qq, rr)
+    except np.linalg.LinAlgError:
+        # Process noise enters only through the input, so the mode g theta - a is (nearly)
+        # unexcited with an eigenvalue just inside the unit circle, which scipy's pencil
+        # method rejects for some models (e.g. the paper's s1). The Riccati recursion
+        # still converges there; doubling gets it in a few dozen steps.
+        p = dare_doubling(dm.phi.T, dm.h.T, qq, rr)
+    m = p @ dm.h.T @ np.linalg.inv(dm.h @ p @ dm.h.T + rr)
+    return m, p
+
+
+def dare_doubling(a: np.ndarray, b: np.ndarray, q: np.ndarray, r: np.ndarray,
+                  tol: float = 1e-13, max_iter: int = 200) -> np.ndarray:
+    """``X = A^T X A - A^T X B (R + B^T X B)^-1 B^T X A + Q`` by structure-preserving doubling.
+
+    Iterates ``W = I + G_k H_k``, ``A_{k+1} = A_k W^-1 A_k``, ``G_{k+1} = G_k + A_k W^-1 G_k A_k^T``,
+    ``H_{k+1} = H_k + A_k^T H_k W^-1 A_k`` from ``A_0 = A, G_0 = B R^-1 B^T, H_0 = Q``;
+    ``H_k`` converges to X (quadratically for stable closed loops).
+    """
+    n = a.shape[0]
+    ak, gk, hk = a.copy(), b @ np.linalg.solve(r, b.T), q.copy()
+    eye = np.eye(n)
+    for _ in range(max_iter):
+        w = eye + gk @ hk
+        w_inv_a = np.linalg.solve(w, ak)
+        w_inv_g = np.linalg.solve(w, gk)
+        h_next = hk + ak.T @ hk @ w_inv_a
+        gk = gk + ak @ w_inv_g @ ak.T
+        ak = ak @ w_inv_a
+        done = np.linalg.norm(h_next - hk) <= tol * max(1.0, np.linalg.norm(h_next))
+        hk = h_next
+        if done:
+            return 0.5 * (hk + hk.T)
+    raise np.linalg.LinAlgError("Riccati doubling did not converge")
+
+
+def lqr_ismc_gain(p: ModelParams, q_l, r_l: float) -> tuple[np.ndarray, np.ndarray]:
+    """Method B's LQR gain, designed on a well-posed reduced model.
+
+    On [theta, a, v] the pair (A3, B3) is numerically uncontrollable: ``g theta - a`` only
+    moves through the tiny drag term 2 C_v/m, so the continuous ARE has no solution and the
+    discrete one leaves a pole at 1 (paper-notes.md). Physically the acceleration is not an
+    independent state: ``a = g theta - (2 C_v/m) v``. We therefore design on ``z = [theta, v]``,
+    ``theta' = (K u - theta)/T``, ``v' = g theta - d v``, with the paper's cost on [theta, a, v]
+    mapped through ``x = T z``, ``T = [[1, 0], [g, -d], [0, 1]]`` (``Q_z = T^T Q_l T``).
+    The gain acts on [theta, a, v] as ``F = [f_theta, 0, f_v]``. Its action on the physical
+    manifold a = g theta equals the paper's printed F (f_theta + g f_a and f_v agree to 1 %).
+    """
+    g, k, t = p.gravity_mps2, p.k_att, p.t_att_s
+    d = 2.0 * p.c_v / p.mass_kg
+    a2 = np.array([[-1.0 / t, 0.0], [g, -d]])
+    b2 = np.array([[k / t], [0.0]])
+    tmap = np.array([[1.0, 0.0], [g, -d], [0.0, 1.0]])
+    qz = tmap.T @ np.diag(q_l) @ tmap
+    rr = np.array([[r_l]])
+    pz = scipy.linalg.solve_continuous_are(a2, b2, qz, rr)
+    f_reduced = np.linalg.solve(rr, b2.T @ pz)[0]
+    f = np.array([f_reduced[0], 0.0, f_reduced[1]])
+    return f, f_reduced
+
+
+def steady_attitude_target_rad(p: ModelParams, speed_mps: float, mass_kg: float) -> float:
+    """Attitude target that holds ``speed_mps`` against drag, at ``mass_kg``.
+
+    Eq. (5) is a linearisation of ``m v' = m g theta - 2 C_v v`` (a = v'), so at constant
+    speed ``theta = 2 C_v v / (m g)`` and the attitude loop needs ``theta_r = theta / K_att``.
+    The drag coefficient 2 C_v (N per m/s) is the airframe's; the mass is the payload's.
+    """
+    theta = 2.0 * p.c_v * speed_mps / (mass_kg * p.gravity_mps2)
+    return theta / p.k_att
+
+
+def equivalent_control_at_rest(reference: ReferenceModel, surface: SlidingSurface, x3: np.ndarray, r_mps: float) -> float:
+    """u_eq of eq. (20) (corrected) with the reference model settled at ``r`` and e_v = 0."""
+    e = x3 - reference.steady_state(r_mps)
+    s_as_e = float(surface.s_as[:3] @ e)  # S A_s e_s: the e_i column of A_s is zero
+    return -s_as_e / surface.sb + float(reference.k2 @ x3) + reference.k1 * r_mps
+
+
+def authority_check(gains: Gains, reference: ReferenceModel, surface: SlidingSurface) -> AuthorityCheck:
+    """Is ``c / |S B_s|`` large enough to hold the top speed over the payload range?
+
+    At a steady speed v = v_m = r the plant needs theta_r = theta_ss / K (drag), the sliding
+    law supplies u_eq + u_sw with |u_sw| < c/|S B_s|. If the miss ``theta_r - u_eq`` exceeds
+    that authority, a steady velocity error remains (last section of paper-notes.md).
+    """
+    p = gains.model
+    v = gains.envelope.max_speed_mps
+    lo, hi = gains.envelope.mass_range_kg
+    masses = tuple(sorted({lo, p.mass_kg, hi}))
+    demands, misses = [], []
+    for mass in masses:
+        u_req = steady_attitude_target_rad(p, v, mass)
+        theta_ss = u_req * p.k_att
+        x3 = np.array([theta_ss, 0.0, v])
+        demands.append(u_req)
+        misses.append(u_req - equivalent_control_at_rest(reference, surface, x3, v))
+    worst = max(abs(m) for m in misses)
+    # 25 % margin keeps the smooth switch off its flat top, where the gain from sigma vanishes
+    suggested_c = 1.25 * worst * abs(surface.sb)
+    return AuthorityCheck(surface.authority_rad, v, masses, tuple(demands), tuple(misses), suggested_c)
+
+
+def design(gains: Gains) -> Design:
+    """Run the paper's design steps 2-4 (and Method B's) for ``gains``."""
+    model = velocity_model(gains.model)
+    dm = discretise(model, gains.dt_s)
+    reference = build_reference_model(model, gains.reference_model.k_m, gains.dt_s)
+    surface = build_surface(reference, model, gains.ismc.s, gains.ismc.c, gains.ismc.delta)
+    m, p = kalman_gain(dm, gains.kalman.q, gains.kalman.r)
+    f, f_reduced = lqr_ismc_gain(gains.model, gains.lqr_ismc.q_l, gains.lqr_ismc.r_l)
+    g = np.linalg.pinv(model.b3)[0]
+    lqr = LqrIsmcDesign(f, f_reduced, g, gains.lqr_ismc.rho)
+    check = authority_check(gains, reference, surface)
+
+    warnings = []
+    if np.max(surface.poles.real) >= 0.0:
+        warnings.append(f"sliding dynamics unstable: poles {np.round(surface.poles, 4).tolist()}")
+    if not check.ok:
+        worst = max(check.miss_rad, key=abs)
+        warnings.append(
+            f"switching authority c/|S B_s| = {check.authority_rad:.3f} rad is below the "
+            f"{abs(worst):.3f} rad that u_eq misses at {check.max_speed_mps:g} m/s over "
+            f"{min(check.masses_kg):g}-{max(check.masses_kg):g} kg: a steady velocity error "
+            f"will remain; raise c to about {check.suggested_c:.2f}"
+        )
+    peak = max(abs(d) for d in check.demand_rad)
+    if peak > gains.ismc.u_max_rad:
+        warnings.append(
+            f"holding {check.max_speed_mps:g} m/s needs {peak:.3f} rad of attitude target, "
+            f"beyond the {gains.ismc.u_max_rad:g} rad limit"
+        )
+    return Design(gains, model, dm, reference, surface, m, p, lqr, check, tuple(warnings))
+
+
+def _poles(p: np.ndarray) -> list[list[float]]:
+    return [[float(z.real), float(z.imag)] for z in np.sort_complex(np.asarray(p, dtype=complex))]
+
+
+def design_summary(d: Design) -> dict:
+    """The derived matrices and gains as plain JSON-able values (``flightctl design --json``)."""
+    ref, srf, chk = d.reference, d.surface, d.authority
+    return {
+        "gains": d.gains.name,
+        "loop_rate_hz": d.gains.loop_rate_hz,
+        "K1": ref.k1,
+        "K2": ref.k2.tolist(),
+        "G": d.lqr.g.tolist(),
+        "M": d.kalman_m.tolist(),
+        "model": {"A": d.model.a.tolist(), "B": d.model.b.tolist(), "C": d.model.c.tolist(),
+                  "Phi": d.discrete.phi.tolist(), "Gamma": d.discrete.gamma.tolist()},
+        "reference_model": {"A_m": ref.a_m.tolist(), "B_m": ref.b_m.tolist(), "C_m": ref.c_m.tolist(),
+                            "poles": _poles(np.linalg.eigvals(ref.a_m)), "eq12_residual": ref.residual},
+        "kalman": {"M": d.kalman_m.tolist(), "P": d.kalman_p.tolist(),
+                   "q": d.gains.kalman.q, "r": list(d.gains.kalman.r)},
+        "ismc": {"S": srf.s.tolist(), "S_B_s": srf.sb, "c": srf.c, "delta": srf.delta,
+                 "sliding_poles": _poles(srf.poles), "switching_authority_rad": srf.authority_rad},
+        "lqr_ismc": {"F": d.lqr.f.tolist(), "F_reduced_theta_v": d.lqr.f_reduced.tolist(),
+                     "F_paper": list(PAPER_LQR_F),
+                     "F_paper_on_theta_v": [PAPER_LQR_F[0] + d.gains.model.gravity_mps2 * PAPER_LQR_F[1],
+                                            PAPER_LQR_F[2]],
+                     "G": d.lqr.g.tolist(), "rho": d.lqr.rho},
+        "authority_check": {"authority_rad": chk.authority_rad, "max_speed_mps": chk.max_speed_mps,
+                            "masses_kg": list(chk.masses_kg), "demand_rad": list(chk.demand_rad),
+                            "u_eq_miss_rad": list(chk.miss_rad), "ok": chk.ok,
+                            "suggested_c": chk.suggested_c},
+        "warnings": list(d.warnings),
+    }

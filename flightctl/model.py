@@ -1,0 +1,90 @@
+"""The paper's horizontal velocity model, eq. (5)-(6), continuous and discretised.
+
+States ``X = [theta, a, v, v_d]``: attitude of the moving axis (rad), dynamic acceleration
+(m/s^2), velocity (m/s) and RTK-delayed velocity (m/s). Input ``u = theta_r``, the attitude
+target (rad). Outputs ``Y = [theta, v_d]``::
+
+    theta' = (K_att theta_r - theta) / T_att                      eq. (3)
+    a'     = -g/T_att theta - 2 C_v/m a + g K_att/T_att theta_r   eq. (4)
+    v'     = a
+    v_d'   = (v - v_d) / t_d       # measurement lag (paper-notes: the OCR prints +1/t_d)
+
+Every ``8`` in the OCR'd eq. (6) is ``g`` (paper-notes.md).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.linalg
+
+from flightctl.gains import ModelParams
+
+STATE_NAMES = ("theta_rad", "a_mps2", "v_mps", "v_d_mps")
+OUTPUT_NAMES = ("theta_rad", "v_d_mps")
+
+
+@dataclass(frozen=True)
+class LinearModel:
+    """Continuous state space ``X' = A X + B u, Y = C X`` (A 4x4, B 4x1, C 2x4)."""
+
+    a: np.ndarray
+    b: np.ndarray
+    c: np.ndarray
+
+    @property
+    def a3(self) -> np.ndarray:
+        """``A_{3x3}``: the [theta, a, v] block the reference model mirrors."""
+        return self.a[:3, :3]
+
+    @property
+    def b3(self) -> np.ndarray:
+        """``B_{3x1}``: the first three rows of B."""
+        return self.b[:3, :]
+
+
+@dataclass(frozen=True)
+class DiscreteModel:
+    """Zero-order-hold discretisation ``X[k+1] = Phi X[k] + Gamma u[k]``, ``Y = H X``."""
+
+    phi: np.ndarray
+    gamma: np.ndarray
+    h: np.ndarray
+    dt_s: float
+
+
+def velocity_model(p: ModelParams) -> LinearModel:
+    """Eq. (6) from the fitted parameters (m, g, K_att, T_att, C_v, t_d)."""
+    g, k, t, td = p.gravity_mps2, p.k_att, p.t_att_s, p.t_d_s
+    drag_per_s = 2.0 * p.c_v / p.mass_kg
+    a = np.array(
+        [
+            [-1.0 / t, 0.0, 0.0, 0.0],
+            [-g / t, -drag_per_s, 0.0, 0.0],
+            [0.0, 1.0, 0.0, 0.0],
+            [0.0, 0.0, 1.0 / td, -1.0 / td],
+        ]
+    )
+    b = np.array([[k / t], [g * k / t], [0.0], [0.0]])
+    c = np.array([[1.0, 0.0, 0.0, 0.0], [0.0, 0.0, 0.0, 1.0]])
+    return LinearModel(a, b, c)
+
+
+def zoh(a: np.ndarray, b: np.ndarray, dt_s: float) -> tuple[np.ndarray, np.ndarray]:
+    """Exact zero-order-hold discretisation via the matrix exponential.
+
+    ``expm([[A, B], [0, 0]] dt) = [[Phi, Gamma], [0, I]]``.
+    """
+    n, m = b.shape
+    block = np.zeros((n + m, n + m))
+    block[:n, :n] = a
+    block[:n, n:] = b
+    e = scipy.linalg.expm(block * dt_s)
+    return e[:n, :n], e[:n, n:]
+
+
+def discretise(model: LinearModel, dt_s: float) -> DiscreteModel:
+    """Eq. (7)'s ``Phi, Gamma, H`` at the controller period ``dt_s`` (ZOH on the input)."""
+    phi, gamma = zoh(model.a, model.b, dt_s)
+    return DiscreteModel(phi, gamma, model.c.copy(), dt_s)

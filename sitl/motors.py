@@ -1,0 +1,150 @@
+"""Hexacopter X rotor geometry, control allocation (mixer) and motor spin-up dynamics.
+
+Geometry (PX4 ``hexa_x``), body FRD, angles from the nose, clockwise seen from above:
+
+====== ======= ========= =====
+rotor  angle   position  spin
+====== ======= ========= =====
+1      90 deg  right     CW
+2      270 deg left      CCW
+3      330 deg front-l.  CW
+4      150 deg rear-r.   CCW
+5      30 deg  front-r.  CCW
+6      210 deg rear-l.   CW
+====== ======= ========= =====
+
+Per rotor i at ``r_i = (x_i, y_i, 0)`` with thrust ``T_i`` along -z body:
+``tau_roll = -y_i T_i``, ``tau_pitch = x_i T_i``, ``tau_yaw = -s_i k_Q/k_T T_i``
+(s_i = +1 for CW: the rotor's drag torque acts on the body against its spin).
+
+Motor model: the command ``u`` in [0, 1] sets the rotor-speed target
+``omega_cmd = omega_max sqrt(u)`` (an ESC with thrust linearisation, so static thrust is
+``u T_max``); rotor speed follows with a first-order lag tau:
+``d omega/dt = (omega_cmd - omega) / tau``; ``T = k_T omega^2``, ``Q = k_Q omega^2``.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+# (angle_deg, spin) in PX4 hexa_x order; spin +1 = CW seen from above
+HEXA_X_LAYOUT: tuple[tuple[float, int], ...] = (
+    (90.0, +1), (270.0, -1), (330.0, +1), (150.0, -1), (30.0, -1), (210.0, +1),
+)
+
+
+def rotor_positions_m(arm_length_m: float) -> tuple[tuple[float, float], ...]:
+    """Rotor hub (x, y) positions in the body frame, m."""
+    return tuple((arm_length_m * math.cos(math.radians(a)), arm_length_m * math.sin(math.radians(a)))
+                 for a, _ in HEXA_X_LAYOUT)
+
+
+def effectiveness_matrix(arm_length_m: float, torque_coeff_m: float) -> np.ndarray:
+    """4x6 matrix E mapping rotor thrusts (N) to [tau_x, tau_y, tau_z (N m), thrust (N)]."""
+    pos = rotor_positions_m(arm_length_m)
+    e = np.zeros((4, 6))
+    for i, ((x, y), (_, spin)) in enumerate(zip(pos, HEXA_X_LAYOUT)):
+        e[:, i] = (-y, x, -spin * torque_coeff_m, 1.0)
+    return e
+
+
+class Mixer:
+    """Desired torque + collective thrust -> normalized motor commands, with desaturation.
+
+    Allocation is the pseudo-inverse of the effectiveness matrix about the rotor centre (the
+    mixer does not know a CG offset, like PX4's). Saturation priorities like PX4 without
+    airmode: roll/pitch first (shift the collective to fit, then scale roll/pitch), yaw last.
+    """
+
+    def __init__(self, arm_length_m: float, torque_coeff_m: float, max_thrust_n: float,
+                 idle_norm: float):
+        pinv = np.linalg.pinv(effectiveness_matrix(arm_length_m, torque_coeff_m)) / max_thrust_n
+        # plain tuples: the mixer runs every physics step
+        self._roll = tuple(float(v) for v in pinv[:, 0])
+        self._pitch = tuple(float(v) for v in pinv[:, 1])
+        self._yaw = tuple(float(v) for v in pinv[:, 2])
+        self._thr = tuple(float(v) for v in pinv[:, 3])
+        self.max_collective_n = 6.0 * max_thrust_n
+        self.idle_norm = idle_norm
+        self.saturated = False
+
+    def mix(self, tau_x_nm: float, tau_y_nm: float, tau_z_nm: float,
+            thrust_norm: float) -> list[float]:
+        """Motor commands u_i in [idle, 1] for torques (N m) and collective thrust_norm (0..1).
+
+        ``thrust_norm`` is the mean motor command (collective / (6 T_max)).
+        """
+        r, p, y = self._roll, self._pitch, self._yaw
+        rp = [r[i] * tau_x_nm + p[i] * tau_y_nm for i in range(6)]
+        lo, hi = min(rp), max(rp)
+        span = hi - lo
+        sat = False
+        if span > 1.0:            # roll/pitch alone exceed the range: scale them down
+            k = 1.0 / span
+            rp = [v * k for v in rp]
+            lo, hi = lo * k, hi * k
+            sat = True
+        c = thrust_norm
+        if c + hi > 1.0:          # upper saturation: give up collective
+            c = 1.0 - hi
+            sat = True
+        if c + lo < 0.0:          # lower saturation: raise collective just enough
+            c = -lo
+            sat = True
+        u = [c + v for v in rp]
+        # yaw last: scale it so no motor leaves [0, 1]
+        yw = [y[i] * tau_z_nm for i in range(6)]
+        k = 1.0
+        for i in range(6):
+            ui, yi = u[i], yw[i]
+            if yi > 0.0 and ui + yi > 1.0:
+                k = min(k, (1.0 - ui) / yi)
+            elif yi < 0.0 and ui + yi < 0.0:
+                k = min(k, -ui / yi)
+        if k < 1.0:
+            sat = True
+            k = max(k, 0.0)
+        idle = self.idle_norm
+        out = []
+        for i in range(6):
+            v = u[i] + k * yw[i]
+            out.append(idle if v < idle else (1.0 if v > 1.0 else v))
+        self.saturated = sat
+        return out
+
+
+class MotorBank:
+    """Six rotors with first-order speed lag; thrust and drag torque quadratic in speed."""
+
+    def __init__(self, max_thrust_n: float, max_speed_radps: float, tau_s: float,
+                 torque_coeff_m: float, dt_s: float):
+        self.k_thrust = max_thrust_n / max_speed_radps ** 2          # N / (rad/s)^2
+        self.torque_coeff_m = torque_coeff_m                          # k_Q / k_T
+        self.max_speed_radps = max_speed_radps
+        # exact discretisation of the first-order lag over one physics step
+        self.alpha = 1.0 - math.exp(-dt_s / tau_s)
+        self.speed_radps = [0.0] * 6
+        self.thrust_n = [0.0] * 6
+
+    def reset(self) -> None:
+        self.speed_radps = [0.0] * 6
+        self.thrust_n = [0.0] * 6
+
+    def step(self, command_norm: list[float]) -> list[float]:
+        """Advance rotor speeds one step toward the commands; returns thrusts (N)."""
+        a, wmax, k = self.alpha, self.max_speed_radps, self.k_thrust
+        sp = self.speed_radps
+        th = self.thrust_n
+        for i in range(6):
+            u = command_norm[i]
+            w_cmd = wmax * math.sqrt(u) if u > 0.0 else 0.0
+            w = sp[i] + a * (w_cmd - sp[i])
+            sp[i] = w
+            th[i] = k * w * w
+        return th
+
+    def mean_speed_fraction(self) -> float:
+        """Mean rotor speed / max speed (drives the vibration model)."""
+        return sum(self.speed_radps) / (6.0 * self.max_speed_radps)
