@@ -114,11 +114,11 @@ class Sensors:
     vibration_accel_mps2: float = _f(0.0, 20.0)                   # at full rotor speed
     vibration_gyro_radps: float = _f(0.0, 2.0)
     attitude_noise_rad: float = _f(0.0, 0.2)                      # estimate error (Gauss-Markov)
-    attitude_noise_tau_s: float = _f(0.01, 100.0, default=2.0)
     rtk_latency_s: float = _f(0.0, 2.0)
     rtk_rate_hz: float = _f(1.0, 500.0, lo_open=True)
     rtk_pos_noise_m: float = _f(0.0, 10.0)
     rtk_vel_noise_mps: float = _f(0.0, 5.0)
+    attitude_noise_tau_s: float = _f(0.01, 100.0, default=2.0)
     gps_fix_type: int = _f(0, 8, kind=int, default=6)            # 6 = RTK fixed
     gps_satellites: int = _f(0, 60, kind=int, default=22)
     home_lat_deg: float = _f(-90.0, 90.0, default=47.397742)
@@ -143,6 +143,8 @@ class Payload:
 @dataclass(frozen=True)
 class Sim:
     physics_rate_hz: float = _f(250.0, 5000.0)
+    control_rate_hz: float = _f(50.0, 5000.0, default=250.0)   # IMU + attitude/rate loop + mixer
+    position_rate_hz: float = _f(10.0, 1000.0, default=50.0)   # position/velocity loop + HTE
 
 
 @dataclass(frozen=True)

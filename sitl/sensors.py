@@ -39,11 +39,22 @@ class NoiseSource:
 
     def normal(self) -> float:
         if self._i >= len(self._buf):
-            self._buf = self.rng.standard_normal(_BLOCK).tolist()
-            self._i = 0
+            self._refill()
         v = self._buf[self._i]
         self._i += 1
         return v
+
+    def normals(self, n: int) -> list[float]:
+        """n standard normals at once (cheaper than n calls to :meth:`normal`)."""
+        if self._i + n > len(self._buf):
+            self._refill()
+        i = self._i
+        self._i = i + n
+        return self._buf[i:i + n]
+
+    def _refill(self) -> None:
+        self._buf = self.rng.standard_normal(_BLOCK).tolist()
+        self._i = 0
 
 
 class Imu:
@@ -56,13 +67,12 @@ class Imu:
     def sample(self, rate_true: tuple, accel_true: tuple, rotor_speed_fraction: float) -> None:
         """Noisy gyro (rad/s) and accelerometer (m/s^2, specific force) in FRD."""
         c = self.cfg
-        n = self.noise.normal
+        n0, n1, n2, n3, n4, n5 = self.noise.normals(6)
         sg = c.gyro_noise_radps + c.vibration_gyro_radps * rotor_speed_fraction
         sa = c.accel_noise_mps2 + c.vibration_accel_mps2 * rotor_speed_fraction
-        self.gyro_radps = (rate_true[0] + sg * n(), rate_true[1] + sg * n(),
-                           rate_true[2] + sg * n())
-        self.accel_mps2 = (accel_true[0] + sa * n(), accel_true[1] + sa * n(),
-                           accel_true[2] + sa * n())
+        self.gyro_radps = (rate_true[0] + sg * n0, rate_true[1] + sg * n1, rate_true[2] + sg * n2)
+        self.accel_mps2 = (accel_true[0] + sa * n3, accel_true[1] + sa * n4,
+                           accel_true[2] + sa * n5)
 
 
 class AttitudeEstimate:
