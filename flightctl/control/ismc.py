@@ -54,6 +54,8 @@ class RmIsmc:
 
     def step(self, estimate: np.ndarray, target_mps: float) -> AxisCommand:
         x3 = np.asarray(estimate[:3], dtype=float)
+        if not (np.all(np.isfinite(x3)) and np.isfinite(target_mps)):
+            raise ValueError("non-finite estimate or target")
         x_m = self.reference.x.copy()
         e_s = np.empty(4)
         e_s[:3] = x3 - x_m

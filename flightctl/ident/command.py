@@ -120,7 +120,7 @@ def _write_gains(base: Any, base_path: Path, out: Path, model: dict[str, float],
         raise _Refused(f"fitted model not usable: {exc}") from None
     header = [
         f"Identified by `flightctl identify` from {source}.",
-        f"Model [model] fitted (mean over axes {axes}); every other section copied from {base_path}:",
+        f"Model [model] fitted (axes {axes}, inverse-variance weighted mean); every other section copied from {base_path}:",
         "those tunables were designed for the base model, so re-run the design for this one.",
     ]
     for r in results:

@@ -212,18 +212,35 @@ def identify_axis(
     )
 
 
+def weighted_mean(values: list[float], ci95: list[float]) -> float:
+    """Inverse-variance weighted mean ``sum(x_i / s_i^2) / sum(1 / s_i^2)`` (``s_i`` the 95 %
+    half-widths); the plain mean when any interval is zero or not finite."""
+    x = np.asarray(values, dtype=float)
+    s = np.asarray(ci95, dtype=float)
+    if x.size == 0:
+        raise ValueError("no values to combine")
+    if not np.all(np.isfinite(s) & (s > 0)):
+        return float(np.mean(x))
+    w = 1.0 / s**2
+    return float(np.sum(w * x) / np.sum(w))
+
+
 def combined_model(results: list[AxisResult]) -> dict[str, float]:
-    """One model for the gains file: the mean over the fitted axes.
+    """One model for the gains file from the fitted axes.
 
     The paper designs one controller for both axes from one model, so with ``--axis both`` the
-    per-axis fits are averaged (their individual values go into the file's header comment).
+    per-axis fits are combined by their confidence (inverse-variance weighted mean): an axis the
+    flight barely excited does not drag the model away from a well-determined one. The
+    per-axis values go into the gains file's header comment.
     Keys: ``k_att, t_att_s`` and, when every axis has a velocity fit, ``c_v, t_d_s``.
     """
+    atts = [r.attitude for r in results]
     out = {
-        "k_att": float(np.mean([r.attitude.k_att for r in results])),
-        "t_att_s": float(np.mean([r.attitude.t_att_s for r in results])),
+        "k_att": weighted_mean([a.k_att for a in atts], [a.k_att_ci95 for a in atts]),
+        "t_att_s": weighted_mean([a.t_att_s for a in atts], [a.t_att_ci95_s for a in atts]),
     }
-    if results and all(r.velocity is not None for r in results):
-        out["c_v"] = float(np.mean([r.velocity.c_v for r in results]))  # type: ignore[union-attr]
-        out["t_d_s"] = float(np.mean([r.velocity.t_d_s for r in results]))  # type: ignore[union-attr]
+    vels = [r.velocity for r in results]
+    if vels and all(v is not None for v in vels):
+        out["c_v"] = weighted_mean([v.c_v for v in vels], [v.c_v_ci95 for v in vels])  # type: ignore[union-attr]
+        out["t_d_s"] = weighted_mean([v.t_d_s for v in vels], [v.t_d_ci95_s for v in vels])  # type: ignore[union-attr]
     return out

@@ -1,0 +1,150 @@
+"""Steps 2-4 of the design and Method B against the paper's numbers and textbook oracles."""
+
+import json
+
+import numpy as np
+import pytest
+import scipy.linalg
+
+from flightctl.design import (
+    PAPER_LQR_F,
+    dare_doubling,
+    design,
+    design_summary,
+    kalman_gain,
+    reference_gains,
+    reference_model_matrix,
+    REFERENCE_OUTPUT,
+)
+from flightctl.model import DiscreteModel
+
+
+def test_k1_and_k2_within_paper_tolerance(paper_design):
+    ref = paper_design.reference
+    assert ref.k1 == pytest.approx(0.0814, rel=0.01)
+    for ours, paper in zip(ref.k2, [-0.1424, -0.0880, -0.0586]):
+        assert ours == pytest.approx(paper, rel=0.02)
+    # eq. (12) has no exact solution: the residual is reported and non-zero
+    assert ref.residual > 1.0
+
+
+def test_k2_is_the_least_squares_solution_of_eq12(paper_design):
+    a3, b3 = paper_design.model.a3, paper_design.model.b3
+    a_m = paper_design.reference.a_m
+    k2 = paper_design.reference.k2
+    base = np.linalg.norm(b3 @ k2[None, :] - (a_m - a3))
+    rng = np.random.default_rng(0)
+    for _ in range(20):  # any perturbation of K2 makes the residual worse
+        k = k2 + 1e-3 * rng.standard_normal(3)
+        assert np.linalg.norm(b3 @ k[None, :] - (a_m - a3)) > base
+
+
+def test_reference_model_has_the_notes_poles_and_unit_dc_gain(paper_design):
+    ref = paper_design.reference
+    assert sorted(np.linalg.eigvals(ref.a_m).real) == pytest.approx([-15.0, -2.0, -1.0])
+    assert ref.steady_state(5.0)[2] == pytest.approx(5.0)  # eq. (13): Y_m -> r
+    # discrete version settles to the same
+    x = np.zeros(3)
+    for _ in range(2500):  # 50 s: the slowest pole is -1 1/s
+        x = ref.phi_m @ x + ref.gamma_m[:, 0] * 5.0
+    assert x == pytest.approx(ref.steady_state(5.0), abs=1e-9)
+
+
+def test_reference_gains_scalar_oracle():
+    # one-state A_m = -2, B3 = 4: K1 = -(1/(-2) * 4)^-1 = 0.5
+    k1, k2, residual = reference_gains(np.array([[-1.0]]), np.array([[4.0]]), np.array([[-2.0]]), np.array([[1.0]]))
+    assert k1 == pytest.approx(0.5)
+    assert k2 == pytest.approx([-0.25])
+    assert residual == pytest.approx(0.0, abs=1e-15)
+
+
+def test_g_matches_table2(paper_design):
+    assert paper_design.lqr.g == pytest.approx([0.003, 0.0293, 0.0], abs=5e-5)
+
+
+def test_lqr_gain_acts_like_the_papers_on_the_physical_manifold(paper_design):
+    f = paper_design.lqr.f_reduced
+    g = paper_design.gains.model.gravity_mps2
+    paper_theta = PAPER_LQR_F[0] + g * PAPER_LQR_F[1]
+    assert f[0] == pytest.approx(paper_theta, rel=0.01)
+    assert f[1] == pytest.approx(PAPER_LQR_F[2], rel=0.01)
+    # and it stabilises the reduced plant it was designed on
+    p = paper_design.gains.model
+    a2 = np.array([[-1 / p.t_att_s, 0], [g, -2 * p.c_v / p.mass_kg]])
+    b2 = np.array([[p.k_att / p.t_att_s], [0]])
+    assert np.max(np.linalg.eigvals(a2 - b2 @ f[None, :]).real) < 0
+
+
+def test_sliding_surface_poles_stable_and_sigma_invariant(paper_design):
+    s = paper_design.surface
+    assert s.sb == pytest.approx(-0.5268 * 0.93 / 0.27 + 0.3255 * 9.81 * 0.93 / 0.27)
+    assert s.authority_rad == pytest.approx(1.6 / s.sb)
+    assert np.all(s.poles.real < 0) and len(s.poles) == 3
+    a_eq = s.a_s - s.b_s @ (s.s[None, :] @ s.a_s) / s.sb
+    assert np.allclose(s.s @ a_eq, 0.0, atol=1e-12)  # sigma' = 0 under u_eq
+
+
+def test_scalar_kalman_against_closed_form():
+    # x+ = a x + w (q), z = x + v (r): P = a^2 P r/(P + r) + q, i.e. the positive root of
+    # P^2 + (r - a^2 r - q) P - q r = 0; gain M = P/(P + r)
+    a, q, r = 0.9, 0.5, 2.0
+    dm = DiscreteModel(np.array([[a]]), np.array([[1.0]]), np.array([[1.0]]), 0.1)
+    m, p = kalman_gain(dm, q, (r,))
+    bq = r - a * a * r - q
+    p_exact = (-bq + np.sqrt(bq * bq + 4 * q * r)) / 2
+    assert p[0, 0] == pytest.approx(p_exact)
+    assert m[0, 0] == pytest.approx(p_exact / (p_exact + r))
+
+
+def test_kalman_gain_solves_the_riccati_equation(paper_design):
+    d = paper_design.discrete
+    p, m = paper_design.kalman_p, paper_design.kalman_m
+    q = d.gamma @ d.gamma.T * 0.1
+    r = np.diag([0.1, 10.0])
+    p_next = d.phi @ (p - p @ d.h.T @ np.linalg.inv(d.h @ p @ d.h.T + r) @ d.h @ p) @ d.phi.T + q
+    assert np.allclose(p_next, p, rtol=1e-8, atol=1e-12)
+    assert np.allclose(m, p @ d.h.T @ np.linalg.inv(d.h @ p @ d.h.T + r))
+    # the estimator error dynamics (I - M H) Phi are stable
+    assert np.max(np.abs(np.linalg.eigvals((np.eye(4) - m @ d.h) @ d.phi))) < 1.0
+
+
+def test_doubling_agrees_with_scipy_where_both_work(paper_design):
+    d = paper_design.discrete
+    q = d.gamma @ d.gamma.T * 0.1
+    r = np.diag([0.1, 10.0])
+    ours = dare_doubling(d.phi.T, d.h.T, q, r)
+    theirs = scipy.linalg.solve_discrete_are(d.phi.T, d.h.T, q, r)
+    assert np.allclose(ours, theirs, rtol=1e-6, atol=1e-9)
+
+
+def test_deviated_model_s1_designs_via_doubling(paper_gains):
+    # scipy's DARE refuses s1 (a mode just inside the unit circle); the design must not
+    d = design(paper_gains.with_model(k_att=0.8, t_att_s=0.3, mass_kg=5.0))
+    assert np.max(np.abs(np.linalg.eigvals((np.eye(4) - d.kalman_m @ d.discrete.h) @ d.discrete.phi))) < 1.0
+
+
+def test_authority_check_flags_sih_like_drag(paper_gains):
+    # paper-notes: with 1 N/(m/s) per kg of drag the paper's c = 1.6 cannot hold 5 m/s
+    sih = paper_gains.with_model(k_att=1.06, t_att_s=0.26, mass_kg=1.0, c_v=0.5)
+    import dataclasses
+
+    sih = dataclasses.replace(sih, envelope=dataclasses.replace(sih.envelope, max_speed_mps=5.0, mass_range_kg=(1.0, 1.815)))
+    d = design(sih)
+    assert not d.authority.ok
+    assert any("switching authority" in w and "raise c" in w for w in d.warnings)
+    assert 3.0 < d.authority.suggested_c < 5.0  # the notes found c = 4 works
+    fixed = design(dataclasses.replace(sih, ismc=dataclasses.replace(sih.ismc, c=d.authority.suggested_c)))
+    assert fixed.authority.ok
+
+
+def test_paper_design_has_enough_authority(paper_design):
+    assert paper_design.authority.ok
+    assert paper_design.warnings == ()
+
+
+def test_summary_is_json(paper_design):
+    s = json.loads(json.dumps(design_summary(paper_design)))
+    assert s["K1"] == pytest.approx(paper_design.reference.k1)
+    assert len(s["M"]) == 4 and len(s["M"][0]) == 2
+    assert reference_model_matrix((-15, -40, -3, -2)).tolist() == s["reference_model"]["A_m"]
+    assert REFERENCE_OUTPUT.tolist() == s["reference_model"]["C_m"]
