@@ -200,8 +200,8 @@ def _run(log: Path, axis: str, t_from_s: float | None, t_to_s: float | None, gai
         print(json.dumps(doc, indent=2, allow_nan=True))
     else:
         _print_table(results, str(log))
-        for n in notes:
-            _warn(n)
+    for n in notes:
+        _warn(n)
     if refused:
         # the velocity half of the model is missing: do not write a half-identified gains file
         raise _Refused(f"{log}: {refused[0]}; use --attitude-only to fit the attitude loop alone")
