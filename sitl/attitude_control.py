@@ -36,10 +36,12 @@ class AttitudeController:
         self.reset()
 
     def reset(self) -> None:
+        """Clear integrators, filters and feed-forward (on arming, on the ground)."""
         self.integral_nm = [0.0, 0.0, 0.0]
         self.rate_filt = [0.0, 0.0, 0.0]
         self.rate_filt_prev = [0.0, 0.0, 0.0]
         self.rate_sp_radps = (0.0, 0.0, 0.0)
+        self.rate_ff_radps = (0.0, 0.0, 0.0)
 
     def rate_setpoint(self, q: tuple, q_sp: tuple) -> tuple[float, float, float]:
         """Body-rate setpoint (rad/s) from the attitude error, ``K_att * 2 q_e,xyz``."""
@@ -76,5 +78,7 @@ class AttitudeController:
     def update(self, q: tuple, rate: tuple, q_sp: tuple, saturated: bool,
                landed: bool) -> tuple[float, float, float]:
         """One control step: attitude target + estimate -> torque demand (N m)."""
-        self.rate_sp_radps = self.rate_setpoint(q, q_sp)
+        r = self.rate_setpoint(q, q_sp)
+        ff = self.rate_ff_radps
+        self.rate_sp_radps = (r[0] + ff[0], r[1] + ff[1], r[2] + ff[2])
         return self.rate_control(self.rate_sp_radps, rate, saturated, landed)

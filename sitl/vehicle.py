@@ -144,12 +144,17 @@ class Vehicle:
         if self.armed:
             self.mode = "idle"
 
-    def set_attitude_target(self, q_sp: tuple, thrust_norm: float) -> None:
-        """Attitude target (w, x, y, z, FRD->NED) and collective thrust (0..1); tilt-limited."""
+    def set_attitude_target(self, q_sp: tuple, thrust_norm: float,
+                            rate_ff_radps: tuple | None = None) -> None:
+        """Attitude target (w, x, y, z, FRD->NED) and collective thrust (0..1); tilt-limited.
+
+        ``rate_ff_radps``: optional body-rate feed-forward added to the attitude loop's output.
+        """
         if not self.armed:
             return
         self.q_sp = quat.limit_tilt(quat.normalize(q_sp), self.cfg.attitude_control.tilt_max_rad)
         self.thrust_sp_norm = min(max(thrust_norm, 0.0), 1.0)
+        self.att_ctrl.rate_ff_radps = rate_ff_radps or (0.0, 0.0, 0.0)
         self.mode = "attitude"
 
     def set_attitude_target_euler(self, roll_rad: float, pitch_rad: float, yaw_rad: float,
@@ -182,6 +187,7 @@ class Vehicle:
     def _seed_position_loop(self) -> None:
         """Entering position/velocity control: start from the current heading, fresh integrators."""
         self.pos_ctrl.reset()
+        self.att_ctrl.rate_ff_radps = (0.0, 0.0, 0.0)
         self.yaw_sp_rad = self.euler_est_rad[2]
 
     # ------------------------------------------------------------------ estimates

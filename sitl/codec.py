@@ -1,0 +1,191 @@
+"""Pure MAVLink 2 codec (pymavlink common dialect): bytes <-> messages, no sockets, no clock.
+
+* :func:`new_mavlink` gives an encoder/decoder ``MAVLink(file=None)``; encoding is
+  ``mav.<msg>_encode(...).pack(mav)`` (bytes), decoding is ``parse_buffer``.
+* :func:`parse_datagram` decodes one UDP datagram and classifies what was wrong with it
+  (bad CRC, garbage bytes); the parser is reset afterwards, so a torn or hostile datagram
+  cannot corrupt the next one.
+* :func:`decode_attitude_target` / :func:`decode_position_target` turn offboard setpoints into
+  plain tuples and reject NaN/inf or unsupported combinations with :class:`SetpointError`.
+
+Quaternions are (w, x, y, z), FRD body -> NED world, as in the MAVLink messages.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+
+os.environ.setdefault("MAVLINK20", "1")
+
+from pymavlink.dialects.v20 import common as mavlink2  # noqa: E402
+
+MAV = mavlink2
+MAX_DATAGRAM_BYTES = 2048          # a MAVLink 2 frame is at most 280 bytes
+
+# SET_ATTITUDE_TARGET type_mask bits
+ATT_IGNORE_ROLL_RATE = 1
+ATT_IGNORE_PITCH_RATE = 2
+ATT_IGNORE_YAW_RATE = 4
+ATT_THRUST_BODY_SET = 32
+ATT_IGNORE_THRUST = 64
+ATT_IGNORE_ATTITUDE = 128
+
+# SET_POSITION_TARGET_LOCAL_NED type_mask bits
+POS_IGNORE_X, POS_IGNORE_Y, POS_IGNORE_Z = 1, 2, 4
+POS_IGNORE_VX, POS_IGNORE_VY, POS_IGNORE_VZ = 8, 16, 32
+POS_IGNORE_AX, POS_IGNORE_AY, POS_IGNORE_AZ = 64, 128, 256
+POS_FORCE_SET = 512
+POS_IGNORE_YAW, POS_IGNORE_YAW_RATE = 1024, 2048
+POS_IGNORE_ALL_POS = POS_IGNORE_X | POS_IGNORE_Y | POS_IGNORE_Z
+POS_IGNORE_ALL_VEL = POS_IGNORE_VX | POS_IGNORE_VY | POS_IGNORE_VZ
+POS_IGNORE_ALL_ACC = POS_IGNORE_AX | POS_IGNORE_AY | POS_IGNORE_AZ
+
+
+class SetpointError(ValueError):
+    """A setpoint that must be dropped (NaN, unsupported mask, bad frame)."""
+
+    def __init__(self, reason: str, counter: str = "rx_bad_setpoint"):
+        super().__init__(reason)
+        self.counter = counter
+
+
+def new_mavlink(system_id: int = 1, component_id: int = 1) -> MAV.MAVLink:
+    """A MAVLink 2 encoder/decoder with no file attached and robust parsing."""
+    mav = MAV.MAVLink(None, srcSystem=system_id, srcComponent=component_id)
+    mav.robust_parsing = True
+    return mav
+
+
+def reset_parser(mav: MAV.MAVLink) -> None:
+    """Drop any partial frame held by the parser (pymavlink keeps it across calls)."""
+    mav.buf = bytearray()
+    mav.buf_index = 0
+    mav.expected_length = MAV.HEADER_LEN_V1 + 2
+    mav.have_prefix_error = False
+
+
+def parse_datagram(mav: MAV.MAVLink, data: bytes) -> tuple[list, int, int]:
+    """Decode one datagram: (messages, frames with bad CRC, garbage chunks)."""
+    good: list = []
+    bad_crc = garbage = 0
+    try:
+        msgs = mav.parse_buffer(data) or []
+    except Exception:                 # pymavlink raises on some malformed headers
+        msgs = []
+        garbage += 1
+    for m in msgs:
+        if m.get_type() == "BAD_DATA":
+            reason = getattr(m, "reason", "")
+            if "CRC" in reason or "crc" in reason:
+                bad_crc += 1
+            else:
+                garbage += 1
+        else:
+            good.append(m)
+    # anything left over is an incomplete (torn or fake) frame
+    if len(mav.buf) - mav.buf_index > 0:
+        garbage += 1
+    reset_parser(mav)
+    return good, bad_crc, garbage
+
+
+def _finite(*vals: float) -> bool:
+    return all(math.isfinite(v) for v in vals)
+
+
+def decode_attitude_target(msg, prev_q: tuple, prev_thrust: float) -> tuple:
+    """SET_ATTITUDE_TARGET -> ("attitude", q, thrust_norm, rate_ff or None).
+
+    Honours type_mask: bit 128 keeps the previous attitude, 64 the previous thrust, bit 32 takes
+    the collective from ``thrust_body`` (z, negated); rate bits 1/2/4 select the body-rate
+    feed-forward. Raises SetpointError on NaN/inf in a used field or a zero quaternion.
+    """
+    mask = msg.type_mask
+    q = prev_q
+    if not mask & ATT_IGNORE_ATTITUDE:
+        q = tuple(float(v) for v in msg.q)
+        if not _finite(*q):
+            raise SetpointError("NaN attitude", "rx_nan")
+        n = math.sqrt(sum(v * v for v in q))
+        if n < 0.5 or n > 2.0:
+            raise SetpointError("quaternion not unit")
+        q = tuple(v / n for v in q)
+    thrust = prev_thrust
+    if not mask & ATT_IGNORE_THRUST:
+        if mask & ATT_THRUST_BODY_SET:
+            tb = getattr(msg, "thrust_body", (0.0, 0.0, 0.0))
+            if not _finite(*tb):
+                raise SetpointError("NaN thrust_body", "rx_nan")
+            thrust = -float(tb[2])
+        else:
+            thrust = float(msg.thrust)
+        if not math.isfinite(thrust):
+            raise SetpointError("NaN thrust", "rx_nan")
+        thrust = min(max(thrust, 0.0), 1.0)
+    rates = None
+    if (mask & 7) != 7:
+        r = [0.0, 0.0, 0.0]
+        for i, (bit, val) in enumerate(((ATT_IGNORE_ROLL_RATE, msg.body_roll_rate),
+                                        (ATT_IGNORE_PITCH_RATE, msg.body_pitch_rate),
+                                        (ATT_IGNORE_YAW_RATE, msg.body_yaw_rate))):
+            if not mask & bit:
+                if not math.isfinite(val):
+                    raise SetpointError("NaN body rate", "rx_nan")
+                r[i] = float(val)
+        rates = tuple(r)
+    if mask & ATT_IGNORE_ATTITUDE and rates is None and mask & ATT_IGNORE_THRUST:
+        raise SetpointError("setpoint ignores everything")
+    return ("attitude", q, thrust, rates)
+
+
+def decode_position_target(msg, current_yaw_rad: float) -> tuple:
+    """SET_POSITION_TARGET_LOCAL_NED -> ("velocity", vel, yaw) or ("position", pos, vel_ff, yaw).
+
+    Frames: MAV_FRAME_LOCAL_NED (1) and MAV_FRAME_BODY_NED (8: velocity rotated by the current
+    heading). Acceleration/force-only setpoints are not supported (SetpointError).
+    """
+    mask = msg.type_mask
+    frame = msg.coordinate_frame
+    if frame not in (MAV.MAV_FRAME_LOCAL_NED, MAV.MAV_FRAME_BODY_NED):
+        raise SetpointError(f"unsupported frame {frame}", "rx_unsupported")
+    yaw = None
+    if not mask & POS_IGNORE_YAW:
+        if not math.isfinite(msg.yaw):
+            raise SetpointError("NaN yaw", "rx_nan")
+        yaw = float(msg.yaw)
+    use_pos = (mask & POS_IGNORE_ALL_POS) != POS_IGNORE_ALL_POS
+    use_vel = (mask & POS_IGNORE_ALL_VEL) != POS_IGNORE_ALL_VEL
+    vel = [0.0, 0.0, 0.0]
+    for i, (bit, val) in enumerate(((POS_IGNORE_VX, msg.vx), (POS_IGNORE_VY, msg.vy),
+                                    (POS_IGNORE_VZ, msg.vz))):
+        if not mask & bit:
+            if not math.isfinite(val):
+                raise SetpointError("NaN velocity", "rx_nan")
+            vel[i] = float(val)
+    if frame == MAV.MAV_FRAME_BODY_NED:
+        c, s = math.cos(current_yaw_rad), math.sin(current_yaw_rad)
+        vel = [c * vel[0] - s * vel[1], s * vel[0] + c * vel[1], vel[2]]
+    if use_pos:
+        pos = [math.nan, math.nan, math.nan]
+        for i, (bit, val) in enumerate(((POS_IGNORE_X, msg.x), (POS_IGNORE_Y, msg.y),
+                                        (POS_IGNORE_Z, msg.z))):
+            if not mask & bit:
+                if not math.isfinite(val):
+                    raise SetpointError("NaN position", "rx_nan")
+                pos[i] = float(val)
+        return ("position", tuple(pos), tuple(vel), yaw)
+    if use_vel:
+        return ("velocity", tuple(vel), yaw)
+    raise SetpointError("acceleration/force setpoints are not supported", "rx_unsupported")
+
+
+def target_matches(msg, system_id: int, component_id: int = 1) -> bool:
+    """True if a message addresses us (0 = broadcast) or carries no target at all."""
+    ts = getattr(msg, "target_system", None)
+    if ts is None:
+        return True
+    if ts not in (0, system_id):
+        return False
+    tc = getattr(msg, "target_component", 0)
+    return tc in (0, component_id)

@@ -1,0 +1,116 @@
+"""UDP links that own the sockets (non-blocking, select-based; never pymavlink's recv_match).
+
+A :class:`UdpLink` is one PX4-style MAVLink port: it binds a local port, always sends to a
+configured remote (e.g. 127.0.0.1:14540), and once it hears from a peer it also sends to that
+peer's address (PX4 SITL behaviour, so ``udpout`` clients work as well as ``udpin`` ones).
+Each link has its own encoder (its own sequence numbers) and a parser per peer address.
+"""
+
+from __future__ import annotations
+
+import select
+import socket
+from collections import Counter, OrderedDict
+
+from . import codec
+
+MAX_PEERS = 8
+
+
+class UdpLink:
+    def __init__(self, name: str, bind_host: str, bind_port: int, remote: tuple[str, int] | None,
+                 system_id: int, component_id: int = 1):
+        self.name = name
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.setblocking(False)
+        try:
+            self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, 1 << 20)
+            self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
+        except OSError:
+            pass
+        self.sock.bind((bind_host, bind_port))
+        self.local_port = self.sock.getsockname()[1]
+        self.remote = remote
+        self.peers: OrderedDict[tuple, codec.MAV.MAVLink] = OrderedDict()
+        self.mav = codec.new_mavlink(system_id, component_id)
+        self.counters: Counter = Counter()
+        self.last_rx_addr: tuple | None = None
+
+    def fileno(self) -> int:
+        return self.sock.fileno()
+
+    def destinations(self) -> list[tuple]:
+        dests = [] if self.remote is None else [self.remote]
+        for p in self.peers:
+            if p not in dests:
+                dests.append(p)
+        return dests
+
+    def send(self, data: bytes) -> None:
+        for addr in self.destinations():
+            try:
+                self.sock.sendto(data, addr)
+                self.counters["tx_packets"] += 1
+            except (BlockingIOError, ConnectionRefusedError):
+                self.counters["tx_dropped"] += 1      # nobody listening yet / buffer full
+            except OSError:
+                self.counters["tx_errors"] += 1
+
+    def send_to(self, data: bytes, addr: tuple) -> None:
+        try:
+            self.sock.sendto(data, addr)
+        except OSError:
+            self.counters["tx_errors"] += 1
+
+    def poll(self, max_datagrams: int = 256) -> list[tuple]:
+        """Read what is waiting (non-blocking): list of (message, peer address)."""
+        out = []
+        for _ in range(max_datagrams):
+            try:
+                data, addr = self.sock.recvfrom(65535)
+            except (BlockingIOError, InterruptedError):
+                break
+            except OSError:          # e.g. ICMP port unreachable reported on Linux
+                self.counters["rx_errors"] += 1
+                continue
+            self.counters["rx_datagrams"] += 1
+            if len(data) > codec.MAX_DATAGRAM_BYTES:
+                self.counters["rx_oversize"] += 1
+                continue
+            parser = self._parser_for(addr)
+            msgs, bad_crc, garbage = codec.parse_datagram(parser, data)
+            self.counters["rx_bad_crc"] += bad_crc
+            self.counters["rx_garbage"] += garbage
+            if msgs:
+                self.last_rx_addr = addr
+                self._learn(addr)
+            for m in msgs:
+                self.counters["rx_messages"] += 1
+                out.append((m, addr))
+        return out
+
+    def _parser_for(self, addr: tuple):
+        p = self.peers.get(addr)
+        if p is None:
+            return codec.new_mavlink(0, 0)    # unknown sender: parse with a throwaway
+        return p
+
+    def _learn(self, addr: tuple) -> None:
+        """Remember a peer that sent valid MAVLink (bounded, least recently heard evicted)."""
+        if addr in self.peers:
+            self.peers.move_to_end(addr)
+            return
+        self.peers[addr] = codec.new_mavlink(0, 0)
+        while len(self.peers) > MAX_PEERS:
+            self.peers.popitem(last=False)
+
+    def close(self) -> None:
+        self.sock.close()
+
+
+def wait_readable(links: list[UdpLink], timeout_s: float) -> bool:
+    """Block up to timeout_s until any link has data; True if one has."""
+    if timeout_s < 0:
+        timeout_s = 0.0
+    r, _, _ = select.select(links, [], [], timeout_s)
+    return bool(r)

@@ -1,0 +1,576 @@
+"""The SITL server: an :class:`~sitl.commander.Autopilot` behind PX4-style MAVLink UDP links.
+
+One thread, one loop (``SitlServer.run``): read every link without blocking, handle messages,
+advance simulated time, emit the telemetry streams that fell due, pace against the wall clock.
+
+Time: all MAVLink time stamps are simulated time (``time_boot_ms = t_sim``). Pacing is either
+``speed`` x real time (a float; ``math.inf`` = as fast as possible) or lockstep (see
+sitl/README.md): once a peer streams setpoints, the server advances ``lockstep_period_s``,
+sends that step's telemetry followed by a SYSTEM_TIME marker, and waits for the next setpoint;
+after ``lockstep_timeout_s`` of wall time without one it free-runs at ``speed`` until setpoints
+resume.
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+import threading
+import time
+from collections import Counter
+from dataclasses import dataclass, field
+
+from . import codec, quat
+from .codec import MAV
+from .commander import Autopilot, custom_mode_of, mode_of_main_sub
+from .config import load_vehicle
+from .link import UdpLink, wait_readable
+from .params import ParamStore
+from .sensors import ned_to_geodetic
+from .vehicle import Vehicle
+
+COMPONENT_ID = 1
+FREE_RUN_CHUNK_S = 0.01
+
+# MAV_SYS_STATUS_SENSOR bits reported present + enabled + healthy (what MAVSDK checks)
+SENSOR_BITS = (
+    MAV.MAV_SYS_STATUS_SENSOR_3D_GYRO | MAV.MAV_SYS_STATUS_SENSOR_3D_ACCEL
+    | MAV.MAV_SYS_STATUS_SENSOR_3D_MAG | MAV.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE
+    | MAV.MAV_SYS_STATUS_SENSOR_GPS | MAV.MAV_SYS_STATUS_SENSOR_ANGULAR_RATE_CONTROL
+    | MAV.MAV_SYS_STATUS_SENSOR_ATTITUDE_STABILIZATION | MAV.MAV_SYS_STATUS_SENSOR_YAW_POSITION
+    | MAV.MAV_SYS_STATUS_SENSOR_Z_ALTITUDE_CONTROL | MAV.MAV_SYS_STATUS_SENSOR_XY_POSITION_CONTROL
+    | MAV.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS | MAV.MAV_SYS_STATUS_AHRS
+    | MAV.MAV_SYS_STATUS_SENSOR_BATTERY
+)
+
+# PX4 mavlink_main.cpp, "onboard" mode rates (Hz) for the API link; "normal" for the GCS link
+ONBOARD_RATES_HZ = {
+    "HEARTBEAT": 1.0, "SYS_STATUS": 5.0, "EXTENDED_SYS_STATE": 5.0, "ATTITUDE": 100.0,
+    "ATTITUDE_QUATERNION": 50.0, "LOCAL_POSITION_NED": 30.0, "GLOBAL_POSITION_INT": 50.0,
+    "GPS_RAW_INT": 10.0, "HOME_POSITION": 0.5, "ALTITUDE": 10.0, "SYSTEM_TIME": 1.0,
+}
+GCS_RATES_HZ = {
+    "HEARTBEAT": 1.0, "SYS_STATUS": 1.0, "EXTENDED_SYS_STATE": 1.0, "ATTITUDE": 15.0,
+    "ATTITUDE_QUATERNION": 5.0, "LOCAL_POSITION_NED": 5.0, "GLOBAL_POSITION_INT": 5.0,
+    "GPS_RAW_INT": 1.0, "HOME_POSITION": 0.5, "ALTITUDE": 1.0, "SYSTEM_TIME": 1.0,
+}
+MSG_IDS = {name: getattr(MAV, f"MAVLINK_MSG_ID_{name}") for name in ONBOARD_RATES_HZ}
+MSG_IDS["AUTOPILOT_VERSION"] = MAV.MAVLINK_MSG_ID_AUTOPILOT_VERSION
+NAMES_BY_ID = {v: k for k, v in MSG_IDS.items()}
+
+DROP_COUNTERS = ("rx_bad_crc", "rx_garbage", "rx_oversize", "rx_nan", "rx_wrong_target",
+                 "rx_bad_setpoint", "rx_unsupported", "rx_handler_error")
+
+
+@dataclass
+class SitlOptions:
+    """Everything the CLI can set. Ports default to PX4's for ``instance``."""
+
+    vehicle: str | None = None
+    seed: int = 0
+    instance: int = 0
+    speed: float = 1.0                      # x real time; math.inf: as fast as possible
+    lockstep: bool = False
+    lockstep_period_s: float = 0.02
+    lockstep_timeout_s: float = 0.2
+    bind_host: str = "0.0.0.0"
+    remote_host: str = "127.0.0.1"
+    offboard_local_port: int | None = None  # default 14580 + N
+    offboard_remote_port: int | None = None  # default 14540 + N
+    gcs_local_port: int | None = None       # default 18570 + N
+    gcs_remote_port: int | None = 14550     # None: no GCS link
+    duration_s: float | None = None         # stop after this much simulated time
+    payload_at_s: float | None = None       # attach the payload at this sim time (0: start)
+    mass_kg: float | None = None
+    cg_offset_m: tuple | None = None
+    wind_ned_mps: tuple | None = None
+    gust_sigma_mps: float | None = None
+    params: dict = field(default_factory=dict)
+    quiet: bool = False
+
+    def ports(self) -> dict[str, int]:
+        n = self.instance
+        return {
+            "offboard_local": self.offboard_local_port or 14580 + n,
+            "offboard_remote": self.offboard_remote_port or 14540 + n,
+            "gcs_local": self.gcs_local_port or 18570 + n,
+            "gcs_remote": self.gcs_remote_port,
+        }
+
+
+def build_autopilot(opts: SitlOptions) -> Autopilot:
+    """Vehicle file + CLI overrides -> Autopilot (validated like the file)."""
+    cfg = load_vehicle(opts.vehicle)
+    changes: dict = {}
+    if opts.mass_kg is not None:
+        changes.setdefault("body", {})["mass_kg"] = opts.mass_kg
+    if opts.cg_offset_m is not None:
+        changes.setdefault("body", {})["cg_offset_m"] = list(opts.cg_offset_m)
+    if opts.payload_at_s is not None:
+        changes.setdefault("payload", {})["attach_time_s"] = opts.payload_at_s
+    if opts.wind_ned_mps is not None:
+        changes.setdefault("wind", {})["steady_ned_mps"] = list(opts.wind_ned_mps)
+    if opts.gust_sigma_mps is not None:
+        changes.setdefault("wind", {})["gust_sigma_mps"] = opts.gust_sigma_mps
+    if changes:
+        cfg = cfg.with_changes(**changes)
+    params = ParamStore()
+    ap = Autopilot(Vehicle(cfg, seed=opts.seed), params)
+    for k, v in opts.params.items():
+        if not ap.set_param(k, float(v)):
+            raise ValueError(f"parameter {k}={v}: unknown, read-only or out of range")
+    return ap
+
+
+class _Stream:
+    __slots__ = ("name", "interval_s", "default_interval_s", "next_s")
+
+    def __init__(self, name: str, rate_hz: float):
+        self.name = name
+        self.interval_s = 1.0 / rate_hz if rate_hz > 0 else math.inf
+        self.default_interval_s = self.interval_s
+        self.next_s = 0.0
+
+
+class SitlServer:
+    def __init__(self, opts: SitlOptions, autopilot: Autopilot | None = None):
+        self.opts = opts
+        self.ap = autopilot or build_autopilot(opts)
+        self.v = self.ap.vehicle
+        self.system_id = opts.instance + 1
+        ports = opts.ports()
+        self.links: list[UdpLink] = []
+        self.offboard = UdpLink("offboard", opts.bind_host, ports["offboard_local"],
+                                (opts.remote_host, ports["offboard_remote"]), self.system_id)
+        self.links.append(self.offboard)
+        self.streams: dict[UdpLink, dict[str, _Stream]] = {
+            self.offboard: {n: _Stream(n, r) for n, r in ONBOARD_RATES_HZ.items()}}
+        self.gcs: UdpLink | None = None
+        if ports["gcs_remote"] is not None:
+            self.gcs = UdpLink("gcs", opts.bind_host, ports["gcs_local"],
+                               (opts.remote_host, ports["gcs_remote"]), self.system_id)
+            self.links.append(self.gcs)
+            self.streams[self.gcs] = {n: _Stream(n, r) for n, r in GCS_RATES_HZ.items()}
+        self.counters: Counter = Counter()
+        self.stop_event = threading.Event()
+        self.ready_event = threading.Event()
+        self._next_due_s = 0.0
+        self._msg_cursor = 0
+        self._drops_reported = 0
+        self._drops_report_t = -1e9
+        self.lockstep_engaged = False
+        self._sp_since_step = False
+        self._sp_seen_count = 0
+        self.wall_start = time.monotonic()
+        self.peer_heartbeat_s: dict[tuple, float] = {}
+
+    # ------------------------------------------------------------------ public API
+    def drop_counters(self) -> dict[str, int]:
+        """Malformed/hostile input counters, summed over links and the message handlers."""
+        total: Counter = Counter()
+        for link in self.links:
+            total.update(link.counters)
+        total.update(self.counters)
+        return {k: int(total[k]) for k in (*DROP_COUNTERS, "rx_messages", "rx_datagrams",
+                                           "tx_packets", "lockstep_steps", "lockstep_timeouts")}
+
+    def stop(self) -> None:
+        self.stop_event.set()
+
+    def close(self) -> None:
+        for link in self.links:
+            link.close()
+
+    @property
+    def t_s(self) -> float:
+        return self.v.t_s
+
+    # ------------------------------------------------------------------ main loop
+    def run(self) -> None:
+        """Serve until stop() or duration_s of simulated time; always closes the sockets."""
+        try:
+            self._run()
+        finally:
+            self.close()
+
+    def _run(self) -> None:
+        o = self.opts
+        speed = o.speed if o.speed > 0 else math.inf
+        anchor_wall = time.monotonic()
+        anchor_sim = self.t_s
+        self._emit_due()
+        self.ready_event.set()
+        if not o.quiet:
+            p = o.ports()
+            print(f"SITL ready: sysid {self.system_id}, offboard udp {self.offboard.local_port}"
+                  f" -> {p['offboard_remote']}, gcs "
+                  f"{self.gcs.local_port if self.gcs else '-'} -> {p['gcs_remote']}, "
+                  f"speed {'max' if math.isinf(speed) else speed}, "
+                  f"lockstep {'on' if o.lockstep else 'off'}", flush=True)
+        wait_started = time.monotonic()
+        while not self.stop_event.is_set():
+            if o.duration_s is not None and self.t_s >= o.duration_s - 1e-9:
+                break
+            self._service()
+            if o.lockstep and self.lockstep_engaged:
+                if self._sp_since_step:
+                    self._sp_since_step = False
+                    self._advance(o.lockstep_period_s)
+                    self._end_batch()
+                    self.counters["lockstep_steps"] += 1
+                    wait_started = time.monotonic()
+                    continue
+                remaining = wait_started + o.lockstep_timeout_s - time.monotonic()
+                if remaining <= 0.0:
+                    # dead or slow client: free-run so sim-time failsafes still happen
+                    self.lockstep_engaged = False
+                    self.counters["lockstep_timeouts"] += 1
+                    anchor_wall, anchor_sim = time.monotonic(), self.t_s
+                else:
+                    wait_readable(self.links, remaining)
+                continue
+            # free run at `speed`
+            if o.lockstep and self._sp_since_step:
+                self.lockstep_engaged = True       # setpoints (re)appeared: lock on
+                continue
+            if not math.isinf(speed):
+                deadline = anchor_wall + (self.t_s + FREE_RUN_CHUNK_S - anchor_sim) / speed
+                now = time.monotonic()
+                if deadline - now > 0.5 or now - deadline > 0.5:
+                    anchor_wall, anchor_sim = now, self.t_s     # no catch-up bursts
+                    deadline = now + FREE_RUN_CHUNK_S / speed
+                while not self.stop_event.is_set():
+                    left = deadline - time.monotonic()
+                    if left <= 0.0:
+                        break
+                    if wait_readable(self.links, left):
+                        self._service()
+                        if o.lockstep and self._sp_since_step:
+                            break
+                if o.lockstep and self._sp_since_step:
+                    continue
+            self._advance(FREE_RUN_CHUNK_S)
+
+    def _advance(self, duration_s: float) -> None:
+        """Step the autopilot for duration_s of simulated time, emitting streams on time."""
+        ap = self.ap
+        n = int(round(duration_s / self.v.dt_s))
+        for _ in range(n):
+            ap.step()
+            if self.v.t_s + 1e-9 >= self._next_due_s:
+                self._emit_due()
+        self._flush_statustext()
+        self._report_drops()
+
+    def _end_batch(self) -> None:
+        """Lockstep batch terminator: SYSTEM_TIME with time_boot_ms = the step's end."""
+        for link in self.links:
+            link.send(link.mav.system_time_encode(0, self._boot_ms()).pack(link.mav))
+
+    def _service(self) -> None:
+        for link in self.links:
+            for msg, addr in link.poll():
+                try:
+                    self._handle(link, msg, addr)
+                except Exception as e:          # never let input crash the simulation
+                    self.counters["rx_handler_error"] += 1
+                    if not self.opts.quiet:
+                        print(f"SITL: handler error on {msg.get_type()}: {e!r}", file=sys.stderr)
+
+    # ------------------------------------------------------------------ telemetry
+    def _boot_ms(self) -> int:
+        return int(self.t_s * 1000.0 + 1e-6)
+
+    def _emit_due(self) -> None:
+        t = self.t_s
+        nxt = math.inf
+        for link, streams in self.streams.items():
+            for s in streams.values():
+                if t + 1e-9 >= s.next_s:
+                    self._send_stream(link, s.name)
+                    s.next_s += s.interval_s
+                    if s.next_s < t:
+                        s.next_s = t + s.interval_s
+                if s.next_s < nxt:
+                    nxt = s.next_s
+        self._next_due_s = nxt
+
+    def _recompute_next_due(self) -> None:
+        self._next_due_s = min((s.next_s for st in self.streams.values() for s in st.values()),
+                               default=math.inf)
+
+    def _send_stream(self, link: UdpLink, name: str) -> None:
+        data = self.encode(link.mav, name)
+        if data is not None:
+            link.send(data)
+
+    def encode(self, mav, name: str) -> bytes | None:
+        """Encode one telemetry message from the current simulated state."""
+        v, ap = self.v, self.ap
+        ms = self._boot_ms()
+        if name == "ATTITUDE":
+            r, p, y = v.euler_est_rad
+            g = v.imu.gyro_radps
+            return mav.attitude_encode(ms, r, p, y, g[0], g[1], g[2]).pack(mav)
+        if name == "ATTITUDE_QUATERNION":
+            q = v.q_est
+            g = v.imu.gyro_radps
+            return mav.attitude_quaternion_encode(ms, q[0], q[1], q[2], q[3],
+                                                  g[0], g[1], g[2]).pack(mav)
+        if name == "LOCAL_POSITION_NED":
+            p, vel = v.rtk.pos_ned_m, v.rtk.vel_ned_mps
+            return mav.local_position_ned_encode(ms, p[0], p[1], p[2],
+                                                 vel[0], vel[1], vel[2]).pack(mav)
+        if name == "GLOBAL_POSITION_INT":
+            p, vel = v.rtk.pos_ned_m, v.rtk.vel_ned_mps
+            s = v.cfg.sensors
+            lat, lon, alt = ned_to_geodetic(p, s.home_lat_deg, s.home_lon_deg, s.home_alt_m)
+            hdg = math.degrees(v.euler_est_rad[2]) % 360.0
+            return mav.global_position_int_encode(
+                ms, int(lat * 1e7), int(lon * 1e7), int(alt * 1000), int(-p[2] * 1000),
+                _i16(vel[0] * 100), _i16(vel[1] * 100), _i16(vel[2] * 100),
+                int(hdg * 100) % 36000).pack(mav)
+        if name == "GPS_RAW_INT":
+            p, vel = v.rtk.pos_ned_m, v.rtk.vel_ned_mps
+            s = v.cfg.sensors
+            lat, lon, alt = ned_to_geodetic(p, s.home_lat_deg, s.home_lon_deg, s.home_alt_m)
+            gs = math.hypot(vel[0], vel[1])
+            cog = (math.degrees(math.atan2(vel[1], vel[0])) % 360.0) if gs > 0.2 else 0.0
+            eph = max(1, int(s.rtk_pos_noise_m * 100))
+            return mav.gps_raw_int_encode(
+                int(v.rtk.sample_time_s * 1e6), s.gps_fix_type, int(lat * 1e7), int(lon * 1e7),
+                int(alt * 1000), eph, eph, int(gs * 100), int(cog * 100) % 36000,
+                s.gps_satellites, int(alt * 1000), int(s.rtk_pos_noise_m * 1000),
+                int(s.rtk_pos_noise_m * 1000), int(s.rtk_vel_noise_mps * 1000), 0).pack(mav)
+        if name == "HEARTBEAT":
+            base = MAV.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | MAV.MAV_MODE_FLAG_STABILIZE_ENABLED
+            if ap.armed:
+                base |= MAV.MAV_MODE_FLAG_SAFETY_ARMED
+            if ap.mode.startswith("AUTO") or ap.mode == "OFFBOARD":
+                base |= MAV.MAV_MODE_FLAG_GUIDED_ENABLED
+            if ap.mode.startswith("AUTO"):
+                base |= MAV.MAV_MODE_FLAG_AUTO_ENABLED
+            state = MAV.MAV_STATE_ACTIVE if ap.armed else MAV.MAV_STATE_STANDBY
+            if ap.failsafe_hold_since_s is not None:
+                state = MAV.MAV_STATE_CRITICAL
+            return mav.heartbeat_encode(MAV.MAV_TYPE_HEXAROTOR, MAV.MAV_AUTOPILOT_PX4, base,
+                                        custom_mode_of(ap.mode), state).pack(mav)
+        if name == "SYS_STATUS":
+            health = SENSOR_BITS
+            if self.t_s >= ap.settle_time_s and v.landed and not ap.armed:
+                health |= MAV.MAV_SYS_STATUS_PREARM_CHECK
+            elif ap.armed:
+                health |= MAV.MAV_SYS_STATUS_PREARM_CHECK
+            present = SENSOR_BITS | MAV.MAV_SYS_STATUS_PREARM_CHECK
+            load = 200
+            return mav.sys_status_encode(present, present, health, load, 24000, -1, 90,
+                                         0, 0, 0, 0, 0, 0).pack(mav)
+        if name == "EXTENDED_SYS_STATE":
+            return mav.extended_sys_state_encode(MAV.MAV_VTOL_STATE_UNDEFINED,
+                                                 ap.landed_state).pack(mav)
+        if name == "HOME_POSITION":
+            s = v.cfg.sensors
+            return mav.home_position_encode(int(s.home_lat_deg * 1e7), int(s.home_lon_deg * 1e7),
+                                            int(s.home_alt_m * 1000), 0.0, 0.0, 0.0,
+                                            (1.0, 0.0, 0.0, 0.0), 0.0, 0.0, 0.0,
+                                            int(self.t_s * 1e6)).pack(mav)
+        if name == "ALTITUDE":
+            z = v.rtk.pos_ned_m[2]
+            amsl = v.cfg.sensors.home_alt_m - z
+            return mav.altitude_encode(int(self.t_s * 1e6), amsl, amsl, -z, -z, math.nan,
+                                       -z).pack(mav)
+        if name == "SYSTEM_TIME":
+            return mav.system_time_encode(0, ms).pack(mav)
+        if name == "AUTOPILOT_VERSION":
+            caps = (MAV.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | MAV.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
+                    | MAV.MAV_PROTOCOL_CAPABILITY_SET_ATTITUDE_TARGET
+                    | MAV.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED
+                    | MAV.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT)
+            # flight_sw_version 1.15.0 release (major << 24 | minor << 16 | patch << 8 | type)
+            return mav.autopilot_version_encode(caps, (1 << 24) | (15 << 16) | 0xFF, 0, 0, 0,
+                                                [0] * 8, [0] * 8, [0] * 8, 0, 0,
+                                                0x5349544C00000000 + self.system_id).pack(mav)
+        return None
+
+    def _flush_statustext(self) -> None:
+        msgs = self.ap.messages
+        while self._msg_cursor < len(msgs):
+            sev, text = msgs[self._msg_cursor]
+            self._msg_cursor += 1
+            self._statustext(sev, text)
+        if self._msg_cursor > 10:            # keep the commander's list short
+            del msgs[:self._msg_cursor]
+            self._msg_cursor = 0
+
+    def _statustext(self, severity: int, text: str) -> None:
+        for link in self.links:
+            link.send(link.mav.statustext_encode(severity, text.encode()[:50]).pack(link.mav))
+
+    def _report_drops(self) -> None:
+        """STATUSTEXT with the drop counters when they change (at most once per sim second)."""
+        d = self.drop_counters()
+        total = sum(d[k] for k in DROP_COUNTERS)
+        if total != self._drops_reported and self.t_s - self._drops_report_t >= 1.0:
+            self._drops_reported = total
+            self._drops_report_t = self.t_s
+            short = " ".join(f"{k[3:]}={d[k]}" for k in DROP_COUNTERS if d[k])
+            self._statustext(MAV.MAV_SEVERITY_WARNING, f"rx drop {short}"[:50])
+
+    # ------------------------------------------------------------------ input
+    def _handle(self, link: UdpLink, msg, addr: tuple) -> None:
+        t = msg.get_type()
+        if t == "HEARTBEAT":
+            self.peer_heartbeat_s[addr] = self.t_s
+            return
+        if t in ("SET_ATTITUDE_TARGET", "SET_POSITION_TARGET_LOCAL_NED", "COMMAND_LONG",
+                 "COMMAND_INT", "PARAM_REQUEST_LIST", "PARAM_REQUEST_READ", "PARAM_SET",
+                 "SET_MODE"):
+            if not codec.target_matches(msg, self.system_id, COMPONENT_ID):
+                self.counters["rx_wrong_target"] += 1
+                return
+        if t == "SET_ATTITUDE_TARGET":
+            self._on_setpoint(msg, lambda: codec.decode_attitude_target(
+                msg, self.v.q_sp, self.v.thrust_sp_norm))
+        elif t == "SET_POSITION_TARGET_LOCAL_NED":
+            self._on_setpoint(msg, lambda: codec.decode_position_target(
+                msg, self.v.euler_est_rad[2]))
+        elif t in ("COMMAND_LONG", "COMMAND_INT"):
+            self._on_command(link, msg, addr)
+        elif t == "PARAM_REQUEST_LIST":
+            for i, name in enumerate(self.ap.params.names):
+                self._send_param(link, addr, name, i)
+        elif t == "PARAM_REQUEST_READ":
+            self._on_param_read(link, msg, addr)
+        elif t == "PARAM_SET":
+            self._on_param_set(link, msg, addr)
+        elif t == "SET_MODE":
+            mode = mode_of_main_sub((msg.custom_mode >> 16) & 0xFF, (msg.custom_mode >> 24) & 0xFF)
+            if mode is not None:
+                self.ap.set_mode(mode)
+        elif t == "TIMESYNC":
+            if msg.tc1 == 0:
+                link.send_to(link.mav.timesync_encode(int(self.t_s * 1e9), msg.ts1)
+                             .pack(link.mav), addr)
+        else:
+            self.counters["rx_ignored"] += 1
+
+    def _on_setpoint(self, msg, decode) -> None:
+        try:
+            sp = decode()
+        except codec.SetpointError as e:
+            self.counters[e.counter] += 1
+            return
+        self.ap.offboard_setpoint(sp)
+        self._sp_since_step = True
+
+    # ------------------------------------------------------------------ commands
+    def _ack(self, link: UdpLink, addr: tuple, msg, command: int, result: int) -> None:
+        link.send_to(link.mav.command_ack_encode(command, result, 0, 0, msg.get_srcSystem(),
+                                                 msg.get_srcComponent()).pack(link.mav), addr)
+
+    def _on_command(self, link: UdpLink, msg, addr: tuple) -> None:
+        cmd = msg.command
+        if msg.get_type() == "COMMAND_INT":
+            p = (msg.param1, msg.param2, msg.param3, msg.param4, msg.x, msg.y, msg.z)
+        else:
+            p = (msg.param1, msg.param2, msg.param3, msg.param4, msg.param5, msg.param6,
+                 msg.param7)
+        ok, denied, temp, unsup = (MAV.MAV_RESULT_ACCEPTED, MAV.MAV_RESULT_DENIED,
+                                   MAV.MAV_RESULT_TEMPORARILY_REJECTED, MAV.MAV_RESULT_UNSUPPORTED)
+        ap = self.ap
+        if cmd == MAV.MAV_CMD_COMPONENT_ARM_DISARM:
+            force = abs(p[1] - 21196) < 0.5
+            if p[0] >= 0.5:
+                accepted, reason = ap.arm(force)
+                res = ok if accepted else (temp if "settled" in reason else denied)
+            else:
+                accepted, _ = ap.disarm(force)
+                res = ok if accepted else denied
+        elif cmd == MAV.MAV_CMD_DO_SET_MODE:
+            mode = mode_of_main_sub(p[1], p[2]) if int(p[0]) & 1 else None
+            if mode is None:
+                res = unsup
+            else:
+                res = ok if ap.set_mode(mode)[0] else denied
+        elif cmd == MAV.MAV_CMD_NAV_TAKEOFF:
+            res = ok if ap.takeoff(p[6] if math.isfinite(p[6]) else None)[0] else denied
+        elif cmd == MAV.MAV_CMD_NAV_LAND:
+            res = ok if ap.land()[0] else denied
+        elif cmd == MAV.MAV_CMD_NAV_RETURN_TO_LAUNCH:
+            res = ok if ap.rtl()[0] else denied
+        elif cmd == MAV.MAV_CMD_SET_MESSAGE_INTERVAL:
+            res = self._set_interval(link, int(p[0]), p[1])
+        elif cmd == MAV.MAV_CMD_REQUEST_MESSAGE:
+            res = self._request_message(link, addr, int(p[0]))
+        elif cmd == MAV.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES:
+            self._ack(link, addr, msg, cmd, ok)
+            link.send_to(self.encode(link.mav, "AUTOPILOT_VERSION"), addr)
+            return
+        elif cmd == MAV.MAV_CMD_GET_HOME_POSITION:
+            res = self._request_message(link, addr, MSG_IDS["HOME_POSITION"])
+        else:
+            res = unsup
+        self._ack(link, addr, msg, cmd, res)
+        if cmd == MAV.MAV_CMD_REQUEST_MESSAGE and res == ok:
+            link.send_to(self.encode(link.mav, NAMES_BY_ID[int(p[0])]), addr)
+
+    def _set_interval(self, link: UdpLink, msg_id: int, interval_us: float) -> int:
+        name = NAMES_BY_ID.get(msg_id)
+        streams = self.streams[link]
+        if name is None or name not in streams or not math.isfinite(interval_us):
+            return MAV.MAV_RESULT_UNSUPPORTED
+        s = streams[name]
+        if interval_us < 0:
+            s.interval_s = math.inf
+        elif interval_us == 0:
+            s.interval_s = s.default_interval_s
+        else:
+            s.interval_s = max(interval_us * 1e-6, self.v.dt_s)
+        s.next_s = self.t_s + (0.0 if math.isinf(s.interval_s) else s.interval_s)
+        if math.isinf(s.interval_s):
+            s.next_s = math.inf
+        self._recompute_next_due()
+        return MAV.MAV_RESULT_ACCEPTED
+
+    def _request_message(self, link: UdpLink, addr: tuple, msg_id: int) -> int:
+        if msg_id not in NAMES_BY_ID:
+            return MAV.MAV_RESULT_UNSUPPORTED
+        return MAV.MAV_RESULT_ACCEPTED      # sent right after the ACK by _on_command
+
+    # ------------------------------------------------------------------ parameters
+    def _send_param(self, link: UdpLink, addr: tuple, name: str, index: int) -> None:
+        params = self.ap.params
+        link.send_to(link.mav.param_value_encode(name.encode(), params[name],
+                                                 MAV.MAV_PARAM_TYPE_REAL32, len(params.names),
+                                                 index).pack(link.mav), addr)
+
+    def _on_param_read(self, link: UdpLink, msg, addr: tuple) -> None:
+        params = self.ap.params
+        name = _param_name(msg.param_id)
+        if msg.param_index >= 0:
+            if msg.param_index < len(params.names):
+                name = params.names[msg.param_index]
+            else:
+                return
+        if name in params:
+            self._send_param(link, addr, name, params.index(name))
+
+    def _on_param_set(self, link: UdpLink, msg, addr: tuple) -> None:
+        name = _param_name(msg.param_id)
+        if name not in self.ap.params:
+            self.counters["rx_unknown_param"] += 1
+            return
+        if not self.ap.set_param(name, float(msg.param_value)):
+            self._statustext(MAV.MAV_SEVERITY_WARNING, f"param {name}: rejected")
+        # PX4 answers with the (possibly unchanged) current value
+        self._send_param(link, addr, name, self.ap.params.index(name))
+
+
+def _param_name(pid) -> str:
+    if isinstance(pid, bytes):
+        pid = pid.decode(errors="replace")
+    return pid.split("\x00", 1)[0].strip()
+
+
+def _i16(v: float) -> int:
+    return max(-32768, min(32767, int(v)))
