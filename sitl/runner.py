@@ -1,0 +1,150 @@
+"""Start the SITL for tests and scripts: in a thread or a subprocess, on free ports.
+
+``SitlProcess`` (a subprocess running ``python -m sitl``; what the UDP tests use, so MAVSDK's
+and the SITL's threads do not share a GIL) and ``SitlThread`` (same process, quicker to start)
+are context managers with the same attributes::
+
+    with SitlProcess(speed="max", lockstep=True) as sitl:
+        conn = f"udpin:127.0.0.1:{sitl.client_port}"     # pymavlink
+        url = f"udpin://127.0.0.1:{sitl.client_port}"    # MAVSDK
+
+``client_port`` is where the SITL sends its offboard link (the client binds it),
+``sitl_port`` is the SITL's own offboard port, ``gcs_client_port`` the GCS-link destination.
+Ports are picked free by the OS, so tests can run in parallel.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import socket
+import subprocess
+import sys
+import threading
+import time
+
+from .server import SitlOptions, SitlServer
+
+
+def free_udp_ports(n: int) -> list[int]:
+    """n distinct UDP ports that are free right now (bound to 0, read back, released)."""
+    socks, ports = [], []
+    try:
+        for _ in range(n):
+            s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            s.bind(("127.0.0.1", 0))
+            socks.append(s)
+            ports.append(s.getsockname()[1])
+    finally:
+        for s in socks:
+            s.close()
+    return ports
+
+
+def _speed_arg(speed) -> str:
+    if speed in ("max", None) or (isinstance(speed, float) and math.isinf(speed)):
+        return "max"
+    return str(float(speed))
+
+
+class _Base:
+    def __init__(self, speed="max", lockstep: bool = False, gcs: bool = True,
+                 extra_args: list[str] | None = None, instance: int = 0, seed: int = 0,
+                 lockstep_timeout_s: float = 0.2, start_timeout_s: float = 10.0):
+        self.client_port, self.sitl_port, self.gcs_port, self.gcs_client_port = free_udp_ports(4)
+        self.speed = speed
+        self.lockstep = lockstep
+        self.gcs = gcs
+        self.instance = instance
+        self.seed = seed
+        self.system_id = instance + 1
+        self.lockstep_timeout_s = lockstep_timeout_s
+        self.extra_args = list(extra_args or [])
+        self.start_timeout_s = start_timeout_s
+
+    def args(self) -> list[str]:
+        a = ["--speed", _speed_arg(self.speed), "--instance", str(self.instance),
+             "--seed", str(self.seed), "--bind", "127.0.0.1",
+             "--offboard-port", str(self.sitl_port),
+             "--offboard-remote-port", str(self.client_port),
+             "--lockstep-timeout", str(self.lockstep_timeout_s)]
+        if self.lockstep:
+            a.append("--lockstep")
+        if self.gcs:
+            a += ["--gcs-port", str(self.gcs_port), "--gcs-remote-port", str(self.gcs_client_port)]
+        else:
+            a.append("--no-gcs")
+        return a + self.extra_args
+
+    @property
+    def pymavlink_url(self) -> str:
+        return f"udpin:127.0.0.1:{self.client_port}"
+
+    @property
+    def mavsdk_url(self) -> str:
+        return f"udpin://127.0.0.1:{self.client_port}"
+
+
+class SitlProcess(_Base):
+    """``python -m sitl ...`` as a child process; stopped with SIGTERM (then SIGKILL)."""
+
+    def __enter__(self) -> "SitlProcess":
+        env = dict(os.environ, MAVLINK20="1", PYTHONUNBUFFERED="1")
+        self.proc = subprocess.Popen([sys.executable, "-m", "sitl", *self.args()],
+                                     stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                                     env=env)
+        deadline = time.monotonic() + self.start_timeout_s
+        line = ""
+        while time.monotonic() < deadline:
+            line = self.proc.stdout.readline()
+            if not line or line.startswith("SITL ready"):
+                break
+        if not line.startswith("SITL ready"):
+            self.__exit__(None, None, None)
+            raise RuntimeError(f"SITL did not start: {line!r} {self.stderr_text}")
+        # keep draining stdout so the child never blocks on a full pipe
+        self._drain = threading.Thread(target=self._drain_stdout, daemon=True)
+        self._drain.start()
+        return self
+
+    def _drain_stdout(self) -> None:
+        self.output_lines = []
+        for line in self.proc.stdout:
+            self.output_lines.append(line)
+
+    stderr_text = ""
+
+    def __exit__(self, *exc) -> None:
+        if self.proc.poll() is None:
+            self.proc.terminate()
+            try:
+                self.proc.wait(timeout=5)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(timeout=5)
+        try:
+            self.stderr_text = self.proc.stderr.read() if self.proc.stderr else ""
+        except ValueError:
+            pass
+        for f in (self.proc.stdout, self.proc.stderr):
+            if f:
+                f.close()
+
+
+class SitlThread(_Base):
+    """The server in a daemon thread of this process; ``.server`` gives direct access."""
+
+    def __enter__(self) -> "SitlThread":
+        from .cli import build_parser, options_from_args
+        opts: SitlOptions = options_from_args(build_parser().parse_args(self.args() + ["--quiet"]))
+        self.server = SitlServer(opts)
+        self.thread = threading.Thread(target=self.server.run, name="sitl", daemon=True)
+        self.thread.start()
+        if not self.server.ready_event.wait(self.start_timeout_s):
+            self.__exit__(None, None, None)
+            raise RuntimeError("SITL thread did not start")
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.server.stop()
+        self.thread.join(timeout=5)
