@@ -61,6 +61,11 @@ NAMES_BY_ID = {v: k for k, v in MSG_IDS.items()}
 DROP_COUNTERS = ("rx_bad_crc", "rx_garbage", "rx_oversize", "rx_nan", "rx_wrong_target",
                  "rx_bad_setpoint", "rx_unsupported", "rx_handler_error")
 
+# short labels for the 50-character STATUSTEXT report ("rx drop crc=1 junk=3 ...")
+DROP_LABELS = {"rx_bad_crc": "crc", "rx_garbage": "junk", "rx_oversize": "big", "rx_nan": "nan",
+               "rx_wrong_target": "tgt", "rx_bad_setpoint": "badsp", "rx_unsupported": "unsup",
+               "rx_handler_error": "err"}
+
 
 @dataclass
 class SitlOptions:
@@ -413,7 +418,7 @@ class SitlServer:
         if total != self._drops_reported and self.t_s - self._drops_report_t >= 1.0:
             self._drops_reported = total
             self._drops_report_t = self.t_s
-            short = " ".join(f"{k[3:]}={d[k]}" for k in DROP_COUNTERS if d[k])
+            short = " ".join(f"{DROP_LABELS[k]}={d[k]}" for k in DROP_COUNTERS if d[k])
             self._statustext(MAV.MAV_SEVERITY_WARNING, f"rx drop {short}"[:50])
 
     # ------------------------------------------------------------------ input
