@@ -21,6 +21,7 @@ app = typer.Typer(
 # module path of each command group; every module exposes register(app)
 _COMMAND_MODULES = (
     "flightctl.commands.design_cmd",
+    "flightctl.commands.fly_cmd",
     "flightctl.ident.command",
 )
 

@@ -16,7 +16,10 @@ class RmIsmcAxisTick:
 
     Per call: measurement update ``x += M (z - H x)`` (eq. 9), RM-ISMC on the posterior
     (eq. 18-23), reference-model advance, then ``x = Phi x + Gamma u`` (eq. 8) with the
-    limited command. Diagnostics of the last tick are kept in attributes
+    limited command. When the vehicle limits the command further (tilt, tilt rate), call
+    ``tick(..., predict=False)`` and then :meth:`predict` with what was actually sent, so the
+    filter models the real input. ``v_valid=False`` (no new velocity sample this tick)
+    updates on the attitude alone: the filter predicts across the missing sample. Diagnostics of the last tick are kept in attributes
     (``x_post`` the posterior estimate, ``x`` the prior for the next tick, ``x_m``, ``sigma``, ``u_unlimited_rad``, ``e_i``) for the flight record.
     """
 
@@ -47,7 +50,8 @@ class RmIsmcAxisTick:
         self.u_unlimited_rad = 0.0
         self.v_ref_mps = 0.0
 
-    def tick(self, theta_meas_rad: float, v_meas_mps: float, target_mps: float) -> float:
+    def tick(self, theta_meas_rad: float, v_meas_mps: float, target_mps: float,
+             v_valid: bool = True, predict: bool = True) -> float:
         (f00, f01, f02, f03, f10, f11, f12, f13, f20, f21, f22, f23, f30, f31, f32, f33,
          g0, g1, g2, g3,
          m00, m01, m10, m11, m20, m21, m30, m31,
@@ -63,7 +67,7 @@ class RmIsmcAxisTick:
         x0, x1, x2, x3 = self.x
         # eq. (9): measurement update with the fixed gain
         y0 = theta_meas_rad - x0
-        y1 = v_meas_mps - x3
+        y1 = v_meas_mps - x3 if v_valid else 0.0
         x0 = x0 + (m00 * y0 + m01 * y1)
         x1 = x1 + (m10 * y0 + m11 * y1)
         x2 = x2 + (m20 * y0 + m21 * y1)
@@ -83,13 +87,19 @@ class RmIsmcAxisTick:
         self.x_m = [p00 * xm0 + p01 * xm1 + p02 * xm2 + h0 * target_mps,
                     p10 * xm0 + p11 * xm1 + p12 * xm2 + h1 * target_mps,
                     p20 * xm0 + p21 * xm1 + p22 * xm2 + h2 * target_mps]
-        # eq. (8): predict with the command actually sent
-        self.x = [f00 * x0 + f01 * x1 + f02 * x2 + f03 * x3 + g0 * u_lim,
-                  f10 * x0 + f11 * x1 + f12 * x2 + f13 * x3 + g1 * u_lim,
-                  f20 * x0 + f21 * x1 + f22 * x2 + f23 * x3 + g2 * u_lim,
-                  f30 * x0 + f31 * x1 + f32 * x2 + f33 * x3 + g3 * u_lim]
         self.x_post = [x0, x1, x2, x3]
         self.sigma = sigma
         self.u_unlimited_rad = u
         self.v_ref_mps = xm2
+        if predict:
+            self.predict(u_lim)
         return u_lim
+
+    def predict(self, u_sent_rad: float) -> None:
+        """Eq. (8): ``x = Phi x + Gamma u`` from the posterior, with the command actually sent."""
+        k = self._k
+        x0, x1, x2, x3 = self.x_post
+        self.x = [k[0] * x0 + k[1] * x1 + k[2] * x2 + k[3] * x3 + k[16] * u_sent_rad,
+                  k[4] * x0 + k[5] * x1 + k[6] * x2 + k[7] * x3 + k[17] * u_sent_rad,
+                  k[8] * x0 + k[9] * x1 + k[10] * x2 + k[11] * x3 + k[18] * u_sent_rad,
+                  k[12] * x0 + k[13] * x1 + k[14] * x2 + k[15] * x3 + k[19] * u_sent_rad]

@@ -351,7 +351,7 @@ class VelocityFit:
     t_d_ci95_s: float
     c_v_ci95: float
     bias_rad: tuple[float, ...]
-    v0_mps: tuple[float, ...]
+    v0_mps: tuple[float, ...]  # initial velocity of each window (from the measurement)
     quality: FitQuality
     n_windows: int
     excitation_mps: float  # std of the measured velocity over the fitted windows
@@ -385,9 +385,12 @@ def fit_velocity(
 ) -> VelocityFit:
     """Fit ``D = 2 C_v / m`` and ``t_d`` with the measured attitude driving the model.
 
-    Parameters: ``D, t_d`` shared, and per window an attitude offset ``b_i`` (if ``fit_bias``)
-    and the initial true velocity ``v0_i`` (the measured first sample is the *delayed*
-    velocity, which starts ``v_d``). Residual: ``v_d,sim - v_meas`` (m/s).
+    Parameters: ``D, t_d`` shared, and per window an attitude offset ``b_i`` (if ``fit_bias``).
+    Each window starts at rest relative to its measurement, ``v(0) = v_d(0) = v0`` with ``v0``
+    the mean of the first three measured samples (noise would otherwise echo for ``1/D``
+    seconds). Fitting ``v(0)`` as a free parameter as well was tried: with a short latency the
+    optimiser used it to jump the model at the window start, so it is not free.
+    Residual: ``v_d,sim - v_meas`` (m/s).
     """
     th = [np.asarray(w, dtype=float) for w in theta_windows]
     vm = [np.asarray(w, dtype=float) for w in v_windows]
@@ -397,39 +400,39 @@ def fit_velocity(
     nb = w if fit_bias else 0
     g = gravity_mps2
 
-    def unpack(p: np.ndarray) -> tuple[float, float, np.ndarray, np.ndarray]:
+    v0 = np.array([float(np.mean(y[:3])) for y in vm])
+
+    def unpack(p: np.ndarray) -> tuple[float, float, np.ndarray]:
         bias = p[2 : 2 + nb] if fit_bias else np.zeros(w)
-        return p[0], p[1], bias, p[2 + nb :]
+        return p[0], p[1], bias
 
     def simulate(p: np.ndarray) -> list[np.ndarray]:
-        drag, t_d, bias, v0 = unpack(p)
-        return [simulate_velocity_mps(t, v0[i], y[0], dt_s, drag, t_d, g, bias[i])[1] for i, (t, y) in enumerate(zip(th, vm))]
+        drag, t_d, bias = unpack(p)
+        return [simulate_velocity_mps(t, v0[i], v0[i], dt_s, drag, t_d, g, bias[i])[1] for i, t in enumerate(th)]
 
     def residual(p: np.ndarray) -> np.ndarray:
         return np.concatenate([s - y for s, y in zip(simulate(p), vm)])
 
     drag0, bias0 = _equation_error_start(th, vm, dt_s, g) if fit_bias else (0.3, np.zeros(0))
-    v00 = np.array([y[0] for y in vm])
-    lo = [DRAG_BOUNDS_PER_S[0], T_D_BOUNDS_S[0]] + [BIAS_BOUNDS_RAD[0]] * nb + [-100.0] * w
-    hi = [DRAG_BOUNDS_PER_S[1], T_D_BOUNDS_S[1]] + [BIAS_BOUNDS_RAD[1]] * nb + [100.0] * w
+    lo = [DRAG_BOUNDS_PER_S[0], T_D_BOUNDS_S[0]] + [BIAS_BOUNDS_RAD[0]] * nb
+    hi = [DRAG_BOUNDS_PER_S[1], T_D_BOUNDS_S[1]] + [BIAS_BOUNDS_RAD[1]] * nb
     # window parameters touch only their own window's residuals
     sizes = [y.size for y in vm]
-    sparsity = np.zeros((sum(sizes), 2 + nb + w), dtype=bool)
+    sparsity = np.zeros((sum(sizes), 2 + nb), dtype=bool)
     sparsity[:, :2] = True
     row = 0
     for i, n in enumerate(sizes):
         if fit_bias:
             sparsity[row : row + n, 2 + i] = True
-        sparsity[row : row + n, 2 + nb + i] = True
         row += n
     best = None
     for t_d0 in (0.05, 0.3):
-        x0 = np.r_[drag0, t_d0, bias0, v00]
+        x0 = np.r_[drag0, t_d0, bias0]
         sol = scipy.optimize.least_squares(
             residual,
             x0,
             bounds=(lo, hi),
-            x_scale=np.r_[0.1, 0.05, [0.01] * nb, [0.5] * w],
+            x_scale=np.r_[0.1, 0.05, [0.01] * nb],
             jac_sparsity=sparsity,
             method="trf",
         )
@@ -438,7 +441,7 @@ def fit_velocity(
     assert best is not None
     jac = best.jac.toarray() if hasattr(best.jac, "toarray") else np.asarray(best.jac)
     ci = ci95_half_widths(best.fun, jac, _stack_ends(vm))
-    drag, t_d, bias, v0 = unpack(best.x)
+    drag, t_d, bias = unpack(best.x)
     return VelocityFit(
         drag_per_s=float(drag),
         t_d_s=float(t_d),
@@ -458,6 +461,6 @@ def fit_velocity(
 def velocity_model_windows(fit: VelocityFit, theta_windows: Sequence[np.ndarray], v_windows: Sequence[np.ndarray], dt_s: float, gravity_mps2: float) -> list[np.ndarray]:
     """The fitted model's delayed velocity per window (for plots)."""
     return [
-        simulate_velocity_mps(t, fit.v0_mps[i], y[0], dt_s, fit.drag_per_s, fit.t_d_s, gravity_mps2, fit.bias_rad[i])[1]
-        for i, (t, y) in enumerate(zip(theta_windows, v_windows))
+        simulate_velocity_mps(t, fit.v0_mps[i], fit.v0_mps[i], dt_s, fit.drag_per_s, fit.t_d_s, gravity_mps2, fit.bias_rad[i])[1]
+        for i, t in enumerate(theta_windows)
     ]

@@ -121,6 +121,28 @@ def _rel_warn(axis: str, name: str, value: float, ci: float, unit: str) -> list[
     return []
 
 
+def _consistent_velocity_windows(
+    sig: AxisSignals, windows: list[Window], dt_s: float, gravity_mps2: float, mass_kg: float
+) -> tuple[list[Window], list[tuple[Window, float]]]:
+    """Drop the velocity windows the model cannot explain even on their own.
+
+    Each window is fitted alone first; one with ``R^2 < MIN_R2`` (e.g. a landing where the
+    estimator's tilt and the measured velocity disagree, or an unmodelled gust) would pull the
+    shared drag and latency to their bounds in the joint fit. Returns (kept, [(dropped, R^2)]);
+    if no window passes, all are kept (and the joint fit's R^2 warns).
+    """
+    if len(windows) < 2:
+        return windows, []
+    scores = []
+    for w in windows:
+        alone = fit_velocity([sig.theta_drive_rad[w.i0 : w.i1]], [sig.v_mps[w.i0 : w.i1]], dt_s, gravity_mps2, mass_kg)
+        scores.append(alone.quality.r2)
+    kept = [w for w, r2 in zip(windows, scores) if r2 >= MIN_R2]
+    if not kept:
+        return windows, []
+    return kept, [(w, r2) for w, r2 in zip(windows, scores) if r2 < MIN_R2]
+
+
 def identify_axis(
     data: FlightData,
     axis: str,
@@ -187,6 +209,12 @@ def identify_axis(
                 warnings.append(
                     f"axis {axis}: velocity barely excited (std at most {best:.2f} m/s"
                     f" < {MIN_VEL_EXCITATION_MPS} m/s); C_v and t_d are uncertain"
+                )
+            vel_windows, dropped = _consistent_velocity_windows(sig, vel_windows, data.dt_s, gravity_mps2, mass_kg)
+            for w, r2 in dropped:
+                warnings.append(
+                    f"axis {axis}: velocity window {data.t_s[w.i0]:.1f}-{data.t_s[w.i1 - 1]:.1f} s left out"
+                    f" (the model does not explain it alone: R^2 {r2:.2f})"
                 )
             vel = fit_velocity(
                 [sig.theta_drive_rad[w.i0 : w.i1] for w in vel_windows],

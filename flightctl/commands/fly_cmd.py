@@ -1,0 +1,82 @@
+"""``flightctl fly``: fly a mission (or a constant velocity) over MAVLink with RM-ISMC."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import sys
+from pathlib import Path
+from typing import Optional
+
+import typer
+from rich.console import Console
+
+from flightctl.commands.design_cmd import fail
+from flightctl.control import CONTROLLERS
+from flightctl.gains import GainsError, load_gains
+
+
+def register(app: typer.Typer) -> None:
+    @app.command("fly")
+    def fly_command(
+        connect: str = typer.Option("udpin:0.0.0.0:14540", help="udpin:HOST:PORT, udpout:HOST:PORT, tcp:HOST:PORT, serial:DEV:BAUD"),
+        gains: Path = typer.Option(Path("gains/hexa960.toml"), help="gains TOML file"),
+        controller: str = typer.Option("rmismc", help=f"one of {', '.join(CONTROLLERS)}"),
+        mission: Optional[Path] = typer.Option(None, help="mission TOML file"),
+        velocity: Optional[str] = typer.Option(None, help="VN,VE: hold this NED velocity (m/s) for --duration"),
+        duration: float = typer.Option(10.0, help="seconds of --velocity"),
+        takeoff: Optional[float] = typer.Option(None, help="arm and take off to this altitude (m) first"),
+        land: bool = typer.Option(True, help="land when the mission ends"),
+        clock: str = typer.Option("wall", help="wall (50 Hz real time), vehicle (pace on time_boot_ms), lockstep (our SITL)"),
+        record: Path = typer.Option(Path("runs/fly"), help="folder for flight.csv and flight.tlog"),
+        max_tilt: float = typer.Option(0.5, help="tilt limit (rad)"),
+        tilt_rate: float = typer.Option(4.0, help="tilt rate limit (rad/s)"),
+        velocity_source: str = typer.Option("local", help="local (LOCAL_POSITION_NED) or gps (GPS_RAW_INT)"),
+        hover_thrust: Optional[float] = typer.Option(None, help="initial hover thrust (default: MPC_THR_HOVER or 0.5)"),
+        px4_velocity: bool = typer.Option(False, "--px4-velocity", help="fly the mission with PX4's own velocity controller"),
+        live: bool = typer.Option(True, help="print progress once a second"),
+    ) -> None:
+        """Fly horizontal velocity with RM-ISMC (or a baseline) in OFFBOARD over MAVLink."""
+        from flightctl.design import design
+        from flightctl.mavlink.link import LinkError, parse_url
+        from flightctl.mission import MissionError, constant_velocity, load_mission
+        from flightctl.runtime.app import FlightApp, FlyOptions
+        from flightctl.runtime.flight_control import Limits
+
+        if controller not in CONTROLLERS:
+            fail(f"unknown controller {controller!r} (choose from {', '.join(CONTROLLERS)})")
+        if clock not in ("wall", "vehicle", "lockstep"):
+            fail(f"--clock must be wall, vehicle or lockstep (got {clock!r})")
+        if velocity_source not in ("local", "gps"):
+            fail(f"--velocity-source must be local or gps (got {velocity_source!r})")
+        if not 0.05 <= max_tilt <= 1.0:
+            fail(f"--max-tilt must be in [0.05, 1.0] rad (got {max_tilt:g})")
+        try:
+            parse_url(connect)
+            g = load_gains(gains)
+            if mission and velocity:
+                fail("give --mission or --velocity, not both")
+            if mission:
+                m = load_mission(mission)
+            else:
+                vn, ve = (float(x) for x in (velocity or "0,0").split(","))
+                m = constant_velocity(vn, ve, duration)
+        except (GainsError, MissionError, LinkError) as exc:
+            fail(str(exc))
+        except ValueError:
+            fail(f"bad --velocity {velocity!r}: use VN,VE in m/s")
+        console = Console(stderr=True)
+        opts = FlyOptions(url=connect, controller=controller, takeoff_alt_m=takeoff, land_at_end=land, clock=clock,
+                          record_dir=record, limits=Limits(max_tilt_rad=max_tilt, max_tilt_rate_rad_s=tilt_rate),
+                          velocity_source=velocity_source, hover_thrust=hover_thrust, live=live,
+                          velocity_command=px4_velocity)
+        app_ = FlightApp(design(g), m, opts, console=console)
+        try:
+            code = asyncio.run(app_.run())
+        except OSError as exc:
+            fail(f"link {connect}: {exc.strerror or exc}")
+        summary = {"exit_reason": app_.exit_reason, "exit_code": code, "record": str(record / "flight.csv"),
+                   "ticks": app_.stats["ticks"], "sent": app_.stats["sent"], "overruns": app_.stats["overruns"],
+                   "link": vars(app_.link.counters), "out_of_order": app_.tm.out_of_order}
+        print(json.dumps(summary))
+        sys.exit(code)

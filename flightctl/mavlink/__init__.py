@@ -1,0 +1,1 @@
+"""MAVLink for the companion computer: a pure codec and the links that own the sockets."""

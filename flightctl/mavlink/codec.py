@@ -1,0 +1,191 @@
+"""Pure MAVLink 2 codec for the offboard client: no sockets, no clock.
+
+Typed telemetry out of pymavlink messages, SET_ATTITUDE_TARGET and command encoding,
+PX4 custom modes (``custom_mode = main << 16 | sub << 24``, px4_custom_mode.h) and the
+attitude quaternion (w, x, y, z; FRD body -> NED world).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from dataclasses import dataclass
+
+os.environ.setdefault("MAVLINK20", "1")
+
+from pymavlink.dialects.v20 import common as mavlink2  # noqa: E402
+
+MAV = mavlink2
+
+# our identity on the link: a companion computer (MAVSDK uses 245 for GCS, PX4 is 1)
+CLIENT_SYSTEM_ID = 246
+CLIENT_COMPONENT_ID = MAV.MAV_COMP_ID_ONBOARD_COMPUTER
+
+# PX4 main modes and AUTO sub modes
+PX4_MAIN = {"MANUAL": 1, "ALTCTL": 2, "POSCTL": 3, "AUTO": 4, "ACRO": 5, "OFFBOARD": 6, "STABILIZED": 7}
+PX4_AUTO_SUB = {"READY": 1, "TAKEOFF": 2, "LOITER": 3, "MISSION": 4, "RTL": 5, "LAND": 6}
+
+
+def px4_custom_mode(name: str) -> int:
+    """``custom_mode`` for a PX4 mode name like ``OFFBOARD`` or ``AUTO.LOITER``."""
+    main, _, sub = name.partition(".")
+    mode = PX4_MAIN[main] << 16
+    if sub:
+        mode |= PX4_AUTO_SUB[sub] << 24
+    return mode
+
+
+def px4_mode_name(custom_mode: int) -> str:
+    """Inverse of :func:`px4_custom_mode`; unknown modes read ``UNKNOWN(n)``."""
+    main = (custom_mode >> 16) & 0xFF
+    sub = (custom_mode >> 24) & 0xFF
+    for name, value in PX4_MAIN.items():
+        if value == main:
+            if name == "AUTO":
+                for sname, svalue in PX4_AUTO_SUB.items():
+                    if svalue == sub:
+                        return f"AUTO.{sname}"
+                return f"AUTO.UNKNOWN({sub})"
+            return name
+    return f"UNKNOWN({custom_mode})"
+
+
+def quaternion_from_euler(roll_rad: float, pitch_rad: float, yaw_rad: float) -> tuple[float, float, float, float]:
+    """ZYX (yaw, pitch, roll) Euler angles -> unit quaternion (w, x, y, z)."""
+    cr, sr = math.cos(0.5 * roll_rad), math.sin(0.5 * roll_rad)
+    cp, sp = math.cos(0.5 * pitch_rad), math.sin(0.5 * pitch_rad)
+    cy, sy = math.cos(0.5 * yaw_rad), math.sin(0.5 * yaw_rad)
+    return (cr * cp * cy + sr * sp * sy,
+            sr * cp * cy - cr * sp * sy,
+            cr * sp * cy + sr * cp * sy,
+            cr * cp * sy - sr * sp * cy)
+
+
+def euler_from_quaternion(q) -> tuple[float, float, float]:
+    """Unit quaternion (w, x, y, z) -> ZYX Euler (roll, pitch, yaw) in rad."""
+    w, x, y, z = q
+    roll = math.atan2(2.0 * (w * x + y * z), 1.0 - 2.0 * (x * x + y * y))
+    pitch = math.asin(max(-1.0, min(1.0, 2.0 * (w * y - z * x))))
+    yaw = math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+    return roll, pitch, yaw
+
+
+@dataclass(frozen=True)
+class Heartbeat:
+    system_id: int
+    autopilot: int
+    vehicle_type: int
+    armed: bool
+    mode: str
+
+
+@dataclass(frozen=True)
+class Attitude:
+    time_boot_s: float
+    roll_rad: float
+    pitch_rad: float
+    yaw_rad: float
+
+
+@dataclass(frozen=True)
+class LocalPosition:
+    """LOCAL_POSITION_NED: position (m) and velocity (m/s) in NED."""
+
+    time_boot_s: float
+    x_m: float
+    y_m: float
+    z_m: float
+    vn_mps: float
+    ve_mps: float
+    vd_mps: float
+
+
+@dataclass(frozen=True)
+class GpsVelocity:
+    """GPS_RAW_INT ground speed and course as NED velocity (vertical unknown: 0)."""
+
+    time_boot_s: float
+    vn_mps: float
+    ve_mps: float
+    fix_type: int
+
+
+def _finite(*values: float) -> bool:
+    return all(math.isfinite(v) for v in values)
+
+
+def decode(msg, vehicle_system_id: int | None = None):
+    """A pymavlink message -> a typed value, or None for what the runtime does not use.
+
+    Values with NaN or inf are dropped here (None), so no consumer ever sees them.
+    """
+    kind = msg.get_type()
+    if vehicle_system_id is not None and msg.get_srcSystem() != vehicle_system_id:
+        return None
+    if kind == "HEARTBEAT":
+        if msg.autopilot == MAV.MAV_AUTOPILOT_INVALID:  # a GCS or another companion, not the vehicle
+            return None
+        armed = bool(msg.base_mode & MAV.MAV_MODE_FLAG_SAFETY_ARMED)
+        return Heartbeat(msg.get_srcSystem(), msg.autopilot, msg.type, armed, px4_mode_name(msg.custom_mode))
+    if kind == "ATTITUDE":
+        vals = (msg.roll, msg.pitch, msg.yaw)
+        return Attitude(msg.time_boot_ms / 1000.0, *vals) if _finite(*vals) else None
+    if kind == "LOCAL_POSITION_NED":
+        vals = (msg.x, msg.y, msg.z, msg.vx, msg.vy, msg.vz)
+        return LocalPosition(msg.time_boot_ms / 1000.0, *vals) if _finite(*vals) else None
+    if kind == "GPS_RAW_INT":
+        if msg.vel == 65535 or msg.cog == 65535:
+            return None
+        speed, course = msg.vel / 100.0, math.radians(msg.cog / 100.0)
+        return GpsVelocity(msg.time_usec / 1e6, speed * math.cos(course), speed * math.sin(course), msg.fix_type)
+    return None
+
+
+def new_mavlink() -> MAV.MAVLink:
+    """Encoder/decoder with no file (we own the sockets) and robust parsing."""
+    mav = MAV.MAVLink(None, srcSystem=CLIENT_SYSTEM_ID, srcComponent=CLIENT_COMPONENT_ID)
+    mav.robust_parsing = True
+    return mav
+
+
+ATTITUDE_TYPE_MASK = 7  # ignore body rates: quaternion + thrust, what MAVSDK's set_attitude sends
+
+
+def attitude_target(mav, time_boot_ms: int, target_system: int, roll_rad: float, pitch_rad: float,
+                    yaw_rad: float, thrust_norm: float) -> bytes:
+    """SET_ATTITUDE_TARGET bytes: attitude quaternion and normalized collective thrust 0..1."""
+    q = quaternion_from_euler(roll_rad, pitch_rad, yaw_rad)
+    msg = mav.set_attitude_target_encode(int(time_boot_ms) & 0xFFFFFFFF, target_system, 1, ATTITUDE_TYPE_MASK,
+                                         list(q), 0.0, 0.0, 0.0, float(thrust_norm))
+    return msg.pack(mav)
+
+
+def velocity_target(mav, time_boot_ms: int, target_system: int, vn_mps: float, ve_mps: float, vd_mps: float,
+                    yaw_rad: float) -> bytes:
+    """SET_POSITION_TARGET_LOCAL_NED bytes with velocity and yaw only (PX4's own velocity loop)."""
+    mask = 0b0000_1001_1100_0111  # ignore position, acceleration and yaw rate
+    msg = mav.set_position_target_local_ned_encode(int(time_boot_ms) & 0xFFFFFFFF, target_system, 1,
+                                                   MAV.MAV_FRAME_LOCAL_NED, mask, 0, 0, 0,
+                                                   vn_mps, ve_mps, vd_mps, 0, 0, 0, yaw_rad, 0)
+    return msg.pack(mav)
+
+
+def command_long(mav, target_system: int, command: int, *params: float, confirmation: int = 0) -> bytes:
+    p = list(params) + [0.0] * (7 - len(params))
+    return mav.command_long_encode(target_system, 1, command, confirmation, *p).pack(mav)
+
+
+def set_mode_command(mav, target_system: int, mode: str) -> bytes:
+    """MAV_CMD_DO_SET_MODE with a PX4 custom mode (what QGC and MAVSDK send)."""
+    custom = px4_custom_mode(mode)
+    return command_long(mav, target_system, MAV.MAV_CMD_DO_SET_MODE, MAV.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
+                        (custom >> 16) & 0xFF, (custom >> 24) & 0xFF)
+
+
+def heartbeat(mav) -> bytes:
+    return mav.heartbeat_encode(MAV.MAV_TYPE_ONBOARD_CONTROLLER, MAV.MAV_AUTOPILOT_INVALID, 0, 0,
+                                MAV.MAV_STATE_ACTIVE).pack(mav)
+
+
+def message_interval(mav, target_system: int, message_id: int, rate_hz: float) -> bytes:
+    return command_long(mav, target_system, MAV.MAV_CMD_SET_MESSAGE_INTERVAL, message_id, 1e6 / rate_hz)

@@ -1,0 +1,147 @@
+"""Missions: timed segments of horizontal velocity targets (NED, m/s), loaded from TOML.
+
+    name = "steps"
+    [[segment]]                 # 5 m/s north for 8 s
+    kind = "velocity"
+    duration_s = 8
+    velocity_ned_mps = [5.0, 0.0]
+    [[segment]]                 # a sine on east: amplitude 2 m/s, period 10 s
+    kind = "sine"
+    duration_s = 20
+    axis = "east"
+    amplitude_mps = 2.0
+    period_s = 10.0
+    [[segment]]
+    kind = "hold"               # zero velocity
+    duration_s = 5
+
+Loading validates every field and refuses a bad file with a one-line :class:`MissionError`.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from bisect import bisect_right
+from dataclasses import dataclass
+from pathlib import Path
+
+
+class MissionError(ValueError):
+    """A mission file that cannot be flown (one line, names the segment and field)."""
+
+
+KINDS = ("velocity", "sine", "hold")
+AXES = ("north", "east")
+MAX_SPEED_MPS = 20.0
+
+
+@dataclass(frozen=True)
+class Segment:
+    kind: str
+    duration_s: float
+    velocity_ned_mps: tuple[float, float] = (0.0, 0.0)
+    axis: str = "north"
+    amplitude_mps: float = 0.0
+    period_s: float = 1.0
+
+    def target(self, t_in_segment_s: float) -> tuple[float, float]:
+        if self.kind == "velocity":
+            return self.velocity_ned_mps
+        if self.kind == "sine":
+            v = self.amplitude_mps * math.sin(2.0 * math.pi * t_in_segment_s / self.period_s)
+            return (v, 0.0) if self.axis == "north" else (0.0, v)
+        return (0.0, 0.0)
+
+
+@dataclass(frozen=True)
+class Mission:
+    name: str
+    segments: tuple[Segment, ...]
+
+    @property
+    def duration_s(self) -> float:
+        return sum(s.duration_s for s in self.segments)
+
+    def target(self, t_s: float) -> tuple[float, float]:
+        """Velocity target (north, east) at ``t_s`` into the mission; zero after the end."""
+        starts = self._starts()
+        i = bisect_right(starts, t_s) - 1
+        if i < 0 or t_s >= self.duration_s:
+            return (0.0, 0.0)
+        return self.segments[i].target(t_s - starts[i])
+
+    def _starts(self) -> list[float]:
+        out, t = [], 0.0
+        for s in self.segments:
+            out.append(t)
+            t += s.duration_s
+        return out
+
+
+def constant_velocity(vn_mps: float, ve_mps: float, duration_s: float) -> Mission:
+    """``--velocity VN,VE``: hold a velocity for ``duration_s``."""
+    return mission_from_dict({"name": "velocity", "segment": [
+        {"kind": "velocity", "duration_s": duration_s, "velocity_ned_mps": [vn_mps, ve_mps]}]}, "--velocity")
+
+
+def _num(src: str, where: str, value, lo: float, hi: float) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+        raise MissionError(f"{src}: {where} must be a finite number (got {value!r})")
+    if not lo <= value <= hi:
+        raise MissionError(f"{src}: {where} must be in [{lo:g}, {hi:g}] (got {value:g})")
+    return float(value)
+
+
+def mission_from_dict(doc: dict, src: str = "<mission>") -> Mission:
+    segs = doc.get("segment")
+    if not isinstance(segs, list) or not segs:
+        raise MissionError(f"{src}: needs at least one [[segment]]")
+    name = doc.get("name", Path(src).stem)
+    if not isinstance(name, str):
+        raise MissionError(f"{src}: name must be a string")
+    out = []
+    for i, seg in enumerate(segs):
+        where = f"segment {i + 1}"
+        if not isinstance(seg, dict):
+            raise MissionError(f"{src}: {where} must be a table")
+        kind = seg.get("kind")
+        if kind not in KINDS:
+            raise MissionError(f"{src}: {where} kind must be one of {', '.join(KINDS)} (got {kind!r})")
+        allowed = {"kind", "duration_s"} | {"velocity": {"velocity_ned_mps"}, "sine": {"axis", "amplitude_mps", "period_s"},
+                                            "hold": set()}[kind]
+        extra = sorted(set(seg) - allowed)
+        if extra:
+            raise MissionError(f"{src}: {where} field {extra[0]} is not used by kind {kind!r}")
+        if "duration_s" not in seg:
+            raise MissionError(f"{src}: {where} duration_s is missing")
+        duration = _num(src, f"{where} duration_s", seg["duration_s"], 0.02, 24 * 3600.0)
+        if kind == "velocity":
+            v = seg.get("velocity_ned_mps")
+            if not isinstance(v, list) or len(v) != 2:
+                raise MissionError(f"{src}: {where} velocity_ned_mps must be [north, east]")
+            vel = tuple(_num(src, f"{where} velocity_ned_mps", x, -MAX_SPEED_MPS, MAX_SPEED_MPS) for x in v)
+            out.append(Segment("velocity", duration, vel))
+        elif kind == "sine":
+            axis = seg.get("axis", "north")
+            if axis not in AXES:
+                raise MissionError(f"{src}: {where} axis must be north or east (got {axis!r})")
+            amp = _num(src, f"{where} amplitude_mps", seg.get("amplitude_mps"), 0.0, MAX_SPEED_MPS)
+            period = _num(src, f"{where} period_s", seg.get("period_s"), 0.5, 3600.0)
+            out.append(Segment("sine", duration, axis=axis, amplitude_mps=amp, period_s=period))
+        else:
+            out.append(Segment("hold", duration))
+    return Mission(name, tuple(out))
+
+
+def load_mission(path: str | Path) -> Mission:
+    path = Path(path)
+    try:
+        doc = tomllib.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise MissionError(f"{path}: no such file") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise MissionError(f"{path}: cannot read ({exc.__class__.__name__})") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise MissionError(f"{path}: not valid TOML ({exc})") from None
+    return mission_from_dict(doc, str(path))

@@ -1,0 +1,585 @@
+"""``flightctl fly``: the 50 Hz offboard runtime (asyncio).
+
+Tasks: the MAVLink link's reader (a callback, never blocks), the control task (fixed 50 Hz on
+absolute deadlines, or on the vehicle's clock), the supervisor (the state machine a careful
+pilot follows) and a heartbeat/flush task. Signals become an event; shutdown hands control
+back to the autopilot, flushes the record and exits.
+
+No zombie setpoints: the only code that sends a setpoint is the control task, right after it
+computed it for this tick. If the task stalls, nothing goes out and the autopilot's own
+offboard-loss failsafe (COM_OF_LOSS_T) takes over; a setpoint older than ``stall_s`` when it
+would leave is dropped, not sent.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import enum
+import math
+import signal
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+from flightctl.mavlink import codec
+from flightctl.mavlink.codec import MAV
+from flightctl.mavlink.link import MavlinkLink
+from flightctl.mission import Mission
+from flightctl.runtime.flight_control import FlightControl, Limits, TickInput
+from flightctl.runtime.record import FlightRecord
+
+
+class State(enum.Enum):
+    CONNECTING = "connecting"
+    ARMING = "arming"
+    TAKEOFF = "takeoff"
+    PRIMING = "priming"
+    ENTER_OFFBOARD = "enter-offboard"
+    MISSION = "mission"
+    FAILSAFE_LEVEL = "failsafe-level"
+    HANDING_BACK = "handing-back"
+    LANDING = "landing"
+    DONE = "done"
+
+
+# states in which the control task streams setpoints
+STREAMING = {State.CONNECTING, State.ARMING, State.TAKEOFF, State.PRIMING, State.ENTER_OFFBOARD,
+             State.MISSION, State.FAILSAFE_LEVEL}
+
+
+class FlightAbort(RuntimeError):
+    """The flight cannot go on (one line for the user)."""
+
+
+@dataclass
+class FlyOptions:
+    url: str
+    controller: str = "rmismc"
+    takeoff_alt_m: float | None = None
+    land_at_end: bool = True
+    clock: str = "wall"  # wall: 50 Hz on the monotonic clock; vehicle: on time_boot_ms; lockstep: on SYSTEM_TIME
+    record_dir: Path = Path("runs/fly")
+    stale_s: float = 0.3
+    stall_s: float = 0.1
+    prime_s: float = 1.0
+    failsafe_level_s: float = 1.0
+    tilt_saturated_s: float = 3.0
+    divergence_mps: float = 3.0
+    divergence_s: float = 1.0
+    hover_thrust: float | None = None
+    velocity_source: str = "local"  # local: LOCAL_POSITION_NED, gps: GPS_RAW_INT
+    limits: Limits = field(default_factory=Limits)
+    connect_timeout_s: float = 30.0
+    arm_timeout_s: float = 60.0
+    offboard_timeout_s: float = 5.0
+    land_timeout_s: float = 60.0
+    live: bool = False
+    precise_wait_s: float = 0.0015
+    raw_tlog: bool = True
+    velocity_command: bool = False  # fly the mission with PX4's own velocity controller instead
+
+
+@dataclass
+class Telemetry:
+    """Latest values from the vehicle; written only by the link callback."""
+
+    system_id: int | None = None
+    heartbeat: codec.Heartbeat | None = None
+    heartbeat_wall_s: float = -math.inf
+    attitude: codec.Attitude | None = None
+    attitude_wall_s: float = -math.inf
+    position: codec.LocalPosition | None = None
+    position_wall_s: float = -math.inf
+    gps: codec.GpsVelocity | None = None
+    landed_state: int = MAV.MAV_LANDED_STATE_UNDEFINED
+    autopilot_thrust: float | None = None  # ATTITUDE_TARGET thrust: the autopilot's own collective
+    vehicle_time_s: float = 0.0
+    out_of_order: int = 0
+    acks: dict = field(default_factory=dict)
+    statustext: list = field(default_factory=list)
+    params: dict = field(default_factory=dict)
+
+
+class FlightApp:
+    def __init__(self, design, mission: Mission, options: FlyOptions, clock: Callable[[], float] = time.monotonic,
+                 console=None):
+        self.design = design
+        self.mission = mission
+        self.opt = options
+        self.clock = clock
+        self.console = console
+        self.tm = Telemetry()
+        self.state = State.CONNECTING
+        self.exit_reason = ""
+        self.exit_code = 0
+        self.fc: FlightControl | None = None
+        self.dt_s = design.dt_s
+        options.record_dir.mkdir(parents=True, exist_ok=True)
+        self.record = FlightRecord(options.record_dir / "flight.csv")
+        self.link = MavlinkLink(options.url, self._on_message,
+                                tlog=options.record_dir / "flight.tlog" if options.raw_tlog else None, clock=clock)
+        self._tick_event = asyncio.Event()
+        self._next_vehicle_tick_s = 0.0
+        self._stop = asyncio.Event()
+        self._state_entered_s = 0.0
+        self._mission_t0: float | None = None
+        self._primed_since: float | None = None
+        self._last_pos_used_s = -math.inf
+        self._tilt_saturated_since: float | None = None
+        self._divergent_since: float | None = None
+        self._failsafe_since: float | None = None
+        self._stale_events = 0
+        self._handed_to_pilot = False
+        self.stats = {"ticks": 0, "sent": 0, "overruns": 0, "dropped_stale_setpoints": 0, "stale_events": 0,
+                      "lateness_s": [], "period_s": [], "latency_s": []}
+        self._last_tick_wall: float | None = None
+        self._last_trigger_wall = 0.0
+        self.last_output = None
+
+    # ---------------------------------------------------------------- telemetry in
+    def _on_message(self, msg, arrival_s: float) -> None:
+        tm = self.tm
+        value = codec.decode(msg, tm.system_id)
+        kind = msg.get_type()
+        if isinstance(value, codec.Heartbeat):
+            if tm.system_id is None:
+                tm.system_id = value.system_id
+            tm.heartbeat, tm.heartbeat_wall_s = value, arrival_s
+            return
+        if tm.system_id is not None and msg.get_srcSystem() != tm.system_id:
+            return
+        t_boot = getattr(msg, "time_boot_ms", None)
+        if t_boot is not None:
+            tm.vehicle_time_s = max(tm.vehicle_time_s, t_boot / 1000.0)
+        if isinstance(value, codec.Attitude):
+            if tm.attitude and value.time_boot_s < tm.attitude.time_boot_s:
+                tm.out_of_order += 1  # an old datagram overtaken on the way: never use it
+                return
+            tm.attitude, tm.attitude_wall_s = value, arrival_s
+            if self.opt.clock == "vehicle" and value.time_boot_s + 1e-6 >= self._next_vehicle_tick_s:
+                self._trigger(arrival_s)
+        elif isinstance(value, codec.LocalPosition):
+            if tm.position and value.time_boot_s < tm.position.time_boot_s:
+                tm.out_of_order += 1
+                return
+            tm.position, tm.position_wall_s = value, arrival_s
+        elif isinstance(value, codec.GpsVelocity):
+            tm.gps = value
+        elif kind == "SYSTEM_TIME" and self.opt.clock == "lockstep":
+            self._trigger(arrival_s)
+        elif kind == "ATTITUDE_TARGET":
+            if math.isfinite(msg.thrust) and 0.0 < msg.thrust < 1.0:
+                tm.autopilot_thrust = msg.thrust
+        elif kind == "EXTENDED_SYS_STATE":
+            tm.landed_state = msg.landed_state
+        elif kind == "COMMAND_ACK":
+            tm.acks[msg.command] = msg.result
+        elif kind == "STATUSTEXT":
+            text = msg.text if isinstance(msg.text, str) else bytes(msg.text).decode("utf-8", "replace")
+            tm.statustext.append(text.strip("\x00"))
+            del tm.statustext[:-20]
+        elif kind == "PARAM_VALUE":
+            tm.params[msg.param_id.strip("\x00") if isinstance(msg.param_id, str) else msg.param_id] = msg.param_value
+
+    def _trigger(self, arrival_s: float) -> None:
+        self._last_trigger_wall = arrival_s
+        self._tick_event.set()
+
+    # ---------------------------------------------------------------- helpers
+    def _say(self, text: str) -> None:
+        if self.console is not None:
+            self.console.print(f"[bold cyan]flightctl[/bold cyan] {text}")
+
+    def _now(self) -> float:
+        """Mission/state time: the vehicle's clock when we pace on it, else monotonic."""
+        return self.tm.vehicle_time_s if self.opt.clock != "wall" else self.clock()
+
+    def _enter(self, state: State) -> None:
+        if state is not self.state:
+            self._say(f"{self.state.value} -> {state.value}")
+        self.state = state
+        self._state_entered_s = self._now()
+
+    def _send(self, frame: bytes) -> None:
+        self.link.send(frame)
+
+    def _target(self) -> int:
+        return self.tm.system_id or 1
+
+    def _mode(self) -> str:
+        return self.tm.heartbeat.mode if self.tm.heartbeat else ""
+
+    async def _command(self, command: int, *params: float, timeout_s: float = 1.0, retries: int = 3) -> int | None:
+        """COMMAND_LONG with PX4/MAVSDK-style retries; returns the MAV_RESULT or None on time-out."""
+        for attempt in range(retries):
+            self.tm.acks.pop(command, None)
+            self._send(codec.command_long(self.link.mav, self._target(), command, *params, confirmation=attempt))
+            t_end = self.clock() + timeout_s
+            while self.clock() < t_end:
+                if command in self.tm.acks:
+                    result = self.tm.acks.pop(command)
+                    if result != MAV.MAV_RESULT_IN_PROGRESS:
+                        return result
+                await asyncio.sleep(0.01)
+        return None
+
+    async def _set_mode(self, mode: str, timeout_s: float = 3.0) -> bool:
+        custom = codec.px4_custom_mode(mode)
+        t_end = self.clock() + timeout_s
+        while self.clock() < t_end:
+            result = await self._command(MAV.MAV_CMD_DO_SET_MODE, MAV.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
+                                         (custom >> 16) & 0xFF, (custom >> 24) & 0xFF, timeout_s=0.5, retries=1)
+            # the heartbeat, not the ack, is the truth about the mode
+            for _ in range(50):
+                if self._mode() == mode:
+                    return True
+                await asyncio.sleep(0.01)
+            if result not in (None, MAV.MAV_RESULT_ACCEPTED, MAV.MAV_RESULT_TEMPORARILY_REJECTED):
+                return False
+        return self._mode() == mode
+
+    # ---------------------------------------------------------------- the tick
+    def _tick_input(self) -> TickInput | None:
+        tm = self.tm
+        if tm.attitude is None:
+            return None
+        if self.opt.velocity_source == "gps":
+            if tm.gps is None or tm.position is None:
+                return None
+            vn, ve = tm.gps.vn_mps, tm.gps.ve_mps
+            fresh_t = tm.gps.time_boot_s
+        else:
+            if tm.position is None:
+                return None
+            vn, ve = tm.position.vn_mps, tm.position.ve_mps
+            fresh_t = tm.position.time_boot_s
+        fresh = fresh_t > self._last_pos_used_s
+        self._last_pos_used_s = fresh_t
+        if self.state is State.MISSION and self._mission_t0 is not None:
+            tvn, tve = self.mission.target(self._now() - self._mission_t0)
+        else:
+            tvn = tve = 0.0
+        a, p = tm.attitude, tm.position
+        return TickInput(a.roll_rad, a.pitch_rad, a.yaw_rad, vn, ve, p.vd_mps, p.z_m, fresh, tvn, tve)
+
+    def _stale(self, wall_now: float) -> bool:
+        tm = self.tm
+        return (wall_now - tm.attitude_wall_s > self.opt.stale_s or wall_now - tm.position_wall_s > self.opt.stale_s)
+
+    def control_tick(self, wall_now: float, deadline: float) -> None:
+        """One tick: read the latest telemetry, compute, send (or not), record."""
+        self.stats["ticks"] += 1
+        inp = self._tick_input()
+        state = self.state
+        out = None
+        sent = False
+        if inp is not None and self.fc is not None:
+            stale = self._stale(wall_now)
+            if state is State.MISSION and stale:
+                self._stale_events += 1
+                self.stats["stale_events"] += 1
+                self._failsafe_since = self._now()
+                self._enter(State.FAILSAFE_LEVEL)
+                self.exit_reason = "telemetry stale: levelled, then handed back to the autopilot's hold"
+                self.exit_code = 1
+                state = self.state
+            if state is State.MISSION:
+                out = self.fc.tick(inp)
+                self._check_health(inp, out)
+            elif state in STREAMING:
+                if state is not State.FAILSAFE_LEVEL:
+                    self.fc.engage(inp)  # follow the vehicle until we take over
+                    if self.tm.autopilot_thrust is not None and self.opt.hover_thrust is None and self._mode() == "AUTO.LOITER":
+                        # while the autopilot holds, its collective is the hover thrust (PX4's estimate)
+                        self.fc.set_hover_thrust(0.9 * self.fc.hover_thrust_initial + 0.1 * self.tm.autopilot_thrust)
+                out = self.fc.level_hold(inp)
+            if out is not None and self.state in STREAMING:
+                if self.clock() - wall_now > self.opt.stall_s:
+                    self.stats["dropped_stale_setpoints"] += 1  # never send a setpoint from the past
+                else:
+                    ms = int(self.tm.vehicle_time_s * 1000)
+                    if self.opt.velocity_command and state is State.MISSION:
+                        self._send(codec.velocity_target(self.link.mav, ms, self._target(), inp.target_vn_mps,
+                                                         inp.target_ve_mps, 0.0, self.fc.yaw_hold_rad))
+                    else:
+                        self._send(codec.attitude_target(self.link.mav, ms, self._target(), out.roll_sp_rad,
+                                                         out.pitch_sp_rad, out.yaw_sp_rad, out.thrust_norm))
+                    sent = True
+                    self.stats["sent"] += 1
+                    if self.opt.clock != "wall":
+                        self.stats["latency_s"].append(self.clock() - self._last_trigger_wall)
+        self.last_output = out
+        self._record(inp, out, sent, wall_now, deadline)
+
+    def _check_health(self, inp: TickInput, out) -> None:
+        now = self._now()
+        if out.tilt_limited:
+            self._tilt_saturated_since = self._tilt_saturated_since if self._tilt_saturated_since is not None else now
+        else:
+            self._tilt_saturated_since = None
+        est_f = self.fc.forward.estimate[2]
+        est_r = self.fc.right.estimate[2]
+        diverging = abs(est_f - out.v_fwd_mps) > self.opt.divergence_mps or abs(est_r - out.v_right_mps) > self.opt.divergence_mps
+        self._divergent_since = (self._divergent_since if self._divergent_since is not None else now) if diverging else None
+        why = None
+        if self._tilt_saturated_since is not None and now - self._tilt_saturated_since > self.opt.tilt_saturated_s:
+            why = f"tilt saturated for more than {self.opt.tilt_saturated_s:g} s"
+        elif self._divergent_since is not None and now - self._divergent_since > self.opt.divergence_s:
+            why = "velocity estimate diverging from the measurement"
+        if why:
+            self.exit_reason = f"{why}: handed back to the autopilot's hold"
+            self.exit_code = 1
+            self._enter(State.HANDING_BACK)
+
+    def _record(self, inp, out, sent, wall_now, deadline) -> None:
+        tm = self.tm
+        row = {"t_s": f"{self._now():.4f}", "wall_s": f"{wall_now:.6f}", "vehicle_time_s": f"{tm.vehicle_time_s:.3f}",
+               "mode": self._mode(), "state": self.state.value, "sent": int(sent),
+               "tick_lateness_s": f"{wall_now - deadline:.6f}", "overruns": self.stats["overruns"],
+               "airborne": int(tm.landed_state in (MAV.MAV_LANDED_STATE_IN_AIR, MAV.MAV_LANDED_STATE_TAKEOFF,
+                                                   MAV.MAV_LANDED_STATE_LANDING))}
+        if self._last_tick_wall is not None:
+            row["tick_period_s"] = f"{wall_now - self._last_tick_wall:.6f}"
+        self._last_tick_wall = wall_now
+        if inp is not None:
+            row.update(roll_rad=inp.roll_rad, pitch_rad=inp.pitch_rad, yaw_rad=inp.yaw_rad, vn_mps=inp.vn_mps,
+                       ve_mps=inp.ve_mps, vd_mps=inp.vd_mps, z_m=inp.z_m, velocity_fresh=int(inp.velocity_fresh),
+                       target_vn_mps=inp.target_vn_mps, target_ve_mps=inp.target_ve_mps,
+                       x_m=tm.position.x_m, y_m=tm.position.y_m,
+                       velocity_age_s=f"{tm.vehicle_time_s - tm.position.time_boot_s:.3f}")
+        if out is not None:
+            f, r = self.fc.forward, self.fc.right
+            row.update(roll_sp_rad=out.roll_sp_rad, pitch_sp_rad=out.pitch_sp_rad, yaw_sp_rad=out.yaw_sp_rad,
+                       thrust_norm=out.thrust_norm, hover_thrust=self.fc.hover_thrust,
+                       target_fwd_mps=out.target_fwd_mps, target_right_mps=out.target_right_mps,
+                       v_fwd_mps=out.v_fwd_mps, v_right_mps=out.v_right_mps, u_fwd_rad=out.u_fwd_rad,
+                       u_right_rad=out.u_right_rad, tilt_limited=int(out.tilt_limited),
+                       ref_fwd_v_mps=f.v_ref_mps, ref_right_v_mps=r.v_ref_mps, sigma_fwd=f.sigma, sigma_right=r.sigma,
+                       **{f"est_fwd_{k}": v for k, v in zip(("theta_rad", "a_mps2", "v_mps", "vd_mps"), f.estimate)},
+                       **{f"est_right_{k}": v for k, v in zip(("theta_rad", "a_mps2", "v_mps", "vd_mps"), r.estimate)})
+        self.record.write(row, wall_now)
+
+    # ---------------------------------------------------------------- control task
+    async def _control_task(self) -> None:
+        if self.opt.clock == "wall":
+            await self._control_wall()
+        else:
+            await self._control_vehicle_clock()
+
+    async def _control_wall(self) -> None:
+        period = self.dt_s
+        t0 = self.clock()
+        k = 0
+        while not self._done():
+            k += 1
+            deadline = t0 + k * period
+            # sleep coarse on the event loop, then a short precise blocking wait
+            coarse = deadline - self.clock() - self.opt.precise_wait_s
+            if coarse > 0:
+                await asyncio.sleep(coarse)
+            rest = deadline - self.clock()
+            if rest > 0:
+                time.sleep(rest)
+            now = self.clock()
+            if now - deadline > period:  # missed whole periods: count them, do not burst
+                missed = int((now - deadline) / period)
+                self.stats["overruns"] += missed
+                k += missed
+            self.stats["lateness_s"].append(now - deadline)
+            self.control_tick(now, deadline)
+
+    async def _control_vehicle_clock(self) -> None:
+        while not self._done():
+            try:
+                await asyncio.wait_for(self._tick_event.wait(), timeout=self.opt.stale_s)
+            except asyncio.TimeoutError:
+                # no telemetry at all: a tick still runs, so the stale failsafe fires
+                now = self.clock()
+                self.control_tick(now, now)
+                continue
+            self._tick_event.clear()
+            if self.opt.clock == "vehicle":  # next tick at the next period boundary of the vehicle's clock
+                self._next_vehicle_tick_s = (math.floor(self.tm.vehicle_time_s / self.dt_s + 1e-6) + 1) * self.dt_s
+            now = self.clock()
+            self.control_tick(now, self._last_trigger_wall)
+
+    def _done(self) -> bool:
+        return self.state is State.DONE
+
+    # ---------------------------------------------------------------- supervisor
+    async def _supervisor(self) -> None:
+        try:
+            await self._connect()
+            if self.opt.takeoff_alt_m is not None:
+                await self._arm_and_take_off()
+            await self._enter_offboard()
+            await self._fly_mission()
+        except FlightAbort as exc:
+            self.exit_reason = str(exc)
+            self.exit_code = self.exit_code or 1
+        except asyncio.CancelledError:
+            raise
+        await self._finish()
+
+    async def _wait(self, cond: Callable[[], bool], timeout_s: float, what: str) -> None:
+        t_end = self.clock() + timeout_s
+        while not cond():
+            if self._stop.is_set():
+                raise FlightAbort("stopped by signal")
+            if self.clock() > t_end:
+                raise FlightAbort(f"timed out after {timeout_s:g} s waiting for {what}")
+            await asyncio.sleep(0.01)
+
+    async def _connect(self) -> None:
+        self._enter(State.CONNECTING)
+        await self._wait(lambda: self.tm.heartbeat is not None, self.opt.connect_timeout_s, "a vehicle HEARTBEAT")
+        hb = self.tm.heartbeat
+        self._say(f"vehicle {hb.system_id}: autopilot {hb.autopilot}, type {hb.vehicle_type}, mode {hb.mode}")
+        # ask for the streams at the loop rate: PX4 sends LOCAL_POSITION_NED at ~30 Hz on the onboard link
+        rate = 1.0 / self.dt_s
+        for msg_id, hz in ((MAV.MAVLINK_MSG_ID_LOCAL_POSITION_NED, rate), (MAV.MAVLINK_MSG_ID_ATTITUDE, rate),
+                           (MAV.MAVLINK_MSG_ID_ATTITUDE_TARGET, 10.0)):
+            self._send(codec.message_interval(self.link.mav, self._target(), msg_id, hz))
+        self._send(self.link.mav.param_request_read_encode(self._target(), 1, b"MPC_THR_HOVER", -1).pack(self.link.mav))
+        await self._wait(lambda: self.tm.attitude is not None and self.tm.position is not None,
+                         self.opt.connect_timeout_s, "attitude and local position (a valid estimate)")
+        await asyncio.sleep(0.2)
+        hover = self.opt.hover_thrust or float(self.tm.params.get("MPC_THR_HOVER", 0.5))
+        self.fc = FlightControl(self.design, self.opt.controller, self.opt.limits, hover_thrust=hover)
+        self._say(f"hover thrust {hover:.3f}, controller {self.opt.controller}")
+
+    async def _arm_and_take_off(self) -> None:
+        self._enter(State.ARMING)
+        alt = self.opt.takeoff_alt_m
+        self._send(self.link.mav.param_set_encode(self._target(), 1, b"MIS_TAKEOFF_ALT", alt,
+                                                  MAV.MAV_PARAM_TYPE_REAL32).pack(self.link.mav))
+        backoff, t_end = 0.5, self.clock() + self.opt.arm_timeout_s
+        while not (self.tm.heartbeat and self.tm.heartbeat.armed):
+            result = await self._command(MAV.MAV_CMD_COMPONENT_ARM_DISARM, 1.0)
+            if result == MAV.MAV_RESULT_ACCEPTED:
+                await self._wait(lambda: self.tm.heartbeat.armed, 3.0, "the armed flag")
+                break
+            reason = self.tm.statustext[-1] if self.tm.statustext else "no reason given"
+            if self.clock() + backoff > t_end:
+                raise FlightAbort(f"arming refused for {self.opt.arm_timeout_s:g} s: {reason}")
+            self._say(f"arming refused ({reason}); retrying in {backoff:g} s")
+            await asyncio.sleep(backoff)
+            backoff = min(backoff * 2, 4.0)
+        self._enter(State.TAKEOFF)
+        result = await self._command(MAV.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, math.nan, math.nan, math.nan, math.nan)
+        if result != MAV.MAV_RESULT_ACCEPTED:
+            raise FlightAbort(f"takeoff refused (MAV_RESULT {result})")
+        await self._wait(lambda: self.tm.position is not None and -self.tm.position.z_m > 0.9 * alt
+                         and self._mode() == "AUTO.LOITER", 60.0, f"takeoff to {alt:g} m")
+
+    async def _enter_offboard(self) -> None:
+        self._enter(State.PRIMING)
+        # PX4 refuses OFFBOARD unless setpoints already stream; stream for prime_s first
+        t0 = self._now()
+        await self._wait(lambda: self.stats["sent"] > 0 and self._now() - t0 >= self.opt.prime_s, 30.0,
+                         "setpoints to stream")
+        self._enter(State.ENTER_OFFBOARD)
+        if not await self._set_mode("OFFBOARD", self.opt.offboard_timeout_s):
+            reason = self.tm.statustext[-1] if self.tm.statustext else "no reason given"
+            raise FlightAbort(f"the vehicle did not enter OFFBOARD ({reason})")
+        self._enter(State.MISSION)
+        self._mission_t0 = self._now()
+        self._say(f"OFFBOARD: flying mission {self.mission.name!r} ({self.mission.duration_s:g} s)")
+
+    async def _fly_mission(self) -> None:
+        while self.state is State.MISSION:
+            if self._stop.is_set():
+                self.exit_reason = "signal: hold, then land"
+                self._enter(State.HANDING_BACK)
+                break
+            if self._mode() != "OFFBOARD":
+                # the pilot or GCS took the vehicle: stop commanding at once
+                self.exit_reason = f"mode taken away ({self._mode()}): stopped commanding"
+                self.exit_code = 3
+                self._handed_to_pilot = True
+                self._enter(State.HANDING_BACK)
+                return
+            if self._now() - self._mission_t0 >= self.mission.duration_s:
+                self.exit_reason = "mission complete"
+                self._enter(State.HANDING_BACK)
+                break
+            await asyncio.sleep(0.005)
+        while self.state is State.FAILSAFE_LEVEL:
+            if self._now() - self._failsafe_since >= self.opt.failsafe_level_s:
+                self._enter(State.HANDING_BACK)
+            await asyncio.sleep(0.005)
+
+    async def _finish(self) -> None:
+        """Hand control back: hold, then land if asked; never fight a pilot who took over."""
+        if self.state is not State.DONE:
+            self._enter(State.HANDING_BACK)
+        if not self._handed_to_pilot and self.tm.heartbeat is not None and self.tm.heartbeat.armed:
+            if self._mode() in ("OFFBOARD", ""):
+                await self._set_mode("AUTO.LOITER", 3.0)
+            completed = self.exit_reason == "mission complete"
+            if (completed and self.opt.land_at_end) or self._stop.is_set():
+                self._enter(State.LANDING)
+                if await self._set_mode("AUTO.LAND", 3.0):
+                    try:
+                        await self._wait_landed()
+                    except FlightAbort:
+                        pass
+        self._enter(State.DONE)
+
+    async def _wait_landed(self) -> None:
+        t_end = self.clock() + self.opt.land_timeout_s
+        while self.clock() < t_end:
+            hb = self.tm.heartbeat
+            if (hb and not hb.armed) or self.tm.landed_state == MAV.MAV_LANDED_STATE_ON_GROUND:
+                return
+            if self._mode() not in ("AUTO.LAND", "AUTO.LOITER"):
+                return  # someone else is flying it now
+            await asyncio.sleep(0.05)
+
+    # ---------------------------------------------------------------- housekeeping
+    async def _housekeeping(self) -> None:
+        while not self._done():
+            self._send(codec.heartbeat(self.link.mav))
+            self.link.flush_log()
+            if self.console is not None and self.opt.live:
+                self._live()
+            await asyncio.sleep(1.0)
+
+    def _live(self) -> None:
+        out, tm = self.last_output, self.tm
+        if out is None or tm.position is None:
+            return
+        lat = self.stats["lateness_s"][-50:]
+        jitter = (max(lat) - min(lat)) * 1000 if lat else 0.0
+        self.console.print(f"{self.state.value:>14} {self._mode():<12} v_fwd {out.v_fwd_mps:+6.2f}/{out.target_fwd_mps:+6.2f}"
+                           f" v_right {out.v_right_mps:+6.2f}/{out.target_right_mps:+6.2f} m/s"
+                           f" tilt {math.degrees(math.hypot(out.roll_sp_rad, out.pitch_sp_rad)):5.1f} deg"
+                           f" alt {-tm.position.z_m:5.1f} m jitter {jitter:.2f} ms")
+
+    async def run(self) -> int:
+        loop = asyncio.get_running_loop()
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            try:
+                loop.add_signal_handler(sig, self._stop.set)
+            except (NotImplementedError, RuntimeError):  # not the main thread (tests)
+                pass
+        await self.link.open()
+        tasks = [asyncio.create_task(self._control_task(), name="control"),
+                 asyncio.create_task(self._housekeeping(), name="housekeeping")]
+        try:
+            await self._supervisor()
+        finally:
+            self._enter(State.DONE)
+            self._tick_event.set()
+            for t in tasks:
+                t.cancel()
+            await asyncio.gather(*tasks, return_exceptions=True)
+            self.record.close()
+            self.link.close()
+        if not self.exit_reason:
+            self.exit_reason = "done"
+        return self.exit_code
+
+    def request_stop(self) -> None:
+        self._stop.set()

@@ -1,0 +1,221 @@
+"""One 50 Hz tick of the whole vehicle: horizontal RM-ISMC (or a baseline), yaw hold and a
+vertical loop, to a roll/pitch/yaw/thrust setpoint. Pure: floats in, floats out, no I/O.
+
+Frames: the horizontal velocity is rotated from NED into the heading frame (forward, right).
+Forward velocity is driven by pitch (nose down, negative pitch, accelerates forward: the
+axis' attitude is ``theta = -pitch``); right velocity by roll (``theta = roll``).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from flightctl.control import SteadyStateKalman, make_controller
+from flightctl.control.fast import RmIsmcAxisTick
+
+G_MPS2 = 9.80665
+
+
+@dataclass(frozen=True)
+class Limits:
+    """Output limits: tilt (rad, on the combined roll/pitch), tilt rate (rad/s), thrust range."""
+
+    max_tilt_rad: float = 0.5
+    max_tilt_rate_rad_s: float = 4.0
+    thrust_min: float = 0.08
+    thrust_max: float = 0.95
+    max_climb_mps: float = 1.5
+
+
+@dataclass(frozen=True)
+class VerticalGains:
+    """Altitude P -> climb-rate PI -> collective thrust, scaled by the hover thrust.
+
+    Softer than PX4's MPC_Z_VEL_P_ACC 4 / I 2 because RTK velocity arrives ~0.2 s late here,
+    while PX4 closes its loop on the EKF's unlagged estimate.
+    """
+
+    kp_z: float = 0.8
+    kp_vz: float = 2.0
+    ki_vz: float = 0.6
+
+
+class AxisLoop:
+    """Kalman update + controller + predict for one horizontal axis, for any controller kind.
+
+    RM-ISMC runs on the scalar hot path; the baselines on the reference implementation
+    (they are comparisons, not what flies at 50 Hz on a small computer).
+    """
+
+    def __init__(self, design, kind: str):
+        self.kind = kind
+        if kind == "rmismc":
+            self._fast = RmIsmcAxisTick(design)
+        else:
+            self._fast = None
+            self._kf = SteadyStateKalman.from_design(design)
+            self._kf.reset()
+            self._ctl = make_controller(kind, design)
+            self._h_theta = design.kalman_m[:, 0].copy()
+        self.sigma = 0.0
+        self.v_ref_mps = 0.0
+        self.estimate = (0.0, 0.0, 0.0, 0.0)
+
+    def reset(self, theta_rad: float = 0.0, v_mps: float = 0.0) -> None:
+        """Start the estimate at the current state (no transient at offboard entry)."""
+        x0 = [theta_rad, 0.0, v_mps, v_mps]
+        if self._fast:
+            self._fast.reset()
+            self._fast.x = list(x0)
+            self._fast.x_m = [0.0, 0.0, v_mps]  # the reference starts where the vehicle is
+        else:
+            self._kf.reset(np.array(x0))
+            self._ctl.reset()
+            if hasattr(self._ctl, "reference"):
+                self._ctl.reference.reset(np.array([0.0, 0.0, v_mps]))
+
+    def tick(self, theta_rad: float, v_meas_mps: float, v_valid: bool, target_mps: float) -> float:
+        if self._fast:
+            u = self._fast.tick(theta_rad, v_meas_mps, target_mps, v_valid=v_valid, predict=False)
+            self.sigma, self.v_ref_mps = self._fast.sigma, self._fast.v_ref_mps
+            self.estimate = tuple(self._fast.x_post)
+            return u
+        if v_valid:
+            x = self._kf.update(np.array([theta_rad, v_meas_mps]))
+        else:  # attitude only: innovation on theta with the theta column of M
+            x = self._kf.x + self._h_theta * (theta_rad - self._kf.x[0])
+            self._kf.reset(x)
+        cmd = self._ctl.step(x, target_mps)
+        self.sigma, self.v_ref_mps, self.estimate = cmd.sigma, cmd.v_ref_mps, tuple(x)
+        return cmd.u_rad
+
+    def predict(self, u_sent_rad: float) -> None:
+        if self._fast:
+            self._fast.predict(u_sent_rad)
+        else:
+            self._kf.predict(u_sent_rad)
+
+
+@dataclass
+class TickInput:
+    roll_rad: float
+    pitch_rad: float
+    yaw_rad: float
+    vn_mps: float
+    ve_mps: float
+    vd_mps: float
+    z_m: float  # NED down
+    velocity_fresh: bool  # a new velocity sample arrived since the last tick
+    target_vn_mps: float
+    target_ve_mps: float
+
+
+@dataclass
+class TickOutput:
+    roll_sp_rad: float
+    pitch_sp_rad: float
+    yaw_sp_rad: float
+    thrust_norm: float
+    v_fwd_mps: float
+    v_right_mps: float
+    target_fwd_mps: float
+    target_right_mps: float
+    u_fwd_rad: float
+    u_right_rad: float
+    tilt_limited: bool
+
+
+class FlightControl:
+    """Both horizontal axes, yaw hold, altitude hold: one call per 50 Hz tick."""
+
+    def __init__(self, design, kind: str = "rmismc", limits: Limits = Limits(),
+                 vertical: VerticalGains = VerticalGains(), hover_thrust: float = 0.5):
+        self.design = design
+        self.dt_s = design.dt_s
+        self.limits = limits
+        self.vertical = vertical
+        self.forward = AxisLoop(design, kind)
+        self.right = AxisLoop(design, kind)
+        self.hover_thrust_initial = hover_thrust
+        self.yaw_hold_rad = 0.0
+        self.z_hold_m = 0.0
+        self._vz_integral = 0.0
+        self._last_roll_sp = 0.0
+        self._last_pitch_sp = 0.0
+
+    @property
+    def hover_thrust(self) -> float:
+        """Hover-thrust estimate: the initial guess corrected by the climb-rate integrator.
+
+        In steady hover the integral is exactly what the guess missed: a heavier vehicle
+        (payload) raises it until the altitude holds again.
+        """
+        return self.hover_thrust_initial * (1.0 - self.vertical.ki_vz * self._vz_integral / G_MPS2)
+
+    def set_hover_thrust(self, hover_thrust: float) -> None:
+        """New initial guess (e.g. the autopilot's own hover thrust seen while it holds)."""
+        self.hover_thrust_initial = min(max(hover_thrust, 0.05), 0.95)
+
+    def engage(self, inp: TickInput) -> None:
+        """Take over at the current state: hold this yaw and altitude, start the filters here."""
+        c, s = math.cos(inp.yaw_rad), math.sin(inp.yaw_rad)
+        v_fwd = c * inp.vn_mps + s * inp.ve_mps
+        v_right = -s * inp.vn_mps + c * inp.ve_mps
+        self.forward.reset(-inp.pitch_rad, v_fwd)
+        self.right.reset(inp.roll_rad, v_right)
+        self.yaw_hold_rad = inp.yaw_rad
+        self.z_hold_m = inp.z_m
+        self._vz_integral = 0.0
+        self._last_roll_sp, self._last_pitch_sp = inp.roll_rad, inp.pitch_rad
+
+    def level_hold(self, inp: TickInput) -> TickOutput:
+        """Failsafe setpoint: wings level, held yaw, hover thrust with the altitude loop."""
+        thrust = self._thrust(inp, 0.0, 0.0)
+        return TickOutput(0.0, 0.0, self.yaw_hold_rad, thrust, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, False)
+
+    def tick(self, inp: TickInput) -> TickOutput:
+        c, s = math.cos(self.yaw_hold_rad), math.sin(self.yaw_hold_rad)
+        v_fwd = c * inp.vn_mps + s * inp.ve_mps
+        v_right = -s * inp.vn_mps + c * inp.ve_mps
+        r_fwd = c * inp.target_vn_mps + s * inp.target_ve_mps
+        r_right = -s * inp.target_vn_mps + c * inp.target_ve_mps
+        u_fwd = self.forward.tick(-inp.pitch_rad, v_fwd, inp.velocity_fresh, r_fwd)
+        u_right = self.right.tick(inp.roll_rad, v_right, inp.velocity_fresh, r_right)
+        roll_sp, pitch_sp, limited = self._limit_attitude(u_right, -u_fwd)
+        # the filters must see the input the vehicle was actually given
+        self.forward.predict(-pitch_sp)
+        self.right.predict(roll_sp)
+        thrust = self._thrust(inp, roll_sp, pitch_sp)
+        return TickOutput(roll_sp, pitch_sp, self.yaw_hold_rad, thrust, v_fwd, v_right, r_fwd, r_right,
+                          u_fwd, u_right, limited)
+
+    def _limit_attitude(self, roll: float, pitch: float) -> tuple[float, float, bool]:
+        lim = self.limits
+        limited = False
+        tilt = math.hypot(roll, pitch)
+        if tilt > lim.max_tilt_rad:
+            scale = lim.max_tilt_rad / tilt
+            roll, pitch, limited = roll * scale, pitch * scale, True
+        step = lim.max_tilt_rate_rad_s * self.dt_s
+        d_roll, d_pitch = roll - self._last_roll_sp, pitch - self._last_pitch_sp
+        if abs(d_roll) > step or abs(d_pitch) > step:
+            k = step / max(abs(d_roll), abs(d_pitch))
+            roll, pitch, limited = self._last_roll_sp + k * d_roll, self._last_pitch_sp + k * d_pitch, True
+        self._last_roll_sp, self._last_pitch_sp = roll, pitch
+        return roll, pitch, limited
+
+    def _thrust(self, inp: TickInput, roll_sp: float, pitch_sp: float) -> float:
+        lim, vg, dt = self.limits, self.vertical, self.dt_s
+        vz_sp = min(max(vg.kp_z * (self.z_hold_m - inp.z_m), -lim.max_climb_mps), lim.max_climb_mps)
+        vz_err = vz_sp - inp.vd_mps
+        accel_down_sp = vg.kp_vz * vz_err + vg.ki_vz * self._vz_integral
+        # collective for the wanted vertical acceleration, tilted by the setpoint attitude
+        sp_cos = max(0.5, math.cos(roll_sp) * math.cos(pitch_sp))
+        thrust = self.hover_thrust_initial * (1.0 - accel_down_sp / G_MPS2) / sp_cos
+        clipped = min(max(thrust, lim.thrust_min), lim.thrust_max)
+        if clipped == thrust or (thrust > clipped) != (vz_err < 0):  # conditional integration
+            self._vz_integral += vz_err * dt
+        return clipped
