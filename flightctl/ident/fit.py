@@ -352,6 +352,7 @@ class VelocityFit:
     c_v_ci95: float
     bias_rad: tuple[float, ...]
     v0_mps: tuple[float, ...]  # initial velocity of each window (from the measurement)
+    v_d0_mps: tuple[float, ...]  # initial delayed velocity of each window
     quality: FitQuality
     n_windows: int
     excitation_mps: float  # std of the measured velocity over the fitted windows
@@ -375,6 +376,13 @@ def _equation_error_start(theta: list[np.ndarray], v: list[np.ndarray], dt_s: fl
     return drag, bias
 
 
+def _window_start(v_mps: np.ndarray, dt_s: float, span_s: float = 0.2) -> tuple[float, float]:
+    """``(v_d(0), v_d'(0))`` of a window: a least-squares line through its first ``span_s``."""
+    n = int(min(max(round(span_s / dt_s), 2), v_mps.size))
+    slope, intercept = np.polyfit(np.arange(n) * dt_s, v_mps[:n], 1)
+    return float(intercept), float(slope)
+
+
 def fit_velocity(
     theta_windows: Sequence[np.ndarray],
     v_windows: Sequence[np.ndarray],
@@ -386,10 +394,11 @@ def fit_velocity(
     """Fit ``D = 2 C_v / m`` and ``t_d`` with the measured attitude driving the model.
 
     Parameters: ``D, t_d`` shared, and per window an attitude offset ``b_i`` (if ``fit_bias``).
-    Each window starts at rest relative to its measurement, ``v(0) = v_d(0) = v0`` with ``v0``
-    the mean of the first three measured samples (noise would otherwise echo for ``1/D``
-    seconds). Fitting ``v(0)`` as a free parameter as well was tried: with a short latency the
-    optimiser used it to jump the model at the window start, so it is not free.
+    Each window starts from its measurement: a line through the first 0.2 s gives ``v_d(0)``
+    and ``v_d'(0)`` (a line, so one noisy sample does not echo for ``1/D`` seconds), and the lag
+    equation ``v_d' = (v - v_d)/t_d`` gives ``v(0) = v_d(0) + t_d v_d'(0)``. Fitting ``v(0)``
+    as a free parameter instead was tried: with a short latency the optimiser used it to jump
+    the model at the window start.
     Residual: ``v_d,sim - v_meas`` (m/s).
     """
     th = [np.asarray(w, dtype=float) for w in theta_windows]
@@ -400,7 +409,7 @@ def fit_velocity(
     nb = w if fit_bias else 0
     g = gravity_mps2
 
-    v0 = np.array([float(np.mean(y[:3])) for y in vm])
+    starts = [_window_start(y, dt_s) for y in vm]
 
     def unpack(p: np.ndarray) -> tuple[float, float, np.ndarray]:
         bias = p[2 : 2 + nb] if fit_bias else np.zeros(w)
@@ -408,7 +417,10 @@ def fit_velocity(
 
     def simulate(p: np.ndarray) -> list[np.ndarray]:
         drag, t_d, bias = unpack(p)
-        return [simulate_velocity_mps(t, v0[i], v0[i], dt_s, drag, t_d, g, bias[i])[1] for i, t in enumerate(th)]
+        return [
+            simulate_velocity_mps(t, vd0 + t_d * slope, vd0, dt_s, drag, t_d, g, bias[i])[1]
+            for i, (t, (vd0, slope)) in enumerate(zip(th, starts))
+        ]
 
     def residual(p: np.ndarray) -> np.ndarray:
         return np.concatenate([s - y for s, y in zip(simulate(p), vm)])
@@ -451,7 +463,8 @@ def fit_velocity(
         t_d_ci95_s=float(ci[1]),
         c_v_ci95=float(ci[0] * mass_kg / 2.0),
         bias_rad=tuple(float(b) for b in bias),
-        v0_mps=tuple(float(x) for x in v0),
+        v0_mps=tuple(float(vd0 + t_d * slope) for vd0, slope in starts),
+        v_d0_mps=tuple(float(vd0) for vd0, _ in starts),
         quality=fit_quality(vm, simulate(best.x)),
         n_windows=w,
         excitation_mps=float(np.std(np.concatenate(vm))),
@@ -461,6 +474,6 @@ def fit_velocity(
 def velocity_model_windows(fit: VelocityFit, theta_windows: Sequence[np.ndarray], v_windows: Sequence[np.ndarray], dt_s: float, gravity_mps2: float) -> list[np.ndarray]:
     """The fitted model's delayed velocity per window (for plots)."""
     return [
-        simulate_velocity_mps(t, fit.v0_mps[i], fit.v0_mps[i], dt_s, fit.drag_per_s, fit.t_d_s, gravity_mps2, fit.bias_rad[i])[1]
+        simulate_velocity_mps(t, fit.v0_mps[i], fit.v_d0_mps[i], dt_s, fit.drag_per_s, fit.t_d_s, gravity_mps2, fit.bias_rad[i])[1]
         for i, t in enumerate(theta_windows)
     ]
