@@ -57,6 +57,51 @@ def new_mavlink(system_id: int = 1, component_id: int = 1) -> MAV.MAVLink:
     return mav
 
 
+def pack(mav: MAV.MAVLink, msg) -> bytes:
+    """Frame a pymavlink message and advance the link's sequence number (pack() alone does not)."""
+    data = msg.pack(mav)
+    mav.seq = (mav.seq + 1) % 256
+    return data
+
+
+class FastFrame:
+    """Precomputed MAVLink 2 framing for one fixed-size message type (the high-rate streams).
+
+    Produces byte-identical frames to pymavlink's ``encode(...).pack(mav)`` (checked in
+    tests/sitl/test_config_codec.py) without building a message object each time: the payload
+    struct, field order and CRC extra are looked up once. Arguments are in the order of
+    pymavlink's ``<msg>_encode``. Scalar fields only.
+    """
+
+    def __init__(self, cls):
+        self.msg_id = cls.id
+        self.crc_extra = bytes([cls.crc_extra])
+        self.struct = cls.unpacker
+        self.perm = tuple(cls.fieldnames.index(n) for n in cls.ordered_fieldnames)
+        if any(n > 1 for n in cls.array_lengths):
+            raise ValueError(f"{cls.msgname}: array fields are not supported")
+        self._hdr = MAV.struct.Struct("<BBBBBBBHB")
+
+    def pack(self, mav: MAV.MAVLink, *args) -> bytes:
+        payload = self.struct.pack(*[args[i] for i in self.perm])
+        n = len(payload)
+        while n > 1 and payload[n - 1] == 0:      # MAVLink 2 trailing-zero truncation
+            n -= 1
+        payload = payload[:n]
+        mid = self.msg_id
+        hdr = self._hdr.pack(0xFD, n, 0, 0, mav.seq, mav.srcSystem, mav.srcComponent,
+                             mid & 0xFFFF, mid >> 16)
+        mav.seq = (mav.seq + 1) % 256
+        crc = MAV.x25crc(hdr[1:] + payload)
+        crc.accumulate(self.crc_extra)
+        return hdr + payload + MAV.struct.pack("<H", crc.crc)
+
+
+FAST_ATTITUDE = FastFrame(MAV.MAVLink_attitude_message)
+FAST_LOCAL_POSITION_NED = FastFrame(MAV.MAVLink_local_position_ned_message)
+FAST_GLOBAL_POSITION_INT = FastFrame(MAV.MAVLink_global_position_int_message)
+
+
 def reset_parser(mav: MAV.MAVLink) -> None:
     """Drop any partial frame held by the parser (pymavlink keeps it across calls)."""
     mav.buf = bytearray()

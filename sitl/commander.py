@@ -155,8 +155,12 @@ class Autopilot:
             tilt_max_rad=math.radians(p["MPC_TILTMAX_AIR"]),
             xy_vel_p_acc=p["MPC_XY_VEL_P_ACC"], xy_vel_i_acc=p["MPC_XY_VEL_I_ACC"],
             xy_vel_d_acc=p["MPC_XY_VEL_D_ACC"])
-        p.set_internal("SIM_MASS_KG", v.mass_kg)
-        p.set_internal("SIM_HOVER_THR", v.hover_thrust_norm)
+        self.refresh_readonly_params()
+
+    def refresh_readonly_params(self) -> None:
+        """Update the read-only SIM_* values (called before they are sent)."""
+        self.params.set_internal("SIM_MASS_KG", self.vehicle.mass_kg)
+        self.params.set_internal("SIM_HOVER_THR", self.vehicle.hover_thrust_norm)
 
     # ------------------------------------------------------------------ arming
     def arm(self, force: bool = False) -> tuple[bool, str]:
@@ -284,7 +288,6 @@ class Autopilot:
 
         if not self.armed:
             self.landed_state = LANDED_ON_GROUND if landed else LANDED_IN_AIR
-            self._sync_params()
             return
 
         if not landed:
@@ -320,7 +323,6 @@ class Autopilot:
                 self.vehicle.disarm()
                 self._say(6, "Disarmed: no takeoff")
         self.landed_state = self._landed_state(landed)
-        self._sync_params()
 
     def _landed_state(self, landed: bool) -> int:
         if landed:

@@ -81,15 +81,30 @@ class RigidBody:
         q = s.q
         m = self.mass_kg
         vn, ve, vd = s.vel_ned_mps
-        # air-relative velocity in the body frame
-        vbx, vby, vbz = quat.rotate_inv(q, (vn - wind_ned_mps[0], ve - wind_ned_mps[1],
-                                            vd - wind_ned_mps[2]))
+        # rotation matrix body->world from q, computed once and used both ways (hot path)
+        w, x, y, z = q
+        r00 = 1.0 - 2.0 * (y * y + z * z)
+        r01 = 2.0 * (x * y - w * z)
+        r02 = 2.0 * (x * z + w * y)
+        r10 = 2.0 * (x * y + w * z)
+        r11 = 1.0 - 2.0 * (x * x + z * z)
+        r12 = 2.0 * (y * z - w * x)
+        r20 = 2.0 * (x * z - w * y)
+        r21 = 2.0 * (y * z + w * x)
+        r22 = 1.0 - 2.0 * (x * x + y * y)
+        # air-relative velocity in the body frame: R^T (v - w)
+        an_, ae_, ad_ = vn - wind_ned_mps[0], ve - wind_ned_mps[1], vd - wind_ned_mps[2]
+        vbx = r00 * an_ + r10 * ae_ + r20 * ad_
+        vby = r01 * an_ + r11 * ae_ + r21 * ad_
+        vbz = r02 * an_ + r12 * ae_ + r22 * ad_
         c1, c2 = self.c1, self.c2
         fbx = -c1[0] * vbx - c2[0] * abs(vbx) * vbx
         fby = -c1[1] * vby - c2[1] * abs(vby) * vby
         fbz = -c1[2] * vbz - c2[2] * abs(vbz) * vbz - thrust_n
-        fn, fe, fd = quat.rotate(q, (fbx, fby, fbz))
-        an, ae, ad = fn / m, fe / m, fd / m + self.g
+        inv_m = 1.0 / m
+        an = (r00 * fbx + r01 * fby + r02 * fbz) * inv_m
+        ae = (r10 * fbx + r11 * fby + r12 * fbz) * inv_m
+        ad = (r20 * fbx + r21 * fby + r22 * fbz) * inv_m + self.g
 
         # rotational dynamics, diagonal inertia: J w' = tau - w x J w
         wx, wy, wz = s.rate_frd_radps

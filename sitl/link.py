@@ -56,6 +56,13 @@ class UdpLink:
             except OSError:
                 self.counters["tx_errors"] += 1
 
+    def send_msg(self, msg) -> None:
+        """Frame a pymavlink message with this link's sequence number and send it."""
+        self.send(codec.pack(self.mav, msg))
+
+    def send_msg_to(self, msg, addr: tuple) -> None:
+        self.send_to(codec.pack(self.mav, msg), addr)
+
     def send_to(self, data: bytes, addr: tuple) -> None:
         try:
             self.sock.sendto(data, addr)

@@ -132,6 +132,39 @@ class MotorBank:
         self.speed_radps = [0.0] * 6
         self.thrust_n = [0.0] * 6
 
+    def speed_targets(self, command_norm: list[float]) -> list[float]:
+        """Rotor-speed targets omega_cmd = omega_max sqrt(u) (rad/s) for commands u."""
+        wmax = self.max_speed_radps
+        return [wmax * math.sqrt(u) if u > 0.0 else 0.0 for u in command_norm]
+
+    def set_geometry(self, rotor_xy_m: tuple, spins: tuple, cg_x_m: float, cg_y_m: float) -> None:
+        """Per-rotor torque arms about the CG for :meth:`step_wrench` (see dynamics.rotor_wrench)."""
+        kq = self.torque_coeff_m
+        self._arms = tuple((-(y - cg_y_m), x - cg_x_m, -s * kq)
+                           for (x, y), s in zip(rotor_xy_m, spins))
+
+    def step_wrench(self, speed_target_radps: list[float]) -> tuple[float, float, float, float]:
+        """Advance rotor speeds one step and return (thrust N, tau_x, tau_y, tau_z N m).
+
+        Fused form of :meth:`step` + :func:`sitl.dynamics.rotor_wrench` for the hot loop.
+        """
+        a, k = self.alpha, self.k_thrust
+        sp, th = self.speed_radps, self.thrust_n
+        t_sum = tx = ty = tz = 0.0
+        i = 0
+        for wc, (ax, ay, az) in zip(speed_target_radps, self._arms):
+            w = sp[i]
+            w += a * (wc - w)
+            sp[i] = w
+            t = k * w * w
+            th[i] = t
+            t_sum += t
+            tx += ax * t
+            ty += ay * t
+            tz += az * t
+            i += 1
+        return t_sum, tx, ty, tz
+
     def step(self, command_norm: list[float]) -> list[float]:
         """Advance rotor speeds one step toward the commands; returns thrusts (N)."""
         a, wmax, k = self.alpha, self.max_speed_radps, self.k_thrust

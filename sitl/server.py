@@ -270,7 +270,7 @@ class SitlServer:
     def _end_batch(self) -> None:
         """Lockstep batch terminator: SYSTEM_TIME with time_boot_ms = the step's end."""
         for link in self.links:
-            link.send(link.mav.system_time_encode(0, self._boot_ms()).pack(link.mav))
+            link.send_msg(link.mav.system_time_encode(0, self._boot_ms()))
 
     def _service(self) -> None:
         for link in self.links:
@@ -310,31 +310,38 @@ class SitlServer:
             link.send(data)
 
     def encode(self, mav, name: str) -> bytes | None:
-        """Encode one telemetry message from the current simulated state."""
+        """Encode one telemetry message from the current simulated state (advances seq)."""
+        m = self._message(mav, name)
+        if m is None or isinstance(m, bytes):
+            return m
+        return codec.pack(mav, m)
+
+    def _message(self, mav, name: str):
+        """A pymavlink message (or, for the high-rate streams, ready frame bytes)."""
         v, ap = self.v, self.ap
         ms = self._boot_ms()
         if name == "ATTITUDE":
             r, p, y = v.euler_est_rad
             g = v.imu.gyro_radps
-            return mav.attitude_encode(ms, r, p, y, g[0], g[1], g[2]).pack(mav)
+            return codec.FAST_ATTITUDE.pack(mav, ms, r, p, y, g[0], g[1], g[2])
         if name == "ATTITUDE_QUATERNION":
             q = v.q_est
             g = v.imu.gyro_radps
             return mav.attitude_quaternion_encode(ms, q[0], q[1], q[2], q[3],
-                                                  g[0], g[1], g[2]).pack(mav)
+                                                  g[0], g[1], g[2])
         if name == "LOCAL_POSITION_NED":
             p, vel = v.rtk.pos_ned_m, v.rtk.vel_ned_mps
-            return mav.local_position_ned_encode(ms, p[0], p[1], p[2],
-                                                 vel[0], vel[1], vel[2]).pack(mav)
+            return codec.FAST_LOCAL_POSITION_NED.pack(mav, ms, p[0], p[1], p[2],
+                                                      vel[0], vel[1], vel[2])
         if name == "GLOBAL_POSITION_INT":
             p, vel = v.rtk.pos_ned_m, v.rtk.vel_ned_mps
             s = v.cfg.sensors
             lat, lon, alt = ned_to_geodetic(p, s.home_lat_deg, s.home_lon_deg, s.home_alt_m)
             hdg = math.degrees(v.euler_est_rad[2]) % 360.0
-            return mav.global_position_int_encode(
-                ms, int(lat * 1e7), int(lon * 1e7), int(alt * 1000), int(-p[2] * 1000),
+            return codec.FAST_GLOBAL_POSITION_INT.pack(
+                mav, ms, int(lat * 1e7), int(lon * 1e7), int(alt * 1000), int(-p[2] * 1000),
                 _i16(vel[0] * 100), _i16(vel[1] * 100), _i16(vel[2] * 100),
-                int(hdg * 100) % 36000).pack(mav)
+                int(hdg * 100) % 36000)
         if name == "GPS_RAW_INT":
             p, vel = v.rtk.pos_ned_m, v.rtk.vel_ned_mps
             s = v.cfg.sensors
@@ -346,7 +353,7 @@ class SitlServer:
                 int(v.rtk.sample_time_s * 1e6), s.gps_fix_type, int(lat * 1e7), int(lon * 1e7),
                 int(alt * 1000), eph, eph, int(gs * 100), int(cog * 100) % 36000,
                 s.gps_satellites, int(alt * 1000), int(s.rtk_pos_noise_m * 1000),
-                int(s.rtk_pos_noise_m * 1000), int(s.rtk_vel_noise_mps * 1000), 0).pack(mav)
+                int(s.rtk_pos_noise_m * 1000), int(s.rtk_vel_noise_mps * 1000), 0)
         if name == "HEARTBEAT":
             base = MAV.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | MAV.MAV_MODE_FLAG_STABILIZE_ENABLED
             if ap.armed:
@@ -359,7 +366,7 @@ class SitlServer:
             if ap.failsafe_hold_since_s is not None:
                 state = MAV.MAV_STATE_CRITICAL
             return mav.heartbeat_encode(MAV.MAV_TYPE_HEXAROTOR, MAV.MAV_AUTOPILOT_PX4, base,
-                                        custom_mode_of(ap.mode), state).pack(mav)
+                                        custom_mode_of(ap.mode), state)
         if name == "SYS_STATUS":
             health = SENSOR_BITS
             if self.t_s >= ap.settle_time_s and v.landed and not ap.armed:
@@ -369,23 +376,23 @@ class SitlServer:
             present = SENSOR_BITS | MAV.MAV_SYS_STATUS_PREARM_CHECK
             load = 200
             return mav.sys_status_encode(present, present, health, load, 24000, -1, 90,
-                                         0, 0, 0, 0, 0, 0).pack(mav)
+                                         0, 0, 0, 0, 0, 0)
         if name == "EXTENDED_SYS_STATE":
             return mav.extended_sys_state_encode(MAV.MAV_VTOL_STATE_UNDEFINED,
-                                                 ap.landed_state).pack(mav)
+                                                 ap.landed_state)
         if name == "HOME_POSITION":
             s = v.cfg.sensors
             return mav.home_position_encode(int(s.home_lat_deg * 1e7), int(s.home_lon_deg * 1e7),
                                             int(s.home_alt_m * 1000), 0.0, 0.0, 0.0,
                                             (1.0, 0.0, 0.0, 0.0), 0.0, 0.0, 0.0,
-                                            int(self.t_s * 1e6)).pack(mav)
+                                            int(self.t_s * 1e6))
         if name == "ALTITUDE":
             z = v.rtk.pos_ned_m[2]
             amsl = v.cfg.sensors.home_alt_m - z
             return mav.altitude_encode(int(self.t_s * 1e6), amsl, amsl, -z, -z, math.nan,
-                                       -z).pack(mav)
+                                       -z)
         if name == "SYSTEM_TIME":
-            return mav.system_time_encode(0, ms).pack(mav)
+            return mav.system_time_encode(0, ms)
         if name == "AUTOPILOT_VERSION":
             caps = (MAV.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | MAV.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
                     | MAV.MAV_PROTOCOL_CAPABILITY_SET_ATTITUDE_TARGET
@@ -394,7 +401,7 @@ class SitlServer:
             # flight_sw_version 1.15.0 release (major << 24 | minor << 16 | patch << 8 | type)
             return mav.autopilot_version_encode(caps, (1 << 24) | (15 << 16) | 0xFF, 0, 0, 0,
                                                 [0] * 8, [0] * 8, [0] * 8, 0, 0,
-                                                0x5349544C00000000 + self.system_id).pack(mav)
+                                                0x5349544C00000000 + self.system_id)
         return None
 
     def _flush_statustext(self) -> None:
@@ -409,13 +416,15 @@ class SitlServer:
 
     def _statustext(self, severity: int, text: str) -> None:
         for link in self.links:
-            link.send(link.mav.statustext_encode(severity, text.encode()[:50]).pack(link.mav))
+            link.send_msg(link.mav.statustext_encode(severity, text.encode()[:50]))
 
     def _report_drops(self) -> None:
         """STATUSTEXT with the drop counters when they change (at most once per sim second)."""
+        if self.t_s - self._drops_report_t < 1.0:
+            return
         d = self.drop_counters()
         total = sum(d[k] for k in DROP_COUNTERS)
-        if total != self._drops_reported and self.t_s - self._drops_report_t >= 1.0:
+        if total != self._drops_reported:
             self._drops_reported = total
             self._drops_report_t = self.t_s
             short = " ".join(f"{DROP_LABELS[k]}={d[k]}" for k in DROP_COUNTERS if d[k])
@@ -454,8 +463,7 @@ class SitlServer:
                 self.ap.set_mode(mode)
         elif t == "TIMESYNC":
             if msg.tc1 == 0:
-                link.send_to(link.mav.timesync_encode(int(self.t_s * 1e9), msg.ts1)
-                             .pack(link.mav), addr)
+                link.send_msg_to(link.mav.timesync_encode(int(self.t_s * 1e9), msg.ts1), addr)
         else:
             self.counters["rx_ignored"] += 1
 
@@ -470,8 +478,8 @@ class SitlServer:
 
     # ------------------------------------------------------------------ commands
     def _ack(self, link: UdpLink, addr: tuple, msg, command: int, result: int) -> None:
-        link.send_to(link.mav.command_ack_encode(command, result, 0, 0, msg.get_srcSystem(),
-                                                 msg.get_srcComponent()).pack(link.mav), addr)
+        link.send_msg_to(link.mav.command_ack_encode(command, result, 0, 0, msg.get_srcSystem(),
+                                                 msg.get_srcComponent()), addr)
 
     def _on_command(self, link: UdpLink, msg, addr: tuple) -> None:
         cmd = msg.command
@@ -544,10 +552,11 @@ class SitlServer:
 
     # ------------------------------------------------------------------ parameters
     def _send_param(self, link: UdpLink, addr: tuple, name: str, index: int) -> None:
+        self.ap.refresh_readonly_params()
         params = self.ap.params
-        link.send_to(link.mav.param_value_encode(name.encode(), params[name],
+        link.send_msg_to(link.mav.param_value_encode(name.encode(), params[name],
                                                  MAV.MAV_PARAM_TYPE_REAL32, len(params.names),
-                                                 index).pack(link.mav), addr)
+                                                 index), addr)
 
     def _on_param_read(self, link: UdpLink, msg, addr: tuple) -> None:
         params = self.ap.params

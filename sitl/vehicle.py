@@ -33,7 +33,7 @@ import numpy as np
 from . import quat
 from .attitude_control import AttitudeController
 from .config import VehicleConfig, load_vehicle
-from .dynamics import RigidBody, rotor_wrench
+from .dynamics import RigidBody
 from .motors import HEXA_X_LAYOUT, Mixer, MotorBank, rotor_positions_m
 from .position_control import HoverThrustEstimator, PositionController
 from .sensors import AttitudeEstimate, Imu, NoiseSource, Rtk
@@ -72,6 +72,8 @@ class Vehicle:
         self.rotor_xy_m = rotor_positions_m(b.arm_length_m)
         self.spins = tuple(s for _, s in HEXA_X_LAYOUT)
         self.cg_offset_m = tuple(b.cg_offset_m)
+        self.motors.set_geometry(self.rotor_xy_m, self.spins, self.cg_offset_m[0],
+                                 self.cg_offset_m[1])
 
         self.att_ctrl = AttitudeController(cfg.attitude_control, self.ctrl_dt_s)
         self.pos_ctrl = PositionController(cfg.position_control, self.g)
@@ -96,6 +98,7 @@ class Vehicle:
         self.vel_ff_ned_mps = (0.0, 0.0, 0.0)
         self.yaw_sp_rad = 0.0
         self.motor_cmd = [0.0] * 6
+        self.speed_target_radps = [0.0] * 6
         self.saturated = False
         self.saturation_steps = 0           # physics steps with any motor command at 1.0
         self.ground_time_s = 0.0
@@ -232,10 +235,7 @@ class Vehicle:
             self.attach_payload()
         if self.step_count % self.ctrl_every == 0:
             self._control_tick()
-        thrusts = self.motors.step(self.motor_cmd)
-        t_sum, tx, ty, tz = rotor_wrench(thrusts, self.rotor_xy_m, self.spins,
-                                         self.cfg.motors.torque_coeff_m, self.cg_offset_m[0],
-                                         self.cg_offset_m[1])
+        t_sum, tx, ty, tz = self.motors.step_wrench(self.speed_target_radps)
         self.body.step(dt, t_sum, tx, ty, tz, self.wind.wind_ned_mps)
         self.ground_time_s = self.ground_time_s + dt if self.body.state.on_ground else 0.0
 
@@ -276,6 +276,7 @@ class Vehicle:
             if max(cmd) >= 1.0:
                 self.saturation_steps += 1
             self.motor_cmd = cmd
+        self.speed_target_radps = self.motors.speed_targets(self.motor_cmd)
 
     def _update_hover_thrust(self, q_est: tuple) -> None:
         """Feed the hover-thrust EKF: vertical part of the thrust vs measured up-acceleration."""

@@ -141,3 +141,19 @@ def test_position_target_velocity_and_position():
     kind, pos, vel, yaw = codec.decode_position_target(
         codec.parse_datagram(codec.new_mavlink(), f)[0][0], 0.0)
     assert kind == "position" and pos == pytest.approx((1, 2, -3)) and yaw is None
+
+
+def test_fast_frames_are_byte_identical_to_pymavlink_and_advance_seq():
+    a, b = codec.new_mavlink(3, 1), codec.new_mavlink(3, 1)
+    cases = [
+        (codec.FAST_ATTITUDE, "attitude_encode", (1234, 0.1, -0.2, 0.3, 0.0, 0.5, 0.0)),
+        (codec.FAST_LOCAL_POSITION_NED, "local_position_ned_encode",
+         (99, 1.0, -2.0, -5.0, 0.1, 0.0, 0.0)),
+        (codec.FAST_GLOBAL_POSITION_INT, "global_position_int_encode",
+         (5, 473977420, 85455940, 488000, 5000, 10, -20, 0, 9000)),
+    ]
+    for fast, enc, args in cases:
+        x = fast.pack(a, *args)
+        y = codec.pack(b, getattr(b, enc)(*args))
+        assert x == y
+    assert a.seq == b.seq == 3

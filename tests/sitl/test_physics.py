@@ -175,3 +175,18 @@ def test_same_seed_same_flight_different_seed_different_noise():
         return tuple(v.state.pos_ned_m) + tuple(v.state.q)
     assert fly(7) == fly(7)
     assert fly(7) != fly(8)
+
+
+def test_fused_motor_wrench_matches_the_reference_functions():
+    from sitl.dynamics import rotor_wrench
+    from sitl.motors import HEXA_X_LAYOUT, rotor_positions_m
+    xy = rotor_positions_m(0.48)
+    spins = tuple(s for _, s in HEXA_X_LAYOUT)
+    a = MotorBank(32.0, 740.0, 0.06, 0.016, 0.002)
+    b = MotorBank(32.0, 740.0, 0.06, 0.016, 0.002)
+    a.set_geometry(xy, spins, 0.01, -0.02)
+    cmd = [0.1, 0.5, 0.3, 0.9, 0.0, 0.6]
+    for _ in range(20):
+        fused = a.step_wrench(a.speed_targets(cmd))
+        ref = rotor_wrench(b.step(cmd), xy, spins, 0.016, 0.01, -0.02)
+    assert fused == pytest.approx(ref, rel=1e-12, abs=1e-12)

@@ -1,0 +1,96 @@
+"""SITL benchmark: speed as a multiple of real time and peak memory.
+
+``run() -> dict`` (imported by scripts/bench.py); ``python scripts/bench_sitl.py`` prints JSON.
+
+* ``physics_x_realtime``: in-process Vehicle (physics 500 Hz, control 250 Hz, sensors), hover.
+* ``server_x_realtime``: the full SITL server at --speed max: physics + sensors + commander +
+  all default MAVLink streams on both links (offboard and GCS), encoded and sent over UDP to
+  sockets bound by this script.
+* ``lockstep_x_realtime``: a subprocess SITL in --lockstep with a pymavlink-codec client
+  answering every 20 ms batch with one SET_ATTITUDE_TARGET (the flightctl runtime's pattern).
+* ``peak_rss_mb``: peak resident memory of this process (the in-process parts).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import resource
+import socket
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from sitl.client import LockstepClient  # noqa: E402
+from sitl.runner import SitlProcess, free_udp_ports  # noqa: E402
+from sitl.server import SitlOptions, SitlServer  # noqa: E402
+from sitl.vehicle import Vehicle  # noqa: E402
+
+
+def bench_physics(sim_s: float = 30.0) -> float:
+    v = Vehicle.from_file(seed=0)
+    v.arm()
+    v.set_position_target((0.0, 0.0, -5.0), 0.0)
+    t0 = time.perf_counter()
+    v.run_for(sim_s)
+    return sim_s / (time.perf_counter() - t0)
+
+
+def bench_server(sim_s: float = 60.0) -> dict:
+    ports = free_udp_ports(4)
+    sinks = []
+    for p in (ports[1], ports[3]):               # bound receivers, like connected clients
+        s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        s.bind(("127.0.0.1", p))
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 16)
+        sinks.append(s)
+    opts = SitlOptions(speed=math.inf, bind_host="127.0.0.1", offboard_local_port=ports[0],
+                       offboard_remote_port=ports[1], gcs_local_port=ports[2],
+                       gcs_remote_port=ports[3], duration_s=sim_s, quiet=True)
+    server = SitlServer(opts)
+    server.ap.run_for(1.0)
+    server.ap.arm()
+    server.ap.set_param("MIS_TAKEOFF_ALT", 5.0)
+    server.ap.takeoff(None)
+    t0 = time.perf_counter()
+    server.run()
+    wall = time.perf_counter() - t0
+    for s in sinks:
+        s.close()
+    d = server.drop_counters()
+    return {"server_x_realtime": (sim_s - 1.0) / wall,
+            "server_tx_packets_per_sim_s": d["tx_packets"] / (sim_s - 1.0)}
+
+
+def bench_lockstep(sim_s: float = 20.0) -> dict:
+    with SitlProcess(speed="max", lockstep=True, gcs=False) as sitl, \
+            LockstepClient(sitl.client_port, sitl.system_id) as c:
+        c.wait_connected()
+        c.run_for(0.2)
+        t0 = time.perf_counter()
+        ms0 = c.time_boot_ms
+        n0 = c.batches
+        c.run_for(sim_s)
+        wall = time.perf_counter() - t0
+        sim = (c.time_boot_ms - ms0) / 1000.0
+        return {"lockstep_x_realtime": sim / wall,
+                "lockstep_steps_per_s": (c.batches - n0) / wall}
+
+
+def run() -> dict:
+    out = {"sitl_physics_x_realtime": round(bench_physics(), 1)}
+    s = bench_server()
+    out["sitl_server_x_realtime"] = round(s["server_x_realtime"], 1)
+    out["sitl_server_tx_packets_per_sim_s"] = round(s["server_tx_packets_per_sim_s"], 1)
+    ls = bench_lockstep()
+    out["sitl_lockstep_x_realtime"] = round(ls["lockstep_x_realtime"], 1)
+    out["sitl_lockstep_steps_per_s"] = round(ls["lockstep_steps_per_s"], 1)
+    out["sitl_peak_rss_mb"] = round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)
+    out["sitl_target_x_realtime"] = 50.0
+    return out
+
+
+if __name__ == "__main__":
+    print(json.dumps(run(), indent=2))
