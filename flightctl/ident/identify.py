@@ -193,7 +193,7 @@ def identify_axis(
         if not np.any(flying & np.isfinite(sig.v_mps)):
             vel_err = (
                 f"axis {axis}: no valid horizontal velocity while airborne"
-                f" ({data.velocity_source}: invalid in all {flying.sum() / rate:.0f} s of flight)"
+                f" ({data.velocity_source}: no usable sample in {flying.sum() / rate:.0f} s of flight)"
             )
         else:
             vel_windows = split_windows(vel_mask, sig.v_mps, rate, MIN_WINDOW_S, MAX_WINDOW_S, TRIM_S)

@@ -165,11 +165,13 @@ def _velocity_ulog(ulog: Any, path: Path, t0_us: int, grid_s: np.ndarray, veloci
         vn, ve = lp["vx"][keep].astype(float), lp["vy"][keep].astype(float)
         name = "vehicle_local_position (v_xy_valid)"
     elif velocity == "gps":
-        gps, topic = _topic(ulog, "sensor_gps"), "sensor_gps"
-        if gps is None:
-            gps, topic = _topic(ulog, "vehicle_gps_position"), "vehicle_gps_position"
-        if gps is None:
+        # the logger often keeps sensor_gps at 1 Hz and vehicle_gps_position at the receiver
+        # rate (or the reverse): take whichever has more samples
+        found = [(t, _topic(ulog, t)) for t in ("sensor_gps", "vehicle_gps_position")]
+        found = [(t, d) for t, d in found if d is not None and "vel_n_m_s" in d]
+        if not found:
             return nan, nan, "sensor_gps / vehicle_gps_position (topics missing)"
+        topic, gps = max(found, key=lambda td: len(td[1]["timestamp"]))
         keep, t = _times_s(gps, t0_us, True)
         valid = (gps["vel_ned_valid"][keep] > 0) & (gps["fix_type"][keep] >= 3)
         valid = valid.astype(float)
@@ -177,6 +179,9 @@ def _velocity_ulog(ulog: Any, path: Path, t0_us: int, grid_s: np.ndarray, veloci
         name = f"{topic} (vel_ned_valid, 3D fix)"
     else:
         raise LogError(f"velocity source must be one of {', '.join(VELOCITY_SOURCES)} (got {velocity!r})")
+    if t.size > 1 and np.median(np.diff(t)) > MAX_GAP_S:
+        # valid but logged too rarely to resample: say so rather than "invalid"
+        name = f"{name.split(' (')[0]} logged only every {np.median(np.diff(t)):.1f} s (needs <= {MAX_GAP_S} s)"
     vn = np.where(valid > 0.5, vn, np.nan)
     ve = np.where(valid > 0.5, ve, np.nan)
     # NaNs (invalid samples) are holes: the linear resampler treats the interval around them as a gap
@@ -273,6 +278,8 @@ def read_record_csv(path: str | Path, rate_hz: float = CONTROL_RATE_HZ) -> Fligh
         out = np.empty(len(body))
         for i, r in enumerate(body):
             cell = r[j].strip() if j < len(r) else ""
+            if name == "airborne" and cell.lower() in ("true", "false"):
+                cell = "1" if cell.lower() == "true" else "0"  # the contract says 1/0; accept booleans too
             try:
                 out[i] = float(cell) if cell else np.nan
             except ValueError:

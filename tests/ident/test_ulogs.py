@@ -24,8 +24,9 @@ def _flight(name: str):
 
 def _one_line_error(res, needle: str) -> None:
     assert res.exit_code == 2, res.output
-    err = res.stderr.strip()
-    assert len(err.splitlines()) == 1 and err.startswith("error: ") and needle in err, err
+    # warnings may come first; the error itself is exactly one line
+    errors = [line for line in res.stderr.splitlines() if not line.startswith("warning: ")]
+    assert len(errors) == 1 and errors[0].startswith("error: ") and needle in errors[0], res.stderr
     assert "Traceback" not in res.output
 
 
@@ -67,6 +68,7 @@ def test_quadx_attitude_works_velocity_refused():
         assert 0.7 < r.attitude.k_att < 1.2 and 0.05 < r.attitude.t_att_s < 0.4
         assert r.velocity is None
         assert "no valid horizontal velocity" in r.velocity_error and "v_xy_valid" in r.velocity_error
+        assert "no usable sample in 86 s of flight" in r.velocity_error
 
 
 def test_iris_sitl_warns_about_weak_excitation():
@@ -148,6 +150,18 @@ def test_cli_bad_options(tmp_path, ident_app):
     _one_line_error(CliRunner().invoke(ident_app, ["identify", log, "--from", "50", "--to", "10"]), "must be after --from")
     _one_line_error(CliRunner().invoke(ident_app, ["identify", log, "--from", "500"]), "no data between --from and --to")
     _one_line_error(CliRunner().invoke(ident_app, ["identify", log, "--gains", str(tmp_path / "nope.toml")]), "no such file")
+
+
+def test_cli_gps_velocity_too_sparse_is_named(ident_app):
+    # the X500 logged sensor_gps / vehicle_gps_position at 1 Hz only
+    res = CliRunner().invoke(ident_app, ["identify", str(ulog_path(X500)), "--gains", str(GAINS), "--velocity", "gps"])
+    _one_line_error(res, "logged only every 1.0 s")
+
+
+def test_iris_gps_velocity_is_read():
+    data = read_flight(ulog_path(IRIS), velocity="gps")
+    assert data.velocity_source.startswith("vehicle_gps_position")  # the denser of the two GPS topics
+    assert data.velocity_ok.sum() / data.rate_hz > 15
 
 
 def test_registered_in_flightctl_cli():
