@@ -49,12 +49,18 @@ class ReferenceModelParams:
 
 @dataclass(frozen=True)
 class IsmcParams:
-    """Sliding surface ``S`` (1x4), switching gain ``c``, boundary ``delta``, output limit."""
+    """Sliding surface ``S`` (1x4), switching gain ``c``, boundary ``delta``, output limit.
+
+    ``integrate_innovation``: integrate ``(v_hat - v_m) + (v_meas - v_d_hat)`` instead of
+    ``v_hat - v_m``, so the integral drives the *measured* velocity to the reference even
+    when model mismatch leaves the Kalman estimate biased (not in the paper; off for it).
+    """
 
     s: tuple[float, float, float, float]
     c: float
     delta: float
     u_max_rad: float
+    integrate_innovation: bool
 
 
 @dataclass(frozen=True)
@@ -143,6 +149,7 @@ _SCHEMA: dict[str, tuple[type, list[tuple[str, str, str]]]] = {
             ("c", "float", "pos"),
             ("delta", "float", "pos"),
             ("u_max_rad", "float", "pos"),
+            ("integrate_innovation", "bool", "any"),
         ],
     ),
     "kalman": (KalmanParams, [("q", "float", "pos"), ("r", "float2", "pos")]),

@@ -193,7 +193,7 @@ def simulate(
             estimate = kf.update(z)
         else:
             estimate = np.array([theta, a, v, v_d])
-        cmd = ctl.step(estimate, r)
+        cmd = ctl.step(estimate, r, float(z[1]))
         kf.predict(cmd.u_rad)
         sim.step(cmd.u_rad)
         for key, val in (("t", t), ("r", r), ("vref", cmd.v_ref_mps), ("v", v), ("u", cmd.u_rad),

@@ -102,7 +102,7 @@ def run() -> dict:
     ft = RmIsmcAxisTick(d)
     worst = 0.0
     for th, v, r in inputs:
-        u_ref = ctl.step(kf.update(np.array([th, v])), r).u_rad
+        u_ref = ctl.step(kf.update(np.array([th, v])), r, v).u_rad
         kf.predict(u_ref)
         worst = max(worst, abs(ft.tick(th, v, r) - u_ref))
 

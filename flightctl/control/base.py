@@ -33,7 +33,10 @@ class AxisCommand:
 
 
 class AxisController(Protocol):
-    def step(self, estimate: np.ndarray, target_mps: float) -> AxisCommand: ...
+    def step(self, estimate: np.ndarray, target_mps: float, v_meas_mps: float | None = None) -> AxisCommand:
+        """``v_meas_mps``: this tick's measured velocity, if any (only RM-ISMC with
+        ``integrate_innovation`` uses it)."""
+        ...
 
     def reset(self) -> None: ...
 

@@ -37,7 +37,7 @@ class RmIsmcAxisTick:
             *s, *s_as[:3],
             ref.k1, *ref.k2.tolist(),
             1.0 / srf.sb, srf.c / srf.sb, srf.delta, design.gains.ismc.u_max_rad, design.dt_s,
-            -s[3] / srf.sb,
+            -s[3] / srf.sb, 1.0 if design.gains.ismc.integrate_innovation else 0.0,
         )
         self.reset()
 
@@ -60,7 +60,7 @@ class RmIsmcAxisTick:
          s0, s1, s2, s3, sa0, sa1, sa2,
          k1, k20, k21, k22,
          inv_sb, c_sb, delta, u_max, dt,
-         du_de_i) = self._k
+         du_de_i, innovation_weight) = self._k
         if not (isfinite(theta_meas_rad) and isfinite(v_meas_mps) and isfinite(target_mps)):
             # refuse before touching the state: one bad sample must not poison the filter
             raise ValueError("non-finite measurement or target")
@@ -80,7 +80,8 @@ class RmIsmcAxisTick:
         u_eq = -(sa0 * e0 + sa1 * e1 + sa2 * e2) * inv_sb + (k20 * x0 + k21 * x1 + k22 * x2) + k1 * target_mps
         u = u_eq + -c_sb * sigma / (abs(sigma) + delta)
         u_lim = -u_max if u < -u_max else (u_max if u > u_max else u)
-        inc = dt * e2
+        residual = v_meas_mps - x3 if v_valid else 0.0  # measured minus estimated delayed velocity
+        inc = dt * (e2 + innovation_weight * residual)
         if not (u != u_lim and (u - u_lim) * du_de_i * inc > 0.0):  # anti-windup
             self.e_i = e_i + inc
         # reference model advance with the target held

@@ -9,6 +9,9 @@ paper-notes.md) and ``e_i`` the integral of ``v - v_m``::
     u     = sat(u_eq + u_sw, u_max)                                           eq. (23)
 
 The integral is frozen while the output is saturated and integrating would deepen it.
+With ``integrate_innovation`` the integrand gains the filter's velocity innovation
+``v_meas - v_d_hat``: in steady state that integrates the measured error, so a biased
+estimate (model mismatch) cannot leave a steady velocity error.
 """
 
 from __future__ import annotations
@@ -35,24 +38,28 @@ class RmIsmc:
         delta: float,
         u_max_rad: float,
         dt_s: float,
+        integrate_innovation: bool = False,
     ):
         self.reference = ReferenceModelState(phi_m, gamma_m)
         self.k1, self.k2 = float(k1), np.asarray(k2, float)
         self.s, self.s_as, self.sb = np.asarray(s, float), np.asarray(s_as, float), float(sb)
         self.c, self.delta, self.u_max_rad, self.dt_s = float(c), float(delta), float(u_max_rad), float(dt_s)
+        self.integrate_innovation = integrate_innovation
         self.e_i = 0.0
 
     @classmethod
     def from_design(cls, design) -> "RmIsmc":
         ref, srf, g = design.reference, design.surface, design.gains
         return cls(ref.phi_m, ref.gamma_m, ref.k1, ref.k2, srf.s, srf.s_as, srf.sb, srf.c, srf.delta,
-                   g.ismc.u_max_rad, design.dt_s)
+                   g.ismc.u_max_rad, design.dt_s, g.ismc.integrate_innovation)
 
     def reset(self, x_m0: np.ndarray | None = None) -> None:
         self.reference.reset(x_m0)
         self.e_i = 0.0
 
-    def step(self, estimate: np.ndarray, target_mps: float) -> AxisCommand:
+    def step(self, estimate: np.ndarray, target_mps: float, v_meas_mps: float | None = None) -> AxisCommand:
+        """``estimate`` = [theta, a, v, v_d]; ``v_meas_mps`` the measured (delayed) velocity
+        this tick, used only with ``integrate_innovation`` (None: no new sample)."""
         x3 = np.asarray(estimate[:3], dtype=float)
         if not (np.all(np.isfinite(x3)) and np.isfinite(target_mps)):
             raise ValueError("non-finite estimate or target")
@@ -67,6 +74,9 @@ class RmIsmc:
         u_lim = clip(u, self.u_max_rad)
         # du/de_i = -c/(S B_s) f'(sigma) s3 with f' > 0: only its sign matters here
         du_de_i = -self.s[3] / self.sb
-        self.e_i = integrate_unless_winding(self.e_i, self.dt_s * e_s[2], du_de_i, u, u_lim)
+        integrand = e_s[2]
+        if self.integrate_innovation and v_meas_mps is not None:
+            integrand += v_meas_mps - float(estimate[3])
+        self.e_i = integrate_unless_winding(self.e_i, self.dt_s * integrand, du_de_i, u, u_lim)
         self.reference.advance(target_mps)
         return AxisCommand(u_lim, u, float(x_m[2]), x_m, sigma)

@@ -36,7 +36,7 @@ class LqrIsmc:
         self._ge0: float | None = None
         self._g_integral = 0.0
 
-    def step(self, estimate: np.ndarray, target_mps: float) -> AxisCommand:
+    def step(self, estimate: np.ndarray, target_mps: float, v_meas_mps: float | None = None) -> AxisCommand:
         x3 = np.asarray(estimate[:3], dtype=float)
         x_bar = np.array([0.0, 0.0, target_mps])
         e = x3 - x_bar

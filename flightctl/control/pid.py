@@ -30,7 +30,7 @@ class VelocityPid:
         self.integral = 0.0
         self._last_error = None
 
-    def step(self, estimate: np.ndarray, target_mps: float) -> AxisCommand:
+    def step(self, estimate: np.ndarray, target_mps: float, v_meas_mps: float | None = None) -> AxisCommand:
         v, a = float(estimate[2]), float(estimate[1])
         error = v - target_mps
         if self.derivative_on_measurement:

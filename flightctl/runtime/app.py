@@ -121,6 +121,7 @@ class FlightApp:
                                 tlog=options.record_dir / "flight.tlog" if options.raw_tlog else None, clock=clock)
         self._tick_event = asyncio.Event()
         self._next_vehicle_tick_s = 0.0
+        self._last_tick_vehicle_s = -math.inf
         self._stop = asyncio.Event()
         self._state_entered_s = 0.0
         self._mission_t0: float | None = None
@@ -167,7 +168,10 @@ class FlightApp:
         elif isinstance(value, codec.GpsVelocity):
             tm.gps = value
         elif kind == "SYSTEM_TIME" and self.opt.clock == "lockstep":
-            self._trigger(arrival_s)
+            # one tick per lockstep batch; a periodic SYSTEM_TIME of the same instant is no new batch
+            if msg.time_boot_ms / 1000.0 > self._last_tick_vehicle_s:
+                self._last_tick_vehicle_s = msg.time_boot_ms / 1000.0
+                self._trigger(arrival_s)
         elif kind == "ATTITUDE_TARGET":
             if math.isfinite(msg.thrust) and 0.0 < msg.thrust < 1.0:
                 tm.autopilot_thrust = msg.thrust

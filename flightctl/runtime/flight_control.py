@@ -88,7 +88,7 @@ class AxisLoop:
         else:  # attitude only: innovation on theta with the theta column of M
             x = self._kf.x + self._h_theta * (theta_rad - self._kf.x[0])
             self._kf.reset(x)
-        cmd = self._ctl.step(x, target_mps)
+        cmd = self._ctl.step(x, target_mps, v_meas_mps if v_valid else None)
         self.sigma, self.v_ref_mps, self.estimate = cmd.sigma, cmd.v_ref_mps, tuple(x)
         return cmd.u_rad
 
@@ -201,8 +201,9 @@ class FlightControl:
             roll, pitch, limited = roll * scale, pitch * scale, True
         step = lim.max_tilt_rate_rad_s * self.dt_s
         d_roll, d_pitch = roll - self._last_roll_sp, pitch - self._last_pitch_sp
-        if abs(d_roll) > step or abs(d_pitch) > step:
-            k = step / max(abs(d_roll), abs(d_pitch))
+        change = math.hypot(d_roll, d_pitch)
+        if change > step:  # limit the tilt vector's rate, whatever its direction
+            k = step / change
             roll, pitch, limited = self._last_roll_sp + k * d_roll, self._last_pitch_sp + k * d_pitch, True
         self._last_roll_sp, self._last_pitch_sp = roll, pitch
         return roll, pitch, limited

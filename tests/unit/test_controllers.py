@@ -10,6 +10,7 @@ from hypothesis import strategies as st
 from flightctl.control import SteadyStateKalman, make_controller
 from flightctl.control.fast import RmIsmcAxisTick
 from flightctl.control.pid import VelocityPid
+from flightctl.design import design
 from flightctl.metrics import step_metrics
 from flightctl.simulate import Target, simulate
 
@@ -136,6 +137,21 @@ def test_unknown_controller(paper_design):
         make_controller("mpc", paper_design)
 
 
+def test_innovation_integral_removes_estimator_bias(paper_gains):
+    """On the quadratic-drag plant the paper's filter settles ~0.04 m/s off (model mismatch);
+    integrating the innovation as well drives the *measured* velocity to the target."""
+    import dataclasses
+
+    plain = design(paper_gains)
+    fixed = design(dataclasses.replace(paper_gains, ismc=dataclasses.replace(paper_gains.ismc, integrate_innovation=True)))
+    biased = simulate(plain, "rmismc", STEP5, 40.0, plant="quadratic")
+    cured = simulate(fixed, "rmismc", STEP5, 40.0, plant="quadratic")
+    assert abs(biased.v_mps[-1] - 5.0) > 0.03
+    assert abs(cured.v_mps[-1] - 5.0) < 0.005
+    m = step_metrics(cured.t_s, cured.target_mps, cured.v_mps, cured.u_rad)
+    assert m["settle_2pct_s"] <= 6.0 and m["steady_du_sign_changes"] <= 3
+
+
 def _reference_run(design, inputs):
     kf = SteadyStateKalman.from_design(design)
     kf.reset()
@@ -143,15 +159,19 @@ def _reference_run(design, inputs):
     out = []
     for th, v, r in inputs:
         x = kf.update(np.array([th, v]))
-        cmd = ctl.step(x, r)
+        cmd = ctl.step(x, r, v)
         kf.predict(cmd.u_rad)
         out.append((cmd.u_rad, cmd.sigma, *x))
     return np.array(out)
 
 
 @settings(max_examples=25, deadline=None)
-@given(seed=st.integers(0, 2**31 - 1), amp=st.floats(0.1, 12.0))
-def test_hot_path_equals_reference_to_1e12(paper_design, seed, amp):
+@given(seed=st.integers(0, 2**31 - 1), amp=st.floats(0.1, 12.0), innovation=st.booleans())
+def test_hot_path_equals_reference_to_1e12(paper_gains, seed, amp, innovation):
+    import dataclasses
+
+    paper_design = design(dataclasses.replace(paper_gains, ismc=dataclasses.replace(paper_gains.ismc,
+                                                                                  integrate_innovation=innovation)))
     rng = np.random.default_rng(seed)
     n = 400
     inputs = np.column_stack([0.1 * rng.standard_normal(n), amp * rng.standard_normal(n),

@@ -1,0 +1,139 @@
+"""Fixtures for flying ``flightctl fly`` against the SITL over real UDP, in lockstep.
+
+* ``sitl_factory(**kw)``: SITL subprocesses on free ports (``sitl.runner.SitlProcess``).
+* ``fly(sitl, record_dir, *args)``: start ``flightctl fly`` as a subprocess against it.
+* ``Gcs(port)``: a pymavlink ground station on the SITL's GCS link (watch and command).
+* ``read_record(path)``: the flight record as a list of dicts with floats where possible.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import csv
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[2]
+SITL_GAINS = REPO / "gains" / "sitl_hexa960.toml"
+
+
+@pytest.fixture
+def sitl_factory():
+    from sitl.runner import SitlProcess
+
+    with contextlib.ExitStack() as stack:
+        def start(**kw):
+            kw.setdefault("speed", "max")
+            kw.setdefault("lockstep", True)
+            return stack.enter_context(SitlProcess(**kw))
+        yield start
+
+
+class Flight:
+    """A running ``flightctl fly`` subprocess."""
+
+    def __init__(self, sitl, record: Path, *args: str, url: str | None = None, gains: Path = SITL_GAINS):
+        self.record = record
+        cmd = [sys.executable, "-m", "flightctl", "fly", "--connect", url or f"udpin:127.0.0.1:{sitl.client_port}",
+               "--gains", str(gains), "--clock", "lockstep", "--record", str(record), "--no-live", *args]
+        self.proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO,
+                                     env=dict(os.environ, PYTHONUNBUFFERED="1"))
+
+    def wait(self, timeout_s: float = 120.0):
+        try:
+            out, err = self.proc.communicate(timeout=timeout_s)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            out, err = self.proc.communicate()
+            raise AssertionError(f"flightctl fly did not finish in {timeout_s} s:\n{err[-3000:]}")
+        self.stdout, self.stderr = out, err
+        return self.proc.returncode
+
+    def wait_for_state(self, state: str, timeout_s: float = 60.0) -> None:
+        """Block until the flight record shows ``state`` (the record is flushed twice a second)."""
+        t_end = time.monotonic() + timeout_s
+        path = self.record / "flight.csv"
+        while time.monotonic() < t_end:
+            if path.exists() and f",{state}," in path.read_text():
+                return
+            if self.proc.poll() is not None:
+                raise AssertionError(f"flightctl exited early: {self.proc.stderr.read()[-2000:]}")
+            time.sleep(0.05)
+        raise AssertionError(f"flight record never reached {state!r}")
+
+
+@pytest.fixture
+def fly():
+    flights = []
+
+    def start(sitl, record, *args, **kw) -> Flight:
+        f = Flight(sitl, record, *args, **kw)
+        flights.append(f)
+        return f
+
+    yield start
+    for f in flights:
+        if f.proc.poll() is None:
+            f.proc.kill()
+            f.proc.communicate()
+
+
+class Gcs:
+    """A ground station on the SITL's GCS link (pymavlink, real UDP)."""
+
+    def __init__(self, port: int):
+        os.environ.setdefault("MAVLINK20", "1")
+        from pymavlink import mavutil
+
+        self.mavutil = mavutil
+        self.conn = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=255, dialect="common")
+        self.conn.wait_heartbeat(timeout=10)
+
+    def heartbeat(self, timeout_s: float = 5.0):
+        return self.conn.recv_match(type="HEARTBEAT", blocking=True, timeout=timeout_s)
+
+    def mode(self) -> str:
+        from flightctl.mavlink.codec import px4_mode_name
+
+        hb = self.heartbeat()
+        return px4_mode_name(hb.custom_mode) if hb else ""
+
+    def armed(self) -> bool:
+        hb = self.heartbeat()
+        return bool(hb.base_mode & 128)
+
+    def set_mode(self, mode: str) -> None:
+        from flightctl.mavlink.codec import px4_custom_mode
+
+        c = px4_custom_mode(mode)
+        self.conn.mav.command_long_send(1, 1, 176, 0, 1, (c >> 16) & 0xFF, (c >> 24) & 0xFF, 0, 0, 0, 0)
+
+    def wait_until(self, pred, timeout_s: float, what: str) -> None:
+        t_end = time.monotonic() + timeout_s
+        while time.monotonic() < t_end:
+            hb = self.heartbeat(1.0)
+            if hb is not None and pred(hb):
+                return
+        raise AssertionError(f"GCS: timed out waiting for {what}")
+
+    def close(self) -> None:
+        self.conn.close()
+
+
+def read_record(path: Path) -> list[dict]:
+    rows = []
+    with open(path, newline="") as f:
+        for r in csv.DictReader(f):
+            row = {}
+            for k, v in r.items():
+                try:
+                    row[k] = float(v)
+                except (TypeError, ValueError):
+                    row[k] = v
+            rows.append(row)
+    return rows

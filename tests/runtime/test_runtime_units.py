@@ -1,0 +1,167 @@
+"""Runtime pieces without sockets: codec, URLs, missions, flight control, flight record."""
+
+import csv
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+
+from flightctl.mavlink import codec
+from flightctl.mavlink.link import LinkError, MavlinkLink, parse_url
+from flightctl.mission import MissionError, constant_velocity, mission_from_dict
+from flightctl.runtime.flight_control import FlightControl, Limits, TickInput
+from flightctl.runtime.record import COLUMNS, FlightRecord
+
+
+@given(st.floats(-1.2, 1.2), st.floats(-1.2, 1.2), st.floats(-3.1, 3.1))
+def test_quaternion_round_trip(roll, pitch, yaw):
+    q = codec.quaternion_from_euler(roll, pitch, yaw)
+    assert math.isclose(sum(v * v for v in q), 1.0, rel_tol=1e-12)
+    assert codec.euler_from_quaternion(q) == pytest.approx((roll, pitch, yaw), abs=1e-9)
+
+
+def test_px4_modes():
+    assert codec.px4_custom_mode("OFFBOARD") == 393216
+    assert codec.px4_custom_mode("AUTO.LOITER") == (4 << 16) | (3 << 24)
+    for name in ("MANUAL", "POSCTL", "OFFBOARD", "AUTO.TAKEOFF", "AUTO.LOITER", "AUTO.LAND", "AUTO.RTL"):
+        assert codec.px4_mode_name(codec.px4_custom_mode(name)) == name
+    assert codec.px4_mode_name(99 << 16).startswith("UNKNOWN")
+
+
+def test_attitude_target_frame_decodes():
+    mav = codec.new_mavlink()
+    frame = codec.attitude_target(mav, 1234, 1, 0.1, -0.2, 0.3, 0.55)
+    parser = codec.new_mavlink()
+    (msg,) = parser.parse_buffer(frame)
+    assert msg.get_type() == "SET_ATTITUDE_TARGET" and msg.type_mask == 7 and msg.time_boot_ms == 1234
+    assert codec.euler_from_quaternion(msg.q) == pytest.approx((0.1, -0.2, 0.3), abs=1e-6)
+    assert msg.thrust == pytest.approx(0.55)
+
+
+def test_decode_drops_nan_and_foreign_systems():
+    mav = codec.new_mavlink()
+    parser = codec.new_mavlink()
+    (att,) = parser.parse_buffer(mav.attitude_encode(10, math.nan, 0, 0, 0, 0, 0).pack(mav))
+    assert codec.decode(att) is None
+    (pos,) = parser.parse_buffer(mav.local_position_ned_encode(20, 1, 2, -3, 4, 5, 6).pack(mav))
+    assert codec.decode(pos) == codec.LocalPosition(0.02, 1, 2, -3, 4, 5, 6)
+    assert codec.decode(pos, vehicle_system_id=7) is None  # from our own sysid, not the vehicle's
+
+
+@pytest.mark.parametrize("url,kind", [("udpin:0.0.0.0:14540", "udpin"), ("udpin://0.0.0.0:14540", "udpin"),
+                                      ("udp:127.0.0.1:14550", "udpin"), ("udpout:127.0.0.1:14580", "udpout"),
+                                      ("tcp:localhost:5760", "tcp"), ("serial:/dev/ttyUSB0:921600", "serial")])
+def test_urls(url, kind):
+    assert parse_url(url).kind == kind
+
+
+@pytest.mark.parametrize("url", ["14540", "udpin:0.0.0.0", "udpin:host:99999", "ftp:x:1", "serial:/dev/x"])
+def test_bad_urls(url):
+    with pytest.raises(LinkError, match="bad connection URL"):
+        parse_url(url)
+
+
+def test_link_counts_garbage_and_keeps_parsing():
+    got = []
+    link = MavlinkLink("udpin:127.0.0.1:1", lambda m, t: got.append(m.get_type()))
+    mav = codec.new_mavlink()
+    good = mav.heartbeat_encode(2, 12, 0, 0, 4).pack(mav)
+    corrupt = bytearray(good)
+    corrupt[-1] ^= 0xFF
+    for data in (b"\xfd\xff\xff garbage", bytes(corrupt), b"\x00" * 300, good):
+        link.feed(data)
+    assert got == ["HEARTBEAT"] and link.counters.rx_bad >= 2
+
+
+def test_mission_targets_and_errors():
+    m = mission_from_dict({"name": "t", "segment": [
+        {"kind": "velocity", "duration_s": 2, "velocity_ned_mps": [5, 0]},
+        {"kind": "sine", "duration_s": 4, "axis": "east", "amplitude_mps": 2, "period_s": 4},
+        {"kind": "hold", "duration_s": 1}]})
+    assert m.duration_s == 7
+    assert m.target(1.0) == (5.0, 0.0)
+    assert m.target(3.0) == pytest.approx((0.0, 2.0))
+    assert m.target(6.5) == (0.0, 0.0) and m.target(99) == (0.0, 0.0)
+    assert constant_velocity(1, 2, 3).target(1) == (1.0, 2.0)
+    bad = [({"segment": []}, "at least one"),
+           ({"segment": [{"kind": "warp", "duration_s": 1}]}, "kind must be"),
+           ({"segment": [{"kind": "hold"}]}, "duration_s is missing"),
+           ({"segment": [{"kind": "velocity", "duration_s": 1, "velocity_ned_mps": [50, 0]}]}, "must be in"),
+           ({"segment": [{"kind": "velocity", "duration_s": 1, "velocity_ned_mps": [1]}]}, "[north, east]"),
+           ({"segment": [{"kind": "hold", "duration_s": 1, "speed": 3}]}, "not used by kind"),
+           ({"segment": [{"kind": "sine", "duration_s": 1, "axis": "up", "amplitude_mps": 1, "period_s": 2}]}, "axis")]
+    for doc, msg in bad:
+        with pytest.raises(MissionError, match=msg.replace("[", r"\[").replace("]", r"\]")):
+            mission_from_dict(doc, "m.toml")
+
+
+def _inp(**kw):
+    base = dict(roll_rad=0.0, pitch_rad=0.0, yaw_rad=0.0, vn_mps=0.0, ve_mps=0.0, vd_mps=0.0, z_m=-5.0,
+                velocity_fresh=True, target_vn_mps=0.0, target_ve_mps=0.0)
+    base.update(kw)
+    return TickInput(**base)
+
+
+def test_heading_frame_mapping(paper_design):
+    """North target with yaw 90 deg (facing east) is a move to the vehicle's left: negative roll."""
+    fc = FlightControl(paper_design)
+    fc.engage(_inp(yaw_rad=math.pi / 2))
+    out = fc.tick(_inp(yaw_rad=math.pi / 2, target_vn_mps=3.0))
+    assert out.target_right_mps == pytest.approx(-3.0) and abs(out.target_fwd_mps) < 1e-12
+    assert out.roll_sp_rad < 0 and abs(out.pitch_sp_rad) < 1e-9
+    fc = FlightControl(paper_design)
+    fc.engage(_inp())
+    out = fc.tick(_inp(target_vn_mps=3.0))
+    assert out.pitch_sp_rad < 0  # nose down to go forward
+    assert out.yaw_sp_rad == 0.0
+
+
+def test_tilt_and_rate_limits(paper_design):
+    fc = FlightControl(paper_design, limits=Limits(max_tilt_rad=0.3, max_tilt_rate_rad_s=2.0))
+    fc.engage(_inp())
+    prev = 0.0
+    for _ in range(50):
+        out = fc.tick(_inp(target_vn_mps=20.0, target_ve_mps=20.0))
+        tilt = math.hypot(out.roll_sp_rad, out.pitch_sp_rad)
+        assert tilt <= 0.3 + 1e-12
+        assert abs(tilt - prev) <= 2.0 * 0.02 + 1e-9
+        prev = tilt
+    assert out.tilt_limited
+
+
+def test_altitude_hold_learns_a_heavier_vehicle(paper_design):
+    """On a point mass whose real hover thrust is 0.55 (payload) with a 0.30 guess, the
+    climb-rate integrator finds the hover thrust and the altitude comes back."""
+    fc = FlightControl(paper_design, hover_thrust=0.30)
+    z, vz, dt = -5.0, 0.0, 0.02
+    fc.engage(_inp(z_m=z))
+    for _ in range(int(40 / dt)):
+        out = fc.tick(_inp(z_m=z, vd_mps=vz))
+        accel_down = 9.80665 * (1.0 - out.thrust_norm / 0.55)
+        vz += accel_down * dt
+        z += vz * dt
+    assert abs(z + 5.0) < 0.05
+    assert fc.hover_thrust == pytest.approx(0.55, rel=0.02)
+
+
+def test_missing_velocity_samples_are_predicted_across(paper_design):
+    """PX4 sends LOCAL_POSITION_NED at ~30 Hz: ticks without a fresh sample must not jump."""
+    fc = FlightControl(paper_design)
+    fc.engage(_inp())
+    outs = [fc.tick(_inp(vn_mps=0.0, velocity_fresh=(k % 3 != 2), target_vn_mps=2.0)).pitch_sp_rad for k in range(30)]
+    assert np.all(np.isfinite(outs)) and np.max(np.abs(np.diff(outs))) <= 4.0 * 0.02 + 1e-9
+
+
+def test_record_columns_and_flush(tmp_path):
+    rec = FlightRecord(tmp_path / "f.csv", flush_interval_s=0.5)
+    rec.write({"t_s": 0.0, "roll_rad": 0.1, "not_a_column": 5}, now_s=0.0)
+    # flushed already (first row): readable by another process before close
+    rows = list(csv.DictReader(open(tmp_path / "f.csv")))
+    assert rows[0]["roll_rad"] == "0.1" and list(rows[0]) == list(COLUMNS)
+    rec.write({"t_s": 0.1}, now_s=0.1)
+    rec.close()
+    assert len(list(csv.DictReader(open(tmp_path / "f.csv")))) == 2
+    assert COLUMNS[:10] == ("t_s", "roll_rad", "pitch_rad", "yaw_rad", "roll_sp_rad", "pitch_sp_rad", "vn_mps",
+                            "ve_mps", "vd_mps", "airborne")
