@@ -149,3 +149,69 @@ def test_record_without_valid_velocity_refuses_velocity_fit(tmp_path, ident_app)
     base = load_gains(GAINS)
     assert doc["model"]["c_v"] == base.model.c_v and doc["model"]["t_d_s"] == base.model.t_d_s
     assert doc["model"]["k_att"] != base.model.k_att
+
+
+def _turning_flight_ned(n: int, rng: np.random.Generator, drag: float, t_d: float, yaw_rate_rps: float):
+    """A vehicle turning at a steady yaw rate while flying forward, integrated in NED.
+
+    Heading-frame acceleration ``g [theta_x, theta_y]`` rotated by yaw into NED, isotropic drag,
+    and the NED measurement lagged by ``t_d``; RK-free fine Euler at 1 kHz (error << noise).
+    """
+    from flightctl.ident.fit import simulate_attitude_rad
+
+    k, t_att, g = 1.0, 0.2, 9.81
+    u_x = 0.12 + 0.5 * excitation_rad(n, DT, rng)  # about 2.4 m/s forward plus doublets
+    u_y = excitation_rad(n, DT, rng)
+    th_x = simulate_attitude_rad(u_x, u_x[0] * k, DT, k, t_att)
+    th_y = simulate_attitude_rad(u_y, 0.0, DT, k, t_att)
+    sub = 20
+    h = DT / sub
+    v = np.array([g * th_x[0] / drag, 0.0])
+    v_d = v.copy()
+    vn, ve, yaw = np.empty(n), np.empty(n), np.empty(n)
+    for i in range(n):
+        yaw[i] = yaw_rate_rps * i * DT
+        vn[i], ve[i] = v_d
+        for j in range(sub):
+            tt = (i + j / sub) * DT
+            psi = yaw_rate_rps * tt
+            # theta between samples: linear (what the FOH in the fit assumes), last sample held
+            a = j / sub
+            tx = th_x[i] if i + 1 == n else (1 - a) * th_x[i] + a * th_x[i + 1]
+            ty = th_y[i] if i + 1 == n else (1 - a) * th_y[i] + a * th_y[i + 1]
+            c, s = np.cos(psi), np.sin(psi)
+            acc = g * np.array([c * tx - s * ty, s * tx + c * ty]) - drag * v
+            v_d = v_d + h * (v - v_d) / t_d
+            v = v + h * acc
+    return u_x, u_y, th_x, th_y, yaw, vn, ve
+
+
+def test_turning_flight_needs_the_rotating_frame_term(tmp_path):
+    from flightctl.ident.fit import fit_velocity
+
+    rng = np.random.default_rng(11)
+    n = 4000  # 80 s, two full turns at 0.16 rad/s
+    drag, t_d = 0.5, 0.1
+    u_x, u_y, th_x, th_y, yaw, vn, ve = _turning_flight_ned(n, rng, drag, t_d, 0.16)
+    cols = {
+        "t_s": np.arange(n) * DT, "roll_rad": th_y, "pitch_rad": -th_x, "yaw_rad": np.angle(np.exp(1j * yaw)),  # wrapped, as logged
+        "roll_sp_rad": u_y, "pitch_sp_rad": -u_x, "vn_mps": vn, "ve_mps": ve,
+    }
+    write_record_csv(tmp_path / "turn.csv", cols)
+    data = read_flight(tmp_path / "turn.csv")
+    for axis in ("x", "y"):
+        r = identify_axis(data, axis, mass_kg=1.0, gravity_mps2=9.81)
+        assert r.velocity is not None
+        assert r.velocity.drag_per_s == pytest.approx(drag, rel=0.05), axis
+        assert r.velocity.quality.r2 > 0.98, axis
+        # the same windows without the transport term: the lateral axis is badly wrong
+        naive = fit_velocity(
+            [r.signals.theta_rad[w.i0 : w.i1] for w in r.velocity_windows],
+            [r.signals.v_mps[w.i0 : w.i1] for w in r.velocity_windows],
+            DT, 9.81, 1.0,
+        )
+        if axis == "y":
+            # in a steady turn r v_fwd / g is nearly constant, so the per-window bias soaks up most
+            # of it; what is left still shows: measured 7x the residual and a 16 % drag error
+            assert naive.quality.rmse > 3 * r.velocity.quality.rmse
+            assert abs(naive.drag_per_s - drag) > 3 * abs(r.velocity.drag_per_s - drag)
