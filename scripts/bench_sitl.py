@@ -8,6 +8,7 @@
   sockets bound by this script.
 * ``lockstep_x_realtime``: a subprocess SITL in --lockstep with a pymavlink-codec client
   answering every 20 ms batch with one SET_ATTITUDE_TARGET (the flightctl runtime's pattern).
+* ``*_cpu``: the same divided by this process's CPU time (robust to other load on the box).
 * ``peak_rss_mb``: peak resident memory of this process (the in-process parts).
 """
 
@@ -15,6 +16,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import resource
 import socket
 import sys
@@ -29,13 +31,13 @@ from sitl.server import SitlOptions, SitlServer  # noqa: E402
 from sitl.vehicle import Vehicle  # noqa: E402
 
 
-def bench_physics(sim_s: float = 30.0) -> float:
+def bench_physics(sim_s: float = 30.0) -> dict:
     v = Vehicle.from_file(seed=0)
     v.arm()
     v.set_position_target((0.0, 0.0, -5.0), 0.0)
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     v.run_for(sim_s)
-    return sim_s / (time.perf_counter() - t0)
+    return {"wall": sim_s / (time.perf_counter() - t0), "cpu": sim_s / (time.process_time() - c0)}
 
 
 def bench_server(sim_s: float = 60.0) -> dict:
@@ -54,13 +56,15 @@ def bench_server(sim_s: float = 60.0) -> dict:
     server.ap.arm()
     server.ap.set_param("MIS_TAKEOFF_ALT", 5.0)
     server.ap.takeoff(None)
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     server.run()
     wall = time.perf_counter() - t0
+    cpu = time.process_time() - c0
     for s in sinks:
         s.close()
     d = server.drop_counters()
     return {"server_x_realtime": (sim_s - 1.0) / wall,
+            "server_x_realtime_cpu": (sim_s - 1.0) / cpu,
             "server_tx_packets_per_sim_s": d["tx_packets"] / (sim_s - 1.0)}
 
 
@@ -80,15 +84,21 @@ def bench_lockstep(sim_s: float = 20.0) -> dict:
 
 
 def run() -> dict:
-    out = {"sitl_physics_x_realtime": round(bench_physics(), 1)}
+    ph = bench_physics()
+    out = {"sitl_physics_x_realtime": round(ph["wall"], 1),
+           "sitl_physics_x_realtime_cpu": round(ph["cpu"], 1)}
     s = bench_server()
     out["sitl_server_x_realtime"] = round(s["server_x_realtime"], 1)
+    out["sitl_server_x_realtime_cpu"] = round(s["server_x_realtime_cpu"], 1)
     out["sitl_server_tx_packets_per_sim_s"] = round(s["server_tx_packets_per_sim_s"], 1)
     ls = bench_lockstep()
     out["sitl_lockstep_x_realtime"] = round(ls["lockstep_x_realtime"], 1)
     out["sitl_lockstep_steps_per_s"] = round(ls["lockstep_steps_per_s"], 1)
     out["sitl_peak_rss_mb"] = round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)
     out["sitl_target_x_realtime"] = 50.0
+    # wall figures suffer when other jobs share the 2 cores; *_cpu divides by this process's
+    # CPU time instead (what the SITL costs, independent of contention)
+    out["load_average_1min"] = round(os.getloadavg()[0], 2)
     return out
 
 

@@ -39,18 +39,16 @@ class AttitudeController:
         """Clear integrators, filters and feed-forward (on arming, on the ground)."""
         self.integral_nm = [0.0, 0.0, 0.0]
         self.rate_filt = [0.0, 0.0, 0.0]
-        self.rate_filt_prev = [0.0, 0.0, 0.0]
         self.rate_sp_radps = (0.0, 0.0, 0.0)
         self.rate_ff_radps = (0.0, 0.0, 0.0)
 
     def rate_setpoint(self, q: tuple, q_sp: tuple) -> tuple[float, float, float]:
         """Body-rate setpoint (rad/s) from the attitude error, ``K_att * 2 q_e,xyz``."""
-        qe = quat.mul(quat.conj(q), q_sp)
+        _, ex, ey, ez = qe = quat.mul(quat.conj(q), q_sp)
         k = 2.0 if qe[0] >= 0.0 else -2.0
         out = []
-        for i in range(3):
-            r = self.kp_att[i] * k * qe[i + 1]
-            lim = self.rate_max[i]
+        for kp, e, lim in zip(self.kp_att, (ex, ey, ez), self.rate_max):
+            r = kp * k * e
             out.append(lim if r > lim else (-lim if r < -lim else r))
         return out[0], out[1], out[2]
 
@@ -59,20 +57,21 @@ class AttitudeController:
         """Torque (N m) from the rate PID; see module doc."""
         dt = self.dt_s
         a = self.d_alpha
-        tau = [0.0, 0.0, 0.0]
-        for i in range(3):
-            e = rate_sp[i] - rate[i]
-            rf = self.rate_filt[i] + a * (rate[i] - self.rate_filt[i])
-            d = (rf - self.rate_filt_prev[i]) / dt
-            self.rate_filt_prev[i] = rf
-            self.rate_filt[i] = rf
+        freeze = saturated or landed
+        filt, integ = self.rate_filt, self.integral_nm
+        tau = []
+        for i, (sp, w, kp, ki, kd, lim) in enumerate(zip(rate_sp, rate, self.kp, self.ki,
+                                                          self.kd, self.int_lim)):
+            e = sp - w
+            # one-pole low-pass of the measured rate; D acts on its change (not on e)
+            step = a * (w - filt[i])
+            filt[i] += step
             if landed:
-                self.integral_nm[i] = 0.0
-            elif not saturated:
-                v = self.integral_nm[i] + self.ki[i] * e * dt
-                lim = self.int_lim[i]
-                self.integral_nm[i] = lim if v > lim else (-lim if v < -lim else v)
-            tau[i] = self.kp[i] * e + self.integral_nm[i] - self.kd[i] * d
+                integ[i] = 0.0
+            elif not freeze:
+                v = integ[i] + ki * e * dt
+                integ[i] = lim if v > lim else (-lim if v < -lim else v)
+            tau.append(kp * e + integ[i] - kd * step / dt)
         return tau[0], tau[1], tau[2]
 
     def update(self, q: tuple, rate: tuple, q_sp: tuple, saturated: bool,

@@ -20,6 +20,13 @@ os.environ.setdefault("MAVLINK20", "1")
 
 from pymavlink.dialects.v20 import common as mavlink2  # noqa: E402
 
+try:        # the C CRC pymavlink itself uses when available; one call per frame
+    from fastcrc.crc16 import mcrf4xx as _mcrf4xx
+except ImportError:  # pragma: no cover
+    def _mcrf4xx(data: bytes, crc: int = 0xFFFF) -> int:
+        c = mavlink2.x25crc(data)
+        return c.crc
+
 MAV = mavlink2
 MAX_DATAGRAM_BYTES = 2048          # a MAVLink 2 frame is at most 280 bytes
 
@@ -70,7 +77,7 @@ class FastFrame:
     Produces byte-identical frames to pymavlink's ``encode(...).pack(mav)`` (checked in
     tests/sitl/test_config_codec.py) without building a message object each time: the payload
     struct, field order and CRC extra are looked up once. Arguments are in the order of
-    pymavlink's ``<msg>_encode``. Scalar fields only.
+    pymavlink's ``<msg>_encode``; array fields as sequences.
     """
 
     def __init__(self, cls):
@@ -78,12 +85,24 @@ class FastFrame:
         self.crc_extra = bytes([cls.crc_extra])
         self.struct = cls.unpacker
         self.perm = tuple(cls.fieldnames.index(n) for n in cls.ordered_fieldnames)
-        if any(n > 1 for n in cls.array_lengths):
-            raise ValueError(f"{cls.msgname}: array fields are not supported")
+        # array fields (e.g. repr_offset_q[4]) are passed as sequences and flattened
+        lengths = dict(zip(cls.fieldnames, cls.array_lengths))
+        self.array_len = tuple(lengths[n] for n in cls.ordered_fieldnames)
+        self.has_arrays = any(n > 0 for n in self.array_len)
         self._hdr = MAV.struct.Struct("<BBBBBBBHB")
+        self._crc = MAV.struct.Struct("<H")
 
     def pack(self, mav: MAV.MAVLink, *args) -> bytes:
-        payload = self.struct.pack(*[args[i] for i in self.perm])
+        if self.has_arrays:
+            vals = []
+            for i, n in zip(self.perm, self.array_len):
+                if n:
+                    vals.extend(args[i])
+                else:
+                    vals.append(args[i])
+            payload = self.struct.pack(*vals)
+        else:
+            payload = self.struct.pack(*[args[i] for i in self.perm])
         n = len(payload)
         while n > 1 and payload[n - 1] == 0:      # MAVLink 2 trailing-zero truncation
             n -= 1
@@ -92,12 +111,13 @@ class FastFrame:
         hdr = self._hdr.pack(0xFD, n, 0, 0, mav.seq, mav.srcSystem, mav.srcComponent,
                              mid & 0xFFFF, mid >> 16)
         mav.seq = (mav.seq + 1) % 256
-        crc = MAV.x25crc(hdr[1:] + payload)
-        crc.accumulate(self.crc_extra)
-        return hdr + payload + MAV.struct.pack("<H", crc.crc)
+        body = hdr + payload
+        crc = _mcrf4xx(body[1:] + self.crc_extra, 0xFFFF)
+        return body + self._crc.pack(crc)
 
 
 FAST_ATTITUDE = FastFrame(MAV.MAVLink_attitude_message)
+FAST_ATTITUDE_QUATERNION = FastFrame(MAV.MAVLink_attitude_quaternion_message)
 FAST_LOCAL_POSITION_NED = FastFrame(MAV.MAVLink_local_position_ned_message)
 FAST_GLOBAL_POSITION_INT = FastFrame(MAV.MAVLink_global_position_int_message)
 

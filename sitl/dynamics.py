@@ -23,7 +23,7 @@ from dataclasses import dataclass
 from . import quat
 
 
-@dataclass
+@dataclass(slots=True)
 class BodyState:
     """True vehicle state. Positions m NED from home, velocities m/s, rates rad/s body."""
 
@@ -31,13 +31,18 @@ class BodyState:
     vel_ned_mps: list
     q: tuple
     rate_frd_radps: list
-    accel_frd_mps2: tuple = (0.0, 0.0, -9.81)   # specific force (what an accelerometer reads)
+    specific_force_ned_mps2: tuple = (0.0, 0.0, -9.81)   # a - g, NED
     on_ground: bool = True
 
     @staticmethod
     def at_rest(gravity_mps2: float = 9.81) -> "BodyState":
         return BodyState([0.0, 0.0, 0.0], [0.0, 0.0, 0.0], quat.IDENTITY, [0.0, 0.0, 0.0],
                          (0.0, 0.0, -gravity_mps2), True)
+
+    @property
+    def accel_frd_mps2(self) -> tuple:
+        """Specific force in the body frame: what an ideal accelerometer reads (m/s^2)."""
+        return quat.rotate_inv(self.q, self.specific_force_ned_mps2)
 
 
 def rotor_wrench(thrust_n: list, rotor_xy_m: tuple, spins: tuple, torque_coeff_m: float,
@@ -121,7 +126,15 @@ class RigidBody:
         pn += vn_n * dt_s
         pe += ve_n * dt_s
         pd += vd_n * dt_s
-        q_n = quat.integrate(q, wx_n, wy_n, wz_n, dt_s)
+        # q <- q * (1, w dt / 2), renormalised: the rotation per step is below 0.01 rad, so
+        # the truncation error (third order in the angle) is far below the sensor noise
+        hx, hy, hz = 0.5 * dt_s * wx_n, 0.5 * dt_s * wy_n, 0.5 * dt_s * wz_n
+        qw = w - x * hx - y * hy - z * hz
+        qx = x + w * hx + y * hz - z * hy
+        qy = y + w * hy - x * hz + z * hx
+        qz = z + w * hz + x * hy - y * hx
+        inv_n = 1.0 / math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
+        q_n = (qw * inv_n, qx * inv_n, qy * inv_n, qz * inv_n)
 
         on_ground = False
         if pd >= 0.0:
@@ -136,14 +149,14 @@ class RigidBody:
                 q_n = (math.cos(0.5 * yaw), 0.0, 0.0, math.sin(0.5 * yaw))
                 wx_n = wy_n = 0.0
                 wz_n *= 0.5
-        # specific force from the actual change of velocity (includes the ground reaction)
+        # specific force (NED) from the actual change of velocity, so it includes the ground
+        # reaction; rotated into the body frame only when the IMU samples it
         inv_dt = 1.0 / dt_s
-        a_meas = quat.rotate_inv(q_n, ((vn_n - vn) * inv_dt, (ve_n - ve) * inv_dt,
-                                       (vd_n - vd) * inv_dt - self.g))
+        s.specific_force_ned_mps2 = ((vn_n - vn) * inv_dt, (ve_n - ve) * inv_dt,
+                                     (vd_n - vd) * inv_dt - self.g)
         s.pos_ned_m[0], s.pos_ned_m[1], s.pos_ned_m[2] = pn, pe, pd
         s.vel_ned_mps[0], s.vel_ned_mps[1], s.vel_ned_mps[2] = vn_n, ve_n, vd_n
         s.rate_frd_radps[0], s.rate_frd_radps[1], s.rate_frd_radps[2] = wx_n, wy_n, wz_n
         s.q = q_n
-        s.accel_frd_mps2 = a_meas
         s.on_ground = on_ground
         return s

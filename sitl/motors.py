@@ -66,6 +66,7 @@ class Mixer:
         self._pitch = tuple(float(v) for v in pinv[:, 1])
         self._yaw = tuple(float(v) for v in pinv[:, 2])
         self._thr = tuple(float(v) for v in pinv[:, 3])
+        self._rp = tuple(zip(self._roll, self._pitch))
         self.max_collective_n = 6.0 * max_thrust_n
         self.idle_norm = idle_norm
         self.saturated = False
@@ -76,8 +77,7 @@ class Mixer:
 
         ``thrust_norm`` is the mean motor command (collective / (6 T_max)).
         """
-        r, p, y = self._roll, self._pitch, self._yaw
-        rp = [r[i] * tau_x_nm + p[i] * tau_y_nm for i in range(6)]
+        rp = [r * tau_x_nm + p * tau_y_nm for r, p in self._rp]
         lo, hi = min(rp), max(rp)
         span = hi - lo
         sat = False
@@ -95,10 +95,9 @@ class Mixer:
             sat = True
         u = [c + v for v in rp]
         # yaw last: scale it so no motor leaves [0, 1]
-        yw = [y[i] * tau_z_nm for i in range(6)]
+        yw = [y * tau_z_nm for y in self._yaw]
         k = 1.0
-        for i in range(6):
-            ui, yi = u[i], yw[i]
+        for ui, yi in zip(u, yw):
             if yi > 0.0 and ui + yi > 1.0:
                 k = min(k, (1.0 - ui) / yi)
             elif yi < 0.0 and ui + yi < 0.0:
@@ -107,10 +106,9 @@ class Mixer:
             sat = True
             k = max(k, 0.0)
         idle = self.idle_norm
-        out = []
-        for i in range(6):
-            v = u[i] + k * yw[i]
-            out.append(idle if v < idle else (1.0 if v > 1.0 else v))
+        out = [ui + k * yi for ui, yi in zip(u, yw)]
+        if min(out) < idle or max(out) > 1.0:
+            out = [idle if v < idle else (1.0 if v > 1.0 else v) for v in out]
         self.saturated = sat
         return out
 
@@ -146,24 +144,28 @@ class MotorBank:
     def step_wrench(self, speed_target_radps: list[float]) -> tuple[float, float, float, float]:
         """Advance rotor speeds one step and return (thrust N, tau_x, tau_y, tau_z N m).
 
-        Fused form of :meth:`step` + :func:`sitl.dynamics.rotor_wrench` for the hot loop.
+        Fused form of :meth:`step` + :func:`sitl.dynamics.rotor_wrench` for the hot loop
+        (500 Hz); unrolled over the six rotors because a Python loop costs more than the maths.
         """
         a, k = self.alpha, self.k_thrust
         sp, th = self.speed_radps, self.thrust_n
-        t_sum = tx = ty = tz = 0.0
-        i = 0
-        for wc, (ax, ay, az) in zip(speed_target_radps, self._arms):
-            w = sp[i]
-            w += a * (wc - w)
-            sp[i] = w
-            t = k * w * w
-            th[i] = t
-            t_sum += t
-            tx += ax * t
-            ty += ay * t
-            tz += az * t
-            i += 1
-        return t_sum, tx, ty, tz
+        c0, c1, c2, c3, c4, c5 = speed_target_radps
+        w0 = sp[0] + a * (c0 - sp[0])
+        w1 = sp[1] + a * (c1 - sp[1])
+        w2 = sp[2] + a * (c2 - sp[2])
+        w3 = sp[3] + a * (c3 - sp[3])
+        w4 = sp[4] + a * (c4 - sp[4])
+        w5 = sp[5] + a * (c5 - sp[5])
+        sp[:] = (w0, w1, w2, w3, w4, w5)
+        t0, t1, t2, t3, t4, t5 = (k * w0 * w0, k * w1 * w1, k * w2 * w2, k * w3 * w3,
+                                  k * w4 * w4, k * w5 * w5)
+        th[:] = (t0, t1, t2, t3, t4, t5)
+        (x0, y0, z0), (x1, y1, z1), (x2, y2, z2), (x3, y3, z3), (x4, y4, z4), (x5, y5, z5) = \
+            self._arms
+        return (t0 + t1 + t2 + t3 + t4 + t5,
+                x0 * t0 + x1 * t1 + x2 * t2 + x3 * t3 + x4 * t4 + x5 * t5,
+                y0 * t0 + y1 * t1 + y2 * t2 + y3 * t3 + y4 * t4 + y5 * t5,
+                z0 * t0 + z1 * t1 + z2 * t2 + z3 * t3 + z4 * t4 + z5 * t5)
 
     def step(self, command_norm: list[float]) -> list[float]:
         """Advance rotor speeds one step toward the commands; returns thrusts (N)."""
@@ -176,7 +178,7 @@ class MotorBank:
             w = sp[i] + a * (w_cmd - sp[i])
             sp[i] = w
             th[i] = k * w * w
-        return th
+        return list(th)
 
     def mean_speed_fraction(self) -> float:
         """Mean rotor speed / max speed (drives the vibration model)."""

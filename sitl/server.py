@@ -327,8 +327,8 @@ class SitlServer:
         if name == "ATTITUDE_QUATERNION":
             q = v.q_est
             g = v.imu.gyro_radps
-            return mav.attitude_quaternion_encode(ms, q[0], q[1], q[2], q[3],
-                                                  g[0], g[1], g[2])
+            return codec.FAST_ATTITUDE_QUATERNION.pack(mav, ms, q[0], q[1], q[2], q[3],
+                                                       g[0], g[1], g[2], _ZERO_Q)
         if name == "LOCAL_POSITION_NED":
             p, vel = v.rtk.pos_ned_m, v.rtk.vel_ned_mps
             return codec.FAST_LOCAL_POSITION_NED.pack(mav, ms, p[0], p[1], p[2],
@@ -422,11 +422,11 @@ class SitlServer:
         """STATUSTEXT with the drop counters when they change (at most once per sim second)."""
         if self.t_s - self._drops_report_t < 1.0:
             return
+        self._drops_report_t = self.t_s
         d = self.drop_counters()
         total = sum(d[k] for k in DROP_COUNTERS)
         if total != self._drops_reported:
             self._drops_reported = total
-            self._drops_report_t = self.t_s
             short = " ".join(f"{DROP_LABELS[k]}={d[k]}" for k in DROP_COUNTERS if d[k])
             self._statustext(MAV.MAV_SEVERITY_WARNING, f"rx drop {short}"[:50])
 
@@ -584,6 +584,9 @@ def _param_name(pid) -> str:
     if isinstance(pid, bytes):
         pid = pid.decode(errors="replace")
     return pid.split("\x00", 1)[0].strip()
+
+
+_ZERO_Q = (0.0, 0.0, 0.0, 0.0)
 
 
 def _i16(v: float) -> int:

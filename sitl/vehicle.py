@@ -231,9 +231,9 @@ class Vehicle:
         dt = self.dt_s
         self.step_count += 1
         self.t_s = self.step_count * dt
-        if 0.0 < self._payload_time_s <= self.t_s and not self.payload_attached:
-            self.attach_payload()
         if self.step_count % self.ctrl_every == 0:
+            if 0.0 < self._payload_time_s <= self.t_s and not self.payload_attached:
+                self.attach_payload()
             self._control_tick()
         t_sum, tx, ty, tz = self.motors.step_wrench(self.speed_target_radps)
         self.body.step(dt, t_sum, tx, ty, tz, self.wind.wind_ned_mps)

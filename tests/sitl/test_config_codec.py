@@ -147,6 +147,8 @@ def test_fast_frames_are_byte_identical_to_pymavlink_and_advance_seq():
     a, b = codec.new_mavlink(3, 1), codec.new_mavlink(3, 1)
     cases = [
         (codec.FAST_ATTITUDE, "attitude_encode", (1234, 0.1, -0.2, 0.3, 0.0, 0.5, 0.0)),
+        (codec.FAST_ATTITUDE_QUATERNION, "attitude_quaternion_encode",
+         (7, 0.9, 0.1, -0.2, 0.3, 0.01, 0.02, 0.03, (0.0, 0.0, 0.0, 0.0))),
         (codec.FAST_LOCAL_POSITION_NED, "local_position_ned_encode",
          (99, 1.0, -2.0, -5.0, 0.1, 0.0, 0.0)),
         (codec.FAST_GLOBAL_POSITION_INT, "global_position_int_encode",
@@ -156,4 +158,4 @@ def test_fast_frames_are_byte_identical_to_pymavlink_and_advance_seq():
         x = fast.pack(a, *args)
         y = codec.pack(b, getattr(b, enc)(*args))
         assert x == y
-    assert a.seq == b.seq == 3
+    assert a.seq == b.seq == 4
