@@ -39,6 +39,17 @@ def _fmt(x: float, ci: float | None = None, digits: int = 3) -> str:
     return f"{x:.{digits}g} +/- {ci_text}"
 
 
+def _finite_or_none(obj: Any) -> Any:
+    """Strict JSON has no NaN or Infinity: an undetermined interval becomes null."""
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {k: _finite_or_none(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_finite_or_none(v) for v in obj]
+    return obj
+
+
 def _result_dict(r: Any) -> dict[str, Any]:
     """JSON-ready summary of an AxisResult (no arrays)."""
     a, ad, v = r.attitude, r.attitude_delayed, r.velocity
@@ -197,7 +208,7 @@ def _run(log: Path, axis: str, t_from_s: float | None, t_to_s: float | None, gai
         doc = {"log": str(log), "mass_kg": mass, "gravity_mps2": g, "axes": [_result_dict(r) for r in results],
                "model": combined_model(results) if not refused else None, "notes": notes,
                "error": (refused[0] + "; use --attitude-only to fit the attitude loop alone") if refused else None}
-        print(json.dumps(doc, indent=2, allow_nan=True))
+        print(json.dumps(_finite_or_none(doc), indent=2, allow_nan=False))
     else:
         _print_table(results, str(log))
     for n in notes:

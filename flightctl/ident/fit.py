@@ -27,7 +27,7 @@ plain Jacobian interval would be several times too optimistic).
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Sequence
 
 import numpy as np

@@ -14,7 +14,15 @@ with ``r`` the yaw rate, ``v_fwd' = a_fwd + r v_right`` and ``v_right' = a_right
 It is a known input (measured yaw rate and the other axis' measured velocity) and enters the
 fit as an attitude-equivalent drive ``theta_drive = theta + r v_right / g`` (x) or
 ``theta - r v_fwd / g`` (y). Without it a coordinated turn at 5 m/s looks like several degrees
-of roll that produced no acceleration, and the lateral fit falls apart.
+of roll that produced no acceleration, and the lateral fit falls apart (X500 log, lateral
+axis: R^2 0.47 without the term, 0.74 with it, same windows).
+
+Data selection: airborne (armed and not landed) samples with attitude and setpoint, inside
+``--from/--to``, lose ``TRIM_S`` at each end and are cut into windows of ``MIN_WINDOW_S`` to
+``MAX_WINDOW_S``; only windows whose input is excited are fitted (setpoint std for the attitude,
+velocity std for the velocity stage), unless none is, which is then warned about. Velocity
+windows also need a valid velocity throughout, and one the model cannot explain on its own
+(R^2 < ``MIN_R2``) is left out with a warning.
 """
 
 from __future__ import annotations
