@@ -2,10 +2,11 @@
 
 ``run() -> dict`` (imported by scripts/bench.py); ``python scripts/bench_sitl.py`` prints JSON.
 
-* ``physics_x_realtime``: in-process Vehicle (physics 500 Hz, control 250 Hz, sensors), hover.
+* ``physics_x_realtime``: in-process Vehicle (physics 400 Hz, control 200 Hz, sensors), hover.
 * ``server_x_realtime``: the full SITL server at --speed max: physics + sensors + commander +
   all default MAVLink streams on both links (offboard and GCS), encoded and sent over UDP to
   sockets bound by this script.
+* ``server_offboard_only_x_realtime``: the same with ``--no-gcs`` (the flightctl setup).
 * ``lockstep_x_realtime``: a subprocess SITL in --lockstep with a pymavlink-codec client
   answering every 20 ms batch with one SET_ATTITUDE_TARGET (the flightctl runtime's pattern).
 * ``*_cpu``: the same divided by this process's CPU time (robust to other load on the box).
@@ -40,7 +41,7 @@ def bench_physics(sim_s: float = 30.0) -> dict:
     return {"wall": sim_s / (time.perf_counter() - t0), "cpu": sim_s / (time.process_time() - c0)}
 
 
-def bench_server(sim_s: float = 60.0) -> dict:
+def bench_server(sim_s: float = 60.0, gcs: bool = True) -> dict:
     ports = free_udp_ports(4)
     sinks = []
     for p in (ports[1], ports[3]):               # bound receivers, like connected clients
@@ -50,7 +51,8 @@ def bench_server(sim_s: float = 60.0) -> dict:
         sinks.append(s)
     opts = SitlOptions(speed=math.inf, bind_host="127.0.0.1", offboard_local_port=ports[0],
                        offboard_remote_port=ports[1], gcs_local_port=ports[2],
-                       gcs_remote_port=ports[3], duration_s=sim_s, quiet=True)
+                       gcs_remote_port=ports[3] if gcs else None, duration_s=sim_s,
+                       quiet=True)
     server = SitlServer(opts)
     server.ap.run_for(1.0)
     server.ap.arm()
@@ -91,6 +93,9 @@ def run() -> dict:
     out["sitl_server_x_realtime"] = round(s["server_x_realtime"], 1)
     out["sitl_server_x_realtime_cpu"] = round(s["server_x_realtime_cpu"], 1)
     out["sitl_server_tx_packets_per_sim_s"] = round(s["server_tx_packets_per_sim_s"], 1)
+    s1 = bench_server(gcs=False)
+    out["sitl_server_offboard_only_x_realtime"] = round(s1["server_x_realtime"], 1)
+    out["sitl_server_offboard_only_x_realtime_cpu"] = round(s1["server_x_realtime_cpu"], 1)
     ls = bench_lockstep()
     out["sitl_lockstep_x_realtime"] = round(ls["lockstep_x_realtime"], 1)
     out["sitl_lockstep_steps_per_s"] = round(ls["lockstep_steps_per_s"], 1)

@@ -145,7 +145,7 @@ class MotorBank:
         """Advance rotor speeds one step and return (thrust N, tau_x, tau_y, tau_z N m).
 
         Fused form of :meth:`step` + :func:`sitl.dynamics.rotor_wrench` for the hot loop
-        (500 Hz); unrolled over the six rotors because a Python loop costs more than the maths.
+        (400 Hz); unrolled over the six rotors because a Python loop costs more than the maths.
         """
         a, k = self.alpha, self.k_thrust
         sp, th = self.speed_radps, self.thrust_n

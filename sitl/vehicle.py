@@ -18,8 +18,8 @@ Control modes (what the onboard controller tracks):
 * ``"velocity"``: NED velocity + yaw through the PX4-like velocity loop;
 * ``"position"``: NED position (+ velocity feed-forward) + yaw.
 
-Rates (vehicle file ``[sim]``): rigid body and motors at ``physics_rate_hz`` (500 Hz); IMU,
-attitude/rate loop and mixer at ``control_rate_hz`` (250 Hz, zero-order hold in between);
+Rates (vehicle file ``[sim]``): rigid body and motors at ``physics_rate_hz`` (400 Hz); IMU,
+attitude/rate loop and mixer at ``control_rate_hz`` (200 Hz, zero-order hold in between);
 position/velocity loop and hover-thrust estimator at ``position_rate_hz`` (50 Hz).
 """
 
