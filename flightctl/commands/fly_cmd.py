@@ -77,6 +77,7 @@ def register(app: typer.Typer) -> None:
             fail(f"link {connect}: {exc.strerror or exc}")
         summary = {"exit_reason": app_.exit_reason, "exit_code": code, "record": str(record / "flight.csv"),
                    "ticks": app_.stats["ticks"], "sent": app_.stats["sent"], "overruns": app_.stats["overruns"],
+                   "recovered_ticks": app_.stats["recovered_ticks"],
                    "link": vars(app_.link.counters), "out_of_order": app_.tm.out_of_order}
         print(json.dumps(summary))
         sys.exit(code)

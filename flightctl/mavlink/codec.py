@@ -148,6 +148,18 @@ def new_mavlink() -> MAV.MAVLink:
     return mav
 
 
+def reset_parser(mav: MAV.MAVLink) -> None:
+    """Drop a partial frame held by the parser (pymavlink keeps it across calls).
+
+    Each UDP datagram carries whole frames; without this, a hostile datagram that looks like
+    the start of a long frame would swallow the good datagrams after it.
+    """
+    mav.buf = bytearray()
+    mav.buf_index = 0
+    mav.expected_length = MAV.HEADER_LEN_V1 + 2
+    mav.have_prefix_error = False
+
+
 ATTITUDE_TYPE_MASK = 7  # ignore body rates: quaternion + thrust, what MAVSDK's set_attitude sends
 
 

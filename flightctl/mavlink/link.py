@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
 
-from flightctl.mavlink.codec import new_mavlink
+from flightctl.mavlink.codec import new_mavlink, reset_parser
 
 MessageCallback = Callable[[object, float], None]
 
@@ -100,8 +100,11 @@ class MavlinkLink:
         self._tasks: list[asyncio.Task] = []
 
     # -- receiving -------------------------------------------------------------------------
-    def feed(self, data: bytes) -> None:
-        """Parse bytes from the wire and dispatch every good message."""
+    def feed(self, data: bytes, datagram: bool = False) -> None:
+        """Parse bytes from the wire and dispatch every good message.
+
+        ``datagram``: ``data`` is one whole UDP datagram, so no frame continues past it.
+        """
         now = self._clock()
         self.counters.rx_bytes += len(data)
         try:
@@ -110,6 +113,10 @@ class MavlinkLink:
             self.counters.rx_bad += 1
             self._parser = new_mavlink()
             return
+        if datagram:
+            if len(self._parser.buf) > self._parser.buf_index:
+                self.counters.rx_bad += 1  # a torn or fake frame
+            reset_parser(self._parser)
         for msg in msgs:
             if msg.get_type() == "BAD_DATA":
                 self.counters.rx_bad += 1
@@ -164,7 +171,7 @@ class MavlinkLink:
                 def datagram_received(self, data, addr):
                     if ep.kind == "udpin":
                         link._remote = addr  # reply to whoever talks to us, as PX4 does
-                    link.feed(data)
+                    link.feed(data, datagram=True)
 
                 def error_received(self, exc):
                     link.counters.tx_errors += 1

@@ -133,6 +133,7 @@ class FlightApp:
         self._stale_events = 0
         self._handed_to_pilot = False
         self.stats = {"ticks": 0, "sent": 0, "overruns": 0, "dropped_stale_setpoints": 0, "stale_events": 0,
+                      "recovered_ticks": 0,
                       "lateness_s": [], "period_s": [], "latency_s": []}
         self._last_tick_wall: float | None = None
         self._last_trigger_wall = 0.0
@@ -283,12 +284,14 @@ class FlightApp:
             if state is State.MISSION and stale:
                 self._stale_events += 1
                 self.stats["stale_events"] += 1
-                self._failsafe_since = self._now()
+                self._failsafe_since = self.clock()  # wall time: the vehicle's clock is what went silent
                 self._enter(State.FAILSAFE_LEVEL)
                 self.exit_reason = "telemetry stale: levelled, then handed back to the autopilot's hold"
                 self.exit_code = 1
                 state = self.state
-            if state is State.MISSION:
+            if state is State.MISSION and self._mode() != "OFFBOARD":
+                pass  # the pilot or GCS took the vehicle: not one more setpoint (the supervisor ends the flight)
+            elif state is State.MISSION:
                 out = self.fc.tick(inp)
                 self._check_health(inp, out)
             elif state in STREAMING:
@@ -394,17 +397,26 @@ class FlightApp:
             self.control_tick(now, deadline)
 
     async def _control_vehicle_clock(self) -> None:
+        """Tick on the vehicle's clock: per lockstep batch (SYSTEM_TIME) or per period of
+        time_boot_ms. A lost trigger (corrupt datagram) is recovered after ``recovery_s`` of
+        wall time if newer telemetry arrived, well inside the SITL's lockstep timeout; no
+        telemetry at all for ``stale_s`` still runs a tick, so the stale failsafe fires."""
+        recovery_s = min(0.05, self.opt.stale_s / 2)
         while not self._done():
             try:
-                await asyncio.wait_for(self._tick_event.wait(), timeout=self.opt.stale_s)
+                await asyncio.wait_for(self._tick_event.wait(), timeout=recovery_s)
             except asyncio.TimeoutError:
-                # no telemetry at all: a tick still runs, so the stale failsafe fires
                 now = self.clock()
-                self.control_tick(now, now)
+                newer = self.tm.vehicle_time_s > self._last_tick_vehicle_s
+                if newer or now - max(self.tm.attitude_wall_s, self.tm.position_wall_s) > self.opt.stale_s:
+                    self._last_tick_vehicle_s = max(self._last_tick_vehicle_s, self.tm.vehicle_time_s)
+                    self.stats["recovered_ticks"] += int(newer)
+                    self.control_tick(now, now)
                 continue
             self._tick_event.clear()
             if self.opt.clock == "vehicle":  # next tick at the next period boundary of the vehicle's clock
                 self._next_vehicle_tick_s = (math.floor(self.tm.vehicle_time_s / self.dt_s + 1e-6) + 1) * self.dt_s
+                self._last_tick_vehicle_s = self.tm.vehicle_time_s
             now = self.clock()
             self.control_tick(now, self._last_trigger_wall)
 
@@ -510,7 +522,7 @@ class FlightApp:
                 break
             await asyncio.sleep(0.005)
         while self.state is State.FAILSAFE_LEVEL:
-            if self._now() - self._failsafe_since >= self.opt.failsafe_level_s:
+            if self.clock() - self._failsafe_since >= self.opt.failsafe_level_s:
                 self._enter(State.HANDING_BACK)
             await asyncio.sleep(0.005)
 

@@ -1,0 +1,116 @@
+"""Failsafes of ``flightctl fly`` against the SITL over real UDP: each ends in a safe state
+with the flight record intact."""
+
+from __future__ import annotations
+
+import signal
+
+import pytest
+
+from flightctl.mavlink import codec
+
+from .conftest import Gcs, read_record
+from .udp_proxy import UdpProxy
+
+pytestmark = pytest.mark.sitl
+
+
+def _free_port() -> int:
+    from sitl.runner import free_udp_ports
+
+    return free_udp_ports(1)[0]
+
+
+def _record_ok(path):
+    rows = read_record(path)
+    assert rows and rows[-1]["state"] == "done"
+    # every row is complete: the writer never left a torn line
+    assert all(r["t_s"] != "" for r in rows)
+    return rows
+
+
+def test_telemetry_cut_levels_then_hands_back_to_hold(sitl_factory, fly, tmp_path):
+    sitl = sitl_factory()
+    port = _free_port()
+    with UdpProxy(sitl.client_port, port) as proxy:
+        f = fly(sitl, tmp_path / "run", "--takeoff", "5", "--velocity", "3,0", "--duration", "30",
+                url=f"udpin:127.0.0.1:{port}")
+        f.wait_for_state("mission")
+        gcs = Gcs(sitl.gcs_client_port)
+        gcs.wait_until(lambda hb: codec.px4_mode_name(hb.custom_mode) == "OFFBOARD", 20, "OFFBOARD")
+        proxy.cut_downlink = True
+        code = f.wait(60)
+        assert code == 1, f.stderr[-2000:]
+        assert "telemetry stale" in f.stdout
+        # the vehicle holds (our LOITER request or its own offboard-loss failsafe), then lands
+        gcs.wait_until(lambda hb: codec.px4_mode_name(hb.custom_mode) in ("AUTO.LOITER", "AUTO.LAND"), 30,
+                       "hold after the link loss")
+        gcs.close()
+    rows = _record_ok(tmp_path / "run" / "flight.csv")
+    states = [r["state"] for r in rows]
+    assert "failsafe-level" in states
+    level = [r for r in rows if r["state"] == "failsafe-level" and r["sent"] == 1.0]
+    assert level and all(r["roll_sp_rad"] == 0.0 and r["pitch_sp_rad"] == 0.0 for r in level)
+    after = rows[rows.index(level[-1]) + 1:]
+    assert all(r["sent"] == 0.0 for r in after)  # nothing sent once handed back
+
+
+def test_gcs_mode_change_stops_commanding_at_once(sitl_factory, fly, tmp_path):
+    sitl = sitl_factory()
+    f = fly(sitl, tmp_path / "run", "--takeoff", "5", "--velocity", "0,3", "--duration", "30")
+    f.wait_for_state("mission")
+    gcs = Gcs(sitl.gcs_client_port)
+    gcs.wait_until(lambda hb: codec.px4_mode_name(hb.custom_mode) == "OFFBOARD", 20, "OFFBOARD")
+    gcs.set_mode("AUTO.LOITER")
+    assert f.wait(60) == 3, f.stderr[-2000:]
+    assert "mode taken away (AUTO.LOITER)" in f.stdout
+    gcs.wait_until(lambda hb: codec.px4_mode_name(hb.custom_mode) == "AUTO.LOITER", 10, "LOITER stays")
+    gcs.close()
+    rows = _record_ok(tmp_path / "run" / "flight.csv")
+    first = next(i for i, r in enumerate(rows) if r["state"] == "mission" and r["mode"] == "AUTO.LOITER")
+    assert all(r["sent"] == 0.0 for r in rows[first:])  # not one setpoint after the pilot took over
+
+
+def test_sigterm_in_flight_holds_lands_and_exits_cleanly(sitl_factory, fly, tmp_path):
+    sitl = sitl_factory()
+    f = fly(sitl, tmp_path / "run", "--takeoff", "5", "--velocity", "3,3", "--duration", "60")
+    f.wait_for_state("mission")
+    gcs = Gcs(sitl.gcs_client_port)
+    gcs.wait_until(lambda hb: codec.px4_mode_name(hb.custom_mode) == "OFFBOARD", 20, "OFFBOARD")
+    f.proc.send_signal(signal.SIGTERM)
+    assert f.wait(90) == 0, f.stderr[-2000:]
+    assert "signal: hold, then land" in f.stdout
+    gcs.wait_until(lambda hb: not hb.base_mode & 128, 60, "landed and disarmed")
+    gcs.close()
+    rows = _record_ok(tmp_path / "run" / "flight.csv")
+    assert {"handing-back", "landing"} <= {r["state"] for r in rows}
+
+
+def test_corrupt_and_hostile_packets_do_not_disturb_the_flight(sitl_factory, fly, tmp_path):
+    sitl = sitl_factory()
+    port = _free_port()
+    mav = codec.new_mavlink()
+    with UdpProxy(sitl.client_port, port, seed=3) as proxy:
+        proxy.corrupt_fraction = 0.05
+        proxy.garbage_every = 7
+        f = fly(sitl, tmp_path / "run", "--takeoff", "5", "--velocity", "4,0", "--duration", "12",
+                url=f"udpin:127.0.0.1:{port}")
+        f.wait_for_state("mission")
+        # hostile but well-formed: NaN attitude, an old position from the vehicle's system id,
+        # and a HEARTBEAT from another system claiming OFFBOARD is over
+        spoof = codec.MAV.MAVLink(None, srcSystem=1, srcComponent=1)
+        proxy.inject += [spoof.attitude_encode(1, float("nan"), 0, 0, 0, 0, 0).pack(spoof),
+                         spoof.local_position_ned_encode(1, 0, 0, 0, 99.0, 0, 0).pack(spoof),
+                         mav.heartbeat_encode(2, 12, 1, 0, 4).pack(mav)]
+        code = f.wait(120)
+    assert code == 0, f.stdout + f.stderr[-2000:]
+    import json
+
+    summary = json.loads(f.stdout.strip().splitlines()[-1])
+    assert summary["link"]["rx_bad"] > 10 and summary["out_of_order"] >= 1
+    assert proxy.corrupted > 10
+    rows = _record_ok(tmp_path / "run" / "flight.csv")
+    mission = [r for r in rows if r["state"] == "mission" and isinstance(r["vn_mps"], float)]
+    assert max(abs(r["vn_mps"]) for r in mission) < 6.0  # the spoofed 99 m/s never reached the loop
+    tail = mission[-100:]
+    assert abs(sum(r["vn_mps"] for r in tail) / len(tail) - 4.0) < 0.15
