@@ -30,7 +30,7 @@ def test_packaged_vehicle_loads_with_paper_mass():
     ("rtk_latency_s = 0.2", 'rtk_latency_s = "slow"', "sensors.rtk_latency_s"),
     ("gps_fix_type = 6", "gps_fix_type = 6.5", "sensors.gps_fix_type"),
     ("max_thrust_n = 32.0", "max_thrust_n = 32.0\nmax_thrust_kg = 3.0", "motors.max_thrust_kg"),
-    ("physics_rate_hz = 500.0", "physics_rate_hz = 100.0", "sim.physics_rate_hz"),
+    ("physics_rate_hz = 400.0", "physics_rate_hz = 100.0", "sim.physics_rate_hz"),
     ("max_thrust_n = 32.0\n", "", "motors.max_thrust_n"),
 ])
 def test_bad_vehicle_file_gives_one_line_error_naming_the_field(tmp_path, old, new, field):
