@@ -17,6 +17,9 @@ Rules (PX4 behaviour, simplified where noted):
   >= 2 Hz). Setpoints act only while in OFFBOARD. No setpoint for COM_OF_LOSS_T s: failsafe to
   AUTO.LOITER (COM_OBL_RC_ACT 0) and, after SIM_OBL_LAND_T s of that hold, AUTO.LAND; with
   COM_OBL_RC_ACT 4 it lands at once. (PX4 without RC does hold/land the same way.)
+* Data link: if peer HEARTBEATs stop for COM_DL_LOSS_T (10 s) the commander reports it and,
+  with NAV_DLL_ACT 1/2/3 (default 0: off, as PX4), holds / returns / lands.
+* AUTO.LOITER (Hold) entered in flight brakes to a stop first and holds where it stopped.
 * AUTO.TAKEOFF climbs to MIS_TAKEOFF_ALT (or the command's altitude) at MPC_TKO_SPEED, then
   switches to AUTO.LOITER. AUTO.LAND descends at MPC_LAND_SPEED holding xy. AUTO.RTL climbs to
   RTL_RETURN_ALT, flies home, lands.
@@ -110,6 +113,9 @@ class Autopilot:
         self.hold_pos_m: tuple | None = None
         self.rtl_phase = ""
         self.landed_state = LANDED_ON_GROUND
+        self.braking = False
+        self.last_peer_heartbeat_s: float | None = None
+        self.datalink_lost = False
         self._sync_params()
 
     # ------------------------------------------------------------------ time
@@ -219,9 +225,10 @@ class Autopilot:
         self.failsafe_hold_since_s = None
         v = self.vehicle
         if mode in ("AUTO.LOITER", "POSCTL", "MANUAL"):
-            p = v.state.pos_ned_m
-            est = v.rtk.compensated(p, v.state.vel_ned_mps)[0]
-            self.hold_pos_m = est
+            # like PX4's Hold: brake to a stop first, then hold where the vehicle stopped
+            self.braking = not v.landed
+            self.hold_pos_m = None if self.braking else v.rtk.compensated(
+                v.state.pos_ned_m, v.state.vel_ned_mps)[0]
         if mode == "AUTO.LAND":
             p = v.state.pos_ned_m
             self.hold_pos_m = (p[0], p[1], p[2])
@@ -264,6 +271,28 @@ class Autopilot:
     def offboard_streaming(self) -> bool:
         return self.t_s - self.last_setpoint_t_s <= OFFBOARD_STREAM_MAX_AGE_S
 
+    def peer_heartbeat(self) -> None:
+        """A ground station / companion HEARTBEAT arrived (the link layer calls this)."""
+        self.last_peer_heartbeat_s = self.t_s
+        if self.datalink_lost:
+            self.datalink_lost = False
+            self._say(6, "Data link regained")
+
+    def _check_datalink(self, t: float) -> None:
+        """PX4 NAV_DLL_ACT: act once when peer heartbeats stop for COM_DL_LOSS_T (sim time)."""
+        p = self.params
+        act = round(p["NAV_DLL_ACT"])
+        if (self.last_peer_heartbeat_s is None or self.datalink_lost
+                or t - self.last_peer_heartbeat_s <= p["COM_DL_LOSS_T"]):
+            return
+        self.datalink_lost = True
+        self._say(4, "Data link lost" + ("" if act else " (no action, NAV_DLL_ACT 0)"))
+        if act == 0 or not self.armed or self.vehicle.landed:
+            return
+        target = {1: "AUTO.LOITER", 2: "AUTO.RTL", 3: "AUTO.LAND"}[act]
+        self._say(4, f"Failsafe: data link lost, {target}")
+        self._enter(target)
+
     # ------------------------------------------------------------------ the loop
     def update(self) -> None:
         """Commander tick: failsafes, mode logic, land detection, auto-disarm."""
@@ -271,6 +300,7 @@ class Autopilot:
         t = self.t_s
         landed = v.landed
         p = self.params
+        self._check_datalink(t)
 
         if self.mode == "OFFBOARD" and t - self.last_setpoint_t_s > p["COM_OF_LOSS_T"]:
             if round(p["COM_OBL_RC_ACT"]) == 4:
@@ -305,7 +335,14 @@ class Autopilot:
         else:  # AUTO.LOITER, POSCTL, MANUAL: hold the captured point; idle on the ground
             if landed:
                 v.set_idle()
-            elif self.hold_pos_m is not None:
+            elif self.braking:
+                pos, vel = v.rtk.compensated(v.state.pos_ned_m, v.state.vel_ned_mps)
+                if math.hypot(vel[0], vel[1]) < 0.3 and abs(vel[2]) < 0.3:
+                    self.braking = False
+                    self.hold_pos_m = pos
+                else:
+                    v.set_velocity_target((0.0, 0.0, 0.0))
+            if not landed and not self.braking and self.hold_pos_m is not None:
                 v.set_position_target(self.hold_pos_m)
 
         # land detector consequences
@@ -362,6 +399,7 @@ class Autopilot:
         if v.state.pos_ned_m[2] <= target_z + 0.3:
             self._say(6, "Takeoff complete")
             self._enter("AUTO.LOITER")
+            self.braking = False
             self.hold_pos_m = (hp[0], hp[1], target_z)
 
     def _run_land(self) -> None:

@@ -26,6 +26,10 @@ PARAM_SPECS: dict[str, ParamSpec] = {
                                 "4 land at once"),
     "SIM_OBL_LAND_T": ParamSpec(5.0, 0.0, 600.0,
                                 "after an offboard-loss hold, land after this many s (0: never)"),
+    "NAV_DLL_ACT": ParamSpec(0.0, 0.0, 3.0, "data-link (heartbeat) loss action: 0 off, "
+                             "1 hold, 2 RTL, 3 land"),
+    "COM_DL_LOSS_T": ParamSpec(10.0, 1.0, 300.0, "no peer HEARTBEAT for this long (s, sim time): "
+                               "data link lost"),
     "COM_DISARM_LAND": ParamSpec(2.0, -1.0, 20.0, "auto-disarm after landing (s, <0 off)"),
     "COM_DISARM_PRFLT": ParamSpec(10.0, -1.0, 60.0, "auto-disarm if no take-off (s, <0 off)"),
     "COM_ARM_WO_GPS": ParamSpec(0.0, 0.0, 1.0, "unused, for ground stations that read it"),

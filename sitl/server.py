@@ -435,6 +435,8 @@ class SitlServer:
         t = msg.get_type()
         if t == "HEARTBEAT":
             self.peer_heartbeat_s[addr] = self.t_s
+            if msg.get_srcSystem() != self.system_id:
+                self.ap.peer_heartbeat()
             return
         if t in ("SET_ATTITUDE_TARGET", "SET_POSITION_TARGET_LOCAL_NED", "COMMAND_LONG",
                  "COMMAND_INT", "PARAM_REQUEST_LIST", "PARAM_REQUEST_READ", "PARAM_SET",

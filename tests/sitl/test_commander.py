@@ -109,3 +109,39 @@ def test_rtl_returns_home_and_lands():
     ap.run_for(30.0)
     p = ap.vehicle.state.pos_ned_m
     assert math.hypot(p[0], p[1]) < 1.0 and ap.vehicle.landed
+
+
+def test_hold_brakes_to_a_stop_then_holds_there():
+    ap = _ap()
+    _takeoff(ap)
+    for _ in range(20):
+        ap.offboard_setpoint(_hover_sp(ap))
+        ap.run_for(0.02)
+    ap.set_mode("OFFBOARD")
+    for _ in range(100):                               # 2 s at 10 deg roll: ~3 m/s east
+        ap.offboard_setpoint(_hover_sp(ap, math.radians(10)))
+        ap.run_for(0.02)
+    assert ap.vehicle.state.vel_ned_mps[1] > 2.0
+    ap.set_mode("AUTO.LOITER")
+    ap.run_for(6.0)
+    y_stop = ap.vehicle.state.pos_ned_m[1]
+    ap.run_for(10.0)
+    assert not ap.braking and abs(ap.vehicle.state.pos_ned_m[1] - y_stop) < 0.3
+    assert max(abs(c) for c in ap.vehicle.state.vel_ned_mps) < 0.2
+
+
+def test_datalink_loss_in_sim_time_only_acts_when_enabled():
+    ap = _ap(NAV_DLL_ACT=3.0, COM_DL_LOSS_T=5.0)
+    _takeoff(ap)
+    ap.peer_heartbeat()
+    ap.run_for(4.9)
+    assert ap.mode == "AUTO.LOITER"
+    ap.run_for(0.2)
+    assert ap.mode == "AUTO.LAND" and ap.datalink_lost
+    ap.peer_heartbeat()
+    assert not ap.datalink_lost
+    quiet = _ap(COM_DL_LOSS_T=5.0)                     # NAV_DLL_ACT 0: report only
+    _takeoff(quiet)
+    quiet.peer_heartbeat()
+    quiet.run_for(6.0)
+    assert quiet.datalink_lost and quiet.mode == "AUTO.LOITER"
