@@ -31,7 +31,16 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from flightctl.ident.fit import AttitudeFit, VelocityFit, fit_attitude, fit_velocity
+from flightctl.ident.fit import (
+    DRAG_BOUNDS_PER_S,
+    K_ATT_BOUNDS,
+    T_ATT_BOUNDS_S,
+    T_D_BOUNDS_S,
+    AttitudeFit,
+    VelocityFit,
+    fit_attitude,
+    fit_velocity,
+)
 from flightctl.ident.signals import FlightData, Window, axis_attitude_rad, heading_frame_velocity_mps, split_windows, true_runs
 
 AXES = ("x", "y")
@@ -151,6 +160,15 @@ def _consistent_velocity_windows(
     return kept, [(w, r2) for w, r2 in zip(windows, scores) if r2 < MIN_R2]
 
 
+def _bound_warn(axis: str, name: str, value: float, bounds: tuple[float, float], unit: str) -> list[str]:
+    """A warning when the optimum sits on a search bound: the data did not resolve the value."""
+    lo, hi = bounds
+    span = hi - lo
+    if value <= lo + 1e-6 * span or value >= hi - 1e-6 * span:
+        return [f"axis {axis}: {name} at its search bound ({value:.3g}{unit}, range {lo:g}-{hi:g}{unit}): not resolved by this data"]
+    return []
+
+
 def identify_axis(
     data: FlightData,
     axis: str,
@@ -190,6 +208,8 @@ def identify_axis(
     th_w = [sig.theta_rad[w.i0 : w.i1] for w in windows]
     att = fit_attitude(sp_w, th_w, data.dt_s, with_delay=False)
     att_d = fit_attitude(sp_w, th_w, data.dt_s, with_delay=True)
+    warnings += _bound_warn(axis, "K_att", att.k_att, K_ATT_BOUNDS, "")
+    warnings += _bound_warn(axis, "T_att", att.t_att_s, T_ATT_BOUNDS_S, " s")
     warnings += _rel_warn(axis, "K_att", att.k_att, att.k_att_ci95, "")
     warnings += _rel_warn(axis, "T_att", att.t_att_s, att.t_att_ci95_s, " s")
     if att.quality.r2 < MIN_R2:
@@ -231,6 +251,8 @@ def identify_axis(
                 gravity_mps2,
                 mass_kg,
             )
+            warnings += _bound_warn(axis, "2 C_v / m", vel.drag_per_s, DRAG_BOUNDS_PER_S, " 1/s")
+            warnings += _bound_warn(axis, "t_d", vel.t_d_s, T_D_BOUNDS_S, " s")
             warnings += _rel_warn(axis, "C_v", vel.c_v, vel.c_v_ci95, " kg/s")
             warnings += _rel_warn(axis, "t_d", vel.t_d_s, vel.t_d_ci95_s, " s")
             if vel.quality.r2 < MIN_R2:
