@@ -168,6 +168,7 @@ class SitlServer:
         self._sp_seen_count = 0
         self.wall_start = time.monotonic()
         self.peer_heartbeat_s: dict[tuple, float] = {}
+        self.last_handler_error = ""
 
     # ------------------------------------------------------------------ public API
     def drop_counters(self) -> dict[str, int]:
@@ -279,6 +280,7 @@ class SitlServer:
                     self._handle(link, msg, addr)
                 except Exception as e:          # never let input crash the simulation
                     self.counters["rx_handler_error"] += 1
+                    self.last_handler_error = f"{msg.get_type()}: {e!r}"
                     if not self.opts.quiet:
                         print(f"SITL: handler error on {msg.get_type()}: {e!r}", file=sys.stderr)
 
@@ -493,6 +495,11 @@ class SitlServer:
         ok, denied, temp, unsup = (MAV.MAV_RESULT_ACCEPTED, MAV.MAV_RESULT_DENIED,
                                    MAV.MAV_RESULT_TEMPORARILY_REJECTED, MAV.MAV_RESULT_UNSUPPORTED)
         ap = self.ap
+        int_params = _INT_PARAMS.get(cmd, 0)
+        if int_params and not all(math.isfinite(v) and abs(v) < 2**31 for v in p[:int_params]):
+            self.counters["rx_nan"] += 1                 # NaN/inf where an integer is needed
+            self._ack(link, addr, msg, cmd, denied)
+            return
         if cmd == MAV.MAV_CMD_COMPONENT_ARM_DISARM:
             force = abs(p[1] - 21196) < 0.5
             if p[0] >= 0.5:
@@ -589,6 +596,9 @@ def _param_name(pid) -> str:
 
 
 _ZERO_Q = (0.0, 0.0, 0.0, 0.0)
+# commands whose first n parameters must be finite integers
+_INT_PARAMS = {MAV.MAV_CMD_DO_SET_MODE: 3, MAV.MAV_CMD_SET_MESSAGE_INTERVAL: 1,
+               MAV.MAV_CMD_REQUEST_MESSAGE: 1, MAV.MAV_CMD_COMPONENT_ARM_DISARM: 2}
 
 
 def _i16(v: float) -> int:

@@ -1,0 +1,210 @@
+"""Lockstep exactness, a plain pymavlink (mavutil) client, velocity offboard, input fuzzing."""
+
+from __future__ import annotations
+
+import math
+import os
+import socket
+import time
+
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from sitl import codec
+from sitl.codec import MAV
+from sitl.commander import custom_mode_of
+from sitl.runner import free_udp_ports
+from sitl.server import SitlOptions, SitlServer
+
+
+@pytest.mark.sitl
+def test_lockstep_advances_one_period_per_setpoint_and_waits(lockstep_sitl):
+    sitl, c = lockstep_sitl
+    c.run_for(0.1)
+    stamps = []
+    for _ in range(25):
+        stamps.append(c.step())
+    steps = {b - a for a, b in zip(stamps, stamps[1:])}
+    assert steps == {20}, steps                       # exactly --lockstep-period per setpoint
+    # no setpoint: the SITL must not advance for lockstep_timeout (0.2 s wall) ...
+    c.streaming = False
+    c.step()                                          # batch for the last setpoint sent
+    t_stalled = c.time_boot_ms
+    t0 = time.monotonic()
+    got = []
+    while time.monotonic() - t0 < 0.1:
+        for m in c._recv(0.02):
+            c._on(m)
+            got.append(m)
+    assert c.time_boot_ms == t_stalled, "advanced without a setpoint"
+    # ... then it free-runs at --speed (max) so sim-time failsafes still happen
+    while time.monotonic() - t0 < 0.6:
+        for m in c._recv(0.05):
+            c._on(m)
+    assert c.time_boot_ms > t_stalled + 1000
+    # a setpoint locks it again: one period per setpoint
+    c.streaming = True
+    c._send_setpoint()
+    c.step()
+    a = c.step()
+    b = c.step()
+    assert b - a == 20
+
+
+@pytest.mark.sitl
+def test_plain_pymavlink_mavutil_client_flies_in_lockstep(sitl_factory):
+    """The pymavlink way users write it: mavutil connection, recv_match, *_send helpers."""
+    os.environ.setdefault("MAVLINK20", "1")
+    from pymavlink import mavutil
+    sitl = sitl_factory(speed="max", lockstep=True, gcs=False)
+    m = mavutil.mavlink_connection(sitl.pymavlink_url, source_system=255, source_component=190)
+    try:
+        assert m.wait_heartbeat(timeout=5) is not None
+        q_level = (1.0, 0.0, 0.0, 0.0)
+        q_roll = tuple(__import__("sitl.quat", fromlist=["from_euler"]).from_euler(
+            math.radians(10), 0.0, 0.0))
+        q, thrust = q_level, 0.0
+        state, east0, east, t_ms, acks = "settle", None, None, 0, {}
+        deadline = time.monotonic() + 30.0
+        while time.monotonic() < deadline and state != "done":
+            msg = m.recv_match(blocking=True, timeout=2.0)
+            assert msg is not None, "SITL stopped talking"
+            kind = msg.get_type()
+            if kind == "COMMAND_ACK":
+                acks[msg.command] = msg.result
+            elif kind == "LOCAL_POSITION_NED":
+                east = msg.y
+                z = msg.z
+            elif kind == "SYSTEM_TIME":                  # end of a lockstep batch
+                t_ms = msg.time_boot_ms
+                m.mav.set_attitude_target_send(t_ms, 1, 1, 7, q, 0, 0, 0, thrust)
+                if state == "settle" and t_ms >= 1200:
+                    m.mav.param_set_send(1, 1, b"MIS_TAKEOFF_ALT", 5.0,
+                                         mavutil.mavlink.MAV_PARAM_TYPE_REAL32)
+                    m.mav.command_long_send(1, 1, mavutil.mavlink.MAV_CMD_COMPONENT_ARM_DISARM,
+                                            0, 1, 0, 0, 0, 0, 0, 0)
+                    state = "arming"
+                elif state == "arming" and acks.get(400) == 0:
+                    m.mav.command_long_send(1, 1, mavutil.mavlink.MAV_CMD_NAV_TAKEOFF, 0, 0, 0,
+                                            0, math.nan, math.nan, math.nan, math.nan)
+                    state = "takeoff"
+                elif state == "takeoff" and acks.get(22) == 0 and east is not None and z < -4.7:
+                    q, thrust = q_roll, 0.305 / math.cos(math.radians(10))
+                    cm = custom_mode_of("OFFBOARD")
+                    m.mav.command_long_send(1, 1, mavutil.mavlink.MAV_CMD_DO_SET_MODE, 0, 1,
+                                            (cm >> 16) & 0xFF, 0, 0, 0, 0, 0)
+                    state, east0, t_ob = "offboard", east, t_ms
+                elif state == "offboard" and t_ms >= t_ob + 2000:
+                    assert acks.get(176) == 0
+                    q, thrust = q_level, 0.305
+                    state = "done"
+        assert state == "done"
+        print(f"\nmavutil lockstep: east moved {east - east0:+.2f} m in 2 s at 10 deg roll")
+        assert east - east0 > 0.8
+    finally:
+        m.close()
+
+
+@pytest.mark.sitl
+def test_velocity_offboard_over_udp(lockstep_sitl):
+    sitl, c = lockstep_sitl
+    c.run_for(1.2)
+    c.set_param("MIS_TAKEOFF_ALT", 5.0)
+    assert c.arm() == 0 and c.takeoff() == 0
+    assert c.wait_until(lambda c: c.position_ned_m[2] < -4.6, 15.0)
+    c.setpoint = ("velocity", (2.0, -1.0, 0.0), 0.0)
+    assert c.set_mode("OFFBOARD") == 0
+    c.run_for(8.0)
+    v = c.last["LOCAL_POSITION_NED"]
+    print(f"\nvelocity offboard: v = ({v.vx:+.2f}, {v.vy:+.2f}, {v.vz:+.2f}) m/s, target (2, -1, 0)")
+    assert v.vx == pytest.approx(2.0, abs=0.25) and v.vy == pytest.approx(-1.0, abs=0.25)
+    assert abs(v.vz) < 0.3
+
+
+# ---------------------------------------------------------------------------------- fuzzing
+@pytest.fixture(scope="module")
+def inproc_server():
+    """A SitlServer driven by hand (no thread): feed datagrams, call _service/_advance."""
+    ports = free_udp_ports(2)
+    srv = SitlServer(SitlOptions(speed=math.inf, bind_host="127.0.0.1",
+                                 offboard_local_port=ports[0], offboard_remote_port=ports[1],
+                                 gcs_remote_port=None, quiet=True))
+    tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    tx.bind(("127.0.0.1", ports[1]))
+    tx.setblocking(False)
+    yield srv, tx, ("127.0.0.1", ports[0])
+    tx.close()
+    srv.close()
+
+
+def _deliver(srv, tx, dest, datagrams):
+    for d in datagrams:
+        tx.sendto(d, dest)
+    time.sleep(0.002)                 # loopback delivery; not simulated time
+    srv._service()
+    srv._advance(0.01)
+    while True:                       # drain the replies so the socket never fills
+        try:
+            tx.recvfrom(65535)
+        except BlockingIOError:
+            break
+
+
+_tx_mav = codec.new_mavlink(255, 190)
+_floats = st.floats(allow_nan=True, allow_infinity=True, width=32)
+
+
+@st.composite
+def _hostile_message(draw):
+    kind = draw(st.sampled_from(["att", "pos", "cmd", "param", "raw"]))
+    if kind == "raw":
+        return draw(st.binary(min_size=0, max_size=600))
+    if kind == "att":
+        m = _tx_mav.set_attitude_target_encode(
+            draw(st.integers(0, 2**32 - 1)), draw(st.integers(0, 255)), draw(st.integers(0, 255)),
+            draw(st.integers(0, 255)), [draw(_floats) for _ in range(4)], draw(_floats),
+            draw(_floats), draw(_floats), draw(_floats))
+    elif kind == "pos":
+        m = _tx_mav.set_position_target_local_ned_encode(
+            0, 1, 1, draw(st.integers(0, 255)), draw(st.integers(0, 65535)),
+            *[draw(_floats) for _ in range(11)])
+    elif kind == "cmd":
+        m = _tx_mav.command_long_encode(
+            draw(st.sampled_from([0, 1])), 1,
+            draw(st.sampled_from([400, 176, 22, 21, 20, 511, 512, 520, 410, 0, 65535])), 0,
+            *[draw(_floats) for _ in range(7)])
+    else:
+        m = _tx_mav.param_set_encode(1, 1, draw(st.sampled_from(
+            [b"COM_OF_LOSS_T", b"SIM_MASS_KG", b"NOPE", b"MPC_XY_VEL_MAX", b""])), draw(_floats),
+            draw(st.integers(0, 10)))
+    data = bytearray(m.pack(_tx_mav))
+    if draw(st.booleans()) and len(data) > 12:         # sometimes flip a byte
+        i = draw(st.integers(0, len(data) - 1))
+        data[i] ^= draw(st.integers(1, 255))
+    return bytes(data)
+
+
+@pytest.mark.parametrize("value", [math.nan, math.inf, -math.inf, 1e30])
+def test_non_finite_command_params_are_denied_not_raised(inproc_server, value):
+    srv, tx, dest = inproc_server
+    before = srv.drop_counters()
+    for cmd in (400, 176, 22, 21, 20, 511, 512, 520, 410, 65535):
+        _deliver(srv, tx, dest, [_tx_mav.command_long_encode(1, 1, cmd, 0, *([value] * 7))
+                                 .pack(_tx_mav)])
+    after = srv.drop_counters()
+    assert after["rx_handler_error"] == before["rx_handler_error"], srv.last_handler_error
+    assert srv.v.state.pos_ned_m[2] <= 0.0 and math.isfinite(srv.v.state.pos_ned_m[2])
+
+
+@settings(max_examples=150, deadline=None,
+          suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
+@given(batch=st.lists(_hostile_message(), min_size=1, max_size=6))
+def test_hostile_input_never_crashes_the_simulation(inproc_server, batch):
+    srv, tx, dest = inproc_server
+    errors0 = srv.drop_counters()["rx_handler_error"]
+    _deliver(srv, tx, dest, batch)
+    assert srv.drop_counters()["rx_handler_error"] == errors0, srv.last_handler_error
+    s = srv.v.state
+    assert all(math.isfinite(x) for x in (*s.pos_ned_m, *s.vel_ned_mps, *s.q))
+    assert srv.v.state.pos_ned_m[2] <= 0.0
