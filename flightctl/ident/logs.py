@@ -295,7 +295,11 @@ def read_record_csv(path: str | Path, rate_hz: float = CONTROL_RATE_HZ) -> Fligh
     gap_s = max(MAX_GAP_S, 1.5 / rate_hz)
 
     def on_grid(name: str) -> np.ndarray:
-        return resample_linear(t, column(name), grid_s, gap_s)
+        x = column(name)
+        out = resample_linear(t, x, grid_s, gap_s)
+        # an empty cell is an invalid tick: keep it invalid rather than interpolate across it
+        out[resample_hold(t, np.isfinite(x).astype(float), grid_s, before=0.0) < 0.5] = np.nan
+        return out
 
     airborne = (
         resample_hold(t, column("airborne"), grid_s, before=0.0) > 0.5
@@ -313,7 +317,7 @@ def read_record_csv(path: str | Path, rate_hz: float = CONTROL_RATE_HZ) -> Fligh
         t_s=grid_s,
         roll_rad=on_grid("roll_rad"),
         pitch_rad=on_grid("pitch_rad"),
-        yaw_rad=resample_linear(t, yaw, grid_s, gap_s),
+        yaw_rad=np.where(resample_hold(t, finite.astype(float), grid_s) > 0.5, resample_linear(t, yaw, grid_s, gap_s), np.nan),
         roll_sp_rad=on_grid("roll_sp_rad"),
         pitch_sp_rad=on_grid("pitch_sp_rad"),
         vn_mps=on_grid("vn_mps"),

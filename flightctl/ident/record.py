@@ -93,3 +93,35 @@ def write_record_csv(path: str | Path, columns: Mapping[str, Sequence[float] | n
             )
         )
     Path(path).write_text("\n".join(lines) + "\n", encoding="utf-8")
+
+
+class RecordWriter:
+    """Streams a flight record one control tick at a time (header on open, a row per ``write``).
+
+    For the runtime's 50 Hz loop: rows are buffered by the file object and flushed every
+    ``flush_every`` rows, so a crash loses at most that many ticks and a tick never waits on a
+    disk sync. Use as a context manager, or call :meth:`close`.
+    """
+
+    def __init__(self, path: str | Path, flush_every: int = 50) -> None:
+        self._fh = Path(path).open("w", encoding="utf-8", newline="")
+        self._fh.write(RECORD_HEADER + "\n")
+        self._flush_every = max(int(flush_every), 1)
+        self._rows = 0
+
+    def write(self, *args: float, **kwargs: float | bool) -> None:
+        """Append one row; arguments as :func:`format_record_row`."""
+        self._fh.write(format_record_row(*args, **kwargs) + "\n")
+        self._rows += 1
+        if self._rows % self._flush_every == 0:
+            self._fh.flush()
+
+    def close(self) -> None:
+        if not self._fh.closed:
+            self._fh.close()
+
+    def __enter__(self) -> "RecordWriter":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()

@@ -68,16 +68,20 @@ def resample_linear(t_src_s: np.ndarray, x_src: np.ndarray, t_grid_s: np.ndarray
     return out
 
 
-def resample_hold(t_src_s: np.ndarray, x_src: np.ndarray, t_grid_s: np.ndarray, before: float = 0.0) -> np.ndarray:
+def resample_hold(
+    t_src_s: np.ndarray, x_src: np.ndarray, t_grid_s: np.ndarray, before: float = 0.0, tolerance_s: float = 1e-6
+) -> np.ndarray:
     """Zero-order hold (last value at or before each grid time); ``before`` ahead of the first sample.
 
-    For flags and states (armed, landed, valid), which hold until the next message.
+    For flags and states (armed, landed, valid), which hold until the next message. A sample
+    up to ``tolerance_s`` after a grid time counts as at it: a record's ``100.2 - 100.0`` is
+    ``0.2000000000000028``, and must not shift a flag by one tick.
     """
     t_src_s = np.asarray(t_src_s, dtype=float)
     x_src = np.asarray(x_src, dtype=float)
     if t_src_s.size == 0:
         return np.full(t_grid_s.shape, before)
-    i = np.searchsorted(t_src_s, t_grid_s, side="right") - 1
+    i = np.searchsorted(t_src_s, t_grid_s + tolerance_s, side="right") - 1
     return np.where(i >= 0, x_src[np.clip(i, 0, None)], before)
 
 

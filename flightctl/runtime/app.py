@@ -134,7 +134,8 @@ class FlightApp:
         self._handed_to_pilot = False
         self.stats = {"ticks": 0, "sent": 0, "overruns": 0, "dropped_stale_setpoints": 0, "stale_events": 0,
                       "recovered_ticks": 0,
-                      "lateness_s": [], "period_s": [], "latency_s": []}
+                      "lateness_s": []}
+        self._latency_s = 0.0
         self._last_tick_wall: float | None = None
         self._last_trigger_wall = 0.0
         self.last_output = None
@@ -314,8 +315,8 @@ class FlightApp:
                                                          out.pitch_sp_rad, out.yaw_sp_rad, out.thrust_norm))
                     sent = True
                     self.stats["sent"] += 1
-                    if self.opt.clock != "wall":
-                        self.stats["latency_s"].append(self.clock() - self._last_trigger_wall)
+                    arrival = self._last_trigger_wall if self.opt.clock != "wall" else self.tm.attitude_wall_s
+                    self._latency_s = self.clock() - arrival
         self.last_output = out
         self._record(inp, out, sent, wall_now, deadline)
 
@@ -346,6 +347,8 @@ class FlightApp:
                "tick_lateness_s": f"{wall_now - deadline:.6f}", "overruns": self.stats["overruns"],
                "airborne": int(tm.landed_state in (MAV.MAV_LANDED_STATE_IN_AIR, MAV.MAV_LANDED_STATE_TAKEOFF,
                                                    MAV.MAV_LANDED_STATE_LANDING))}
+        if sent:
+            row["latency_s"] = f"{self._latency_s:.6f}"
         if self._last_tick_wall is not None:
             row["tick_period_s"] = f"{wall_now - self._last_tick_wall:.6f}"
         self._last_tick_wall = wall_now

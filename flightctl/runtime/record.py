@@ -1,5 +1,8 @@
 """The flight record: one CSV row per control tick, flushed at least once a second.
 
+``latency_s`` is the time from the arrival of the telemetry the tick used (the lockstep batch
+or the newest ATTITUDE) to its setpoint leaving the socket.
+
 The columns start with the ones ``flightctl identify`` reads (``t_s, roll_rad, pitch_rad,
 yaw_rad, roll_sp_rad, pitch_sp_rad, vn_mps, ve_mps, vd_mps, airborne``), so a flight can be
 identified straight from its record. A crash or a kill loses at most the last second.
@@ -21,7 +24,7 @@ COLUMNS = (
     "est_right_theta_rad", "est_right_a_mps2", "est_right_v_mps", "est_right_vd_mps",
     "ref_fwd_v_mps", "ref_right_v_mps", "sigma_fwd", "sigma_right", "u_fwd_rad", "u_right_rad",
     "yaw_sp_rad", "thrust_norm", "hover_thrust", "tilt_limited", "sent",
-    "tick_lateness_s", "tick_period_s", "overruns",
+    "tick_lateness_s", "tick_period_s", "overruns", "latency_s",
 )
 
 

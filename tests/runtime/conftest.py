@@ -30,6 +30,8 @@ def sitl_factory():
         def start(**kw):
             kw.setdefault("speed", "max")
             kw.setdefault("lockstep", True)
+            # generous wall-clock patience: a loaded CI machine must not break lockstep
+            kw.setdefault("lockstep_timeout_s", 1.0)
             return stack.enter_context(SitlProcess(**kw))
         yield start
 

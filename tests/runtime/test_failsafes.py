@@ -67,7 +67,8 @@ def test_gcs_mode_change_stops_commanding_at_once(sitl_factory, fly, tmp_path):
     gcs.wait_until(lambda hb: codec.px4_mode_name(hb.custom_mode) == "AUTO.LOITER", 10, "LOITER stays")
     gcs.close()
     rows = _record_ok(tmp_path / "run" / "flight.csv")
-    first = next(i for i, r in enumerate(rows) if r["state"] == "mission" and r["mode"] == "AUTO.LOITER")
+    start = next(i for i, r in enumerate(rows) if r["state"] == "mission")
+    first = next(i for i in range(start, len(rows)) if rows[i]["mode"] != "OFFBOARD")
     assert all(r["sent"] == 0.0 for r in rows[first:])  # not one setpoint after the pilot took over
 
 
