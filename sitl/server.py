@@ -509,7 +509,8 @@ class SitlServer:
                 accepted, _ = ap.disarm(force)
                 res = ok if accepted else denied
         elif cmd == MAV.MAV_CMD_DO_SET_MODE:
-            mode = mode_of_main_sub(p[1], p[2]) if int(p[0]) & 1 else None
+            sub = p[2] if math.isfinite(p[2]) and abs(p[2]) < 256 else 0
+            mode = mode_of_main_sub(p[1], sub) if int(p[0]) & 1 else None
             if mode is None:
                 res = unsup
             else:
@@ -597,8 +598,9 @@ def _param_name(pid) -> str:
 
 _ZERO_Q = (0.0, 0.0, 0.0, 0.0)
 # commands whose first n parameters must be finite integers
-_INT_PARAMS = {MAV.MAV_CMD_DO_SET_MODE: 3, MAV.MAV_CMD_SET_MESSAGE_INTERVAL: 1,
-               MAV.MAV_CMD_REQUEST_MESSAGE: 1, MAV.MAV_CMD_COMPONENT_ARM_DISARM: 2}
+# (MAVSDK sends NaN in unused parameters, e.g. ARM_DISARM param2: those stay allowed)
+_INT_PARAMS = {MAV.MAV_CMD_DO_SET_MODE: 2, MAV.MAV_CMD_SET_MESSAGE_INTERVAL: 1,
+               MAV.MAV_CMD_REQUEST_MESSAGE: 1, MAV.MAV_CMD_COMPONENT_ARM_DISARM: 1}
 
 
 def _i16(v: float) -> int:
