@@ -42,6 +42,7 @@ DELAY_BOUNDS_S = (0.0, 0.5)
 DRAG_BOUNDS_PER_S = (0.0, 5.0)
 T_D_BOUNDS_S = (0.002, 1.5)
 BIAS_BOUNDS_RAD = (-0.3, 0.3)
+DV0_BOUND_MPS = 0.5  # free correction of a window's initial true velocity
 Z95 = 1.959964
 
 
@@ -390,6 +391,7 @@ def fit_velocity(
     gravity_mps2: float,
     mass_kg: float,
     fit_bias: bool = True,
+    fit_initial: bool = True,
 ) -> VelocityFit:
     """Fit ``D = 2 C_v / m`` and ``t_d`` with the measured attitude driving the model.
 
@@ -407,18 +409,20 @@ def fit_velocity(
         raise ValueError("velocity fit needs at least one window of 3 samples")
     w = len(th)
     nb = w if fit_bias else 0
+    ni = w if fit_initial else 0
     g = gravity_mps2
 
     starts = [_window_start(y, dt_s) for y in vm]
 
-    def unpack(p: np.ndarray) -> tuple[float, float, np.ndarray]:
+    def unpack(p: np.ndarray) -> tuple[float, float, np.ndarray, np.ndarray]:
         bias = p[2 : 2 + nb] if fit_bias else np.zeros(w)
-        return p[0], p[1], bias
+        dv0 = p[2 + nb : 2 + nb + ni] if fit_initial else np.zeros(w)
+        return p[0], p[1], bias, dv0
 
     def simulate(p: np.ndarray) -> list[np.ndarray]:
-        drag, t_d, bias = unpack(p)
+        drag, t_d, bias, dv0 = unpack(p)
         return [
-            simulate_velocity_mps(t, vd0 + t_d * slope, vd0, dt_s, drag, t_d, g, bias[i])[1]
+            simulate_velocity_mps(t, vd0 + t_d * slope + dv0[i], vd0, dt_s, drag, t_d, g, bias[i])[1]
             for i, (t, (vd0, slope)) in enumerate(zip(th, starts))
         ]
 
@@ -426,25 +430,27 @@ def fit_velocity(
         return np.concatenate([s - y for s, y in zip(simulate(p), vm)])
 
     drag0, bias0 = _equation_error_start(th, vm, dt_s, g) if fit_bias else (0.3, np.zeros(0))
-    lo = [DRAG_BOUNDS_PER_S[0], T_D_BOUNDS_S[0]] + [BIAS_BOUNDS_RAD[0]] * nb
-    hi = [DRAG_BOUNDS_PER_S[1], T_D_BOUNDS_S[1]] + [BIAS_BOUNDS_RAD[1]] * nb
+    lo = [DRAG_BOUNDS_PER_S[0], T_D_BOUNDS_S[0]] + [BIAS_BOUNDS_RAD[0]] * nb + [-DV0_BOUND_MPS] * ni
+    hi = [DRAG_BOUNDS_PER_S[1], T_D_BOUNDS_S[1]] + [BIAS_BOUNDS_RAD[1]] * nb + [DV0_BOUND_MPS] * ni
     # window parameters touch only their own window's residuals
     sizes = [y.size for y in vm]
-    sparsity = np.zeros((sum(sizes), 2 + nb), dtype=bool)
+    sparsity = np.zeros((sum(sizes), 2 + nb + ni), dtype=bool)
     sparsity[:, :2] = True
     row = 0
     for i, n in enumerate(sizes):
         if fit_bias:
             sparsity[row : row + n, 2 + i] = True
+        if fit_initial:
+            sparsity[row : row + n, 2 + nb + i] = True
         row += n
     best = None
     for t_d0 in (0.05, 0.3):
-        x0 = np.r_[drag0, t_d0, bias0]
+        x0 = np.r_[drag0, t_d0, bias0, np.zeros(ni)]
         sol = scipy.optimize.least_squares(
             residual,
             x0,
             bounds=(lo, hi),
-            x_scale=np.r_[0.1, 0.05, [0.01] * nb],
+            x_scale=np.r_[0.1, 0.05, [0.01] * nb, [0.05] * ni],
             jac_sparsity=sparsity,
             method="trf",
         )
@@ -453,7 +459,7 @@ def fit_velocity(
     assert best is not None
     jac = best.jac.toarray() if hasattr(best.jac, "toarray") else np.asarray(best.jac)
     ci = ci95_half_widths(best.fun, jac, _stack_ends(vm))
-    drag, t_d, bias = unpack(best.x)
+    drag, t_d, bias, dv0 = unpack(best.x)
     return VelocityFit(
         drag_per_s=float(drag),
         t_d_s=float(t_d),
@@ -463,7 +469,7 @@ def fit_velocity(
         t_d_ci95_s=float(ci[1]),
         c_v_ci95=float(ci[0] * mass_kg / 2.0),
         bias_rad=tuple(float(b) for b in bias),
-        v0_mps=tuple(float(vd0 + t_d * slope) for vd0, slope in starts),
+        v0_mps=tuple(float(vd0 + t_d * slope + d) for (vd0, slope), d in zip(starts, dv0)),
         v_d0_mps=tuple(float(vd0) for vd0, _ in starts),
         quality=fit_quality(vm, simulate(best.x)),
         n_windows=w,

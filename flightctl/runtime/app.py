@@ -14,6 +14,7 @@ would leave is dropped, not sent.
 from __future__ import annotations
 
 import asyncio
+import collections
 import enum
 import math
 import signal
@@ -134,7 +135,7 @@ class FlightApp:
         self._handed_to_pilot = False
         self.stats = {"ticks": 0, "sent": 0, "overruns": 0, "dropped_stale_setpoints": 0, "stale_events": 0,
                       "recovered_ticks": 0,
-                      "lateness_s": []}
+                      "lateness_s": collections.deque(maxlen=3000)}
         self._latency_s = 0.0
         self._last_tick_wall: float | None = None
         self._last_trigger_wall = 0.0
@@ -569,7 +570,7 @@ class FlightApp:
         out, tm = self.last_output, self.tm
         if out is None or tm.position is None:
             return
-        lat = self.stats["lateness_s"][-50:]
+        lat = list(self.stats["lateness_s"])[-50:]
         jitter = (max(lat) - min(lat)) * 1000 if lat else 0.0
         self.console.print(f"{self.state.value:>14} {self._mode():<12} v_fwd {out.v_fwd_mps:+6.2f}/{out.target_fwd_mps:+6.2f}"
                            f" v_right {out.v_right_mps:+6.2f}/{out.target_right_mps:+6.2f} m/s"
