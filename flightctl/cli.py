@@ -22,6 +22,8 @@ app = typer.Typer(
 _COMMAND_MODULES = (
     "flightctl.commands.design_cmd",
     "flightctl.commands.fly_cmd",
+    "flightctl.commands.mission_cmd",
+    "flightctl.px4.command",
     "flightctl.ident.command",
 )
 

@@ -1,0 +1,109 @@
+"""One flight as a unit of work: (optionally) start the SITL, fly a mission, leave a run folder.
+
+A run folder holds ``flight.csv`` (the flight record), ``flight.tlog`` (raw MAVLink),
+``run.json`` (what was flown, how it ended, the metrics). Missions, reports, sweeps, the
+demo and the PX4 comparison are all built from :func:`fly_run`.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import math
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+from flightctl.design import design
+from flightctl.gains import load_gains
+from flightctl.mission import Mission
+from flightctl.run_metrics import flight_metrics
+from flightctl.runtime.app import FlightApp, FlyOptions
+
+
+@dataclass(frozen=True)
+class SitlSpec:
+    """The in-repo SITL vehicle for a run (lockstep, as fast as the controller allows)."""
+
+    vehicle: str | None = None  # vehicle TOML file or packaged name (default hexa960)
+    payload_kg: float = 0.0  # added mass from the start; the vehicle file's 4.86 kg brings its inertia
+    wind_mps: float = 0.0
+    wind_from_deg: float = 0.0
+    gust_mps: float = 0.0
+    cg_offset_m: tuple[float, float, float] | None = None
+    seed: int = 0
+
+    def args(self) -> list[str]:
+        a: list[str] = ["--seed", str(self.seed), "--quiet"]
+        if self.vehicle:
+            a += ["--vehicle", self.vehicle]
+        if self.payload_kg:
+            a += ["--payload-mass", f"{self.payload_kg:g}", "--payload-at", "0"]
+        if self.wind_mps:
+            a += ["--wind", f"{self.wind_mps:g}", "--wind-from", f"{self.wind_from_deg:g}"]
+        if self.gust_mps:
+            a += ["--gust", f"{self.gust_mps:g}"]
+        if self.cg_offset_m:
+            a += ["--cg-offset", ",".join(f"{v:g}" for v in self.cg_offset_m)]
+        return a
+
+
+@dataclass
+class RunSpec:
+    mission: Mission
+    gains: Path
+    out_dir: Path
+    controller: str = "rmismc"
+    connect: str | None = None  # a vehicle to fly; None: start the SITL described by `sitl`
+    sitl: SitlSpec | None = field(default_factory=SitlSpec)
+    clock: str | None = None  # default: lockstep with our SITL, wall otherwise
+    takeoff_alt_m: float | None = 5.0
+    velocity_command: bool = False  # PX4's own velocity controller flies the mission
+    label: str = ""
+
+
+def fly_run(spec: RunSpec, console=None) -> dict:
+    """Fly ``spec`` and return the run summary (also written to ``out_dir/run.json``)."""
+    spec.out_dir.mkdir(parents=True, exist_ok=True)
+    gains = load_gains(spec.gains)
+    if spec.connect is None and spec.sitl is not None:
+        from sitl.runner import SitlProcess
+
+        with SitlProcess(speed="max", lockstep=True, gcs=False, extra_args=spec.sitl.args(),
+                         lockstep_timeout_s=1.0, seed=spec.sitl.seed) as sitl:
+            summary = _fly(spec, gains, sitl.pymavlink_url, spec.clock or "lockstep", console)
+    elif spec.connect is not None:
+        summary = _fly(spec, gains, spec.connect, spec.clock or "wall", console)
+    else:
+        raise ValueError("a run needs --connect URL or a SITL")
+    return summary
+
+
+def _fly(spec: RunSpec, gains, url: str, clock: str, console) -> dict:
+    opts = FlyOptions(url=url, controller=spec.controller, takeoff_alt_m=spec.takeoff_alt_m, clock=clock,
+                      record_dir=spec.out_dir, velocity_command=spec.velocity_command)
+    app = FlightApp(design(gains), spec.mission, opts, console=console)
+    code = asyncio.run(app.run())
+    metrics = flight_metrics(spec.out_dir / "flight.csv")
+    summary = {
+        "label": spec.label or spec.controller,
+        "controller": "px4-velocity" if spec.velocity_command else spec.controller,
+        "mission": spec.mission.name,
+        "gains": str(spec.gains),
+        "sitl": asdict(spec.sitl) if spec.connect is None and spec.sitl else None,
+        "connect": url,
+        "exit_code": code,
+        "exit_reason": app.exit_reason,
+        "ticks": app.stats["ticks"],
+        "link": vars(app.link.counters),
+        "metrics": metrics,
+    }
+    (spec.out_dir / "run.json").write_text(json.dumps(summary, indent=2, default=_json_default), encoding="utf-8")
+    return summary
+
+
+def _json_default(x):
+    if isinstance(x, float) and not math.isfinite(x):
+        return None
+    if isinstance(x, Path):
+        return str(x)
+    raise TypeError(type(x))
