@@ -14,6 +14,10 @@
     [[segment]]
     kind = "hold"               # zero velocity
     duration_s = 5
+    [[segment]]
+    kind = "position"           # hold a point (m, NED, relative to where the mission started)
+    duration_s = 180            # with an outer P loop on position -> velocity target
+    position_ned_m = [0.0, 0.0]
 
 Loading validates every field and refuses a bad file with a one-line :class:`MissionError`.
 """
@@ -31,7 +35,7 @@ class MissionError(ValueError):
     """A mission file that cannot be flown (one line, names the segment and field)."""
 
 
-KINDS = ("velocity", "sine", "hold")
+KINDS = ("velocity", "sine", "hold", "position")
 AXES = ("north", "east")
 MAX_SPEED_MPS = 20.0
 
@@ -44,13 +48,24 @@ class Segment:
     axis: str = "north"
     amplitude_mps: float = 0.0
     period_s: float = 1.0
+    position_ned_m: tuple[float, float] = (0.0, 0.0)
+    kp_per_s: float = 0.95  # PX4's MPC_XY_P
+    max_speed_mps: float = 3.0
 
-    def target(self, t_in_segment_s: float) -> tuple[float, float]:
+    def target(self, t_in_segment_s: float, position_ned_m: tuple[float, float] | None = None) -> tuple[float, float]:
         if self.kind == "velocity":
             return self.velocity_ned_mps
         if self.kind == "sine":
             v = self.amplitude_mps * math.sin(2.0 * math.pi * t_in_segment_s / self.period_s)
             return (v, 0.0) if self.axis == "north" else (0.0, v)
+        if self.kind == "position" and position_ned_m is not None:
+            # outer position loop: v_sp = Kp (p_sp - p), limited in magnitude
+            vn = self.kp_per_s * (self.position_ned_m[0] - position_ned_m[0])
+            ve = self.kp_per_s * (self.position_ned_m[1] - position_ned_m[1])
+            speed = math.hypot(vn, ve)
+            if speed > self.max_speed_mps:
+                vn, ve = vn * self.max_speed_mps / speed, ve * self.max_speed_mps / speed
+            return (vn, ve)
         return (0.0, 0.0)
 
 
@@ -63,13 +78,25 @@ class Mission:
     def duration_s(self) -> float:
         return sum(s.duration_s for s in self.segments)
 
-    def target(self, t_s: float) -> tuple[float, float]:
-        """Velocity target (north, east) at ``t_s`` into the mission; zero after the end."""
+    def target(self, t_s: float, position_ned_m: tuple[float, float] | None = None) -> tuple[float, float]:
+        """Velocity target (north, east) at ``t_s`` into the mission; zero after the end.
+
+        ``position_ned_m`` is the vehicle's position relative to where the mission started,
+        for position segments (without it they ask for zero velocity).
+        """
         starts = self._starts()
         i = bisect_right(starts, t_s) - 1
         if i < 0 or t_s >= self.duration_s:
             return (0.0, 0.0)
-        return self.segments[i].target(t_s - starts[i])
+        return self.segments[i].target(t_s - starts[i], position_ned_m)
+
+    def position_setpoint(self, t_s: float) -> tuple[float, float] | None:
+        """The point a position segment holds at ``t_s`` (relative), or None."""
+        starts = self._starts()
+        i = bisect_right(starts, t_s) - 1
+        if 0 <= i < len(self.segments) and t_s < self.duration_s and self.segments[i].kind == "position":
+            return self.segments[i].position_ned_m
+        return None
 
     def _starts(self) -> list[float]:
         out, t = [], 0.0
@@ -109,7 +136,8 @@ def mission_from_dict(doc: dict, src: str = "<mission>") -> Mission:
         if kind not in KINDS:
             raise MissionError(f"{src}: {where} kind must be one of {', '.join(KINDS)} (got {kind!r})")
         allowed = {"kind", "duration_s"} | {"velocity": {"velocity_ned_mps"}, "sine": {"axis", "amplitude_mps", "period_s"},
-                                            "hold": set()}[kind]
+                                            "hold": set(),
+                                            "position": {"position_ned_m", "kp_per_s", "max_speed_mps"}}[kind]
         extra = sorted(set(seg) - allowed)
         if extra:
             raise MissionError(f"{src}: {where} field {extra[0]} is not used by kind {kind!r}")
@@ -129,6 +157,14 @@ def mission_from_dict(doc: dict, src: str = "<mission>") -> Mission:
             amp = _num(src, f"{where} amplitude_mps", seg.get("amplitude_mps"), 0.0, MAX_SPEED_MPS)
             period = _num(src, f"{where} period_s", seg.get("period_s"), 0.5, 3600.0)
             out.append(Segment("sine", duration, axis=axis, amplitude_mps=amp, period_s=period))
+        elif kind == "position":
+            p = seg.get("position_ned_m", [0.0, 0.0])
+            if not isinstance(p, list) or len(p) != 2:
+                raise MissionError(f"{src}: {where} position_ned_m must be [north, east]")
+            pos = tuple(_num(src, f"{where} position_ned_m", x, -10000.0, 10000.0) for x in p)
+            kp = _num(src, f"{where} kp_per_s", seg.get("kp_per_s", 0.95), 0.05, 5.0)
+            vmax = _num(src, f"{where} max_speed_mps", seg.get("max_speed_mps", 3.0), 0.1, MAX_SPEED_MPS)
+            out.append(Segment("position", duration, position_ned_m=pos, kp_per_s=kp, max_speed_mps=vmax))
         else:
             out.append(Segment("hold", duration))
     return Mission(name, tuple(out))

@@ -126,6 +126,7 @@ class FlightApp:
         self._stop = asyncio.Event()
         self._state_entered_s = 0.0
         self._mission_t0: float | None = None
+        self._mission_origin: tuple[float, float] | None = None  # where the mission started (NED, m)
         self._primed_since: float | None = None
         self._last_pos_used_s = -math.inf
         self._tilt_saturated_since: float | None = None
@@ -263,11 +264,14 @@ class FlightApp:
             fresh_t = tm.position.time_boot_s
         fresh = fresh_t > self._last_pos_used_s
         self._last_pos_used_s = fresh_t
+        a, p = tm.attitude, tm.position
         if self.state is State.MISSION and self._mission_t0 is not None:
-            tvn, tve = self.mission.target(self._now() - self._mission_t0)
+            if self._mission_origin is None:
+                self._mission_origin = (p.x_m, p.y_m)
+            rel = (p.x_m - self._mission_origin[0], p.y_m - self._mission_origin[1])
+            tvn, tve = self.mission.target(self._now() - self._mission_t0, rel)
         else:
             tvn = tve = 0.0
-        a, p = tm.attitude, tm.position
         return TickInput(a.roll_rad, a.pitch_rad, a.yaw_rad, vn, ve, p.vd_mps, p.z_m, fresh, tvn, tve)
 
     def _stale(self, wall_now: float) -> bool:
