@@ -111,7 +111,10 @@ def main(argv: list[str] | None = None) -> int:
     server.run()
     d = server.drop_counters()
     if not args.quiet:
-        print(f"SITL stopped at t={server.t_s:.2f} s; counters {d}", flush=True)
+        try:
+            print(f"SITL stopped at t={server.t_s:.2f} s; counters {d}", flush=True)
+        except BrokenPipeError:       # stdout closed by the parent (e.g. `| head`)
+            pass
     return 0
 
 

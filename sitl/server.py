@@ -95,10 +95,12 @@ class SitlOptions:
 
     def ports(self) -> dict[str, int]:
         n = self.instance
+        def pick(value: int | None, default: int) -> int:
+            return default if value is None else value      # 0 is valid: the OS picks
         return {
-            "offboard_local": self.offboard_local_port or 14580 + n,
-            "offboard_remote": self.offboard_remote_port or 14540 + n,
-            "gcs_local": self.gcs_local_port or 18570 + n,
+            "offboard_local": pick(self.offboard_local_port, 14580 + n),
+            "offboard_remote": pick(self.offboard_remote_port, 14540 + n),
+            "gcs_local": pick(self.gcs_local_port, 18570 + n),
             "gcs_remote": self.gcs_remote_port,
         }
 
