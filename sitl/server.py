@@ -169,7 +169,6 @@ class SitlServer:
         self._sp_since_step = False
         self._sp_seen_count = 0
         self.wall_start = time.monotonic()
-        self.peer_heartbeat_s: dict[tuple, float] = {}
         self.last_handler_error = ""
 
     # ------------------------------------------------------------------ public API
@@ -438,7 +437,6 @@ class SitlServer:
     def _handle(self, link: UdpLink, msg, addr: tuple) -> None:
         t = msg.get_type()
         if t == "HEARTBEAT":
-            self.peer_heartbeat_s[addr] = self.t_s
             if msg.get_srcSystem() != self.system_id:
                 self.ap.peer_heartbeat()
             return

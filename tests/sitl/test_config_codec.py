@@ -159,3 +159,22 @@ def test_fast_frames_are_byte_identical_to_pymavlink_and_advance_seq():
         y = codec.pack(b, getattr(b, enc)(*args))
         assert x == y
     assert a.seq == b.seq == 4
+
+
+def test_cli_options_map_to_the_vehicle():
+    from sitl.cli import build_parser, options_from_args
+    from sitl.server import build_autopilot
+    args = build_parser().parse_args(["--speed", "max", "--payload-at", "0", "--wind", "4",
+                                      "--wind-from", "270", "--gust", "1", "--cg-offset",
+                                      "0,0.04,0", "--param", "COM_OF_LOSS_T=0.5",
+                                      "--instance", "2"])
+    opts = options_from_args(args)
+    assert math.isinf(opts.speed) and opts.ports()["offboard_local"] == 14582
+    ap = build_autopilot(opts)
+    v = ap.vehicle
+    assert v.mass_kg == pytest.approx(10.82)
+    assert v.wind.steady == pytest.approx((0.0, 4.0, 0.0), abs=1e-9)   # from the west: blows east
+    assert v.cg_offset_m == (0.0, 0.04, 0.0)
+    assert ap.params["COM_OF_LOSS_T"] == 0.5
+    with pytest.raises(ValueError, match="NOPE"):
+        build_autopilot(options_from_args(build_parser().parse_args(["--param", "NOPE=1"])))

@@ -183,3 +183,21 @@ def test_gcs_link_and_reply_to_client_address(sitl_factory):
         assert "ATTITUDE" in got
     finally:
         s.close()
+
+
+def test_sitl_thread_exposes_counters_in_process():
+    from sitl.runner import SitlThread
+    with SitlThread(speed="max", gcs=False) as sitl, LockstepClient(sitl.client_port) as c:
+        c.wait_connected()
+        for _ in range(3):
+            c.send_raw(b"\xfe\x00garbage" * 3)
+        c.send_raw(b"x" * 5000)
+        deadline = time.monotonic() + 5.0
+        while time.monotonic() < deadline:
+            d = sitl.server.drop_counters()
+            if d["rx_garbage"] >= 3 and d["rx_oversize"] >= 1:
+                break
+            c._recv(0.05)
+        assert d["rx_garbage"] >= 3 and d["rx_oversize"] == 1
+    assert not sitl.thread.is_alive()
+
