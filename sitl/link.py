@@ -15,6 +15,7 @@ from collections import Counter, OrderedDict
 from . import codec
 
 MAX_PEERS = 8
+BUNDLE_BYTES = 1200        # several MAVLink frames per datagram, like PX4's UDP send buffer
 
 
 class UdpLink:
@@ -35,6 +36,7 @@ class UdpLink:
         self.mav = codec.new_mavlink(system_id, component_id)
         self.counters: Counter = Counter()
         self.last_rx_addr: tuple | None = None
+        self._out = bytearray()
 
     def fileno(self) -> int:
         return self.sock.fileno()
@@ -55,6 +57,21 @@ class UdpLink:
                 self.counters["tx_dropped"] += 1      # nobody listening yet / buffer full
             except OSError:
                 self.counters["tx_errors"] += 1
+
+    def queue(self, data: bytes) -> None:
+        """Append a frame to the outgoing datagram; sent by :meth:`flush` (or when full).
+
+        PX4 does the same on UDP: the frames of one loop iteration share a datagram, which
+        costs one system call instead of one per frame. Receivers parse all frames in it.
+        """
+        if len(self._out) + len(data) > BUNDLE_BYTES:
+            self.flush()
+        self._out += data
+
+    def flush(self) -> None:
+        if self._out:
+            self.send(bytes(self._out))
+            self._out.clear()
 
     def send_msg(self, msg) -> None:
         """Frame a pymavlink message with this link's sequence number and send it."""

@@ -13,6 +13,8 @@ resume.
 
 from __future__ import annotations
 
+import heapq
+import itertools
 import math
 import sys
 import threading
@@ -130,13 +132,14 @@ def build_autopilot(opts: SitlOptions) -> Autopilot:
 
 
 class _Stream:
-    __slots__ = ("name", "interval_s", "default_interval_s", "next_s")
+    __slots__ = ("name", "interval_s", "default_interval_s", "next_s", "version")
 
     def __init__(self, name: str, rate_hz: float):
         self.name = name
         self.interval_s = 1.0 / rate_hz if rate_hz > 0 else math.inf
         self.default_interval_s = self.interval_s
         self.next_s = 0.0
+        self.version = 0          # bumped when the interval changes: stale heap entries skip
 
 
 class SitlServer:
@@ -162,6 +165,12 @@ class SitlServer:
         self.stop_event = threading.Event()
         self.ready_event = threading.Event()
         self._next_due_s = 0.0
+        # min-heap of (due time, tie-break, link, stream, version): only due streams are touched
+        self._heap: list = []
+        self._tie = itertools.count()
+        for link, streams in self.streams.items():
+            for st in streams.values():
+                self._schedule(link, st)
         self._msg_cursor = 0
         self._drops_reported = 0
         self._drops_report_t = -1e9
@@ -289,28 +298,31 @@ class SitlServer:
     def _boot_ms(self) -> int:
         return int(self.t_s * 1000.0 + 1e-6)
 
-    def _emit_due(self) -> None:
-        t = self.t_s
-        nxt = math.inf
-        for link, streams in self.streams.items():
-            for s in streams.values():
-                if t + 1e-9 >= s.next_s:
-                    self._send_stream(link, s.name)
-                    s.next_s += s.interval_s
-                    if s.next_s < t:
-                        s.next_s = t + s.interval_s
-                if s.next_s < nxt:
-                    nxt = s.next_s
-        self._next_due_s = nxt
+    def _schedule(self, link: UdpLink, st: _Stream) -> None:
+        if math.isfinite(st.next_s):
+            heapq.heappush(self._heap, (st.next_s, next(self._tie), link, st, st.version))
 
-    def _recompute_next_due(self) -> None:
-        self._next_due_s = min((s.next_s for st in self.streams.values() for s in st.values()),
-                               default=math.inf)
+    def _emit_due(self) -> None:
+        """Send every stream whose sim-time deadline has passed, reschedule it."""
+        t = self.t_s + 1e-9
+        h = self._heap
+        while h and h[0][0] <= t:
+            _, _, link, st, version = heapq.heappop(h)
+            if version != st.version:
+                continue
+            self._send_stream(link, st.name)
+            st.next_s += st.interval_s
+            if st.next_s < t:                 # fell behind (e.g. interval shortened)
+                st.next_s = t + st.interval_s
+            self._schedule(link, st)
+        self._next_due_s = h[0][0] if h else math.inf
+        for link in self.links:
+            link.flush()
 
     def _send_stream(self, link: UdpLink, name: str) -> None:
         data = self.encode(link.mav, name)
         if data is not None:
-            link.send(data)
+            link.queue(data)
 
     def encode(self, mav, name: str) -> bytes | None:
         """Encode one telemetry message from the current simulated state (advances seq)."""
@@ -549,10 +561,10 @@ class SitlServer:
             s.interval_s = s.default_interval_s
         else:
             s.interval_s = max(interval_us * 1e-6, self.v.dt_s)
-        s.next_s = self.t_s + (0.0 if math.isinf(s.interval_s) else s.interval_s)
-        if math.isinf(s.interval_s):
-            s.next_s = math.inf
-        self._recompute_next_due()
+        s.next_s = self.t_s + s.interval_s            # inf when disabled
+        s.version += 1
+        self._schedule(link, s)
+        self._next_due_s = self._heap[0][0] if self._heap else math.inf
         return MAV.MAV_RESULT_ACCEPTED
 
     def _request_message(self, link: UdpLink, addr: tuple, msg_id: int) -> int:
