@@ -422,8 +422,12 @@ class FlightApp:
                     self.control_tick(now, now)
                 continue
             self._tick_event.clear()
-            if self.opt.clock == "vehicle":  # next tick at the next period boundary of the vehicle's clock
-                self._next_vehicle_tick_s = (math.floor(self.tm.vehicle_time_s / self.dt_s + 1e-6) + 1) * self.dt_s
+            if self.opt.clock == "vehicle":
+                # tick on the sample nearest each period boundary of the vehicle's clock: the next
+                # tick takes any sample past the midpoint to the next boundary. (Waiting for a sample
+                # at or past the boundary skips whole periods when the attitude stream runs at the
+                # loop rate with jitter, as PX4's does under load: 0.059 misses 0.060, 0.081 is next.)
+                self._next_vehicle_tick_s = (round(self.tm.vehicle_time_s / self.dt_s) + 0.5) * self.dt_s
                 self._last_tick_vehicle_s = self.tm.vehicle_time_s
             now = self.clock()
             self.control_tick(now, self._last_trigger_wall)
