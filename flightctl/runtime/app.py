@@ -31,6 +31,13 @@ from flightctl.runtime.flight_control import FlightControl, Limits, TickInput
 from flightctl.runtime.record import FlightRecord
 
 
+# streams PX4's onboard link sends that the runtime never reads (trimmed at connect)
+UNUSED_STREAMS = (MAV.MAVLINK_MSG_ID_HIGHRES_IMU, MAV.MAVLINK_MSG_ID_ODOMETRY, MAV.MAVLINK_MSG_ID_ATTITUDE_QUATERNION,
+                  MAV.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, MAV.MAVLINK_MSG_ID_ALTITUDE, MAV.MAVLINK_MSG_ID_DISTANCE_SENSOR,
+                  MAV.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW, MAV.MAVLINK_MSG_ID_VFR_HUD,
+                  MAV.MAVLINK_MSG_ID_POSITION_TARGET_GLOBAL_INT)
+
+
 class State(enum.Enum):
     CONNECTING = "connecting"
     ARMING = "arming"
@@ -79,6 +86,7 @@ class FlyOptions:
     precise_wait_s: float = 0.0015
     raw_tlog: bool = True
     velocity_command: bool = False  # fly the mission with PX4's own velocity controller instead
+    trim_streams: bool = True  # ask the autopilot to stop streams the runtime never reads (CPU at speed factor > 1)
 
 
 @dataclass
@@ -469,10 +477,23 @@ class FlightApp:
         for msg_id, hz in ((MAV.MAVLINK_MSG_ID_LOCAL_POSITION_NED, rate), (MAV.MAVLINK_MSG_ID_ATTITUDE, rate),
                            (MAV.MAVLINK_MSG_ID_ATTITUDE_TARGET, 10.0)):
             self._send(codec.message_interval(self.link.mav, self._target(), msg_id, hz))
+        if self.opt.trim_streams:
+            # PX4's onboard link sends ~420 messages/s, of which we read ~115: at PX4_SIM_SPEED_FACTOR 5
+            # parsing the rest costs more CPU than the controller (interval -1 disables a stream)
+            for msg_id in UNUSED_STREAMS:
+                self._send(codec.command_long(self.link.mav, self._target(), MAV.MAV_CMD_SET_MESSAGE_INTERVAL,
+                                              msg_id, -1.0))
         self._send(self.link.mav.param_request_read_encode(self._target(), 1, b"MPC_THR_HOVER", -1).pack(self.link.mav))
         await self._wait(lambda: self.tm.attitude is not None and self.tm.position is not None,
                          self.opt.connect_timeout_s, "attitude and local position (a valid estimate)")
-        await asyncio.sleep(0.2)
+        wall0, vehicle0 = self.clock(), self.tm.vehicle_time_s
+        await asyncio.sleep(0.3)
+        rate = (self.tm.vehicle_time_s - vehicle0) / max(self.clock() - wall0, 1e-3)
+        if self.opt.clock == "wall" and rate > 1.5:
+            # PX4 SITL in lockstep with PX4_SIM_SPEED_FACTOR > 1: 50 Hz of wall time would be a
+            # fraction of the loop rate on the vehicle, and its timeouts would not be ours
+            raise FlightAbort(f"the vehicle's clock runs {rate:.1f}x faster than wall time (a sped-up SITL): "
+                              "use --clock vehicle")
         hover = self.opt.hover_thrust or float(self.tm.params.get("MPC_THR_HOVER", 0.5))
         self.fc = FlightControl(self.design, self.opt.controller, self.opt.limits, hover_thrust=hover)
         self._say(f"hover thrust {hover:.3f}, controller {self.opt.controller}")
