@@ -176,6 +176,7 @@ class SitlServer:
         self._drops_report_t = -1e9
         self.lockstep_engaged = False
         self._sp_since_step = False
+        self._batch_ms = -1_000_000           # time_boot_ms of the last lockstep batch
         self._sp_seen_count = 0
         self.wall_start = time.monotonic()
         self.last_handler_error = ""
@@ -188,7 +189,8 @@ class SitlServer:
             total.update(link.counters)
         total.update(self.counters)
         return {k: int(total[k]) for k in (*DROP_COUNTERS, "rx_messages", "rx_datagrams",
-                                           "tx_packets", "lockstep_steps", "lockstep_timeouts")}
+                                           "tx_packets", "lockstep_steps", "lockstep_timeouts",
+                                           "lockstep_stale")}
 
     def stop(self) -> None:
         self.stop_event.set()
@@ -280,6 +282,7 @@ class SitlServer:
 
     def _end_batch(self) -> None:
         """Lockstep batch terminator: SYSTEM_TIME with time_boot_ms = the step's end."""
+        self._batch_ms = self._boot_ms()
         for link in self.links:
             link.send_msg(link.mav.system_time_encode(0, self._boot_ms()))
 
@@ -490,7 +493,22 @@ class SitlServer:
             self.counters[e.counter] += 1
             return
         self.ap.offboard_setpoint(sp)
-        self._sp_since_step = True
+        if self._is_stale_reply(msg.time_boot_ms):
+            self.counters["lockstep_stale"] += 1     # a 2nd reply to an earlier batch
+        else:
+            self._sp_since_step = True
+
+    def _is_stale_reply(self, stamp_ms: int) -> bool:
+        """Lockstep: a setpoint stamped with an earlier batch's time does not release a step.
+
+        A client answering every batch echoes its SYSTEM_TIME time_boot_ms; extra replies to
+        a batch (e.g. one per ATTITUDE) then arrive stamped with an older batch time and must
+        not advance time a second time. Stamp 0 (or any other clock) always releases.
+        """
+        if not self.lockstep_engaged or stamp_ms == 0:
+            return False
+        window_ms = 3 * int(round(self.opts.lockstep_period_s * 1000))
+        return self._batch_ms - window_ms <= stamp_ms < self._batch_ms
 
     # ------------------------------------------------------------------ commands
     def _ack(self, link: UdpLink, addr: tuple, msg, command: int, result: int) -> None:

@@ -53,6 +53,30 @@ def test_lockstep_advances_one_period_per_setpoint_and_waits(lockstep_sitl):
 
 
 @pytest.mark.sitl
+def test_lockstep_extra_replies_to_a_batch_do_not_advance_time(lockstep_sitl):
+    """A client that answers twice per batch (stamped with the batch time) stays in step."""
+    sitl, c = lockstep_sitl
+    c.run_for(0.1)
+    stamps = []
+    sp = c.setpoint
+
+    def late_reply(stamp_ms):            # the second reply to the previous batch, arriving late
+        c.send(c.mav.set_attitude_target_encode(stamp_ms, 1, 1, 7, sp[1], 0, 0, 0, sp[2]))
+
+    prev = c.step()
+    for _ in range(30):
+        c.streaming = False
+        t = c.step()                     # wait for the next batch without answering yet
+        late_reply(prev)                 # stale: stamped with the previous batch time
+        time.sleep(0.005)                # (wall) let the SITL see it alone before the real one
+        c.streaming = True
+        c._send_setpoint()               # the real reply, stamped t
+        stamps.append(t)
+        prev = t
+    assert {b - a for a, b in zip(stamps, stamps[1:])} == {20}
+
+
+@pytest.mark.sitl
 def test_plain_pymavlink_mavutil_client_flies_in_lockstep(sitl_factory):
     """The pymavlink way users write it: mavutil connection, recv_match, *_send helpers."""
     os.environ.setdefault("MAVLINK20", "1")
