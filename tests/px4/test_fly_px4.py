@@ -1,0 +1,104 @@
+"""flightctl flies the real PX4 (SIH hexacopter) in OFFBOARD with RM-ISMC and hands it back.
+
+The CI test: take off through PX4, enter OFFBOARD, a 5 m/s step on each axis over
+SET_ATTITUDE_TARGET, altitude within 0.5 m, then SIGTERM: PX4 leaves OFFBOARD and holds
+(seen on its GCS link), lands, and the flight record is complete. Plus PX4's own
+offboard-loss failsafe when flightctl dies without a word.
+"""
+
+from __future__ import annotations
+
+import csv
+import signal
+import time
+
+import pytest
+
+from flightctl.px4 import missions
+from flightctl.px4.gcs import Gcs
+from flightctl.run_metrics import flight_metrics
+from flightctl.runtime.record import COLUMNS
+
+
+def _mission_rows(rows):
+    return [r for r in rows if r["state"] == "mission" and r["mode"] == "OFFBOARD" and r["sent"] == "1"]
+
+
+def test_rmismc_steps_then_sigterm_hands_back(px4, fly, tmp_path):
+    mission = missions.write(missions.STEPS, tmp_path / "steps.toml")
+    gcs = Gcs(px4.gcs_url, px4.system_id)
+    try:
+        flight = fly(px4, tmp_path / "rec", "--mission", str(mission))
+        gcs.wait_until(lambda g: g.mode == "OFFBOARD", 90, "OFFBOARD")
+        flight.wait_mission_time(24.0, timeout_s=60)  # both steps flown, hovering
+        assert gcs.mode == "OFFBOARD" and gcs.armed
+        flight.signal(signal.SIGTERM)
+        gcs.wait_until(lambda g: g.mode != "OFFBOARD", 10, "PX4 to leave OFFBOARD after SIGTERM")
+        after = gcs.modes_seen[gcs.modes_seen.index("OFFBOARD") + 1]
+        assert after == "AUTO.LOITER", f"PX4 went from OFFBOARD to {after}, not Hold (modes {gcs.modes_seen})"
+        code = flight.wait(timeout_s=90)
+        assert code == 0, flight.stderr[-2000:]
+        gcs.wait_until(lambda g: not g.armed, 10, 'disarmed after landing')
+        assert "AUTO.LAND" in gcs.modes_seen, gcs.modes_seen
+        assert gcs.mode in ("AUTO.LAND", "AUTO.LOITER") and not gcs.armed, (gcs.mode, gcs.armed)
+    finally:
+        gcs.close()
+
+    # the record is complete: a header, every row whole, the end of the flight in it
+    path = flight.record / "flight.csv"
+    with open(path, newline="") as f:
+        reader = csv.reader(f)
+        header = next(reader)
+        lines = list(reader)
+    assert tuple(header) == COLUMNS
+    assert all(len(line) == len(COLUMNS) for line in lines)
+    rows = flight.rows()
+    states = [r["state"] for r in rows]
+    assert states[-1] == "done" and "landing" in states
+    assert (flight.record / "flight.tlog").stat().st_size > 100_000
+
+    # the flight itself, on PX4's own telemetry
+    mrows = _mission_rows(rows)
+    t = [float(r["t_s"]) for r in mrows]
+    assert t[-1] - t[0] >= 24.0
+    m = flight_metrics(path)
+    north, east = m["steps"][0], m["steps"][2]
+    assert north["target_ned_mps"] == [5.0, 0.0] and east["target_ned_mps"] == [0.0, 5.0]
+    for step in (north, east):
+        assert step["t90_s"] < 5.0, step
+        assert step["overshoot_mps"] < 0.6, step
+        assert step["steady_rms_mps"] < 0.3, step
+    assert m["altitude_max_dev_m"] < 0.5, m["altitude_max_dev_m"]
+    assert m["peak_tilt_rad"] <= 0.5 + 1e-3
+    # PX4 sends LOCAL_POSITION_NED at ~30 Hz unless asked: we ask for 50 Hz, the rest is predicted
+    fresh = [int(r["velocity_fresh"]) for r in mrows]
+    age = [float(r["velocity_age_s"]) for r in mrows]
+    assert sum(fresh) / len(fresh) > 0.8, sum(fresh) / len(fresh)
+    assert max(age) < 0.1
+    # paced on PX4's lockstep clock: 50 Hz of vehicle time whatever the speed factor
+    dt = [b - a for a, b in zip(t, t[1:])]
+    assert abs(sum(dt) / len(dt) - 0.02) < 0.002
+    assert "vehicle" in flight.stderr and "type 2" in flight.stderr  # PX4 reports a quadrotor: fine
+
+
+def test_px4_offboard_loss_failsafe_when_flightctl_dies(px4, fly, tmp_path):
+    """SIGKILL flightctl in OFFBOARD: no hand-back, PX4's own COM_OF_LOSS_T failsafe must hold the vehicle."""
+    mission = missions.write(missions.STEPS, tmp_path / "steps.toml")
+    gcs = Gcs(px4.gcs_url, px4.system_id)
+    try:
+        flight = fly(px4, tmp_path / "rec", "--mission", str(mission))
+        gcs.wait_until(lambda g: g.mode == "OFFBOARD", 90, "OFFBOARD")
+        flight.wait_mission_time(3.0, timeout_s=30)
+        flight.signal(signal.SIGKILL)
+        flight.wait(10)
+        t0 = time.monotonic()
+        # COM_OF_LOSS_T is 1 s of vehicle time, stretched by the speed factor (rcS): a few wall seconds
+        gcs.wait_until(lambda g: g.mode != "OFFBOARD", 15, "PX4's offboard-loss failsafe")
+        lost_after_s = time.monotonic() - t0
+        assert gcs.armed, "PX4 must keep flying (hold), not cut the motors"
+        assert gcs.mode in ("AUTO.LOITER", "POSCTL", "AUTO.LAND", "AUTO.RTL"), gcs.modes_seen
+        print(f"PX4 left OFFBOARD {lost_after_s:.2f} s (wall) after flightctl died: {gcs.modes_seen}")
+    finally:
+        gcs.close()
+    rows = flight.rows()
+    assert rows and _mission_rows(rows), "the record survived the kill (flushed at least once a second)"
