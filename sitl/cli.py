@@ -66,6 +66,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--duration", type=float, help="stop after this many simulated seconds")
     p.add_argument("--payload-at", type=float, metavar="T",
                    help="attach the vehicle file's payload (+4.86 kg) at sim time T (0: start)")
+    p.add_argument("--payload-mass", type=float, metavar="KG",
+                   help="payload mass instead of the vehicle file's (inertia scales with it)")
     p.add_argument("--mass", type=float, help="override the take-off mass (kg)")
     p.add_argument("--cg-offset", type=_vec3, metavar="X,Y,Z",
                    help="CG offset from the rotor centre, m FRD (0,0.04,0 -> ~0.1 rad roll)")
@@ -74,7 +76,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--gust", type=float, default=None, help="gust std (m/s, Dryden form)")
     p.add_argument("--param", type=_param, action="append", default=[], metavar="NAME=VALUE",
                    help="set a parameter at start, e.g. COM_OF_LOSS_T=0.5 (repeatable)")
-    p.add_argument("--quiet", action="store_true")
+    p.add_argument("--quiet", action="store_true",
+                   help="no exit summary (the 'SITL ready' start-up line is always printed)")
     return p
 
 
@@ -85,7 +88,8 @@ def options_from_args(args: argparse.Namespace) -> SitlOptions:
         lockstep_timeout_s=args.lockstep_timeout, bind_host=args.bind, remote_host=args.remote,
         offboard_local_port=args.offboard_port, offboard_remote_port=args.offboard_remote_port,
         gcs_local_port=args.gcs_port, gcs_remote_port=None if args.no_gcs else args.gcs_remote_port,
-        duration_s=args.duration, payload_at_s=args.payload_at, mass_kg=args.mass,
+        duration_s=args.duration, payload_at_s=args.payload_at,
+        payload_mass_kg=args.payload_mass, mass_kg=args.mass,
         cg_offset_m=args.cg_offset,
         wind_ned_mps=wind_from_speed_direction(args.wind, args.wind_from)
         if args.wind is not None else None,

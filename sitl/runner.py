@@ -137,6 +137,7 @@ class SitlThread(_Base):
     def __enter__(self) -> "SitlThread":
         from .cli import build_parser, options_from_args
         opts: SitlOptions = options_from_args(build_parser().parse_args(self.args() + ["--quiet"]))
+        opts.announce = False
         self.server = SitlServer(opts)
         self.thread = threading.Thread(target=self.server.run, name="sitl", daemon=True)
         self.thread.start()

@@ -92,8 +92,10 @@ class SitlOptions:
     cg_offset_m: tuple | None = None
     wind_ned_mps: tuple | None = None
     gust_sigma_mps: float | None = None
+    payload_mass_kg: float | None = None    # payload mass; inertia scales with it
     params: dict = field(default_factory=dict)
     quiet: bool = False
+    announce: bool = True                   # print the "SITL ready" line
 
     def ports(self) -> dict[str, int]:
         n = self.instance
@@ -117,6 +119,12 @@ def build_autopilot(opts: SitlOptions) -> Autopilot:
         changes.setdefault("body", {})["cg_offset_m"] = list(opts.cg_offset_m)
     if opts.payload_at_s is not None:
         changes.setdefault("payload", {})["attach_time_s"] = opts.payload_at_s
+    if opts.payload_mass_kg is not None:
+        # same shape and mounting as the file's payload: inertia in proportion to the mass
+        p = cfg.payload
+        k = opts.payload_mass_kg / p.mass_kg if p.mass_kg > 0 else 0.0
+        changes.setdefault("payload", {}).update(
+            mass_kg=opts.payload_mass_kg, inertia_kg_m2=[k * i for i in p.inertia_kg_m2])
     if opts.wind_ned_mps is not None:
         changes.setdefault("wind", {})["steady_ned_mps"] = list(opts.wind_ned_mps)
     if opts.gust_sigma_mps is not None:
@@ -218,7 +226,7 @@ class SitlServer:
         anchor_sim = self.t_s
         self._emit_due()
         self.ready_event.set()
-        if not o.quiet:
+        if o.announce:           # the start-up handshake SitlProcess waits for (even if quiet)
             p = o.ports()
             print(f"SITL ready: sysid {self.system_id}, offboard udp {self.offboard.local_port}"
                   f" -> {p['offboard_remote']}, gcs "
@@ -323,6 +331,8 @@ class SitlServer:
             link.flush()
 
     def _send_stream(self, link: UdpLink, name: str) -> None:
+        if name == "SYSTEM_TIME" and self.lockstep_engaged:
+            return          # in lockstep the batch terminator is the only SYSTEM_TIME
         data = self.encode(link.mav, name)
         if data is not None:
             link.queue(data)

@@ -178,3 +178,22 @@ def test_cli_options_map_to_the_vehicle():
     assert ap.params["COM_OF_LOSS_T"] == 0.5
     with pytest.raises(ValueError, match="NOPE"):
         build_autopilot(options_from_args(build_parser().parse_args(["--param", "NOPE=1"])))
+
+
+def test_payload_mass_option_scales_the_payload_inertia():
+    from sitl.cli import build_parser, options_from_args
+    from sitl.server import build_autopilot
+    ap = build_autopilot(options_from_args(build_parser().parse_args(
+        ["--payload-at", "0", "--payload-mass", "2.43"])))
+    assert ap.vehicle.mass_kg == pytest.approx(5.96 + 2.43)
+    assert ap.vehicle.body.inertia_kg_m2[0] == pytest.approx(0.30 + 0.043)
+
+
+def test_quiet_still_announces_readiness(tmp_path):
+    import subprocess
+    import sys
+    out = subprocess.run([sys.executable, "-m", "sitl", "--quiet", "--speed", "max", "--duration",
+                          "0.5", "--no-gcs", "--offboard-port", "0", "--bind", "127.0.0.1"],
+                         capture_output=True, text=True, timeout=30)
+    assert out.returncode == 0
+    assert out.stdout.startswith("SITL ready") and "stopped" not in out.stdout
