@@ -517,8 +517,10 @@ class SitlServer:
         """
         if not self.lockstep_engaged or stamp_ms == 0:
             return False
-        window_ms = 3 * int(round(self.opts.lockstep_period_s * 1000))
-        return self._batch_ms - window_ms <= stamp_ms < self._batch_ms
+        period_ms = self.opts.lockstep_period_s * 1000.0
+        # an older batch is at least one period back; half a period of slack absorbs clients
+        # that truncate (int(4.18 * 1000) == 4179)
+        return self._batch_ms - 3.0 * period_ms <= stamp_ms <= self._batch_ms - 0.5 * period_ms
 
     # ------------------------------------------------------------------ commands
     def _ack(self, link: UdpLink, addr: tuple, msg, command: int, result: int) -> None:

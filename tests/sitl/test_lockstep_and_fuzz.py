@@ -74,6 +74,15 @@ def test_lockstep_extra_replies_to_a_batch_do_not_advance_time(lockstep_sitl):
         stamps.append(t)
         prev = t
     assert {b - a for a, b in zip(stamps, stamps[1:])} == {20}
+    # a reply stamped 1 ms early (a client truncating 4.18 s * 1000 to 4179) still releases
+    for _ in range(10):
+        c.streaming = False
+        t = c.step()
+        c.send(c.mav.set_attitude_target_encode(t - 1, 1, 1, 7, sp[1], 0, 0, 0, sp[2]))
+        stamps.append(t)
+    c.streaming = True
+    t_last = c.step()
+    assert t_last - stamps[-1] == 20
 
 
 @pytest.mark.sitl
