@@ -124,8 +124,15 @@ def simulate_velocity_mps(
     (lfilter, no Python loop): ``v[n+1] = p11 v[n] + w1[n]`` and
     ``v_d[n+1] = p22 v_d[n] + p21 v[n] + w2[n]``, ``w[n] = (G0 - G1) u[n] + G1 u[n+1]``.
     """
-    phi, g0, g1 = velocity_foh(drag_per_s, t_d_s, dt_s, gravity_mps2)
-    u = np.asarray(theta_rad, dtype=float) - bias_rad
+    foh = velocity_foh(drag_per_s, t_d_s, dt_s, gravity_mps2)
+    return _simulate_velocity_foh(np.asarray(theta_rad, dtype=float) - bias_rad, v0_mps, v_d0_mps, *foh)
+
+
+def _simulate_velocity_foh(
+    u: np.ndarray, v0_mps: float, v_d0_mps: float, phi: np.ndarray, g0: np.ndarray, g1: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`simulate_velocity_mps` with the discretisation already computed (fits reuse it
+    across windows: the matrix exponential costs more than the filtering)."""
     u_next = np.r_[u[1:], u[-1:]]  # the last input only feeds a sample past the end
     w = np.outer(u, g0 - g1) + np.outer(u_next, g1)
     v = simulate_first_order(w[:, 0], v0_mps, phi[0, 0], 1.0)
@@ -392,15 +399,18 @@ def fit_velocity(
     mass_kg: float,
     fit_bias: bool = True,
     fit_initial: bool = True,
+    t_d_starts_s: Sequence[float] = (0.05, 0.3),
 ) -> VelocityFit:
     """Fit ``D = 2 C_v / m`` and ``t_d`` with the measured attitude driving the model.
 
-    Parameters: ``D, t_d`` shared, and per window an attitude offset ``b_i`` (if ``fit_bias``).
+    Parameters: ``D, t_d`` shared, and per window an attitude offset ``b_i`` (if ``fit_bias``)
+    and a correction ``dv0_i`` of the initial true velocity (if ``fit_initial``).
     Each window starts from its measurement: a line through the first 0.2 s gives ``v_d(0)``
     and ``v_d'(0)`` (a line, so one noisy sample does not echo for ``1/D`` seconds), and the lag
-    equation ``v_d' = (v - v_d)/t_d`` gives ``v(0) = v_d(0) + t_d v_d'(0)``. Fitting ``v(0)``
-    as a free parameter instead was tried: with a short latency the optimiser used it to jump
-    the model at the window start.
+    equation ``v_d' = (v - v_d)/t_d`` gives ``v(0) = v_d(0) + t_d v_d'(0) + dv0``. Without
+    ``dv0`` the slope's curvature bias cost up to 4 % on ``t_d`` in noiseless tests (at
+    ``t_d = 0.5 s``); with it, under 0.3 %. ``dv0`` is bounded (``DV0_BOUND_MPS``) because with a
+    model mismatch at a window start the optimiser uses it to jump the model there.
     Residual: ``v_d,sim - v_meas`` (m/s).
     """
     th = [np.asarray(w, dtype=float) for w in theta_windows]
@@ -421,8 +431,9 @@ def fit_velocity(
 
     def simulate(p: np.ndarray) -> list[np.ndarray]:
         drag, t_d, bias, dv0 = unpack(p)
+        foh = velocity_foh(drag, t_d, dt_s, g)
         return [
-            simulate_velocity_mps(t, vd0 + t_d * slope + dv0[i], vd0, dt_s, drag, t_d, g, bias[i])[1]
+            _simulate_velocity_foh(t - bias[i], vd0 + t_d * slope + dv0[i], vd0, *foh)[1]
             for i, (t, (vd0, slope)) in enumerate(zip(th, starts))
         ]
 
@@ -444,7 +455,7 @@ def fit_velocity(
             sparsity[row : row + n, 2 + nb + i] = True
         row += n
     best = None
-    for t_d0 in (0.05, 0.3):
+    for t_d0 in t_d_starts_s:  # a short and a long latency guard against a local minimum
         x0 = np.r_[drag0, t_d0, bias0, np.zeros(ni)]
         sol = scipy.optimize.least_squares(
             residual,

@@ -152,7 +152,10 @@ def _consistent_velocity_windows(
         return windows, []
     scores = []
     for w in windows:
-        alone = fit_velocity([sig.theta_drive_rad[w.i0 : w.i1]], [sig.v_mps[w.i0 : w.i1]], dt_s, gravity_mps2, mass_kg)
+        # one start suffices to tell "fits" from "does not fit at all"
+        alone = fit_velocity(
+            [sig.theta_drive_rad[w.i0 : w.i1]], [sig.v_mps[w.i0 : w.i1]], dt_s, gravity_mps2, mass_kg, t_d_starts_s=(0.1,)
+        )
         scores.append(alone.quality.r2)
     kept = [w for w, r2 in zip(windows, scores) if r2 >= MIN_R2]
     if not kept:

@@ -215,3 +215,18 @@ def test_turning_flight_needs_the_rotating_frame_term(tmp_path):
             # of it; what is left still shows: measured 7x the residual and a 16 % drag error
             assert naive.quality.rmse > 3 * r.velocity.quality.rmse
             assert abs(naive.drag_per_s - drag) > 3 * abs(r.velocity.drag_per_s - drag)
+
+
+def test_streaming_writer_round_trip(tmp_path):
+    from flightctl.ident.record import RecordWriter
+
+    path = tmp_path / "stream.csv"
+    with RecordWriter(path, flush_every=7) as rec:
+        for i in range(300):
+            t = i * DT
+            rec.write(100.0 + t, 0.01, -0.02, 1.0, 0.0, -0.03, 0.5 if i != 150 else float("nan"), -0.25, vd_mps=0.0, airborne=10 <= i < 290)
+    data = read_flight(path)
+    assert data.t_s.size == 300 and np.isclose(data.t_s[-1], 299 * DT)
+    assert data.airborne.sum() == 280
+    assert np.isnan(data.vn_mps[150]) and np.isclose(data.vn_mps[149], 0.5)
+    assert np.allclose(data.pitch_sp_rad, -0.03) and np.allclose(data.yaw_rad, 1.0)
