@@ -307,7 +307,8 @@ class FlightApp:
                 pass  # the pilot or GCS took the vehicle: not one more setpoint (the supervisor ends the flight)
             elif state is State.MISSION:
                 out = self.fc.tick(inp)
-                self._check_health(inp, out)
+                if not self.opt.velocity_command:  # with --px4-velocity our attitude output is not flown:
+                    self._check_health(inp, out)   # its tilt limit and estimate say nothing about the vehicle
             elif state in STREAMING:
                 if state is not State.FAILSAFE_LEVEL:
                     self.fc.engage(inp)  # follow the vehicle until we take over
