@@ -50,11 +50,13 @@ ONBOARD_RATES_HZ = {
     "HEARTBEAT": 1.0, "SYS_STATUS": 5.0, "EXTENDED_SYS_STATE": 5.0, "ATTITUDE": 100.0,
     "ATTITUDE_QUATERNION": 50.0, "LOCAL_POSITION_NED": 30.0, "GLOBAL_POSITION_INT": 50.0,
     "GPS_RAW_INT": 10.0, "HOME_POSITION": 0.5, "ALTITUDE": 10.0, "SYSTEM_TIME": 1.0,
+    "ATTITUDE_TARGET": 10.0, "HIGHRES_IMU": 0.0,     # HIGHRES_IMU: on request only
 }
 GCS_RATES_HZ = {
     "HEARTBEAT": 1.0, "SYS_STATUS": 1.0, "EXTENDED_SYS_STATE": 1.0, "ATTITUDE": 15.0,
     "ATTITUDE_QUATERNION": 5.0, "LOCAL_POSITION_NED": 5.0, "GLOBAL_POSITION_INT": 5.0,
     "GPS_RAW_INT": 1.0, "HOME_POSITION": 0.5, "ALTITUDE": 1.0, "SYSTEM_TIME": 1.0,
+    "ATTITUDE_TARGET": 0.0, "HIGHRES_IMU": 0.0,
 }
 MSG_IDS = {name: getattr(MAV, f"MAVLINK_MSG_ID_{name}") for name in ONBOARD_RATES_HZ}
 MSG_IDS["AUTOPILOT_VERSION"] = MAV.MAVLINK_MSG_ID_AUTOPILOT_VERSION
@@ -421,6 +423,19 @@ class SitlServer:
                                        -z)
         if name == "SYSTEM_TIME":
             return mav.system_time_encode(0, ms)
+        if name == "ATTITUDE_TARGET":
+            # what the onboard attitude loop is tracking: in Hold this thrust is PX4's hover
+            # thrust (an offboard client can learn it from here, as from PX4)
+            r = v.att_ctrl.rate_sp_radps
+            return mav.attitude_target_encode(ms, 0, v.q_sp, r[0], r[1], r[2],
+                                              v.thrust_sp_norm)
+        if name == "HIGHRES_IMU":
+            a, g = v.imu.accel_mps2, v.imu.gyro_radps
+            alt = v.cfg.sensors.home_alt_m - v.state.pos_ned_m[2]
+            press_hpa = 1013.25 * (1.0 - 2.25577e-5 * alt) ** 5.25588
+            return mav.highres_imu_encode(int(self.t_s * 1e6), a[0], a[1], a[2], g[0], g[1], g[2],
+                                          0.21, 0.0, 0.42, press_hpa, 0.0, alt, 25.0,
+                                          0x1FFF)
         if name == "AUTOPILOT_VERSION":
             caps = (MAV.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | MAV.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
                     | MAV.MAV_PROTOCOL_CAPABILITY_SET_ATTITUDE_TARGET

@@ -138,6 +138,10 @@ def test_message_interval_request_message_and_unsupported(lockstep_sitl):
     assert c.wait_until(lambda c: "AUTOPILOT_VERSION" in c.last, 1.0)
     assert c.last["AUTOPILOT_VERSION"].capabilities & MAV.MAV_PROTOCOL_CAPABILITY_MAVLINK2
     assert c.command(MAV.MAV_CMD_DO_SET_SERVO, 1, 1500) == MAV.MAV_RESULT_UNSUPPORTED
+    assert c.command(MAV.MAV_CMD_SET_MESSAGE_INTERVAL, MAV.MAVLINK_MSG_ID_HIGHRES_IMU,
+                     10000) == MAV.MAV_RESULT_ACCEPTED
+    assert c.wait_until(lambda c: "HIGHRES_IMU" in c.last and "ATTITUDE_TARGET" in c.last, 1.0)
+    assert c.last["HIGHRES_IMU"].zacc == pytest.approx(-9.81, abs=0.5)     # resting: -g
     hb = c.last["HEARTBEAT"]
     assert (hb.autopilot, hb.type) == (MAV.MAV_AUTOPILOT_PX4, MAV.MAV_TYPE_HEXAROTOR)
     assert hb.base_mode & MAV.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
