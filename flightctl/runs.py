@@ -33,11 +33,15 @@ class SitlSpec:
     seed: int = 0
 
     def args(self) -> list[str]:
-        a: list[str] = ["--seed", str(self.seed), "--quiet"]
+        a: list[str] = ["--seed", str(self.seed)]
         if self.vehicle:
             a += ["--vehicle", self.vehicle]
         if self.payload_kg:
-            a += ["--payload-mass", f"{self.payload_kg:g}", "--payload-at", "0"]
+            # the vehicle file's own payload (4.86 kg on hexa960) comes with its inertia;
+            # other masses scale that payload's inertia
+            a += ["--payload-at", "0"]
+            if not (self.vehicle is None and abs(self.payload_kg - 4.86) < 1e-9):
+                a += ["--payload-mass", f"{self.payload_kg:g}"]
         if self.wind_mps:
             a += ["--wind", f"{self.wind_mps:g}", "--wind-from", f"{self.wind_from_deg:g}"]
         if self.gust_mps:
@@ -69,7 +73,7 @@ def fly_run(spec: RunSpec, console=None) -> dict:
         from sitl.runner import SitlProcess
 
         with SitlProcess(speed="max", lockstep=True, gcs=False, extra_args=spec.sitl.args(),
-                         lockstep_timeout_s=1.0, seed=spec.sitl.seed) as sitl:
+                         lockstep_timeout_s=3.0, seed=spec.sitl.seed) as sitl:
             summary = _fly(spec, gains, sitl.pymavlink_url, spec.clock or "lockstep", console)
     elif spec.connect is not None:
         summary = _fly(spec, gains, spec.connect, spec.clock or "wall", console)

@@ -68,7 +68,10 @@ class FlyOptions:
     land_at_end: bool = True
     clock: str = "wall"  # wall: 50 Hz on the monotonic clock; vehicle: on time_boot_ms; lockstep: on SYSTEM_TIME
     record_dir: Path = Path("runs/fly")
-    stale_s: float = 0.3
+    stale_s: float = 0.3  # telemetry older than this (vehicle time) -> failsafe
+    stale_wall_s: float | None = None  # and no telemetry for this long (wall); default: stale_s on the
+    #                                    wall clock, 1.5 s when pacing on the vehicle's clock (lockstep
+    #                                    vehicles wait for us; a starved CPU is not a lost link)
     stall_s: float = 0.1
     prime_s: float = 1.0
     failsafe_level_s: float = 1.0
@@ -282,9 +285,22 @@ class FlightApp:
             tvn = tve = 0.0
         return TickInput(a.roll_rad, a.pitch_rad, a.yaw_rad, vn, ve, p.vd_mps, p.z_m, fresh, tvn, tve)
 
+    @property
+    def _stale_wall_s(self) -> float:
+        if self.opt.stale_wall_s is not None:
+            return self.opt.stale_wall_s
+        return self.opt.stale_s if self.opt.clock == "wall" else max(1.5, self.opt.stale_s)
+
     def _stale(self, wall_now: float) -> bool:
+        """Attitude or position too old: by the vehicle's clock (their timestamps) and, since a
+        silent link stops that clock, by the wall clock since they arrived."""
         tm = self.tm
-        return (wall_now - tm.attitude_wall_s > self.opt.stale_s or wall_now - tm.position_wall_s > self.opt.stale_s)
+        limit = self._stale_wall_s
+        if wall_now - tm.attitude_wall_s > limit or wall_now - tm.position_wall_s > limit:
+            return True
+        if self.opt.clock != "wall":
+            return tm.vehicle_time_s - min(tm.attitude.time_boot_s, tm.position.time_boot_s) > self.opt.stale_s
+        return False
 
     def control_tick(self, wall_now: float, deadline: float) -> None:
         """One tick: read the latest telemetry, compute, send (or not), record."""
@@ -418,14 +434,14 @@ class FlightApp:
         time_boot_ms. A lost trigger (corrupt datagram) is recovered after ``recovery_s`` of
         wall time if newer telemetry arrived, well inside the SITL's lockstep timeout; no
         telemetry at all for ``stale_s`` still runs a tick, so the stale failsafe fires."""
-        recovery_s = min(0.05, self.opt.stale_s / 2)
+        recovery_s = min(0.05, self._stale_wall_s / 2)
         while not self._done():
             try:
                 await asyncio.wait_for(self._tick_event.wait(), timeout=recovery_s)
             except asyncio.TimeoutError:
                 now = self.clock()
                 newer = self.tm.vehicle_time_s > self._last_tick_vehicle_s
-                if newer or now - max(self.tm.attitude_wall_s, self.tm.position_wall_s) > self.opt.stale_s:
+                if newer or now - max(self.tm.attitude_wall_s, self.tm.position_wall_s) > self._stale_wall_s:
                     self._last_tick_vehicle_s = max(self._last_tick_vehicle_s, self.tm.vehicle_time_s)
                     self.stats["recovered_ticks"] += int(newer)
                     self.control_tick(now, now)

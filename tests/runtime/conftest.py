@@ -31,7 +31,7 @@ def sitl_factory():
             kw.setdefault("speed", "max")
             kw.setdefault("lockstep", True)
             # generous wall-clock patience: a loaded CI machine must not break lockstep
-            kw.setdefault("lockstep_timeout_s", 1.0)
+            kw.setdefault("lockstep_timeout_s", 3.0)
             return stack.enter_context(SitlProcess(**kw))
         yield start
 

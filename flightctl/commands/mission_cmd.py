@@ -1,0 +1,231 @@
+"""``flightctl mission run|sweep``, ``flightctl report`` and ``flightctl demo``."""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+from typing import Optional
+
+import typer
+from rich.console import Console
+from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+
+from flightctl.commands.design_cmd import fail
+from flightctl.control import CONTROLLERS
+
+REPO_GAINS = Path(__file__).resolve().parents[2] / "gains"
+console = Console()
+
+mission_app = typer.Typer(help="Fly the paper's missions (tracking, hover, payload, steps) or your own.",
+                          no_args_is_help=True)
+
+
+def _gains_path(path: Optional[Path], sitl: bool) -> Path:
+    """The gains file: as given, else the SITL's (with --sitl) or the paper's; from the CWD or the repo."""
+    if path is not None:
+        return path
+    name = "sitl_hexa960.toml" if sitl else "hexa960.toml"
+    local = Path("gains") / name
+    return local if local.exists() else REPO_GAINS / name
+
+
+def _load_mission(name_or_file: str):
+    from flightctl.builtin_missions import NAMES, builtin_path
+    from flightctl.mission import MissionError, load_mission
+
+    path = builtin_path(name_or_file) or Path(name_or_file)
+    if not path.exists():
+        fail(f"no mission {name_or_file!r}: give a TOML file or one of {', '.join(NAMES + ('payload',))}")
+    try:
+        return load_mission(path)
+    except MissionError as exc:
+        fail(str(exc))
+
+
+def _sitl_spec(vehicle, payload, wind, cg_offset, seed):
+    from flightctl.runs import SitlSpec
+
+    mean = gust = 0.0
+    if wind:
+        try:
+            parts = [float(x) for x in wind.split(",")]
+            mean, gust = (parts + [0.0])[:2]
+            if len(parts) > 2 or mean < 0 or gust < 0:
+                raise ValueError
+        except ValueError:
+            fail(f"bad --wind {wind!r}: use MEAN[,GUST] in m/s")
+    cg = None
+    if cg_offset:
+        try:
+            cg = tuple(float(x) for x in cg_offset.split(","))
+            if len(cg) != 3:
+                raise ValueError
+        except ValueError:
+            fail(f"bad --cg-offset {cg_offset!r}: use X,Y,Z in m (FRD)")
+    if payload is not None and not 0 <= payload <= 20:
+        fail(f"--payload must be in [0, 20] kg (got {payload:g})")
+    return SitlSpec(vehicle=vehicle, payload_kg=payload or 0.0, wind_mps=mean, gust_mps=gust, cg_offset_m=cg, seed=seed)
+
+
+def _default_out(name: str) -> Path:
+    return Path("runs") / f"{time.strftime('%Y%m%d-%H%M%S')}-{name}"
+
+
+def _progress() -> Progress:
+    return Progress(TextColumn("{task.description}"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
+                    TimeElapsedColumn(), console=console, transient=False)
+
+
+def run_payload_campaign(mission, gains: Path, out: Path, base, payload_kg: float, jobs: int) -> tuple[Path, dict]:
+    from flightctl.campaigns import payload_specs, run_specs
+    from flightctl.report import table4, load_run, write_report
+
+    specs = payload_specs(mission, gains, out, base, payload_kg)
+    with _progress() as prog:
+        task = prog.add_task(f"flying {mission.name} with and without +{payload_kg:g} kg", total=len(specs))
+        run_specs(specs, jobs=jobs, on_done=lambda r: prog.advance(task))
+    report = write_report([s.out_dir for s in specs], out, title=f"Payload: {mission.name}, +{payload_kg:g} kg")
+    return report, table4([load_run(s.out_dir) for s in specs])
+
+
+def print_table4(t4: dict) -> None:
+    from flightctl.report import table4_markdown
+    from rich.markdown import Markdown
+
+    console.print(Markdown(table4_markdown(t4)))
+    if "pid" in t4 and "rmismc" in t4:
+        a, c = t4["pid"]["pct_abs_error_mean_mps"], t4["rmismc"]["pct_abs_error_mean_mps"]
+        console.print(f"change in mean |r - v| with payload: PID {a:+.1f} %, RM-ISMC {c:+.1f} % "
+                      f"(variance: PID {t4['pid']['pct_error_var']:+.1f} %, RM-ISMC {t4['rmismc']['pct_error_var']:+.1f} %)")
+
+
+@mission_app.command("run")
+def mission_run(
+    mission: str = typer.Argument(..., help="tracking, hover, steps, payload, or a mission TOML file"),
+    sitl: bool = typer.Option(False, "--sitl", help="start the in-repo SITL (lockstep, fast) and fly it"),
+    connect: Optional[str] = typer.Option(None, help="fly a vehicle at this URL instead (e.g. udpin:0.0.0.0:14540)"),
+    vehicle: Optional[str] = typer.Option(None, help="SITL vehicle file"),
+    payload: Optional[float] = typer.Option(None, help="SITL payload (kg) from the start; 'payload' mission: the added mass"),
+    wind: Optional[str] = typer.Option(None, help="SITL wind MEAN[,GUST] (m/s)"),
+    cg_offset: Optional[str] = typer.Option(None, help="SITL CG offset X,Y,Z (m, FRD), e.g. 0,0.04,0"),
+    controller: str = typer.Option("rmismc", help=f"one of {', '.join(CONTROLLERS)}"),
+    gains: Optional[Path] = typer.Option(None, help="gains file (default: gains/sitl_hexa960.toml with --sitl)"),
+    out: Optional[Path] = typer.Option(None, help="run folder (default runs/<time>-<mission>)"),
+    seed: int = typer.Option(0, help="SITL seed"),
+    takeoff: float = typer.Option(5.0, help="take-off altitude (m)"),
+    jobs: int = typer.Option(1, help="parallel flights for the payload mission"),
+) -> None:
+    """Fly a mission and leave a run folder (flight record, tlog, report)."""
+    from flightctl.gains import GainsError, load_gains
+    from flightctl.runs import RunSpec, fly_run
+    from flightctl.report import write_report
+
+    if controller not in CONTROLLERS:
+        fail(f"unknown controller {controller!r} (choose from {', '.join(CONTROLLERS)})")
+    if sitl == (connect is not None):
+        fail("give exactly one of --sitl or --connect URL")
+    gains_path = _gains_path(gains, sitl)
+    try:
+        load_gains(gains_path)
+    except GainsError as exc:
+        fail(str(exc))
+    out = out or _default_out(mission)
+    base = _sitl_spec(vehicle, None if mission == "payload" else payload, wind, cg_offset, seed)
+    if mission == "payload":
+        if not sitl:
+            fail("the payload mission adds mass in the SITL: use --sitl")
+        report, t4 = run_payload_campaign(_load_mission("tracking"), gains_path, out, base, payload or 4.86, jobs)
+        print_table4(t4)
+        console.print(f"report: {report}")
+        return
+    m = _load_mission(mission)
+    spec = RunSpec(m, gains_path, out, controller=controller, connect=connect, sitl=base if sitl else None,
+                   takeoff_alt_m=takeoff, label=f"{controller} {m.name}")
+    with _progress() as prog:
+        prog.add_task(f"flying {m.name} ({m.duration_s:g} s) with {controller}", total=None)
+        summary = fly_run(spec, console=None)
+    write_report([out], out, title=f"{m.name} with {controller}")
+    console.print(json.dumps({k: summary[k] for k in ("exit_reason", "exit_code")} | {
+        k: summary["metrics"].get(k) for k in ("abs_error_mean_mps", "rms_error_mps", "error_mean_mps", "error_var",
+                                               "peak_tilt_rad", "altitude_max_dev_m")}, default=str))
+    console.print(f"run folder: {out}  report: {out / 'report.md'}")
+    if summary["exit_code"]:
+        raise typer.Exit(summary["exit_code"])
+
+
+@mission_app.command("sweep")
+def mission_sweep(
+    mission: str = typer.Argument("payload", help="payload (the tracking mission over a payload range)"),
+    payload: str = typer.Option("0:6:0.5", help="payloads LO:HI:STEP or a list (kg)"),
+    seeds: int = typer.Option(2, help="seeds (gusts/noise) per payload"),
+    jobs: int = typer.Option(2, help="parallel SITL flights"),
+    gains: Optional[Path] = typer.Option(None, help="gains file (default gains/sitl_hexa960.toml)"),
+    wind: Optional[str] = typer.Option("2,0.5", help="wind MEAN[,GUST] for every flight"),
+    out: Optional[Path] = typer.Option(None, help="output folder"),
+    short: bool = typer.Option(False, "--short", help="a short tracking mission (for quick checks)"),
+) -> None:
+    """Monte Carlo: many SITL flights over payloads and seeds; plots the error change for A and C."""
+    from flightctl.campaigns import parse_range, plot_sweep, run_specs, sweep_specs, sweep_summary
+
+    if mission != "payload":
+        fail("only the payload sweep exists: flightctl mission sweep payload")
+    try:
+        payloads = parse_range(payload)
+    except ValueError as exc:
+        fail(str(exc))
+    if not 1 <= seeds <= 100 or not 1 <= jobs <= 16:
+        fail("--seeds must be in [1, 100] and --jobs in [1, 16]")
+    if any(not 0 <= p <= 20 for p in payloads):
+        fail("payloads must be in [0, 20] kg")
+    if 0.0 not in payloads:
+        payloads = [0.0, *payloads]
+    m = _load_mission("tracking")
+    if short:
+        from flightctl.mission import Mission
+
+        m = Mission("tracking-short", m.segments[:4])
+    out = out or _default_out("sweep")
+    base = _sitl_spec(None, None, wind, None, 0)
+    specs = sweep_specs(m, _gains_path(gains, True), out, payloads, seeds, base)
+    with _progress() as prog:
+        task = prog.add_task(f"{len(specs)} SITL flights, {jobs} at a time", total=len(specs))
+        results = run_specs(specs, jobs=jobs, on_done=lambda r: prog.advance(task))
+    summary = sweep_summary(results)
+    (out / "sweep.json").write_text(json.dumps(summary, indent=2), encoding="utf-8")
+    plot_sweep(summary, out / "sweep.png")
+    for ctl, s in summary.items():
+        changes = ", ".join(f"{kg:g} kg {p:+.1f} %" for kg, p in zip(s["payload_kg"], s["pct_change"]) if p is not None)
+        console.print(f"{ctl}: {changes}")
+    console.print(f"sweep: {out / 'sweep.json'}, plot {out / 'sweep.png'}")
+
+
+def register(app: typer.Typer) -> None:
+    app.add_typer(mission_app, name="mission")
+
+    @app.command("report")
+    def report_command(
+        run_dirs: list[Path] = typer.Argument(..., help="run folders (each with run.json and flight.csv)"),
+        out: Path = typer.Option(Path("report"), help="output folder"),
+    ) -> None:
+        """Plots and a markdown/HTML report of flown runs, with the paper's numbers beside them."""
+        from flightctl.report import ReportError, write_report
+
+        try:
+            path = write_report(run_dirs, out)
+        except ReportError as exc:
+            fail(str(exc))
+        console.print(f"report: {path} and {path.with_suffix('.html')}")
+
+    @app.command("demo")
+    def demo_command(
+        out: Optional[Path] = typer.Option(None, help="output folder (default runs/<time>-demo)"),
+        jobs: int = typer.Option(2, help="parallel flights"),
+    ) -> None:
+        """Start the SITL, fly the payload mission with RM-ISMC and PID, print Table 4 and the report path."""
+        from flightctl.runs import SitlSpec
+
+        out = out or _default_out("demo")
+        report, t4 = run_payload_campaign(_load_mission("tracking"), _gains_path(None, True), out, SitlSpec(), 4.86, jobs)
+        print_table4(t4)
+        console.print(f"report: {report}")
