@@ -12,7 +12,7 @@ import tomli_w
 
 from flightctl.mission import Mission, mission_from_dict
 
-# 5 m/s steps on each axis, back to hover between them, a diagonal, a sine, hover: 62 s
+# 5 m/s steps on each axis, back to hover between them, a diagonal, a sine (2 m/s, 12 s), hover: 72 s
 COMPARE = {
     "name": "px4-compare",
     "segment": [
@@ -22,7 +22,7 @@ COMPARE = {
         {"kind": "hold", "duration_s": 6.0},
         {"kind": "velocity", "duration_s": 8.0, "velocity_ned_mps": [3.5355, 3.5355]},
         {"kind": "hold", "duration_s": 6.0},
-        {"kind": "sine", "duration_s": 14.0, "axis": "east", "amplitude_mps": 3.0, "period_s": 7.0},
+        {"kind": "sine", "duration_s": 24.0, "axis": "east", "amplitude_mps": 2.0, "period_s": 12.0},
         {"kind": "hold", "duration_s": 6.0},
     ],
 }

@@ -1,0 +1,128 @@
+"""``flightctl compare --px4``: RM-ISMC vs PID vs PX4's own velocity controller on a real PX4 SITL.
+
+PX4 comes from ``FLIGHTCTL_PX4_SITL`` or ``../shared/px4-sih/start`` (see :mod:`flightctl.px4.sitl`);
+each flight starts a fresh PX4 (SIH hexacopter) on instance ``--instance`` (ports 14540+N).
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+
+def _fail(message: str) -> None:
+    print(f"flightctl: error: {message}", file=sys.stderr)
+    raise typer.Exit(2)
+
+
+def register(app: typer.Typer) -> None:
+    @app.command("compare")
+    def compare_command(
+        px4: bool = typer.Option(False, "--px4", help="fly the comparison on a real PX4 SITL (SIH hexacopter)"),
+        mission: Optional[Path] = typer.Option(None, help="mission TOML (default: 5 m/s steps on each axis, a diagonal, a sine, hover)"),
+        mass: float = typer.Option(1.815, help="payload run: SIH_MASS in kg (nominal 1.0; 1.815 = +81.5 %); 0 skips it"),
+        gains: Path = typer.Option(Path("gains/px4_sih_hex.toml"), help="gains file for RM-ISMC and the PID ([pid])"),
+        out: Path = typer.Option(Path("out/px4-compare"), help="folder for the report, plots, JSON and every flight"),
+        controllers: str = typer.Option("rmismc,pid,px4", help="comma list of rmismc, pid, px4"),
+        instance: int = typer.Option(4, help="PX4_INSTANCE (ports 14540+N); keep it free of other PX4s"),
+        speed: float = typer.Option(5.0, help="PX4_SIM_SPEED_FACTOR (lockstep; flightctl paces on PX4's clock)"),
+    ) -> None:
+        """Fly the same velocity profile with RM-ISMC, PID and PX4's velocity controller, nominal and with payload."""
+        import tomllib
+
+        from rich.console import Console
+
+        from flightctl.gains import GainsError, load_gains
+        from flightctl.mission import MissionError, load_mission
+        from flightctl.px4 import compare as cmp
+        from flightctl.px4 import missions
+        from flightctl.px4.sitl import Px4Error, locate
+
+        if not px4:
+            _fail("only the PX4 comparison exists: add --px4 (the in-repo SITL has `flightctl mission`)")
+        ctls = tuple(c.strip() for c in controllers.split(",") if c.strip())
+        bad = [c for c in ctls if c not in cmp.CONTROLLERS]
+        if bad or not ctls:
+            _fail(f"--controllers: unknown {bad[0] if bad else '(empty)'} (choose from {', '.join(cmp.CONTROLLERS)})")
+        if mass != 0 and not 0.3 <= mass <= 5.0:
+            _fail(f"--mass must be 0 (no payload run) or in [0.3, 5] kg (got {mass:g})")
+        if not 0 <= instance <= 9:
+            _fail(f"--instance must be in [0, 9] (got {instance})")
+        if not 1 <= speed <= 20:
+            _fail(f"--speed must be in [1, 20] (got {speed:g})")
+        try:
+            load_gains(gains)
+            if mission is not None:
+                load_mission(mission)
+                doc = tomllib.loads(mission.read_text(encoding="utf-8"))
+                doc.setdefault("name", mission.stem)
+            else:
+                doc = missions.COMPARE
+        except (GainsError, MissionError) as exc:
+            _fail(str(exc))
+        source, why = locate()
+        if source is None:
+            _fail(why)
+        console = Console(stderr=True)
+        masses = (cmp.NOMINAL_MASS_KG,) + ((mass,) if mass else ())
+        spec = cmp.CompareSpec(out_dir=out, gains=gains, mission=doc, masses_kg=masses, controllers=ctls,
+                               instance=instance, speed_factor=speed)
+        try:
+            results = cmp.run_comparison(spec, progress=lambda s: console.print(f"[bold cyan]compare[/bold cyan] {s}"))
+        except Px4Error as exc:
+            _fail(str(exc))
+        out_console = Console(width=180)
+        for t in cmp.rich_tables(results, spec):
+            out_console.print(t)
+        for v in results["verdict"]:
+            out_console.print(f"- {v}")
+        out_console.print(f"[green]wrote[/green] {out}/report.md, compare.json, figures.png, velocity_*.png")
+        failed = [f"{m}/{c}" for m, runs in results["runs"].items() for c, r in runs.items() if r["exit_code"] != 0]
+        if failed:
+            print(f"flightctl: flights that did not end cleanly: {', '.join(failed)}", file=sys.stderr)
+            raise typer.Exit(1)
+
+
+    @app.command("px4-identify")
+    def px4_identify_command(
+        gains: Path = typer.Option(Path("gains/px4_sih_hex.toml"), help="base gains file (tunables; flies the excitation)"),
+        out: Path = typer.Option(Path("out/px4-identify/px4_sih_hex.toml"), help="designed gains file to write"),
+        mass: float = typer.Option(1.0, help="vehicle mass (kg): SIH_MASS for the flight and C_v = D m / 2"),
+        instance: int = typer.Option(4, help="PX4_INSTANCE (ports 14540+N)"),
+        speed: float = typer.Option(5.0, help="PX4_SIM_SPEED_FACTOR"),
+    ) -> None:
+        """The paper's pipeline on PX4: excitation flight, identify PX4's ULog, design (raise c if short of authority)."""
+        import json
+
+        from rich.console import Console
+
+        from flightctl.gains import GainsError, load_gains
+        from flightctl.px4 import pipeline
+        from flightctl.px4.sitl import Px4Error, Px4Sitl, locate
+
+        try:
+            load_gains(gains)
+        except GainsError as exc:
+            _fail(str(exc))
+        if locate()[0] is None:
+            _fail(locate()[1])
+        console = Console(stderr=True)
+        folder = out.parent
+        params = {} if abs(mass - 1.0) < 1e-9 else {"SIH_MASS": mass}
+        try:
+            with Px4Sitl(instance=instance, speed_factor=speed, params=params, run_dir=folder / "px4") as px4:
+                console.print("[bold cyan]px4-identify[/bold cyan] flying the excitation on a fresh PX4")
+                ulog, _ = pipeline.fly_excitation(px4, folder, gains)
+        except (Px4Error, RuntimeError) as exc:
+            _fail(str(exc))
+        console.print(f"[bold cyan]px4-identify[/bold cyan] identifying {ulog}")
+        try:
+            doc = pipeline.identify(ulog, gains, out, mass, plot=folder / "identify.png")
+        except RuntimeError as exc:
+            _fail(str(exc))
+        info = pipeline.raise_c_for_authority(out)
+        (folder / "identify.json").write_text(json.dumps({"identify": doc, "design": info}, indent=2, default=str))
+        print(json.dumps({"ulog": str(ulog), "model": doc["model"], "design": info}, indent=2, default=str))

@@ -1,0 +1,304 @@
+"""RM-ISMC vs flightctl's PID vs PX4's own velocity controller, on the real PX4 (SIH), nominal and payload.
+
+Every flight is on a fresh PX4 start (same boot, same estimator state, same takeoff), the same
+velocity profile, the same metrics (:func:`flightctl.run_metrics.flight_metrics`, on PX4's own
+LOCAL_POSITION_NED velocity):
+
+* ``rmismc``: flightctl RM-ISMC over SET_ATTITUDE_TARGET (the gains file),
+* ``pid``: flightctl's velocity PID (the gains file's ``[pid]``), same runtime, same output path,
+* ``px4``: PX4's own mc_pos_control velocity loop with its defaults
+  (SET_POSITION_TARGET_LOCAL_NED with velocity only).
+
+Payload: the same flights with ``SIH_MASS`` raised (1.815 kg = +81.5 %), the gains unchanged.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from flightctl.px4 import missions
+from flightctl.px4.sitl import Px4Sitl
+
+CONTROLLERS = ("rmismc", "pid", "px4")
+LABELS = {"rmismc": "RM-ISMC (flightctl)", "pid": "PID (flightctl)", "px4": "PX4 velocity (mc_pos_control)"}
+NOMINAL_MASS_KG = 1.0  # SIH_MASS default
+PAYLOAD_MASS_KG = 1.815  # +81.5 %, the paper's payload ratio
+
+
+@dataclass
+class CompareSpec:
+    out_dir: Path
+    gains: Path
+    mission: dict
+    masses_kg: tuple[float, ...] = (NOMINAL_MASS_KG, PAYLOAD_MASS_KG)
+    controllers: tuple[str, ...] = CONTROLLERS
+    instance: int = 4
+    speed_factor: float = 5.0
+    takeoff_alt_m: float = 5.0
+
+
+def mass_key(mass_kg: float) -> str:
+    return f"m{mass_kg:g}kg"
+
+
+def fly_one(spec: CompareSpec, controller: str, mass_kg: float, console=None) -> dict:
+    """One flight on a fresh PX4; returns the run summary (also ``run.json`` in its folder)."""
+    from flightctl.runs import RunSpec, fly_run
+
+    out = spec.out_dir / mass_key(mass_kg) / controller
+    params = {} if abs(mass_kg - NOMINAL_MASS_KG) < 1e-9 else {"SIH_MASS": mass_kg}
+    with Px4Sitl(instance=spec.instance, speed_factor=spec.speed_factor, params=params,
+                 run_dir=out / "px4") as px4:
+        run = RunSpec(missions.mission(spec.mission), spec.gains, out, controller="pid" if controller == "pid" else "rmismc",
+                      connect=px4.offboard_url, sitl=None, clock="vehicle", takeoff_alt_m=spec.takeoff_alt_m,
+                      velocity_command=controller == "px4", label=f"{controller}@{mass_kg:g}kg")
+        summary = fly_run(run, console=console)
+        summary["px4_params"] = params
+        summary["ulogs"] = [str(p) for p in px4.ulogs()]
+    (out / "run.json").write_text(json.dumps(summary, indent=2, default=_json_default), encoding="utf-8")
+    return summary
+
+
+def _json_default(x):
+    if isinstance(x, float) and not math.isfinite(x):
+        return None
+    if isinstance(x, Path):
+        return str(x)
+    raise TypeError(type(x))
+
+
+def sine_rms(record: Path) -> float:
+    """RMS tracking error over the sine pieces of the mission (a moving target)."""
+    from flightctl.run_metrics import load_mission_rows
+
+    d = load_mission_rows(record)
+    r = np.column_stack([d["target_vn_mps"], d["target_ve_mps"]])
+    v = np.column_stack([d["vn_mps"], d["ve_mps"]])
+    moving = np.zeros(len(r), dtype=bool)
+    moving[1:] = np.any(np.abs(np.diff(r, axis=0)) > 1e-9, axis=1)
+    if moving.sum() < 10:
+        return math.nan
+    e = r[moving] - v[moving]
+    return float(np.sqrt(np.mean(np.sum(e ** 2, axis=1))))
+
+
+def summarize(summary: dict, record: Path) -> dict:
+    """The comparison's figures for one flight."""
+    m = summary["metrics"]
+    steps = m.get("steps", [])
+    moves = [s for s in steps if np.linalg.norm(s["target_ned_mps"]) > 0.5]  # the 5 m/s steps
+    stops = [s for s in steps if np.linalg.norm(s["target_ned_mps"]) <= 0.5 and s["step_mps"] > 0.5]  # back to hover
+    both = moves + stops
+
+    def mean(key, items):
+        vals = [s[key] for s in items]
+        return float(np.mean(vals)) if vals else math.nan
+
+    return {
+        "exit_code": summary["exit_code"],
+        "exit_reason": summary["exit_reason"],
+        "t90_s": mean("t90_s", moves),
+        "t90_max_s": max((s["t90_s"] for s in moves), default=math.nan),
+        "t90_stop_s": mean("t90_s", stops),
+        "overshoot_mps": max((s["overshoot_mps"] for s in both), default=math.nan),
+        "steady_rms_mps": mean("steady_rms_mps", both),
+        "steady_rms_moving_mps": mean("steady_rms_mps", moves),
+        "sine_rms_mps": sine_rms(record),
+        "rms_error_mps": m.get("rms_error_mps", math.nan),
+        "error_mean_mps": m.get("error_mean_mps", math.nan),
+        "error_var": m.get("error_var", math.nan),
+        "peak_tilt_deg": math.degrees(m.get("peak_tilt_rad", math.nan)),
+        "altitude_max_dev_m": m.get("altitude_max_dev_m", math.nan),
+        "steps": steps,
+    }
+
+
+FIGURES = (("t90_s", "t90 (s)", "time to 90 % of a 5 m/s step"), ("overshoot_mps", "overshoot (m/s)", "largest overshoot"),
+           ("steady_rms_mps", "steady RMS (m/s)", "steady RMS error, last 2 s of each step and hover"),
+           ("sine_rms_mps", "sine RMS (m/s)", "RMS error on the 3 m/s sine"),
+           ("peak_tilt_deg", "peak tilt (deg)", "peak tilt"), ("altitude_max_dev_m", "alt. dev (m)", "largest altitude deviation"))
+
+
+def run_comparison(spec: CompareSpec, console=None, progress=None) -> dict:
+    spec.out_dir.mkdir(parents=True, exist_ok=True)
+    missions.write(spec.mission, spec.out_dir / "mission.toml")
+    results: dict = {"gains": str(spec.gains), "mission": spec.mission["name"], "speed_factor": spec.speed_factor,
+                     "masses_kg": list(spec.masses_kg), "runs": {}}
+    for mass in spec.masses_kg:
+        for ctl in spec.controllers:
+            if progress:
+                progress(f"flying {LABELS[ctl]} at {mass:g} kg on a fresh PX4")
+            summary = fly_one(spec, ctl, mass, console=console)
+            record = spec.out_dir / mass_key(mass) / ctl / "flight.csv"
+            results["runs"].setdefault(mass_key(mass), {})[ctl] = summarize(summary, record)
+    if len(spec.masses_kg) > 1:
+        base, heavy = mass_key(spec.masses_kg[0]), mass_key(spec.masses_kg[-1])
+        results["payload_change"] = {
+            ctl: {k: results["runs"][heavy][ctl][k] - results["runs"][base][ctl][k] for k, _, _ in FIGURES}
+            | {"rms_error_mps": results["runs"][heavy][ctl]["rms_error_mps"] - results["runs"][base][ctl]["rms_error_mps"]}
+            for ctl in spec.controllers}
+    results["verdict"] = verdict(results, spec)
+    (spec.out_dir / "compare.json").write_text(json.dumps(results, indent=2, default=_json_default), encoding="utf-8")
+    plot_all(results, spec)
+    (spec.out_dir / "report.md").write_text(markdown(results, spec), encoding="utf-8")
+    return results
+
+
+def verdict(results: dict, spec: CompareSpec) -> list[str]:
+    """Plain statements of where RM-ISMC is (or is not) better, on the issue's two targets."""
+    out = []
+    ctls = [c for c in spec.controllers if c != "rmismc"]
+    if "rmismc" not in spec.controllers or not ctls:
+        return out
+    base = mass_key(spec.masses_kg[0])
+    runs = results["runs"][base]
+    me = runs["rmismc"]["steady_rms_mps"]
+    for c in ctls:
+        other = runs[c]["steady_rms_mps"]
+        out.append(f"steady RMS at {spec.masses_kg[0]:g} kg: RM-ISMC {me:.3f} vs {LABELS[c]} {other:.3f} m/s: "
+                   + ("lower" if me < other else "NOT lower"))
+    if "payload_change" in results:
+        ch = results["payload_change"]
+        d_me = abs(ch["rmismc"]["steady_rms_mps"])
+        for c in ctls:
+            d_o = abs(ch[c]["steady_rms_mps"])
+            out.append(f"|change| of steady RMS under payload: RM-ISMC {d_me:.3f} vs {LABELS[c]} {d_o:.3f} m/s: "
+                       + ("lower" if d_me < d_o else "NOT lower"))
+    return out
+
+
+# ---------------------------------------------------------------------------------- output
+def table_rows(results: dict, spec: CompareSpec):
+    """(mass label, controller label, formatted figures...) for the table and the markdown."""
+    rows = []
+    for mass in spec.masses_kg:
+        for ctl in spec.controllers:
+            r = results["runs"][mass_key(mass)][ctl]
+            rows.append((f"{mass:g} kg", LABELS[ctl], *(f"{r[k]:.3f}" if k != "peak_tilt_deg" else f"{r[k]:.1f}"
+                                                       for k, _, _ in FIGURES), f"{r['rms_error_mps']:.3f}"))
+    return rows
+
+
+def change_rows(results: dict, spec: CompareSpec):
+    rows = []
+    for ctl in spec.controllers:
+        c = results["payload_change"][ctl]
+        rows.append((LABELS[ctl], *(f"{c[k]:+.3f}" if k != "peak_tilt_deg" else f"{c[k]:+.1f}" for k, _, _ in FIGURES),
+                     f"{c['rms_error_mps']:+.3f}"))
+    return rows
+
+
+HEADERS = [label for _, label, _ in FIGURES] + ["RMS all (m/s)"]
+
+
+def rich_tables(results: dict, spec: CompareSpec):
+    from rich.table import Table
+
+    t = Table(title=f"PX4 SIH: {results['mission']} (gains {Path(spec.gains).name})")
+    for h in ["mass", "controller", *HEADERS]:
+        t.add_column(h, justify="right" if h not in ("controller",) else "left")
+    for row in table_rows(results, spec):
+        t.add_row(*row)
+    out = [t]
+    if "payload_change" in results:
+        c = Table(title=f"change with payload ({spec.masses_kg[0]:g} -> {spec.masses_kg[-1]:g} kg, "
+                        f"+{100 * (spec.masses_kg[-1] / spec.masses_kg[0] - 1):.1f} %)")
+        for h in ["controller", *HEADERS]:
+            c.add_column(h, justify="right" if h != "controller" else "left")
+        for row in change_rows(results, spec):
+            c.add_row(*row)
+        out.append(c)
+    return out
+
+
+def _md_table(headers, rows) -> str:
+    lines = ["| " + " | ".join(headers) + " |", "|" + "|".join("---" for _ in headers) + "|"]
+    lines += ["| " + " | ".join(r) + " |" for r in rows]
+    return "\n".join(lines)
+
+
+def markdown(results: dict, spec: CompareSpec) -> str:
+    md = [f"# RM-ISMC vs PID vs PX4's velocity controller on the real PX4 (SIH hexacopter)", "",
+          f"Mission `{results['mission']}` (file `mission.toml`), gains `{spec.gains}`, each flight on a fresh PX4 "
+          f"(SITL, SIH, lockstep at PX4_SIM_SPEED_FACTOR {spec.speed_factor:g}), take-off to {spec.takeoff_alt_m:g} m "
+          "by PX4, then OFFBOARD. PX4's velocity controller flies with its default parameters. Velocity is PX4's own "
+          "estimate (LOCAL_POSITION_NED). t90 is the mean over the 5 m/s steps; overshoot the largest over steps and "
+          "returns to hover; steady RMS the mean over the last 2 s of every constant piece (steps and hovers).", "",
+          "## Results", "", _md_table(["mass", "controller", *HEADERS], table_rows(results, spec)), ""]
+    if "payload_change" in results:
+        md += [f"## Change with payload (SIH_MASS {spec.masses_kg[0]:g} -> {spec.masses_kg[-1]:g} kg)", "",
+               _md_table(["controller", *HEADERS], change_rows(results, spec)), ""]
+    md += ["## Verdict (the issue's targets)", ""] + [f"- {v}" for v in results.get("verdict", [])] + [""]
+    md += ["## Per step", ""]
+    for mass in spec.masses_kg:
+        for ctl in spec.controllers:
+            r = results["runs"][mass_key(mass)][ctl]
+            md.append(f"**{LABELS[ctl]}, {mass:g} kg** (exit: {r['exit_reason']})")
+            md.append("")
+            md.append(_md_table(["target N,E (m/s)", "step (m/s)", "t90 (s)", "overshoot (m/s)", "steady RMS (m/s)"],
+                                [(f"{s['target_ned_mps'][0]:.2f}, {s['target_ned_mps'][1]:.2f}", f"{s['step_mps']:.2f}",
+                                  f"{s['t90_s']:.2f}", f"{s['overshoot_mps']:.3f}", f"{s['steady_rms_mps']:.3f}")
+                                 for s in r["steps"]]))
+            md.append("")
+    md += ["## Figures", ""]
+    for mass in spec.masses_kg:
+        md.append(f"![velocity at {mass:g} kg](velocity_{mass_key(mass)}.png)")
+    md.append("![figures](figures.png)")
+    md.append("")
+    return "\n".join(md)
+
+
+def plot_all(results: dict, spec: CompareSpec) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from flightctl.run_metrics import load_mission_rows
+
+    colors = {"rmismc": "tab:blue", "pid": "tab:orange", "px4": "tab:green"}
+    for mass in spec.masses_kg:
+        fig, axes = plt.subplots(3, 1, figsize=(11, 8.5), sharex=True)
+        target_drawn = False
+        for ctl in spec.controllers:
+            d = load_mission_rows(spec.out_dir / mass_key(mass) / ctl / "flight.csv")
+            if not target_drawn:
+                axes[0].plot(d["t_s"], d["target_vn_mps"], "k--", lw=1, label="target")
+                axes[1].plot(d["t_s"], d["target_ve_mps"], "k--", lw=1, label="target")
+                target_drawn = True
+            axes[0].plot(d["t_s"], d["vn_mps"], color=colors[ctl], lw=1.2, label=LABELS[ctl])
+            axes[1].plot(d["t_s"], d["ve_mps"], color=colors[ctl], lw=1.2, label=LABELS[ctl])
+            axes[2].plot(d["t_s"], np.degrees(np.hypot(d["roll_rad"], d["pitch_rad"])), color=colors[ctl], lw=1,
+                         label=LABELS[ctl])
+        axes[0].set_ylabel("north velocity (m/s)")
+        axes[1].set_ylabel("east velocity (m/s)")
+        axes[2].set_ylabel("tilt (deg)")
+        axes[2].set_xlabel("mission time (s, PX4 clock)")
+        axes[0].legend(loc="upper right", fontsize=8)
+        axes[0].set_title(f"PX4 SIH hexacopter, {mass:g} kg: velocity tracking")
+        for ax in axes:
+            ax.grid(alpha=0.3)
+        fig.tight_layout()
+        fig.savefig(spec.out_dir / f"velocity_{mass_key(mass)}.png", dpi=110)
+        plt.close(fig)
+    fig, axes = plt.subplots(2, 3, figsize=(12, 6.5))
+    width = 0.8 / max(1, len(spec.masses_kg))
+    x = np.arange(len(spec.controllers))
+    for ax, (key, label, title) in zip(axes.ravel(), FIGURES):
+        for i, mass in enumerate(spec.masses_kg):
+            vals = [results["runs"][mass_key(mass)][c][key] for c in spec.controllers]
+            ax.bar(x + (i - (len(spec.masses_kg) - 1) / 2) * width, vals, width, label=f"{mass:g} kg")
+        ax.set_xticks(x, [c if c != "rmismc" else "RM-ISMC" for c in spec.controllers])
+        ax.set_title(title, fontsize=9)
+        ax.set_ylabel(label)
+        ax.grid(axis="y", alpha=0.3)
+    axes[0, 0].legend(fontsize=8)
+    fig.suptitle("PX4 SIH: RM-ISMC vs PID vs PX4 velocity control, nominal and +81.5 % payload")
+    fig.tight_layout()
+    fig.savefig(spec.out_dir / "figures.png", dpi=110)
+    plt.close(fig)

@@ -1,0 +1,59 @@
+"""The paper's pipeline on the real PX4: excitation flight -> the ULog PX4 wrote -> `flightctl identify`
+-> design (c raised per the authority check) -> the 5 m/s step test flown with the designed gains.
+
+One PX4 start for both flights (flightctl takes off again after PX4 disarmed).
+"""
+
+from __future__ import annotations
+
+import re
+
+from flightctl.px4 import missions, pipeline
+from flightctl.run_metrics import flight_metrics
+
+from .conftest import GAINS
+
+PAPER_C = 1.6  # the paper's switching gain: too little authority against SIH's drag
+
+
+def test_identify_px4_ulog_design_and_fly(px4, fly, tmp_path):
+    # base tunables: the vehicle's gains file with the paper's c, so the design step has work to do
+    base = tmp_path / "base.toml"
+    base.write_text(re.sub(r"(?m)^c\s*=.*$", f"c = {PAPER_C}", GAINS.read_text(encoding="utf-8"), count=1))
+
+    ulog, summary = pipeline.fly_excitation(px4, tmp_path, base)
+    assert ulog.stat().st_size > 1_000_000
+    designed = tmp_path / "designed.toml"
+    doc = pipeline.identify(ulog, base, designed, mass_kg=1.0, plot=tmp_path / "ident.png")
+    model = doc["model"]
+    print("identified on PX4 SIH:", {k: round(v, 4) for k, v in model.items()})
+    for ax in doc["axes"]:
+        a, v = ax["attitude"], ax["velocity"]
+        print(f"axis {ax['axis']}: K {a['k_att']:.3f} T {a['t_att_s']:.3f} s R2 {a['quality']['r2']:.3f};"
+              f" delay fit tau {ax['attitude_with_delay']['delay_s']:.3f} s; drag {v['drag_per_s']:.3f} 1/s"
+              f" R2 {v['quality']['r2']:.3f}")
+        assert a["quality"]["r2"] > 0.85
+        assert 0.85 < a["k_att"] < 1.25 and 0.15 < a["t_att_s"] < 0.45
+        assert v is not None and v["quality"]["r2"] > 0.8
+        # SIH: linear drag 1.0 N/(m/s) on 1.0 kg
+        assert 0.75 < v["drag_per_s"] < 1.3
+    assert (tmp_path / "ident.png").stat().st_size > 10_000
+
+    design = pipeline.raise_c_for_authority(designed)
+    print("design:", design)
+    assert not design["ok_before"], "the paper's c should not hold 5 m/s against this drag"
+    assert design["c_after"] >= design["suggested_c"] and design["ok_after"]
+
+    # the step test on the same PX4 with the designed gains
+    mission = missions.write({"name": "steps", "segment": missions.STEPS["segment"][:3] + [
+        {"kind": "hold", "duration_s": 4.0}]}, tmp_path / "steps.toml")
+    flight = fly(px4, tmp_path / "rec", "--mission", str(mission), gains=designed)
+    assert flight.wait(timeout_s=150) == 0, flight.stderr[-2000:]
+    m = flight_metrics(flight.record / "flight.csv")
+    north, east = m["steps"][0], m["steps"][2]
+    print("designed gains on PX4:", [(s["target_ned_mps"], round(s["t90_s"], 2), round(s["steady_rms_mps"], 3))
+                                     for s in m["steps"]])
+    for step in (north, east):
+        assert step["step_mps"] > 4.5 and step["t90_s"] < 5.0, step
+        assert step["steady_rms_mps"] < 0.3, step
+    assert m["altitude_max_dev_m"] < 0.5
