@@ -52,7 +52,7 @@ def bench_server(sim_s: float = 60.0, gcs: bool = True) -> dict:
     opts = SitlOptions(speed=math.inf, bind_host="127.0.0.1", offboard_local_port=ports[0],
                        offboard_remote_port=ports[1], gcs_local_port=ports[2],
                        gcs_remote_port=ports[3] if gcs else None, duration_s=sim_s,
-                       quiet=True)
+                       quiet=True, announce=False)
     server = SitlServer(opts)
     server.ap.run_for(1.0)
     server.ap.arm()
