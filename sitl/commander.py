@@ -137,6 +137,9 @@ class Autopilot:
         for _ in range(n):
             self.step()
 
+    def run_until(self, t_end_s: float) -> None:
+        self.run_for(max(t_end_s - self.t_s, 0.0))
+
     def _say(self, severity: int, text: str) -> None:
         self.messages.append((severity, text))
         del self.messages[:-20]      # bounded: a peer that never reads cannot grow it
