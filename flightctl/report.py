@@ -115,7 +115,9 @@ def position_error_stats(run: dict) -> dict:
     """Horizontal distance from the take-over point (hover missions)."""
     d = run["rows"]
     dist = np.hypot(d["x_m"] - d["x_m"][0], d["y_m"] - d["y_m"][0])
-    return {"max_m": float(np.max(dist)), "mean_m": float(np.mean(dist)), "p95_m": float(np.percentile(dist, 95))}
+    settled = dist[d["t_s"] >= 10.0]  # after the hand-over transient
+    return {"max_m": float(np.max(dist)), "mean_m": float(np.mean(dist)), "p95_m": float(np.percentile(dist, 95)),
+            "max_after_10s_m": float(np.max(settled)) if settled.size else math.nan}
 
 
 def table4(runs: list[dict]) -> dict:
@@ -174,11 +176,13 @@ def write_report(run_dirs: list[Path], out_dir: Path, title: str = "flightctl fl
                "signed mean and variance on the mission's main axis.", ""]
     hover = [r for r in runs if r["mission"] == "hover" and "error" not in r["metrics"]]
     if hover:
-        md += ["## Hover: distance from the point", "", "| run | max (m) | mean (m) | p95 (m) |", "|---|---|---|---|"]
+        md += ["## Hover: distance from the take-over point", "",
+               "| run | max (m) | max after the first 10 s (m) | mean (m) | p95 (m) |", "|---|---|---|---|---|"]
         for r in hover:
             s = position_error_stats(r)
             r["position"] = s
-            md.append(f"| {r['label']} | {s['max_m']:.3f} | {s['mean_m']:.3f} | {s['p95_m']:.3f} |")
+            md.append(f"| {r['label']} | {s['max_m']:.3f} | {s['max_after_10s_m']:.3f} | {s['mean_m']:.3f} | "
+                      f"{s['p95_m']:.3f} |")
         md.append("")
     md += ["## Steps", "", "| run | target (N, E) | t90 (s) | overshoot (m/s) | steady RMS (m/s) |", "|---|---|---|---|---|"]
     for run in runs:

@@ -23,9 +23,10 @@ class RmIsmcAxisTick:
     (``x_post`` the posterior estimate, ``x`` the prior for the next tick, ``x_m``, ``sigma``, ``u_unlimited_rad``, ``e_i``) for the flight record.
     """
 
-    __slots__ = ("_k", "x", "x_post", "x_m", "e_i", "sigma", "u_unlimited_rad", "v_ref_mps")
+    __slots__ = ("_k", "_design", "x", "x_post", "x_m", "e_i", "sigma", "u_unlimited_rad", "v_ref_mps")
 
     def __init__(self, design):
+        self._design = design
         d, ref, srf, m = design.discrete, design.reference, design.surface, design.kalman_m
         phi, gam = d.phi.tolist(), d.gamma[:, 0].tolist()
         phm, gmm = ref.phi_m.tolist(), ref.gamma_m[:, 0].tolist()
@@ -49,6 +50,14 @@ class RmIsmcAxisTick:
         self.sigma = 0.0
         self.u_unlimited_rad = 0.0
         self.v_ref_mps = 0.0
+
+    def hold_output(self, u_rad: float) -> None:
+        """Preload the integral so that the next command continues ``u_rad`` (bumpless)."""
+        from flightctl.control.ismc import integral_for_output
+
+        ref, srf = self._design.reference, self._design.surface
+        self.e_i = integral_for_output(u_rad, self.x[:3], self.x_m, self.x_m[2], srf.s, srf.s_as, srf.sb, ref.k1,
+                                       ref.k2, srf.c, srf.delta)
 
     def tick(self, theta_meas_rad: float, v_meas_mps: float, target_mps: float,
              v_valid: bool = True, predict: bool = True) -> float:

@@ -22,6 +22,23 @@ from flightctl.control.base import AxisCommand, clip, integrate_unless_winding
 from flightctl.control.reference_model import ReferenceModelState
 
 
+def integral_for_output(u_rad: float, x3, x_m, r_mps: float, s, s_as, sb: float, k1: float, k2, c: float,
+                        delta: float) -> float:
+    """The error integral e_i that makes eq. (23) output ``u_rad`` now (bumpless transfer).
+
+    Taking over a vehicle that already holds an attitude (e.g. against wind), the integral
+    starts where the law reproduces that attitude instead of at zero: from
+    ``u = u_eq - (c / S B_s) f(sigma)`` solve ``f``, invert ``f = sigma / (|sigma| + delta)``
+    (limited to |f| <= 0.95), then ``e_i = (sigma - S_{1:3} e) / s_3``.
+    """
+    x3, x_m, s, s_as, k2 = (np.asarray(v, dtype=float) for v in (x3, x_m, s, s_as, k2))
+    e = x3 - x_m
+    u_eq = -float(s_as[:3] @ e) / sb + float(k2 @ x3) + k1 * r_mps
+    f = min(max((u_eq - u_rad) * sb / c, -0.95), 0.95)
+    sigma = delta * f / (1.0 - abs(f))
+    return (sigma - float(s[:3] @ e)) / float(s[3])
+
+
 class RmIsmc:
     """One horizontal axis of RM-ISMC; state is the reference model and the error integral."""
 
@@ -56,6 +73,11 @@ class RmIsmc:
     def reset(self, x_m0: np.ndarray | None = None) -> None:
         self.reference.reset(x_m0)
         self.e_i = 0.0
+
+    def hold_output(self, u_rad: float, estimate: np.ndarray) -> None:
+        """Preload the integral so that the next command continues ``u_rad`` (bumpless)."""
+        self.e_i = integral_for_output(u_rad, estimate[:3], self.reference.x, float(self.reference.x[2]), self.s,
+                                       self.s_as, self.sb, self.k1, self.k2, self.c, self.delta)
 
     def step(self, estimate: np.ndarray, target_mps: float, v_meas_mps: float | None = None) -> AxisCommand:
         """``estimate`` = [theta, a, v, v_d]; ``v_meas_mps`` the measured (delayed) velocity

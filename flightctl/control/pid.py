@@ -30,6 +30,11 @@ class VelocityPid:
         self.integral = 0.0
         self._last_error = None
 
+    def hold_output(self, u_rad: float, estimate: np.ndarray) -> None:
+        """Preload the integral so that, at zero error, the command continues ``u_rad``."""
+        if self.ki:
+            self.integral = (u_rad - self.kd * float(estimate[1]) * self.derivative_on_measurement) / self.ki
+
     def step(self, estimate: np.ndarray, target_mps: float, v_meas_mps: float | None = None) -> AxisCommand:
         v, a = float(estimate[2]), float(estimate[1])
         error = v - target_mps

@@ -74,6 +74,8 @@ class FlyOptions:
     #                                    vehicles wait for us; a starved CPU is not a lost link)
     stall_s: float = 0.1
     prime_s: float = 1.0
+    settle_speed_mps: float = 0.3  # hand-over waits for the autopilot's hold to be this calm for 1 s
+    settle_timeout_s: float = 10.0  # ... or this long (vehicle time), whichever first
     failsafe_level_s: float = 1.0
     tilt_saturated_s: float = 3.0
     divergence_mps: float = 3.0
@@ -545,6 +547,17 @@ class FlightApp:
         t0 = self._now()
         await self._wait(lambda: self.stats["sent"] > 0 and self._now() - t0 >= self.opt.prime_s, 30.0,
                          "setpoints to stream")
+        # like a pilot, take over a settled hover: the autopilot's hold may still be braking
+        # after take-off (or fighting a gust); give it up to settle_timeout_s
+        settled_since = None
+        t_end = self._now() + self.opt.settle_timeout_s
+        while self._now() < t_end and not self._stop.is_set():
+            p = self.tm.position
+            calm = p is not None and math.hypot(p.vn_mps, p.ve_mps) < self.opt.settle_speed_mps
+            settled_since = (settled_since if settled_since is not None else self._now()) if calm else None
+            if settled_since is not None and self._now() - settled_since >= 1.0:
+                break
+            await asyncio.sleep(0.01)
         self._enter(State.ENTER_OFFBOARD)
         if not await self._set_mode("OFFBOARD", self.opt.offboard_timeout_s):
             reason = self.tm.statustext[-1] if self.tm.statustext else "no reason given"

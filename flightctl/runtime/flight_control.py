@@ -64,18 +64,24 @@ class AxisLoop:
         self.v_ref_mps = 0.0
         self.estimate = (0.0, 0.0, 0.0, 0.0)
 
-    def reset(self, theta_rad: float = 0.0, v_mps: float = 0.0) -> None:
-        """Start the estimate at the current state (no transient at offboard entry)."""
+    def reset(self, theta_rad: float = 0.0, v_mps: float = 0.0, k_att: float = 1.0) -> None:
+        """Start at the current state: the estimate, the reference model at the vehicle's
+        velocity, and the integral so that the first command keeps the attitude the
+        autopilot was holding (bumpless transfer: no jolt when taking over in wind)."""
         x0 = [theta_rad, 0.0, v_mps, v_mps]
+        u_now = theta_rad / k_att
         if self._fast:
             self._fast.reset()
             self._fast.x = list(x0)
             self._fast.x_m = [0.0, 0.0, v_mps]  # the reference starts where the vehicle is
+            self._fast.hold_output(u_now)
         else:
             self._kf.reset(np.array(x0))
             self._ctl.reset()
             if hasattr(self._ctl, "reference"):
                 self._ctl.reference.reset(np.array([0.0, 0.0, v_mps]))
+            if hasattr(self._ctl, "hold_output"):
+                self._ctl.hold_output(u_now, np.array(x0))
 
     def tick(self, theta_rad: float, v_meas_mps: float, v_valid: bool, target_mps: float) -> float:
         if self._fast:
@@ -164,8 +170,9 @@ class FlightControl:
         c, s = math.cos(inp.yaw_rad), math.sin(inp.yaw_rad)
         v_fwd = c * inp.vn_mps + s * inp.ve_mps
         v_right = -s * inp.vn_mps + c * inp.ve_mps
-        self.forward.reset(-inp.pitch_rad, v_fwd)
-        self.right.reset(inp.roll_rad, v_right)
+        k_att = self.design.gains.model.k_att
+        self.forward.reset(-inp.pitch_rad, v_fwd, k_att)
+        self.right.reset(inp.roll_rad, v_right, k_att)
         self.yaw_hold_rad = inp.yaw_rad
         self.z_hold_m = inp.z_m
         self._vz_integral = 0.0
