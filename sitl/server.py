@@ -33,6 +33,7 @@ from .vehicle import Vehicle
 
 COMPONENT_ID = 1
 FREE_RUN_CHUNK_S = 0.01
+LOCKSTEP_RESEND_S = 0.05         # wall: repeat the batch terminator while waiting for a reply
 
 # MAV_SYS_STATUS_SENSOR bits reported present + enabled + healthy (what MAVSDK checks)
 SENSOR_BITS = (
@@ -82,6 +83,7 @@ class SitlOptions:
     lockstep: bool = False
     lockstep_period_s: float = 0.02
     lockstep_timeout_s: float = 0.2
+    lockstep_start_timeout_s: float = 1.0   # wall: how long t = 0 waits for a first setpoint
     bind_host: str = "0.0.0.0"
     remote_host: str = "127.0.0.1"
     offboard_local_port: int | None = None  # default 14580 + N
@@ -200,7 +202,7 @@ class SitlServer:
         total.update(self.counters)
         return {k: int(total[k]) for k in (*DROP_COUNTERS, "rx_messages", "rx_datagrams",
                                            "tx_packets", "lockstep_steps", "lockstep_timeouts",
-                                           "lockstep_stale")}
+                                           "lockstep_stale", "lockstep_resends")}
 
     def stop(self) -> None:
         self.stop_event.set()
@@ -236,6 +238,13 @@ class SitlServer:
                   f"speed {'max' if math.isinf(speed) else speed}, "
                   f"lockstep {'on' if o.lockstep else 'off'}", flush=True)
         wait_started = time.monotonic()
+        starting = False
+        if o.lockstep:
+            # locked from t = 0: a client that answers from the first batch gets a run that
+            # depends only on the seed and its own setpoints (reproducible)
+            self.lockstep_engaged = starting = True
+            self._end_batch()
+        last_resend = wait_started
         while not self.stop_event.is_set():
             if o.duration_s is not None and self.t_s >= o.duration_s - 1e-9:
                 break
@@ -243,19 +252,28 @@ class SitlServer:
             if o.lockstep and self.lockstep_engaged:
                 if self._sp_since_step:
                     self._sp_since_step = False
+                    starting = False
                     self._advance(o.lockstep_period_s)
                     self._end_batch()
                     self.counters["lockstep_steps"] += 1
-                    wait_started = time.monotonic()
+                    wait_started = last_resend = time.monotonic()
                     continue
-                remaining = wait_started + o.lockstep_timeout_s - time.monotonic()
+                now = time.monotonic()
+                limit = o.lockstep_start_timeout_s if starting else o.lockstep_timeout_s
+                remaining = wait_started + limit - now
                 if remaining <= 0.0:
                     # dead or slow client: free-run so sim-time failsafes still happen
-                    self.lockstep_engaged = False
+                    self.lockstep_engaged = starting = False
                     self.counters["lockstep_timeouts"] += 1
                     anchor_wall, anchor_sim = time.monotonic(), self.t_s
-                else:
-                    wait_readable(self.links, remaining)
+                    continue
+                if now - last_resend >= LOCKSTEP_RESEND_S:
+                    # the batch terminator (or the reply) may have been lost: say it again;
+                    # a duplicate reply is stale and does not release a second step
+                    last_resend = now
+                    self._end_batch(with_heartbeat=starting)
+                    self.counters["lockstep_resends"] += 1
+                wait_readable(self.links, min(remaining, LOCKSTEP_RESEND_S))
                 continue
             # free run at `speed`
             if o.lockstep and self._sp_since_step:
@@ -290,10 +308,12 @@ class SitlServer:
         self._flush_statustext()
         self._report_drops()
 
-    def _end_batch(self) -> None:
+    def _end_batch(self, with_heartbeat: bool = False) -> None:
         """Lockstep batch terminator: SYSTEM_TIME with time_boot_ms = the step's end."""
         self._batch_ms = self._boot_ms()
         for link in self.links:
+            if with_heartbeat:         # waiting at t = 0: let a late client discover us
+                link.send(self.encode(link.mav, "HEARTBEAT"))
             link.send_msg(link.mav.system_time_encode(0, self._boot_ms()))
 
     def _service(self) -> None:

@@ -241,3 +241,36 @@ def test_hostile_input_never_crashes_the_simulation(inproc_server, batch):
     s = srv.v.state
     assert all(math.isfinite(x) for x in (*s.pos_ned_m, *s.vel_ned_mps, *s.q))
     assert srv.v.state.pos_ned_m[2] <= 0.0
+
+
+def _scripted_flight(sitl_factory, seed: int) -> list:
+    """Takeoff, a 10 deg roll in OFFBOARD, all in lockstep; returns every LOCAL_POSITION_NED."""
+    from sitl.client import LockstepClient
+    sitl = sitl_factory(speed="max", lockstep=True, gcs=False, seed=seed, lockstep_timeout_s=3.0,
+                        extra_args=["--gust", "1.0", "--wind", "3"])
+    track = []
+    with LockstepClient(sitl.client_port) as c:
+        c.wait_connected()
+
+        def record(cl):
+            p = cl.last.get("LOCAL_POSITION_NED")
+            if p is not None and (not track or track[-1][0] != p.time_boot_ms):
+                track.append((p.time_boot_ms, p.x, p.y, p.z, p.vx, p.vy))
+        c.run_for(1.2, record)
+        c.set_param("MIS_TAKEOFF_ALT", 4.0)
+        assert c.arm() == 0 and c.takeoff() == 0
+        c.run_for(7.0, record)
+        c.attitude_setpoint(math.radians(10.0), 0.0, 0.0, 0.31)
+        assert c.set_mode("OFFBOARD") == 0
+        c.run_for(2.0, record)
+    return track
+
+
+@pytest.mark.sitl
+def test_lockstep_runs_are_reproducible_from_the_seed(sitl_factory):
+    a = _scripted_flight(sitl_factory, seed=11)
+    b = _scripted_flight(sitl_factory, seed=11)
+    c = _scripted_flight(sitl_factory, seed=12)
+    assert len(a) > 200 and a[0][0] < 100          # locked from t = 0
+    assert a == b                                  # bit-identical telemetry, same seed
+    assert a != c                                  # another seed: other noise and gusts
