@@ -173,11 +173,21 @@ def attitude_target(mav, time_boot_ms: int, target_system: int, roll_rad: float,
 
 
 def velocity_target(mav, time_boot_ms: int, target_system: int, vn_mps: float, ve_mps: float, vd_mps: float,
-                    yaw_rad: float) -> bytes:
-    """SET_POSITION_TARGET_LOCAL_NED bytes with velocity and yaw only (PX4's own velocity loop)."""
-    mask = 0b0000_1001_1100_0111  # ignore position, acceleration and yaw rate
+                    yaw_rad: float, z_m: float | None = None) -> bytes:
+    """SET_POSITION_TARGET_LOCAL_NED bytes with velocity and yaw only (PX4's own velocity loop).
+
+    With ``z_m``: horizontal velocity plus an altitude (NED z) to hold, vertical velocity ignored;
+    PX4 then holds altitude with its own position loop, as it does for flightctl's attitude
+    setpoints' altitude hold (a velocity-only vz = 0 lets the altitude drift).
+    """
+    if z_m is None:
+        mask = 0b0000_1001_1100_0111  # ignore position, acceleration and yaw rate
+        z = 0.0
+    else:
+        mask = 0b0000_1001_1110_0011  # ignore x, y, vz, acceleration and yaw rate
+        z = float(z_m)
     msg = mav.set_position_target_local_ned_encode(int(time_boot_ms) & 0xFFFFFFFF, target_system, 1,
-                                                   MAV.MAV_FRAME_LOCAL_NED, mask, 0, 0, 0,
+                                                   MAV.MAV_FRAME_LOCAL_NED, mask, 0, 0, z,
                                                    vn_mps, ve_mps, vd_mps, 0, 0, 0, yaw_rad, 0)
     return msg.pack(mav)
 

@@ -147,6 +147,8 @@ class FlightApp:
         self._failsafe_since: float | None = None
         self._stale_events = 0
         self._handed_to_pilot = False
+        self._mode_acked: tuple[str, float] | None = None  # (mode, wall time) of the last accepted change
+        self._held_attitude: tuple[float, float] | None = None  # what we ask for while the switch is pending
         self.stats = {"ticks": 0, "sent": 0, "overruns": 0, "dropped_stale_setpoints": 0, "stale_events": 0,
                       "recovered_ticks": 0,
                       "lateness_s": collections.deque(maxlen=3000)}
@@ -229,6 +231,9 @@ class FlightApp:
         return self.tm.system_id or 1
 
     def _mode(self) -> str:
+        """The vehicle's mode: its last heartbeat, unless an accepted mode change is newer."""
+        if self._mode_acked is not None and self.tm.heartbeat_wall_s <= self._mode_acked[1]:
+            return self._mode_acked[0]
         return self.tm.heartbeat.mode if self.tm.heartbeat else ""
 
     async def _command(self, command: int, *params: float, timeout_s: float = 1.0, retries: int = 3) -> int | None:
@@ -245,12 +250,17 @@ class FlightApp:
                 await asyncio.sleep(0.01)
         return None
 
-    async def _set_mode(self, mode: str, timeout_s: float = 3.0) -> bool:
+    async def _set_mode(self, mode: str, timeout_s: float = 3.0, trust_ack: bool = False) -> bool:
+        """Request a PX4 mode; True once the heartbeat shows it (or, with ``trust_ack``, once
+        the autopilot accepted it: its heartbeat may come up to a second later)."""
         custom = codec.px4_custom_mode(mode)
         t_end = self.clock() + timeout_s
         while self.clock() < t_end:
             result = await self._command(MAV.MAV_CMD_DO_SET_MODE, MAV.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
                                          (custom >> 16) & 0xFF, (custom >> 24) & 0xFF, timeout_s=0.5, retries=1)
+            if trust_ack and result == MAV.MAV_RESULT_ACCEPTED:
+                self._mode_acked = (mode, self.clock())
+                return True
             # the heartbeat, not the ack, is the truth about the mode
             for _ in range(50):
                 if self._mode() == mode:
@@ -327,13 +337,21 @@ class FlightApp:
                 out = self.fc.tick(inp)
                 if not self.opt.velocity_command:  # with --px4-velocity our attitude output is not flown:
                     self._check_health(inp, out)   # its tilt limit and estimate say nothing about the vehicle
-            elif state in STREAMING:
-                if state is not State.FAILSAFE_LEVEL:
-                    self.fc.engage(inp)  # follow the vehicle until we take over
-                    if self.tm.autopilot_thrust is not None and self.opt.hover_thrust is None and self._mode() == "AUTO.LOITER":
-                        # while the autopilot holds, its collective is the hover thrust (PX4's estimate)
-                        self.fc.set_hover_thrust(0.9 * self.fc.hover_thrust_initial + 0.1 * self.tm.autopilot_thrust)
+            elif state is State.FAILSAFE_LEVEL:
                 out = self.fc.level_hold(inp)
+            elif state is State.ENTER_OFFBOARD:
+                # the switch may take effect any tick now: keep asking for the attitude the
+                # vehicle had when we asked for it (following the measured attitude would decay it)
+                if self._held_attitude is None:
+                    self._held_attitude = (inp.roll_rad, inp.pitch_rad)
+                self.fc.engage(inp)
+                out = self.fc.hold_attitude(inp, *self._held_attitude)
+            elif state in STREAMING:
+                self.fc.engage(inp)  # follow the vehicle until we take over
+                if self.tm.autopilot_thrust is not None and self.opt.hover_thrust is None and self._mode() == "AUTO.LOITER":
+                    # while the autopilot holds, its collective is the hover thrust (PX4's estimate)
+                    self.fc.set_hover_thrust(0.9 * self.fc.hover_thrust_initial + 0.1 * self.tm.autopilot_thrust)
+                out = self.fc.hold_attitude(inp, inp.roll_rad, inp.pitch_rad)
             if out is not None and self.state in STREAMING:
                 if self.clock() - wall_now > self.opt.stall_s:
                     self.stats["dropped_stale_setpoints"] += 1  # never send a setpoint from the past
@@ -341,7 +359,8 @@ class FlightApp:
                     ms = int(self.tm.vehicle_time_s * 1000)
                     if self.opt.velocity_command and state is State.MISSION:
                         self._send(codec.velocity_target(self.link.mav, ms, self._target(), inp.target_vn_mps,
-                                                         inp.target_ve_mps, 0.0, self.fc.yaw_hold_rad))
+                                                         inp.target_ve_mps, 0.0, self.fc.yaw_hold_rad,
+                                                         z_m=self.fc.z_hold_m))
                     else:
                         self._send(codec.attitude_target(self.link.mav, ms, self._target(), out.roll_sp_rad,
                                                          out.pitch_sp_rad, out.yaw_sp_rad, out.thrust_norm))
@@ -559,7 +578,7 @@ class FlightApp:
                 break
             await asyncio.sleep(0.01)
         self._enter(State.ENTER_OFFBOARD)
-        if not await self._set_mode("OFFBOARD", self.opt.offboard_timeout_s):
+        if not await self._set_mode("OFFBOARD", self.opt.offboard_timeout_s, trust_ack=True):
             reason = self.tm.statustext[-1] if self.tm.statustext else "no reason given"
             raise FlightAbort(f"the vehicle did not enter OFFBOARD ({reason})")
         self._enter(State.MISSION)
