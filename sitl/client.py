@@ -2,8 +2,9 @@
 
 It implements the client side of the lockstep protocol in sitl/README.md: bind the port the
 SITL sends to, and after every batch terminator (SYSTEM_TIME) send exactly one setpoint stamped
-with the vehicle's time_boot_ms. Commands are sent in between; their COMMAND_ACKs are collected
-while the setpoint stream continues, so the vehicle's simulated time keeps moving.
+with the vehicle's time_boot_ms. Commands and parameter writes go out right before that
+setpoint, so the SITL applies them before the next step (deterministic timing); their
+COMMAND_ACKs are collected while the setpoint stream continues.
 """
 
 from __future__ import annotations
@@ -35,6 +36,7 @@ class LockstepClient:
         self.setpoint = ("attitude", (1.0, 0.0, 0.0, 0.0), 0.0)
         self.batches = 0
         self.streaming = True
+        self._pending: list = []       # commands go out just before the next setpoint
 
     def close(self) -> None:
         self.sock.close()
@@ -83,9 +85,20 @@ class LockstepClient:
             self.params[m.param_id] = m.param_value
         return t == "SYSTEM_TIME"
 
+    def queue(self, msg) -> None:
+        """Send msg just before the next setpoint, so the SITL applies it before the next step
+        (deterministic timing in lockstep); at once when not streaming."""
+        if self.streaming:
+            self._pending.append(msg)
+        else:
+            self.send(msg)
+
     def _send_setpoint(self) -> None:
         if not self.streaming:
             return
+        for m in self._pending:
+            self.send(m)
+        self._pending.clear()
         sp = self.setpoint
         ms = self.time_boot_ms
         if sp[0] == "attitude":
@@ -145,7 +158,7 @@ class LockstepClient:
         """COMMAND_LONG; keeps stepping until its ACK arrives; returns MAV_RESULT or None."""
         p = list(params) + [0.0] * (7 - len(params))
         self.acks.pop(command, None)
-        self.send(self.mav.command_long_encode(self.target, 1, command, 0, *p))
+        self.queue(self.mav.command_long_encode(self.target, 1, command, 0, *p))
         self.wait_until(lambda c: command in c.acks, timeout_sim_s)
         return self.acks.get(command)
 
@@ -157,8 +170,8 @@ class LockstepClient:
         return self.command(MAV.MAV_CMD_DO_SET_MODE, 1.0, (cm >> 16) & 0xFF, (cm >> 24) & 0xFF)
 
     def set_param(self, name: str, value: float) -> None:
-        self.send(self.mav.param_set_encode(self.target, 1, name.encode(), value,
-                                            MAV.MAV_PARAM_TYPE_REAL32))
+        self.queue(self.mav.param_set_encode(self.target, 1, name.encode(), value,
+                                             MAV.MAV_PARAM_TYPE_REAL32))
         self.wait_until(lambda c: c.params.get(name) == value, 2.0)
 
     def takeoff(self) -> int | None:

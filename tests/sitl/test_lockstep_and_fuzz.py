@@ -249,21 +249,23 @@ def _scripted_flight(sitl_factory, seed: int) -> list:
     sitl = sitl_factory(speed="max", lockstep=True, gcs=False, seed=seed, lockstep_timeout_s=3.0,
                         extra_args=["--gust", "1.0", "--wind", "3"])
     track = []
-    with LockstepClient(sitl.client_port) as c:
-        c.wait_connected()
 
-        def record(cl):
-            p = cl.last.get("LOCAL_POSITION_NED")
-            if p is not None and (not track or track[-1][0] != p.time_boot_ms):
-                track.append((p.time_boot_ms, p.x, p.y, p.z, p.vx, p.vy))
-        c.run_for(1.2, record)
+    class Recording(LockstepClient):
+        def _on(self, m):
+            if m.get_type() == "LOCAL_POSITION_NED":
+                track.append((m.time_boot_ms, m.x, m.y, m.z, m.vx, m.vy))
+            return super()._on(m)
+
+    with Recording(sitl.client_port) as c:
+        c.wait_connected()
+        c.run_for(1.2)
         c.set_param("MIS_TAKEOFF_ALT", 4.0)
         assert c.arm() == 0 and c.takeoff() == 0
-        c.run_for(7.0, record)
+        c.run_for(7.0)
         c.attitude_setpoint(math.radians(10.0), 0.0, 0.0, 0.31)
         assert c.set_mode("OFFBOARD") == 0
-        c.run_for(2.0, record)
-    return track
+        c.run_for(2.0)
+    return sorted(set(track))
 
 
 @pytest.mark.sitl
