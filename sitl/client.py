@@ -122,7 +122,9 @@ class LockstepClient:
 
     # ------------------------------------------------------------------ stepping
     def step(self) -> int:
-        """Wait for the next batch (wall timeout), answer with the setpoint; returns time_boot_ms."""
+        """Wait for the next batch (wall timeout), answer with the setpoint.
+
+        Returns the batch's time_boot_ms."""
         deadline = time.monotonic() + self.wall_timeout_s
         while True:
             left = deadline - time.monotonic()

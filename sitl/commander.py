@@ -30,7 +30,6 @@ from __future__ import annotations
 import math
 from dataclasses import replace
 
-from . import quat
 from .params import ParamStore
 from .vehicle import Vehicle
 

@@ -267,7 +267,8 @@ def config_from_dict(data: dict, source: str = "<memory>") -> VehicleConfig:
             f"{source}: hover_thrust_estimator.thrust_range_norm: min must be < max")
     pc = sections["position_control"]
     if pc.thrust_min_norm >= pc.thrust_max_norm:
-        raise VehicleFileError(f"{source}: position_control.thrust_min_norm: must be < thrust_max_norm")
+        raise VehicleFileError(
+            f"{source}: position_control.thrust_min_norm: must be < thrust_max_norm")
     return VehicleConfig(**sections, source=source)
 
 

@@ -37,8 +37,8 @@ HEXA_X_LAYOUT: tuple[tuple[float, int], ...] = (
 
 def rotor_positions_m(arm_length_m: float) -> tuple[tuple[float, float], ...]:
     """Rotor hub (x, y) positions in the body frame, m."""
-    return tuple((arm_length_m * math.cos(math.radians(a)), arm_length_m * math.sin(math.radians(a)))
-                 for a, _ in HEXA_X_LAYOUT)
+    return tuple((arm_length_m * math.cos(math.radians(a)),
+                  arm_length_m * math.sin(math.radians(a))) for a, _ in HEXA_X_LAYOUT)
 
 
 def effectiveness_matrix(arm_length_m: float, torque_coeff_m: float) -> np.ndarray:
@@ -136,7 +136,7 @@ class MotorBank:
         return [wmax * math.sqrt(u) if u > 0.0 else 0.0 for u in command_norm]
 
     def set_geometry(self, rotor_xy_m: tuple, spins: tuple, cg_x_m: float, cg_y_m: float) -> None:
-        """Per-rotor torque arms about the CG for :meth:`step_wrench` (see dynamics.rotor_wrench)."""
+        """Per-rotor torque arms about the CG for :meth:`step_wrench` (dynamics.rotor_wrench)."""
         kq = self.torque_coeff_m
         self._arms = tuple((-(y - cg_y_m), x - cg_x_m, -s * kq)
                            for (x, y), s in zip(rotor_xy_m, spins))

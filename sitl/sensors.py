@@ -144,7 +144,8 @@ class Rtk:
         """Delay-compensated position (m) and velocity (m/s) estimate in NED."""
         p, v = self.pos_ned_m, self.vel_ned_mps
         tp, tv = self._true_pos_then, self._true_vel_then
-        return ((p[0] + pos_true[0] - tp[0], p[1] + pos_true[1] - tp[1], p[2] + pos_true[2] - tp[2]),
+        return ((p[0] + pos_true[0] - tp[0], p[1] + pos_true[1] - tp[1],
+                 p[2] + pos_true[2] - tp[2]),
                 (v[0] + vel_true[0] - tv[0], v[1] + vel_true[1] - tv[1], v[2] + vel_true[2] - tv[2]))
 
 

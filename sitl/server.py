@@ -22,7 +22,7 @@ import time
 from collections import Counter
 from dataclasses import dataclass, field
 
-from . import codec, quat
+from . import codec
 from .codec import MAV
 from .commander import Autopilot, custom_mode_of, mode_of_main_sub
 from .config import load_vehicle

@@ -12,7 +12,6 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from sitl import codec
-from sitl.codec import MAV
 from sitl.commander import custom_mode_of
 from sitl.runner import free_udp_ports
 from sitl.server import SitlOptions, SitlServer
