@@ -178,6 +178,13 @@ class FlightControl:
         self._vz_integral = 0.0
         self._last_roll_sp, self._last_pitch_sp = inp.roll_rad, inp.pitch_rad
 
+    def hold_attitude(self, inp: TickInput, roll_rad: float, pitch_rad: float) -> TickOutput:
+        """Before we take over: ask for the attitude the vehicle already has, so that whenever
+        the autopilot switches to OFFBOARD nothing changes for the vehicle (e.g. it keeps
+        leaning into the wind); the altitude loop runs as usual."""
+        thrust = self._thrust(inp, roll_rad, pitch_rad)
+        return TickOutput(roll_rad, pitch_rad, self.yaw_hold_rad, thrust, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, False)
+
     def level_hold(self, inp: TickInput) -> TickOutput:
         """Failsafe setpoint: wings level, held yaw, hover thrust with the altitude loop."""
         thrust = self._thrust(inp, 0.0, 0.0)
