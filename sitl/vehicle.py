@@ -104,6 +104,8 @@ class Vehicle:
         self.ground_time_s = 0.0
         self.pos_est_ned_m = (0.0, 0.0, 0.0)
         self.vel_est_ned_mps = (0.0, 0.0, 0.0)
+        self._euler_q = None
+        self._euler_est = (0.0, 0.0, 0.0)
 
     # ------------------------------------------------------------------ construction
     @classmethod
@@ -205,7 +207,12 @@ class Vehicle:
 
     @property
     def euler_est_rad(self) -> tuple:
-        return quat.to_euler(self.att_est.q)
+        """Roll, pitch, yaw (rad) of the attitude estimate (cached per estimator update)."""
+        q = self.att_est.q
+        if q is not self._euler_q:
+            self._euler_q = q
+            self._euler_est = quat.to_euler(q)
+        return self._euler_est
 
     @property
     def euler_true_rad(self) -> tuple:
