@@ -205,3 +205,20 @@ def test_sitl_thread_exposes_counters_in_process():
         assert d["rx_garbage"] >= 3 and d["rx_oversize"] == 1
     assert not sitl.thread.is_alive()
 
+
+
+def test_speed_factor_paces_simulated_time_against_the_wall(sitl_factory):
+    """--speed 5: simulated time runs five times faster than the wall (the one test that has
+    to look at the wall clock, because wall pacing is what it checks)."""
+    sitl = sitl_factory(speed=5.0, gcs=False)
+    with LockstepClient(sitl.client_port) as c:
+        c.wait_connected()
+        for m in c._recv(0.5):
+            c._on(m)
+        t0_ms, w0 = c.time_boot_ms, time.monotonic()
+        while time.monotonic() - w0 < 1.0:
+            for m in c._recv(0.05):
+                c._on(m)
+        ratio = (c.time_boot_ms - t0_ms) / 1000.0 / (time.monotonic() - w0)
+    print(f"\n--speed 5: {ratio:.2f} x real time")
+    assert 4.0 < ratio < 5.5
