@@ -54,25 +54,30 @@ class AttitudeController:
 
     def rate_control(self, rate_sp: tuple, rate: tuple, saturated: bool,
                      landed: bool) -> tuple[float, float, float]:
-        """Torque (N m) from the rate PID; see module doc."""
-        dt = self.dt_s
+        """Torque (N m) from the rate PID; see module doc. (Three axes written out: this runs
+        at the control rate and a Python loop over them costs more than the arithmetic.)"""
+        inv_dt = 1.0 / self.dt_s
         a = self.d_alpha
-        freeze = saturated or landed
-        filt, integ = self.rate_filt, self.integral_nm
-        tau = []
-        for i, (sp, w, kp, ki, kd, lim) in enumerate(zip(rate_sp, rate, self.kp, self.ki,
-                                                          self.kd, self.int_lim)):
-            e = sp - w
-            # one-pole low-pass of the measured rate; D acts on its change (not on e)
-            step = a * (w - filt[i])
-            filt[i] += step
-            if landed:
-                integ[i] = 0.0
-            elif not freeze:
-                v = integ[i] + ki * e * dt
-                integ[i] = lim if v > lim else (-lim if v < -lim else v)
-            tau.append(kp * e + integ[i] - kd * step / dt)
-        return tau[0], tau[1], tau[2]
+        f = self.rate_filt
+        i = self.integral_nm
+        kp, ki, kd = self.kp, self.ki, self.kd
+        ex, ey, ez = rate_sp[0] - rate[0], rate_sp[1] - rate[1], rate_sp[2] - rate[2]
+        # one-pole low-pass of the measured rate; the D term acts on its change (not on e)
+        sx, sy, sz = a * (rate[0] - f[0]), a * (rate[1] - f[1]), a * (rate[2] - f[2])
+        f[0] += sx
+        f[1] += sy
+        f[2] += sz
+        if landed:
+            i[0] = i[1] = i[2] = 0.0
+        elif not saturated:
+            dt = self.dt_s
+            lim = self.int_lim
+            for k, e in ((0, ex), (1, ey), (2, ez)):
+                v = i[k] + ki[k] * e * dt
+                i[k] = lim[k] if v > lim[k] else (-lim[k] if v < -lim[k] else v)
+        return (kp[0] * ex + i[0] - kd[0] * sx * inv_dt,
+                kp[1] * ey + i[1] - kd[1] * sy * inv_dt,
+                kp[2] * ez + i[2] - kd[2] * sz * inv_dt)
 
     def update(self, q: tuple, rate: tuple, q_sp: tuple, saturated: bool,
                landed: bool) -> tuple[float, float, float]:

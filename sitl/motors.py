@@ -67,6 +67,7 @@ class Mixer:
         self._yaw = tuple(float(v) for v in pinv[:, 2])
         self._thr = tuple(float(v) for v in pinv[:, 3])
         self._rp = tuple(zip(self._roll, self._pitch))
+        self._rpy = tuple(zip(self._roll, self._pitch, self._yaw))
         self.max_collective_n = 6.0 * max_thrust_n
         self.idle_norm = idle_norm
         self.saturated = False
@@ -77,6 +78,12 @@ class Mixer:
 
         ``thrust_norm`` is the mean motor command (collective / (6 T_max)).
         """
+        # fast path (almost every call in hover and cruise): nothing saturates
+        fast = [thrust_norm + r * tau_x_nm + p * tau_y_nm + y * tau_z_nm
+                for r, p, y in self._rpy]
+        if min(fast) >= self.idle_norm and max(fast) <= 1.0:
+            self.saturated = False
+            return fast
         rp = [r * tau_x_nm + p * tau_y_nm for r, p in self._rp]
         lo, hi = min(rp), max(rp)
         span = hi - lo
