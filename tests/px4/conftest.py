@@ -28,6 +28,7 @@ REPO = Path(__file__).resolve().parents[2]
 GAINS = REPO / "gains" / "px4_sih_hex.toml"
 INSTANCE = int(os.environ.get("FLIGHTCTL_PX4_INSTANCE", "3"))
 SPEED = float(os.environ.get("FLIGHTCTL_PX4_SPEED", "5"))
+MAX_TILT_RAD = 0.6  # the gains file's u_max_rad: 5 m/s at 1.0 kg against SIH's drag needs ~0.5 rad
 
 
 def pytest_collection_modifyitems(config, items):
@@ -91,7 +92,7 @@ class Fly:
     def __init__(self, px4: Px4Sitl, record: Path, *args: str, gains: Path = GAINS, takeoff: float | None = 5.0):
         self.record = record
         cmd = [sys.executable, "-m", "flightctl", "fly", "--connect", px4.offboard_url, "--gains", str(gains),
-               "--clock", "vehicle", "--record", str(record), "--no-live", *args]
+               "--clock", "vehicle", "--record", str(record), "--no-live", "--max-tilt", f"{MAX_TILT_RAD:g}", *args]
         if takeoff is not None:
             cmd += ["--takeoff", f"{takeoff:g}"]
         self.cmd = cmd

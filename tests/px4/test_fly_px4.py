@@ -19,6 +19,8 @@ from flightctl.px4.gcs import Gcs
 from flightctl.run_metrics import flight_metrics
 from flightctl.runtime.record import COLUMNS
 
+from .conftest import MAX_TILT_RAD
+
 
 def _mission_rows(rows):
     return [r for r in rows if r["state"] == "mission" and r["mode"] == "OFFBOARD" and r["sent"] == "1"]
@@ -69,7 +71,7 @@ def test_rmismc_steps_then_sigterm_hands_back(px4, fly, tmp_path):
         assert step["overshoot_mps"] < 0.6, step
         assert step["steady_rms_mps"] < 0.3, step
     assert m["altitude_max_dev_m"] < 0.5, m["altitude_max_dev_m"]
-    assert m["peak_tilt_rad"] <= 0.5 + 1e-3
+    assert m["peak_tilt_rad"] < MAX_TILT_RAD + 0.05  # measured attitude: the limit plus a little overshoot
     # PX4 sends LOCAL_POSITION_NED at ~30 Hz unless asked: we ask for 50 Hz, the rest is predicted
     fresh = [int(r["velocity_fresh"]) for r in mrows]
     age = [float(r["velocity_age_s"]) for r in mrows]

@@ -1,0 +1,71 @@
+"""The PX4 launcher's two sources, and what a real PX4 does right after boot.
+
+* ``FLIGHTCTL_PX4_SITL`` pointing at something unusable is refused with a one-line reason.
+* A PX4 build dir (the layout `make px4_sitl sihsim_hex` leaves in build/px4_sitl_default:
+  bin/px4, its command links, etc/), here assembled from the shared PX4's own files, is started
+  by our launcher, not by a script; and flown straight after boot, before PX4 says "Ready for
+  takeoff": PX4 refuses to arm until its estimator settles, flightctl retries with back-off.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+
+import pytest
+
+from flightctl.px4 import missions
+from flightctl.px4.gcs import Gcs
+from flightctl.px4.sitl import DEFAULT_START, ENV_VAR, Px4Sitl, Px4Source, locate
+
+from .conftest import INSTANCE, SPEED
+
+
+def test_override_that_is_not_px4_is_refused(tmp_path, monkeypatch):
+    monkeypatch.setenv(ENV_VAR, str(tmp_path))
+    source, why = locate()
+    assert source is None and ENV_VAR in why and "\n" not in why
+
+
+def _build_dir_from(script_source: Px4Source, dst):
+    """A PX4 SITL build-dir layout (bin/px4 + command links, etc/) from the start script's files."""
+    here = script_source.path.parent
+    if not (here / "bin" / "links.txt").exists():
+        pytest.skip(f"{here} has no bin/links.txt to build a PX4 build-dir layout from")
+    (dst / "bin").mkdir(parents=True)
+    shutil.copy(here / "bin" / "px4", dst / "bin" / "px4")
+    shutil.copy(here / "bin" / "px4-alias.sh", dst / "bin" / "px4-alias.sh")
+    for name in (here / "bin" / "links.txt").read_text().split():
+        os.symlink("px4", dst / "bin" / name)
+    os.symlink(here / "etc", dst / "etc")
+    return dst
+
+
+def test_build_dir_px4_arms_after_refusals(px4_source, fly, tmp_path, monkeypatch):
+    if px4_source.kind != "script":
+        pytest.skip("this test assembles a build dir from a start script's files")
+    build = _build_dir_from(px4_source, tmp_path / "build" / "px4_sitl_default")
+    monkeypatch.setenv(ENV_VAR, str(tmp_path))  # the PX4-Autopilot tree: build/px4_sitl_default inside
+    source, why = locate()
+    assert source == Px4Source("build", build), why
+    sitl = Px4Sitl(instance=INSTANCE, speed_factor=SPEED, source=source, run_dir=tmp_path / "run", wait_ready=False)
+    try:
+        sitl.start()
+        mission = missions.write({"name": "hover", "segment": [{"kind": "hold", "duration_s": 3.0}]},
+                                 tmp_path / "hover.toml")
+        flight = fly(sitl, tmp_path / "rec", "--mission", str(mission), "--no-land")
+        code = flight.wait(timeout_s=120)
+        assert code == 0, flight.stderr[-2000:]
+        refused = "arming refused" in flight.stderr
+        print(f"arming refused at least once right after boot: {refused}")
+        if refused:
+            assert "retrying in" in flight.stderr
+        gcs = Gcs(sitl.gcs_url, sitl.system_id)
+        try:
+            assert gcs.armed and gcs.mode == "AUTO.LOITER", (gcs.mode, gcs.armed)  # --no-land: PX4 holds
+        finally:
+            gcs.close()
+        assert "Ready for takeoff" in sitl.log_path.read_text(errors="replace")
+    finally:
+        sitl.stop()
+    assert not sitl.alive()
