@@ -72,6 +72,26 @@ def locate() -> tuple[Px4Source | None, str]:
     return None, f"no PX4 SITL: {DEFAULT_START} not found and {ENV_VAR} not set"
 
 
+def instance_free(instance: int) -> bool:
+    """No PX4 (or client) holds instance N's UDP ports: PX4's 14580+N and 18570+N, the client's 14540+N."""
+    import socket
+
+    for port in (14580 + instance, 18570 + instance, 14540 + instance):
+        sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        try:
+            sock.bind(("0.0.0.0", port))
+        except OSError:
+            return False
+        finally:
+            sock.close()
+    return True
+
+
+def free_instance(candidates=(3, 4, 5, 6)) -> int | None:
+    """The first PX4 instance of ``candidates`` whose ports are free (others may run PX4 at the same time)."""
+    return next((n for n in candidates if instance_free(n)), None)
+
+
 def ports(instance: int) -> dict[str, int]:
     return {"offboard": 14540 + instance, "gcs_local": 18570 + instance, "gcs_remote": 14550}
 

@@ -6,12 +6,13 @@ Runs whenever PX4 is found (see :func:`flightctl.px4.sitl.locate`): ``FLIGHTCTL_
 a PX4 that does not start or misbehaves FAILS the tests; elsewhere they are skipped with a
 one-line reason.
 
-Environment: ``FLIGHTCTL_PX4_INSTANCE`` (default 3; ports 14540+N, 18570+N), ``FLIGHTCTL_PX4_SPEED``
+Environment: ``FLIGHTCTL_PX4_INSTANCE`` (default: the first free of 3-6; ports 14540+N, 18570+N), ``FLIGHTCTL_PX4_SPEED``
 (PX4_SIM_SPEED_FACTOR, default 5). One PX4 at a time; each is stopped by its pid, always.
 """
 
 from __future__ import annotations
 
+import atexit
 import csv
 import os
 import signal
@@ -22,11 +23,13 @@ from pathlib import Path
 
 import pytest
 
-from flightctl.px4.sitl import ENV_VAR, Px4Error, Px4Sitl, locate
+from flightctl.px4.sitl import ENV_VAR, Px4Error, Px4Sitl, free_instance, locate
 
 REPO = Path(__file__).resolve().parents[2]
 GAINS = REPO / "gains" / "px4_sih_hex.toml"
-INSTANCE = int(os.environ.get("FLIGHTCTL_PX4_INSTANCE", "3"))
+# instance N: ports 14540+N, 14580+N, 18570+N. Default: the first free one of 3-6, so that a test run
+# never collides with someone else's PX4 (instance 0, or another test run on this machine)
+INSTANCE = int(os.environ["FLIGHTCTL_PX4_INSTANCE"]) if os.environ.get("FLIGHTCTL_PX4_INSTANCE") else None
 SPEED = float(os.environ.get("FLIGHTCTL_PX4_SPEED", "5"))
 MAX_TILT_RAD = 0.6  # the gains file's u_max_rad: 5 m/s at 1.0 kg against SIH's drag needs ~0.5 rad
 
@@ -51,10 +54,45 @@ def px4_source():
     return source
 
 
+def pick_instance() -> int:
+    if INSTANCE is not None:
+        return INSTANCE
+    n = free_instance((3, 4, 5, 6))
+    if n is None:
+        pytest.fail("PX4 instances 3-6 are all in use (ports 14540+N, 14580+N, 18570+N): other PX4s running?")
+    return n
+
+
+_RUNNING: list[Px4Sitl] = []
+
+
+def _stop_all() -> None:
+    for s in _RUNNING:
+        s.stop()
+
+
+def _on_sigterm(signum, frame) -> None:
+    # pytest killed by a timeout: stop our PX4s first (teardown would not run), then die as asked
+    _stop_all()
+    signal.signal(signum, signal.SIG_DFL)
+    os.kill(os.getpid(), signum)
+
+
+def _guard() -> None:
+    """PX4 runs detached (setsid): make sure it dies with this test process, however that ends."""
+    if not getattr(_guard, "done", False):
+        atexit.register(_stop_all)
+        if signal.getsignal(signal.SIGTERM) is signal.SIG_DFL:
+            signal.signal(signal.SIGTERM, _on_sigterm)
+        _guard.done = True
+
+
 def _start(source, tmp: Path, **kw) -> Px4Sitl:
-    kw.setdefault("instance", INSTANCE)
+    kw.setdefault("instance", pick_instance())
     kw.setdefault("speed_factor", SPEED)
+    _guard()
     sitl = Px4Sitl(source=source, run_dir=tmp, **kw)
+    _RUNNING.append(sitl)
     try:
         sitl.start()
     except Px4Error as exc:

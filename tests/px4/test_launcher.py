@@ -18,7 +18,7 @@ from flightctl.px4 import missions
 from flightctl.px4.gcs import Gcs
 from flightctl.px4.sitl import DEFAULT_START, ENV_VAR, Px4Sitl, Px4Source, locate
 
-from .conftest import INSTANCE, SPEED
+from .conftest import _RUNNING, SPEED, _guard, pick_instance
 
 
 def test_override_that_is_not_px4_is_refused(tmp_path, monkeypatch):
@@ -48,7 +48,9 @@ def test_build_dir_px4_arms_after_refusals(px4_source, fly, tmp_path, monkeypatc
     monkeypatch.setenv(ENV_VAR, str(tmp_path))  # the PX4-Autopilot tree: build/px4_sitl_default inside
     source, why = locate()
     assert source == Px4Source("build", build), why
-    sitl = Px4Sitl(instance=INSTANCE, speed_factor=SPEED, source=source, run_dir=tmp_path / "run", wait_ready=False)
+    sitl = Px4Sitl(instance=pick_instance(), speed_factor=SPEED, source=source, run_dir=tmp_path / "run", wait_ready=False)
+    _guard()
+    _RUNNING.append(sitl)
     try:
         sitl.start()
         mission = missions.write({"name": "hover", "segment": [{"kind": "hold", "duration_s": 3.0}]},
