@@ -32,7 +32,6 @@ PARAM_SPECS: dict[str, ParamSpec] = {
                                "data link lost"),
     "COM_DISARM_LAND": ParamSpec(2.0, -1.0, 20.0, "auto-disarm after landing (s, <0 off)"),
     "COM_DISARM_PRFLT": ParamSpec(10.0, -1.0, 60.0, "auto-disarm if no take-off (s, <0 off)"),
-    "COM_ARM_WO_GPS": ParamSpec(0.0, 0.0, 1.0, "unused, for ground stations that read it"),
     "MIS_TAKEOFF_ALT": ParamSpec(2.5, 0.5, 100.0, "take-off altitude above home (m)"),
     "RTL_RETURN_ALT": ParamSpec(30.0, 2.0, 150.0, "return altitude above home (m)"),
     "MPC_TKO_SPEED": ParamSpec(1.5, 0.1, 5.0, "take-off climb speed (m/s)"),
