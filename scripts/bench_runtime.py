@@ -62,6 +62,8 @@ def _fly(clock: str, speed: str, lockstep: bool, duration_s: float, busy: bool) 
     period = np.array([float(r["tick_period_s"]) for r in mission]) * 1e3
     latency = np.array([float(r["latency_s"]) for r in mission if r["latency_s"]]) * 1e3
     wall_t = np.array([float(r["wall_s"]) for r in mission])
+    veh_t = np.array([float(r["vehicle_time_s"]) for r in rows if r["vehicle_time_s"]])
+    all_wall = np.array([float(r["wall_s"]) for r in rows])
     cpu_s = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
     rate = (len(wall_t) - 1) / (wall_t[-1] - wall_t[0]) if len(wall_t) > 1 else 0.0
 
@@ -76,6 +78,7 @@ def _fly(clock: str, speed: str, lockstep: bool, duration_s: float, busy: bool) 
         "overruns": int(mission[-1]["overruns"]) if mission else None,
         "latency_ms": pct(latency),
         "cpu_pct_of_one_core": 100.0 * cpu_s / wall, "wall_s": wall,
+        "speed_x_real_time": float((veh_t[-1] - veh_t[0]) / (all_wall[-1] - all_wall[0])) if veh_t.size > 1 else None,
     }
 
 

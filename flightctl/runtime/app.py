@@ -356,7 +356,7 @@ class FlightApp:
                 if self.clock() - wall_now > self.opt.stall_s:
                     self.stats["dropped_stale_setpoints"] += 1  # never send a setpoint from the past
                 else:
-                    ms = int(self.tm.vehicle_time_s * 1000)
+                    ms = round(self.tm.vehicle_time_s * 1000)  # the batch stamp exactly (int() truncates 4.18 s to 4179)
                     if self.opt.velocity_command and state is State.MISSION:
                         self._send(codec.velocity_target(self.link.mav, ms, self._target(), inp.target_vn_mps,
                                                          inp.target_ve_mps, 0.0, self.fc.yaw_hold_rad,
