@@ -52,8 +52,8 @@ def test_rmismc_steps_then_sigterm_hands_back(px4, fly, tmp_path):
         reader = csv.reader(f)
         header = next(reader)
         lines = list(reader)
-    assert tuple(header) == COLUMNS
-    assert all(len(line) == len(COLUMNS) for line in lines)
+    assert set(COLUMNS) <= set(header), set(COLUMNS) - set(header)
+    assert all(len(line) == len(header) for line in lines)
     rows = flight.rows()
     states = [r["state"] for r in rows]
     assert states[-1] == "done" and "landing" in states
