@@ -33,7 +33,7 @@ def _spin(stop):
         pass
 
 
-def _fly(clock: str, speed: str, lockstep: bool, duration_s: float, busy: bool) -> dict:
+def _fly(clock: str, speed: str, lockstep: bool, duration_s: float, busy: bool, realtime: int = 0) -> dict:
     from sitl.runner import SitlProcess
 
     stop = multiprocessing.Event()
@@ -48,7 +48,8 @@ def _fly(clock: str, speed: str, lockstep: bool, duration_s: float, busy: bool) 
             proc = subprocess.run(
                 [sys.executable, "-m", "flightctl", "fly", "--connect", f"udpin:127.0.0.1:{sitl.client_port}",
                  "--gains", str(REPO / "gains" / "sitl_hexa960.toml"), "--clock", clock, "--takeoff", "5",
-                 "--velocity", "2,0", "--duration", str(duration_s), "--record", tmp, "--no-live"],
+                 "--velocity", "2,0", "--duration", str(duration_s), "--record", tmp, "--no-live",
+                 "--realtime", str(realtime)],
                 capture_output=True, text=True, cwd=REPO, timeout=duration_s * 3 + 120)
             wall = time.monotonic() - t0
             after = resource.getrusage(resource.RUSAGE_CHILDREN)
@@ -65,6 +66,8 @@ def _fly(clock: str, speed: str, lockstep: bool, duration_s: float, busy: bool) 
     veh_t = np.array([float(r["vehicle_time_s"]) for r in rows if r["vehicle_time_s"]])
     all_wall = np.array([float(r["wall_s"]) for r in rows])
     cpu_s = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
+    # the loop's own cost: process CPU time over the mission (start-up imports excluded)
+    cpu_mission = (float(mission[-1]["cpu_s"]) - float(mission[0]["cpu_s"])) / (wall_t[-1] - wall_t[0])
     rate = (len(wall_t) - 1) / (wall_t[-1] - wall_t[0]) if len(wall_t) > 1 else 0.0
 
     def pct(a):
@@ -77,7 +80,8 @@ def _fly(clock: str, speed: str, lockstep: bool, duration_s: float, busy: bool) 
         "rate_hz": rate, "drift_pct": (rate / 50.0 - 1.0) * 100.0,
         "overruns": int(mission[-1]["overruns"]) if mission else None,
         "latency_ms": pct(latency),
-        "cpu_pct_of_one_core": 100.0 * cpu_s / wall, "wall_s": wall,
+        "cpu_pct_of_one_core_in_flight": 100.0 * cpu_mission,
+        "cpu_pct_of_one_core_whole_process": 100.0 * cpu_s / wall, "wall_s": wall,
         "speed_x_real_time": float((veh_t[-1] - veh_t[0]) / (all_wall[-1] - all_wall[0])) if veh_t.size > 1 else None,
     }
 
@@ -87,6 +91,7 @@ def run() -> dict:
         "what": f"flightctl fly --clock wall at 50 Hz vs the SITL at 1x, {DURATION_S:g} s mission",
         "realtime_idle": _fly("wall", "1", False, DURATION_S, busy=False),
         "realtime_busy_neighbour": _fly("wall", "1", False, DURATION_S, busy=True),
+        "realtime_busy_neighbour_sched_fifo": _fly("wall", "1", False, DURATION_S, busy=True, realtime=50),
         "lockstep_latency": _fly("lockstep", "max", True, 20.0, busy=False),
         "targets": "p99 jitter < 0.3 ms, zero drift, < 5 % of one core, latency p99 < 2 ms",
     }

@@ -35,6 +35,7 @@ def register(app: typer.Typer) -> None:
         hover_thrust: Optional[float] = typer.Option(None, help="initial hover thrust (default: MPC_THR_HOVER or 0.5)"),
         px4_velocity: bool = typer.Option(False, "--px4-velocity", help="fly the mission with PX4's own velocity controller"),
         live: bool = typer.Option(True, help="print progress once a second"),
+        realtime: int = typer.Option(0, help="SCHED_FIFO priority for the loop (1-99; needs root/CAP_SYS_NICE); 0 = normal"),
     ) -> None:
         """Fly horizontal velocity with RM-ISMC (or a baseline) in OFFBOARD over MAVLink."""
         from flightctl.design import design
@@ -69,7 +70,7 @@ def register(app: typer.Typer) -> None:
         opts = FlyOptions(url=connect, controller=controller, takeoff_alt_m=takeoff, land_at_end=land, clock=clock,
                           record_dir=record, limits=Limits(max_tilt_rad=max_tilt, max_tilt_rate_rad_s=tilt_rate),
                           velocity_source=velocity_source, hover_thrust=hover_thrust, live=live,
-                          velocity_command=px4_velocity)
+                          velocity_command=px4_velocity, realtime_priority=realtime)
         app_ = FlightApp(design(g), m, opts, console=console)
         try:
             code = asyncio.run(app_.run())

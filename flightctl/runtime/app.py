@@ -17,6 +17,7 @@ import asyncio
 import collections
 import enum
 import math
+import os
 import signal
 import time
 from dataclasses import dataclass, field
@@ -89,6 +90,7 @@ class FlyOptions:
     land_timeout_s: float = 60.0
     live: bool = False
     precise_wait_s: float = 0.0015
+    realtime_priority: int = 0  # >0: ask for SCHED_FIFO at this priority (needs CAP_SYS_NICE); 0: normal
     raw_tlog: bool = True
     velocity_command: bool = False  # fly the mission with PX4's own velocity controller instead
     trim_streams: bool = True  # ask the autopilot to stop streams the runtime never reads (CPU at speed factor > 1)
@@ -396,6 +398,7 @@ class FlightApp:
         row = {"t_s": f"{self._now():.4f}", "wall_s": f"{wall_now:.6f}", "vehicle_time_s": f"{tm.vehicle_time_s:.3f}",
                "mode": self._mode(), "state": self.state.value, "sent": int(sent),
                "tick_lateness_s": f"{wall_now - deadline:.6f}", "overruns": self.stats["overruns"],
+               "cpu_s": f"{time.process_time():.4f}",  # this process's CPU time, for the loop's cost
                "airborne": int(tm.landed_state in (MAV.MAV_LANDED_STATE_IN_AIR, MAV.MAV_LANDED_STATE_TAKEOFF,
                                                    MAV.MAV_LANDED_STATE_LANDING))}
         if sent:
@@ -655,7 +658,18 @@ class FlightApp:
                            f" tilt {math.degrees(math.hypot(out.roll_sp_rad, out.pitch_sp_rad)):5.1f} deg"
                            f" alt {-tm.position.z_m:5.1f} m jitter {jitter:.2f} ms")
 
+    def _set_realtime(self) -> None:
+        """SCHED_FIFO like a flight-control thread, when asked and allowed; a note otherwise."""
+        if self.opt.realtime_priority <= 0:
+            return
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(self.opt.realtime_priority))
+            self._say(f"real-time scheduling: SCHED_FIFO priority {self.opt.realtime_priority}")
+        except (AttributeError, PermissionError, OSError) as exc:
+            self._say(f"real-time scheduling not available ({exc.__class__.__name__}); running at normal priority")
+
     async def run(self) -> int:
+        self._set_realtime()
         loop = asyncio.get_running_loop()
         for sig in (signal.SIGINT, signal.SIGTERM):
             try:

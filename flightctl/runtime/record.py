@@ -24,7 +24,7 @@ COLUMNS = (
     "est_right_theta_rad", "est_right_a_mps2", "est_right_v_mps", "est_right_vd_mps",
     "ref_fwd_v_mps", "ref_right_v_mps", "sigma_fwd", "sigma_right", "u_fwd_rad", "u_right_rad",
     "yaw_sp_rad", "thrust_norm", "hover_thrust", "tilt_limited", "sent",
-    "tick_lateness_s", "tick_period_s", "overruns", "latency_s",
+    "tick_lateness_s", "tick_period_s", "overruns", "latency_s", "cpu_s",
 )
 
 
