@@ -28,10 +28,4 @@ _COMMAND_MODULES = (
 )
 
 for _name in _COMMAND_MODULES:
-    try:
-        _module = importlib.import_module(_name)
-    except ModuleNotFoundError as _exc:
-        if _exc.name != _name:
-            raise
-        continue  # a command group not built yet
-    _module.register(app)
+    importlib.import_module(_name).register(app)
