@@ -12,7 +12,7 @@ import typer
 from rich.console import Console
 
 from flightctl.commands.design_cmd import fail
-from flightctl.control import CONTROLLERS
+from flightctl.control.base import CONTROLLERS
 from flightctl.gains import GainsError, load_gains
 
 

@@ -12,7 +12,7 @@ from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
 from flightctl.commands.design_cmd import fail
-from flightctl.control import CONTROLLERS
+from flightctl.control.base import CONTROLLERS
 
 REPO_GAINS = Path(__file__).resolve().parents[2] / "gains"
 console = Console()

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from flightctl.control import SteadyStateKalman, make_controller
+from flightctl.control.base import make_controller
 from flightctl.control.fast import RmIsmcAxisTick
 
 G_MPS2 = 9.80665
@@ -55,6 +55,8 @@ class AxisLoop:
         if kind == "rmismc":
             self._fast = RmIsmcAxisTick(design)
         else:
+            from flightctl.control.kalman import SteadyStateKalman  # filterpy: only the baselines need it
+
             self._fast = None
             self._kf = SteadyStateKalman.from_design(design)
             self._kf.reset()
