@@ -28,7 +28,7 @@ from flightctl.mavlink import codec
 from flightctl.mavlink.codec import MAV
 from flightctl.mavlink.link import MavlinkLink
 from flightctl.mission import Mission
-from flightctl.runtime.flight_control import FlightControl, Limits, TickInput
+from flightctl.runtime.flight_control import FlightControl, Limits, TickInput, VerticalGains
 from flightctl.runtime.record import FlightRecord
 
 
@@ -37,6 +37,14 @@ UNUSED_STREAMS = (MAV.MAVLINK_MSG_ID_HIGHRES_IMU, MAV.MAVLINK_MSG_ID_ODOMETRY, M
                   MAV.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, MAV.MAVLINK_MSG_ID_ALTITUDE, MAV.MAVLINK_MSG_ID_DISTANCE_SENSOR,
                   MAV.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW, MAV.MAVLINK_MSG_ID_VFR_HUD,
                   MAV.MAVLINK_MSG_ID_POSITION_TARGET_GLOBAL_INT)
+
+
+# The vertical loop's defaults are soft because RTK velocity arrives ~0.2 s late (VerticalGains).
+# A gains file whose velocity has (almost) no lag, like PX4's EKF estimate (t_d_s ~ 0), gets PX4's
+# own vertical gains (MPC_Z_P 1, MPC_Z_VEL_P_ACC 4, MPC_Z_VEL_I_ACC 2): on PX4 SIH the soft loop let
+# the altitude wander 0.35-0.58 m over 5 m/s steps, these hold it at ~0.42 m (3 of 3 flights).
+UNLAGGED_VELOCITY_S = 0.05
+UNLAGGED_VERTICAL = VerticalGains(kp_z=1.0, kp_vz=4.0, ki_vz=2.0)
 
 
 class State(enum.Enum):
@@ -93,6 +101,7 @@ class FlyOptions:
     realtime_priority: int = 0  # >0: ask for SCHED_FIFO at this priority (needs CAP_SYS_NICE); 0: normal
     raw_tlog: bool = True
     velocity_command: bool = False  # fly the mission with PX4's own velocity controller instead
+    vertical: VerticalGains | None = None  # None: by the gains file's velocity lag (see UNLAGGED_VERTICAL)
     trim_streams: bool = True  # ask the autopilot to stop streams the runtime never reads (CPU at speed factor > 1)
 
 
@@ -536,7 +545,9 @@ class FlightApp:
             raise FlightAbort(f"the vehicle's clock runs {rate:.1f}x faster than wall time (a sped-up SITL): "
                               "use --clock vehicle")
         hover = self.opt.hover_thrust or float(self.tm.params.get("MPC_THR_HOVER", 0.5))
-        self.fc = FlightControl(self.design, self.opt.controller, self.opt.limits, hover_thrust=hover)
+        vertical = self.opt.vertical or (UNLAGGED_VERTICAL if self.design.gains.model.t_d_s < UNLAGGED_VELOCITY_S
+                                         else VerticalGains())
+        self.fc = FlightControl(self.design, self.opt.controller, self.opt.limits, vertical=vertical, hover_thrust=hover)
         self._say(f"hover thrust {hover:.3f}, controller {self.opt.controller}")
 
     async def _arm_and_take_off(self) -> None:
