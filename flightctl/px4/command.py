@@ -28,7 +28,7 @@ def register(app: typer.Typer) -> None:
         out: Path = typer.Option(Path("out/px4-compare"), help="folder for the report, plots, JSON and every flight"),
         controllers: str = typer.Option("rmismc,pid,px4", help="comma list of rmismc, pid, px4"),
         instance: int = typer.Option(4, help="PX4_INSTANCE (ports 14540+N); keep it free of other PX4s"),
-        speed: float = typer.Option(5.0, help="PX4_SIM_SPEED_FACTOR (lockstep; flightctl paces on PX4's clock)"),
+        speed: float = typer.Option(4.0, help="PX4_SIM_SPEED_FACTOR (lockstep; flightctl paces on PX4's clock; lower it on a loaded machine)"),
     ) -> None:
         """Fly the same velocity profile with RM-ISMC, PID and PX4's velocity controller, nominal and with payload."""
         import tomllib

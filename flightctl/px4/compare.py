@@ -112,6 +112,18 @@ def sine_rms(record: Path) -> float:
     return float(np.sqrt(np.mean(np.sum(e ** 2, axis=1))))
 
 
+def skipped_periods(record: Path, dt_s: float = 0.02) -> float:
+    """Fraction of OFFBOARD mission ticks more than 1.5 periods of PX4 time after the previous one.
+
+    A loaded machine that cannot keep up with PX4 at the speed factor skips control periods;
+    the controllers are discrete designs at 50 Hz, so such a flight says less about them.
+    """
+    from flightctl.run_metrics import load_mission_rows
+
+    t = load_mission_rows(record)["t_s"]
+    return float(np.mean(np.diff(t) > 1.5 * dt_s)) if t.size > 2 else math.nan
+
+
 def summarize(summary: dict, record: Path) -> dict:
     """The comparison's figures for one flight."""
     m = summary["metrics"]
@@ -139,6 +151,7 @@ def summarize(summary: dict, record: Path) -> dict:
         "error_var": m.get("error_var", math.nan),
         "peak_tilt_deg": math.degrees(m.get("peak_tilt_rad", math.nan)),
         "altitude_max_dev_m": m.get("altitude_max_dev_m", math.nan),
+        "skipped_periods": skipped_periods(record),
         "steps": steps,
     }
 
@@ -187,6 +200,19 @@ def verdict(results: dict, spec: CompareSpec) -> list[str]:
         other = runs[c]["steady_rms_mps"]
         out.append(f"steady RMS at {spec.masses_kg[0]:g} kg: RM-ISMC {me:.3f} vs {LABELS[c]} {other:.3f} m/s: "
                    + ("lower" if me < other else "NOT lower"))
+    for mass in spec.masses_kg:
+        runs_m = results["runs"][mass_key(mass)]
+        for key, label, _ in FIGURES + (("rms_error_mps", "RMS error over the whole mission (m/s)", ""),):
+            worse = [c for c in ctls if runs_m["rmismc"][key] > runs_m[c][key]]
+            if worse:
+                out.append(f"where RM-ISMC is not better, {mass:g} kg: {label} {runs_m['rmismc'][key]:.3f} vs "
+                           + ", ".join(f"{LABELS[c]} {runs_m[c][key]:.3f}" for c in worse))
+    for mass in spec.masses_kg:
+        for c in spec.controllers:
+            sk = results["runs"][mass_key(mass)][c]["skipped_periods"]
+            if sk > 0.05:
+                out.append(f"caution: {LABELS[c]} at {mass:g} kg skipped {100 * sk:.0f} % of its 50 Hz periods "
+                           "(machine too loaded for the speed factor: fly again, or lower --speed)")
     if "payload_change" in results:
         ch = results["payload_change"]
         d_me = abs(ch["rmismc"]["steady_rms_mps"])
@@ -253,7 +279,9 @@ def markdown(results: dict, spec: CompareSpec) -> str:
           f"(SITL, SIH, lockstep at PX4_SIM_SPEED_FACTOR {spec.speed_factor:g}), take-off to {spec.takeoff_alt_m:g} m "
           "by PX4, then OFFBOARD. PX4's velocity controller flies with its default parameters. Velocity is PX4's own "
           "estimate (LOCAL_POSITION_NED). t90 is the mean over the 5 m/s steps; overshoot the largest over steps and "
-          "returns to hover; steady RMS the mean over the last 2 s of every constant piece (steps and hovers).", "",
+          "returns to hover (inf: some step never reached 90 % within its 8 s); steady RMS the mean over the last 2 s "
+          "of every constant piece (steps and hovers). Errors are against the raw target, so RM-ISMC's reference model "
+          "(poles -1, -2, -15: a 5 m/s step shaped over ~3 s) counts against it on the sine.", "",
           "## Results", "", _md_table(["mass", "controller", *HEADERS], table_rows(results, spec)), ""]
     if "payload_change" in results:
         md += [f"## Change with payload (SIH_MASS {spec.masses_kg[0]:g} -> {spec.masses_kg[-1]:g} kg)", "",
@@ -263,7 +291,8 @@ def markdown(results: dict, spec: CompareSpec) -> str:
     for mass in spec.masses_kg:
         for ctl in spec.controllers:
             r = results["runs"][mass_key(mass)][ctl]
-            md.append(f"**{LABELS[ctl]}, {mass:g} kg** (exit: {r['exit_reason']})")
+            md.append(f"**{LABELS[ctl]}, {mass:g} kg** (exit: {r['exit_reason']}; skipped control periods "
+                      f"{100 * r['skipped_periods']:.1f} %)")
             md.append("")
             md.append(_md_table(["target N,E (m/s)", "step (m/s)", "t90 (s)", "overshoot (m/s)", "steady RMS (m/s)"],
                                 [(f"{s['target_ned_mps'][0]:.2f}, {s['target_ned_mps'][1]:.2f}", f"{s['step_mps']:.2f}",

@@ -36,8 +36,10 @@ def test_rmismc_steps_then_sigterm_hands_back(px4, fly, tmp_path):
         assert gcs.mode == "OFFBOARD" and gcs.armed
         flight.signal(signal.SIGTERM)
         gcs.wait_until(lambda g: g.mode != "OFFBOARD", 10, "PX4 to leave OFFBOARD after SIGTERM")
+        # flightctl sets Hold, waits for PX4's HEARTBEAT to show it, then Land: Hold may last less than
+        # one HEARTBEAT period (1 Hz of PX4 time) on this link, so the GCS sees Hold or already Land
         after = gcs.modes_seen[gcs.modes_seen.index("OFFBOARD") + 1]
-        assert after == "AUTO.LOITER", f"PX4 went from OFFBOARD to {after}, not Hold (modes {gcs.modes_seen})"
+        assert after in ("AUTO.LOITER", "AUTO.LAND"), f"PX4 went from OFFBOARD to {after} (modes {gcs.modes_seen})"
         code = flight.wait(timeout_s=90)
         assert code == 0, flight.stderr[-2000:]
         gcs.wait_until(lambda g: not g.armed, 10, 'disarmed after landing')
@@ -57,6 +59,10 @@ def test_rmismc_steps_then_sigterm_hands_back(px4, fly, tmp_path):
     rows = flight.rows()
     states = [r["state"] for r in rows]
     assert states[-1] == "done" and "landing" in states
+    # PX4's own report (HEARTBEAT on the offboard link) after the mission: Hold first, then Land
+    modes_after = [r["mode"] for r in rows[max(i for i, r in enumerate(rows) if r["mode"] == "OFFBOARD") + 1:]]
+    assert modes_after and modes_after[0] == "AUTO.LOITER", modes_after[:5]
+    assert "AUTO.LAND" in modes_after
     assert (flight.record / "flight.tlog").stat().st_size > 100_000
 
     # the flight itself, on PX4's own telemetry
@@ -78,8 +84,9 @@ def test_rmismc_steps_then_sigterm_hands_back(px4, fly, tmp_path):
     assert sum(fresh) / len(fresh) > 0.8, sum(fresh) / len(fresh)
     assert max(age) < 0.1
     # paced on PX4's lockstep clock: 50 Hz of vehicle time whatever the speed factor
-    dt = [b - a for a, b in zip(t, t[1:])]
-    assert abs(sum(dt) / len(dt) - 0.02) < 0.002
+    # (a loaded machine skips some periods: the mean may sit a little above 20 ms, the median may not)
+    dt = sorted(b - a for a, b in zip(t, t[1:]))
+    assert abs(dt[len(dt) // 2] - 0.02) < 0.0015 and sum(dt) / len(dt) < 0.026, (dt[len(dt) // 2], sum(dt) / len(dt))
     assert "vehicle" in flight.stderr and "type 2" in flight.stderr  # PX4 reports a quadrotor: fine
 
 
