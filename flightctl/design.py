@@ -180,14 +180,18 @@ def build_surface(reference: ReferenceModel, model: LinearModel, s, c: float, de
     return SlidingSurface(s_vec, a_s, b_s, sb, s_vec @ a_s, c, delta, sliding_poles(a_s, b_s, s_vec))
 
 
-def kalman_gain(dm: DiscreteModel, q: float, r: tuple[float, float]) -> tuple[np.ndarray, np.ndarray]:
+def kalman_gain(dm: DiscreteModel, q: float, r: tuple[float, float],
+                disturbance_q: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
     """Eq. (7)-(9): steady-state innovation gain ``M = P H^T (H P H^T + R)^-1``.
 
-    ``P`` solves the DARE for ``X[k+1] = Phi X + Gamma u + Gamma w`` with ``E[w^2] = q`` and
-    measurement noise ``R = diag(r)`` on [theta, v_d] (section 4.2: R = [0.1, 10]).
+    ``P`` solves the DARE for ``X[k+1] = Phi X + Gamma u + Gamma w + e_a d`` with
+    ``E[w^2] = q``, ``E[d^2] = disturbance_q`` (an acceleration disturbance; not in the paper)
+    and measurement noise ``R = diag(r)`` on [theta, v_d] (section 4.2: R = [0.1, 10]).
     """
     rr = np.diag(r)
     qq = dm.gamma @ dm.gamma.T * q
+    if disturbance_q:
+        qq[1, 1] += disturbance_q
     try:
         p = scipy.linalg.solve_discrete_are(dm.phi.T, dm.h.T, qq, rr)
     except np.linalg.LinAlgError:
@@ -292,21 +296,47 @@ def authority_check(gains: Gains, reference: ReferenceModel, surface: SlidingSur
     return AuthorityCheck(surface.authority_rad, v, masses, tuple(demands), tuple(misses), suggested_c)
 
 
+class DesignError(ValueError):
+    """The gains describe no usable controller (one line: what is unstable or unsolvable)."""
+
+
 def design(gains: Gains) -> Design:
-    """Run the paper's design steps 2-4 (and Method B's) for ``gains``."""
+    """Run the paper's design steps 2-4 (and Method B's) for ``gains``.
+
+    Refuses (:class:`DesignError`) a surface whose sliding dynamics are unstable, a Kalman
+    filter whose error dynamics are unstable or unsolvable, and an LQR with no solution.
+    """
     model = velocity_model(gains.model)
     dm = discretise(model, gains.dt_s)
     reference = build_reference_model(model, gains.reference_model.k_m, gains.dt_s)
-    surface = build_surface(reference, model, gains.ismc.s, gains.ismc.c, gains.ismc.delta)
-    m, p = kalman_gain(dm, gains.kalman.q, gains.kalman.r)
-    f, f_reduced = lqr_ismc_gain(gains.model, gains.lqr_ismc.q_l, gains.lqr_ismc.r_l)
+    try:
+        surface = build_surface(reference, model, gains.ismc.s, gains.ismc.c, gains.ismc.delta)
+    except ValueError as exc:
+        raise DesignError(f"{gains.name}: {exc}") from None
+    if np.max(surface.poles.real) >= 0.0:
+        poles = ", ".join(f"{z.real:.3g}{z.imag:+.3g}j" for z in surface.poles)
+        raise DesignError(f"{gains.name}: [ismc] s gives unstable sliding dynamics (poles {poles})")
+    try:
+        m, p = kalman_gain(dm, gains.kalman.q, gains.kalman.r, gains.kalman.disturbance_q)
+    except np.linalg.LinAlgError as exc:
+        raise DesignError(f"{gains.name}: no steady-state Kalman gain ({exc})") from None
+    kalman_radius = float(np.max(np.abs(np.linalg.eigvals((np.eye(4) - m @ dm.h) @ dm.phi))))
+    if kalman_radius > 1.0 + 1e-6:
+        raise DesignError(f"{gains.name}: the steady-state Kalman filter is unstable (|lambda| = {kalman_radius:.6f})")
+    try:
+        f, f_reduced = lqr_ismc_gain(gains.model, gains.lqr_ismc.q_l, gains.lqr_ismc.r_l)
+    except (np.linalg.LinAlgError, ValueError) as exc:
+        raise DesignError(f"{gains.name}: no LQR gain for Method B ({exc})") from None
     g = np.linalg.pinv(model.b3)[0]
     lqr = LqrIsmcDesign(f, f_reduced, g, gains.lqr_ismc.rho)
     check = authority_check(gains, reference, surface)
 
     warnings = []
-    if np.max(surface.poles.real) >= 0.0:
-        warnings.append(f"sliding dynamics unstable: poles {np.round(surface.poles, 4).tolist()}")
+    if kalman_radius > 1.0 - 1e-6:
+        # process noise only through the input cannot excite the integrator mode (the model's
+        # zero at s = 0 cancels it from u), so one error mode of the filter never decays
+        warnings.append("the Kalman filter has an error mode that never decays (|lambda| = 1: input noise alone "
+                        "cannot excite the velocity integrator); set [kalman] disturbance_q > 0")
     if not check.ok:
         worst = max(check.miss_rad, key=abs)
         warnings.append(
@@ -343,7 +373,9 @@ def design_summary(d: Design) -> dict:
         "reference_model": {"A_m": ref.a_m.tolist(), "B_m": ref.b_m.tolist(), "C_m": ref.c_m.tolist(),
                             "poles": _poles(np.linalg.eigvals(ref.a_m)), "eq12_residual": ref.residual},
         "kalman": {"M": d.kalman_m.tolist(), "P": d.kalman_p.tolist(),
-                   "q": d.gains.kalman.q, "r": list(d.gains.kalman.r)},
+                   "q": d.gains.kalman.q, "r": list(d.gains.kalman.r), "disturbance_q": d.gains.kalman.disturbance_q,
+                   "error_dynamics_radius": float(np.max(np.abs(np.linalg.eigvals(
+                       (np.eye(4) - d.kalman_m @ d.discrete.h) @ d.discrete.phi))))},
         "ismc": {"S": srf.s.tolist(), "S_B_s": srf.sb, "c": srf.c, "delta": srf.delta,
                  "sliding_poles": _poles(srf.poles), "switching_authority_rad": srf.authority_rad},
         "lqr_ismc": {"F": d.lqr.f.tolist(), "F_reduced_theta_v": d.lqr.f_reduced.tolist(),

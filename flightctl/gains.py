@@ -65,10 +65,14 @@ class IsmcParams:
 
 @dataclass(frozen=True)
 class KalmanParams:
-    """Input noise variance ``q`` and measurement noise variances ``r`` on [theta, v_d]."""
+    """Input noise variance ``q``, measurement noise variances ``r`` on [theta, v_d], and
+    ``disturbance_q``: variance of an unmodelled acceleration disturbance on ``a`` per tick
+    ((m/s^2)^2; drag mismatch, wind). The paper has none; without it one error mode of the
+    filter never decays (|lambda| = 1, reported by the design)."""
 
     q: float
     r: tuple[float, float]
+    disturbance_q: float
 
 
 @dataclass(frozen=True)
@@ -152,7 +156,7 @@ _SCHEMA: dict[str, tuple[type, list[tuple[str, str, str]]]] = {
             ("integrate_innovation", "bool", "any"),
         ],
     ),
-    "kalman": (KalmanParams, [("q", "float", "pos"), ("r", "float2", "pos")]),
+    "kalman": (KalmanParams, [("q", "float", "pos"), ("r", "float2", "pos"), ("disturbance_q", "float", "nonneg")]),
     "pid": (
         PidParams,
         [

@@ -46,13 +46,13 @@ def register(app: typer.Typer) -> None:
         as_json: bool = typer.Option(False, "--json", help="print the design as JSON"),
     ) -> None:
         """Derive K1, K2, G, the Kalman gain M and the ISMC gains from a gains file."""
-        from flightctl.design import design, design_summary
+        from flightctl.design import DesignError, design, design_summary
 
         g = _load(gains)
         try:
             s = design_summary(design(g))
-        except (ValueError, np.linalg.LinAlgError) as exc:
-            fail(f"{gains}: design failed ({exc})")
+        except DesignError as exc:
+            fail(f"{gains}: {exc}")
         if as_json:
             print(json.dumps(s, indent=2))
             return

@@ -6,8 +6,12 @@ import numpy as np
 import pytest
 import scipy.linalg
 
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
 from flightctl.design import (
     PAPER_LQR_F,
+    DesignError,
     dare_doubling,
     design,
     design_summary,
@@ -104,8 +108,9 @@ def test_kalman_gain_solves_the_riccati_equation(paper_design):
     p_next = d.phi @ (p - p @ d.h.T @ np.linalg.inv(d.h @ p @ d.h.T + r) @ d.h @ p) @ d.phi.T + q
     assert np.allclose(p_next, p, rtol=1e-8, atol=1e-12)
     assert np.allclose(m, p @ d.h.T @ np.linalg.inv(d.h @ p @ d.h.T + r))
-    # the estimator error dynamics (I - M H) Phi are stable
-    assert np.max(np.abs(np.linalg.eigvals((np.eye(4) - m @ d.h) @ d.phi))) < 1.0
+    # the estimator error dynamics (I - M H) Phi: stable but for the one marginal mode that
+    # input-only process noise leaves (see test_marginal_kalman_mode_without_disturbance_noise)
+    assert np.max(np.abs(np.linalg.eigvals((np.eye(4) - m @ d.h) @ d.phi))) <= 1.0 + 1e-9
 
 
 def test_doubling_agrees_with_scipy_where_both_work(paper_design):
@@ -128,7 +133,8 @@ def test_authority_check_flags_sih_like_drag(paper_gains):
     sih = paper_gains.with_model(k_att=1.06, t_att_s=0.26, mass_kg=1.0, c_v=0.5)
     import dataclasses
 
-    sih = dataclasses.replace(sih, envelope=dataclasses.replace(sih.envelope, max_speed_mps=5.0, mass_range_kg=(1.0, 1.815)))
+    sih = dataclasses.replace(sih, envelope=dataclasses.replace(sih.envelope, max_speed_mps=5.0, mass_range_kg=(1.0, 1.815)),
+                              kalman=dataclasses.replace(sih.kalman, disturbance_q=0.05))
     d = design(sih)
     assert not d.authority.ok
     assert any("switching authority" in w and "raise c" in w for w in d.warnings)
@@ -137,9 +143,24 @@ def test_authority_check_flags_sih_like_drag(paper_gains):
     assert fixed.authority.ok
 
 
+def test_marginal_kalman_mode_without_disturbance_noise(paper_gains):
+    """Input-only process noise cannot excite the model's integrator mode (its zero at s = 0
+    cancels it from u), so the paper's filter has an error mode that never decays; a small
+    acceleration disturbance makes the filter strictly stable."""
+    import dataclasses
+
+    def radius(d):
+        return np.max(np.abs(np.linalg.eigvals((np.eye(4) - d.kalman_m @ d.discrete.h) @ d.discrete.phi)))
+
+    paper = design(paper_gains)
+    assert radius(paper) == pytest.approx(1.0, abs=1e-6)
+    fixed = design(dataclasses.replace(paper_gains, kalman=dataclasses.replace(paper_gains.kalman, disturbance_q=0.01)))
+    assert radius(fixed) < 0.999 and fixed.warnings == ()
+
+
 def test_paper_design_has_enough_authority(paper_design):
     assert paper_design.authority.ok
-    assert paper_design.warnings == ()
+    assert len(paper_design.warnings) == 1 and "never decays" in paper_design.warnings[0]
 
 
 def test_summary_is_json(paper_design):
@@ -148,3 +169,45 @@ def test_summary_is_json(paper_design):
     assert len(s["M"]) == 4 and len(s["M"][0]) == 2
     assert reference_model_matrix((-15, -40, -3, -2)).tolist() == s["reference_model"]["A_m"]
     assert REFERENCE_OUTPUT.tolist() == s["reference_model"]["C_m"]
+
+
+_VALID = st.fixed_dictionaries({
+    "mass_kg": st.floats(0.5, 30.0), "k_att": st.floats(0.5, 1.5), "t_att_s": st.floats(0.05, 1.0),
+    "c_v": st.floats(0.0, 5.0), "t_d_s": st.floats(0.01, 0.5),
+})
+
+
+@settings(max_examples=60, deadline=None)
+@given(model=_VALID, k_m=st.lists(st.floats(-60.0, -0.2), min_size=4, max_size=4),
+       s=st.lists(st.floats(-2.0, 2.0), min_size=4, max_size=4), c=st.floats(0.1, 10.0))
+def test_property_random_valid_parameters_design_or_refuse(paper_gains, model, k_m, s, c):
+    """Any valid parameter set gives a stable design, or a clear one-line refusal."""
+    import dataclasses
+
+    from flightctl.gains import GainsError, gains_from_dict, gains_to_dict
+
+    doc = gains_to_dict(paper_gains)
+    doc["model"].update(model)
+    doc["reference_model"]["k_m"] = k_m
+    doc["ismc"].update(s=s, c=c)
+    try:
+        g = gains_from_dict(doc, "random.toml")
+        d = design(g)
+    except (GainsError, DesignError) as exc:
+        text = str(exc)
+        assert text and "\n" not in text
+        return
+    assert np.all(d.surface.poles.real < 0)
+    radius = np.max(np.abs(np.linalg.eigvals((np.eye(4) - d.kalman_m @ d.discrete.h) @ d.discrete.phi)))
+    assert radius <= 1 + 1e-6  # the paper's input-only noise leaves one marginal mode, warned about
+    assert radius < 1 - 1e-6 or any("never decays" in w for w in d.warnings)
+    assert np.all(np.linalg.eigvals(d.reference.a_m).real < 0)
+    assert np.isfinite(d.reference.k1) and np.all(np.isfinite(d.reference.k2))
+
+
+def test_unstable_surface_is_refused(paper_gains):
+    import dataclasses
+
+    bad = dataclasses.replace(paper_gains, ismc=dataclasses.replace(paper_gains.ismc, s=(-0.5268, 0.3255, -0.9954, 0.5511)))
+    with pytest.raises(DesignError, match=r"\[ismc\] s gives unstable sliding dynamics"):
+        design(bad)
