@@ -65,6 +65,14 @@ STREAMING = {State.CONNECTING, State.ARMING, State.TAKEOFF, State.PRIMING, State
              State.MISSION, State.FAILSAFE_LEVEL}
 
 
+def _result_text(result: int | None) -> str:
+    """``COMMAND_ACK MAV_RESULT_DENIED`` (or no ACK) for a refusal that came without a STATUSTEXT."""
+    if result is None:
+        return "no COMMAND_ACK"
+    entry = MAV.enums["MAV_RESULT"].get(result)
+    return f"COMMAND_ACK {entry.name if entry else result}"
+
+
 class FlightAbort(RuntimeError):
     """The flight cannot go on (one line for the user)."""
 
@@ -557,11 +565,14 @@ class FlightApp:
                                                   MAV.MAV_PARAM_TYPE_REAL32).pack(self.link.mav))
         backoff, t_end = 0.5, self.clock() + self.opt.arm_timeout_s
         while not (self.tm.heartbeat and self.tm.heartbeat.armed):
+            n_text = len(self.tm.statustext)
             result = await self._command(MAV.MAV_CMD_COMPONENT_ARM_DISARM, 1.0)
             if result == MAV.MAV_RESULT_ACCEPTED:
                 await self._wait(lambda: self.tm.heartbeat.armed, 3.0, "the armed flag")
                 break
-            reason = self.tm.statustext[-1] if self.tm.statustext else "no reason given"
+            # PX4 (v1.14+) reports arming-check failures as EVENTs, not STATUSTEXT: name the ACK then
+            new_text = self.tm.statustext[n_text:] if len(self.tm.statustext) > n_text else []
+            reason = new_text[-1] if new_text else _result_text(result)
             if self.clock() + backoff > t_end:
                 raise FlightAbort(f"arming refused for {self.opt.arm_timeout_s:g} s: {reason}")
             self._say(f"arming refused ({reason}); retrying in {backoff:g} s")
