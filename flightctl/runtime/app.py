@@ -482,7 +482,10 @@ class FlightApp:
             except asyncio.TimeoutError:
                 now = self.clock()
                 newer = self.tm.vehicle_time_s > self._last_tick_vehicle_s
-                if newer or now - max(self.tm.attitude_wall_s, self.tm.position_wall_s) > self._stale_wall_s:
+                silent = now - max(self.tm.attitude_wall_s, self.tm.position_wall_s) > self._stale_wall_s
+                # a silent vehicle matters only while we stream (the stale failsafe); after the
+                # hand-back a locked SITL waits for nobody and there is nothing new to record
+                if newer or (silent and self.state in STREAMING):
                     self._last_tick_vehicle_s = max(self._last_tick_vehicle_s, self.tm.vehicle_time_s)
                     self.stats["recovered_ticks"] += int(newer)
                     self.control_tick(now, now)
