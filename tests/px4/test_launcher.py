@@ -3,8 +3,8 @@
 * ``FLIGHTCTL_PX4_SITL`` pointing at something unusable is refused with a one-line reason.
 * A PX4 build dir (the layout `make px4_sitl sihsim_hex` leaves in build/px4_sitl_default:
   bin/px4, its command links, etc/), here assembled from the shared PX4's own files, is started
-  by our launcher, not by a script; and flown straight after boot, before PX4 says "Ready for
-  takeoff": PX4 refuses to arm until its estimator settles, flightctl retries with back-off.
+  by our launcher, not by a script; and flown straight after boot at real time, before PX4 says
+  "Ready for takeoff": PX4 refuses to arm until its estimator settles, flightctl retries with back-off.
 """
 
 from __future__ import annotations
@@ -48,20 +48,23 @@ def test_build_dir_px4_arms_after_refusals(px4_source, fly, tmp_path, monkeypatc
     monkeypatch.setenv(ENV_VAR, str(tmp_path))  # the PX4-Autopilot tree: build/px4_sitl_default inside
     source, why = locate()
     assert source == Px4Source("build", build), why
-    sitl = Px4Sitl(instance=pick_instance(), speed_factor=SPEED, source=source, run_dir=tmp_path / "run", wait_ready=False)
+    # real time (speed factor 1): flightctl connects while PX4's estimator is still settling
+    sitl = Px4Sitl(instance=pick_instance(), speed_factor=1, source=source, run_dir=tmp_path / "run", wait_ready=False)
     _guard()
     _RUNNING.append(sitl)
     try:
         sitl.start()
-        mission = missions.write({"name": "hover", "segment": [{"kind": "hold", "duration_s": 3.0}]},
+        mission = missions.write({"name": "hover", "segment": [{"kind": "hold", "duration_s": 1.0}]},
                                  tmp_path / "hover.toml")
-        flight = fly(sitl, tmp_path / "rec", "--mission", str(mission), "--no-land")
+        flight = fly(sitl, tmp_path / "rec", "--mission", str(mission), "--no-land", takeoff=2.5)
         code = flight.wait(timeout_s=120)
         assert code == 0, flight.stderr[-2000:]
-        refused = "arming refused" in flight.stderr
-        print(f"arming refused at least once right after boot: {refused}")
-        if refused:
-            assert "retrying in" in flight.stderr
+        refusals = [line for line in flight.stderr.splitlines() if "arming refused" in line]
+        print("\n".join(refusals))
+        # measured: PX4 answers MAV_RESULT_TEMPORARILY_REJECTED 2-3 times in the first seconds
+        assert refusals, "PX4 armed at once: the refusal/back-off path was not exercised"
+        assert all("COMMAND_ACK MAV_RESULT_" in line and "retrying" in line for line in refusals), refusals
+        assert " s" in flight.stderr.split("retrying", 1)[1][:20]  # "retrying in 0.5 s" (the console may wrap)
         gcs = Gcs(sitl.gcs_url, sitl.system_id)
         try:
             assert gcs.armed and gcs.mode == "AUTO.LOITER", (gcs.mode, gcs.armed)  # --no-land: PX4 holds
