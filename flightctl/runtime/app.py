@@ -388,7 +388,8 @@ class FlightApp:
                     arrival = self._last_trigger_wall if self.opt.clock != "wall" else self.tm.attitude_wall_s
                     self._latency_s = self.clock() - arrival
         self.last_output = out
-        self._record(inp, out, sent, wall_now, deadline)
+        if inp is not None:  # nothing to record before the first attitude and position
+            self._record(inp, out, sent, wall_now, deadline)
 
     def _check_health(self, inp: TickInput, out) -> None:
         now = self._now()
