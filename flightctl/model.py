@@ -54,10 +54,10 @@ class DiscreteModel:
     dt_s: float
 
 
-def velocity_model(p: ModelParams) -> LinearModel:
-    """Eq. (6) from the fitted parameters (m, g, K_att, T_att, C_v, t_d)."""
-    g, k, t, td = p.gravity_mps2, p.k_att, p.t_att_s, p.t_d_s
-    drag_per_s = 2.0 * p.c_v / p.mass_kg
+def eq5_matrices(k_att: float, t_att_s: float, drag_per_s: float, t_d_s: float,
+                 gravity_mps2: float) -> tuple[np.ndarray, np.ndarray]:
+    """``A`` (4x4) and ``B`` (4x1) of eq. (6) from plain numbers; ``drag_per_s`` = 2 C_v / m."""
+    g, k, t, td = gravity_mps2, k_att, t_att_s, t_d_s
     a = np.array(
         [
             [-1.0 / t, 0.0, 0.0, 0.0],
@@ -67,8 +67,16 @@ def velocity_model(p: ModelParams) -> LinearModel:
         ]
     )
     b = np.array([[k / t], [g * k / t], [0.0], [0.0]])
-    c = np.array([[1.0, 0.0, 0.0, 0.0], [0.0, 0.0, 0.0, 1.0]])
-    return LinearModel(a, b, c)
+    return a, b
+
+
+OUTPUT_MATRIX = np.array([[1.0, 0.0, 0.0, 0.0], [0.0, 0.0, 0.0, 1.0]])  # Y = [theta, v_d]
+
+
+def velocity_model(p: ModelParams) -> LinearModel:
+    """Eq. (6) from the fitted parameters (m, g, K_att, T_att, C_v, t_d)."""
+    a, b = eq5_matrices(p.k_att, p.t_att_s, 2.0 * p.c_v / p.mass_kg, p.t_d_s, p.gravity_mps2)
+    return LinearModel(a, b, OUTPUT_MATRIX.copy())
 
 
 def zoh(a: np.ndarray, b: np.ndarray, dt_s: float) -> tuple[np.ndarray, np.ndarray]:

@@ -101,11 +101,12 @@ def _fly(spec: RunSpec, gains, url: str, clock: str, console) -> dict:
         "link": vars(app.link.counters),
         "metrics": metrics,
     }
-    (spec.out_dir / "run.json").write_text(json.dumps(summary, indent=2, default=_json_default), encoding="utf-8")
+    (spec.out_dir / "run.json").write_text(json.dumps(summary, indent=2, default=json_default), encoding="utf-8")
     return summary
 
 
-def _json_default(x):
+def json_default(x):
+    """json.dumps default for run summaries: non-finite floats as null, paths as text."""
     if isinstance(x, float) and not math.isfinite(x):
         return None
     if isinstance(x, Path):

@@ -35,6 +35,8 @@ import scipy.linalg
 import scipy.optimize
 import scipy.signal
 
+from flightctl.model import eq5_matrices
+
 # search ranges: wider than any multirotor, inside the ranges load_gains accepts
 K_ATT_BOUNDS = (0.1, 5.0)
 T_ATT_BOUNDS_S = (0.005, 3.0)
@@ -138,23 +140,6 @@ def _simulate_velocity_foh(
     v = simulate_first_order(w[:, 0], v0_mps, phi[0, 0], 1.0)
     v_d = simulate_first_order(phi[1, 0] * v + w[:, 1], v_d0_mps, phi[1, 1], 1.0)
     return v, v_d
-
-
-def eq5_matrices(
-    k_att: float, t_att_s: float, drag_per_s: float, t_d_s: float, gravity_mps2: float
-) -> tuple[np.ndarray, np.ndarray]:
-    """``A`` (4x4) and ``B`` (4x1) of eq. (5), state ``[theta, a, v, v_d]``, input ``theta_r``."""
-    g, k, t = gravity_mps2, k_att, t_att_s
-    a = np.array(
-        [
-            [-1.0 / t, 0.0, 0.0, 0.0],
-            [-g / t, -drag_per_s, 0.0, 0.0],
-            [0.0, 1.0, 0.0, 0.0],
-            [0.0, 0.0, 1.0 / t_d_s, -1.0 / t_d_s],
-        ]
-    )
-    b = np.array([[k / t], [g * k / t], [0.0], [0.0]])
-    return a, b
 
 
 def simulate_eq5(

@@ -23,6 +23,7 @@ import numpy as np
 
 from flightctl.px4 import missions
 from flightctl.px4.sitl import Px4Sitl
+from flightctl.runs import json_default
 
 CONTROLLERS = ("rmismc", "pid", "px4")
 LABELS = {"rmismc": "RM-ISMC (flightctl)", "pid": "PID (flightctl)", "px4": "PX4 velocity (mc_pos_control)"}
@@ -60,7 +61,7 @@ def fly_one(spec: CompareSpec, controller: str, mass_kg: float, console=None) ->
         summary = _fly(run, console=console)
         summary["px4_params"] = params
         summary["ulogs"] = [str(p) for p in px4.ulogs()]
-    (out / "run.json").write_text(json.dumps(summary, indent=2, default=_json_default), encoding="utf-8")
+    (out / "run.json").write_text(json.dumps(summary, indent=2, default=json_default), encoding="utf-8")
     return summary
 
 
@@ -87,14 +88,6 @@ def _fly(run, console=None) -> dict:
             "mission": run.mission.name, "gains": str(run.gains), "connect": run.connect, "exit_code": code,
             "exit_reason": app.exit_reason, "ticks": app.stats["ticks"], "link": vars(app.link.counters),
             "max_tilt_rad": gains.ismc.u_max_rad, "metrics": flight_metrics(run.out_dir / "flight.csv")}
-
-
-def _json_default(x):
-    if isinstance(x, float) and not math.isfinite(x):
-        return None
-    if isinstance(x, Path):
-        return str(x)
-    raise TypeError(type(x))
 
 
 def sine_rms(record: Path) -> float:
@@ -181,7 +174,7 @@ def run_comparison(spec: CompareSpec, console=None, progress=None) -> dict:
             | {"rms_error_mps": results["runs"][heavy][ctl]["rms_error_mps"] - results["runs"][base][ctl]["rms_error_mps"]}
             for ctl in spec.controllers}
     results["verdict"] = verdict(results, spec)
-    (spec.out_dir / "compare.json").write_text(json.dumps(results, indent=2, default=_json_default), encoding="utf-8")
+    (spec.out_dir / "compare.json").write_text(json.dumps(results, indent=2, default=json_default), encoding="utf-8")
     plot_all(results, spec)
     (spec.out_dir / "report.md").write_text(markdown(results, spec), encoding="utf-8")
     return results
