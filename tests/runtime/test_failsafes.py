@@ -115,3 +115,16 @@ def test_corrupt_and_hostile_packets_do_not_disturb_the_flight(sitl_factory, fly
     assert max(abs(r["vn_mps"]) for r in mission) < 6.0  # the spoofed 99 m/s never reached the loop
     tail = mission[-100:]
     assert abs(sum(r["vn_mps"] for r in tail) / len(tail) - 4.0) < 0.15
+
+
+def test_tilt_saturated_too_long_hands_back_to_hold(sitl_factory, fly, tmp_path):
+    """A target the tilt limit cannot reach: saturated for > 3 s -> hold, not a runaway."""
+    sitl = sitl_factory()
+    f = fly(sitl, tmp_path / "run", "--takeoff", "5", "--velocity", "15,0", "--duration", "30", "--max-tilt", "0.15")
+    code = f.wait(120)
+    assert code == 1, f.stdout + f.stderr[-2000:]
+    assert "tilt saturated for more than 3 s" in f.stdout
+    rows = _record_ok(tmp_path / "run" / "flight.csv")
+    mission = [r for r in rows if r["state"] == "mission" and r["sent"] == 1.0]
+    assert mission and max(abs(r["pitch_sp_rad"]) for r in mission) <= 0.15 + 1e-9
+    assert mission[-1]["t_s"] - mission[0]["t_s"] < 10.0  # handed back long before the 30 s mission ended
