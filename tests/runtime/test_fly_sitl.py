@@ -7,6 +7,7 @@ import math
 import numpy as np
 import pytest
 
+from flightctl.builtin_missions import builtin_path
 from flightctl.design import design
 from flightctl.gains import load_gains
 
@@ -14,30 +15,7 @@ from .conftest import SITL_GAINS, Gcs, read_record
 
 pytestmark = pytest.mark.sitl
 
-STEPS = """
-name = "steps"
-[[segment]]
-kind = "velocity"
-duration_s = 8
-velocity_ned_mps = [5.0, 0.0]
-[[segment]]
-kind = "hold"
-duration_s = 4
-[[segment]]
-kind = "velocity"
-duration_s = 8
-velocity_ned_mps = [0.0, 5.0]
-[[segment]]
-kind = "hold"
-duration_s = 4
-[[segment]]
-kind = "velocity"
-duration_s = 8
-velocity_ned_mps = [3.5355, 3.5355]
-[[segment]]
-kind = "hold"
-duration_s = 8
-"""
+STEPS = builtin_path("steps")  # 5 m/s north, east, diagonal, each followed by a hold
 
 
 def _reference_settle_s() -> float:
@@ -72,17 +50,15 @@ def _check_step(mission, t0, start_s, end_s, target, settle_limit_s):
 @pytest.mark.parametrize("controller", ["rmismc", "pid"])
 def test_steps_on_each_axis_and_diagonal(sitl_factory, fly, tmp_path, controller):
     sitl = sitl_factory()
-    mission = tmp_path / "steps.toml"
-    mission.write_text(STEPS)
-    f = fly(sitl, tmp_path / "run", "--takeoff", "5", "--mission", str(mission), "--controller", controller)
+    f = fly(sitl, tmp_path / "run", "--takeoff", "5", "--mission", str(STEPS), "--controller", controller)
     assert f.wait(180) == 0, f.stderr[-3000:]
     rows = read_record(tmp_path / "run" / "flight.csv")
     assert (tmp_path / "run" / "flight.tlog").stat().st_size > 10_000
     mission_rows, t0 = _segments(rows)
     settle = _reference_settle_s()
     results = {}
-    for name, start, end, target in (("north", 0, 8, (5, 0)), ("east", 12, 20, (0, 5)),
-                                     ("diagonal", 24, 32, (3.5355, 3.5355)), ("hold", 32, 40, (0, 0))):
+    for name, start, end, target in (("north", 0, 8, (5, 0)), ("east", 14, 22, (0, 5)),
+                                     ("diagonal", 28, 36, (3.5355, 3.5355)), ("hold", 36, 44, (0, 0))):
         reached, steady = _check_step(mission_rows, t0, start, end, target, settle + 1.0)
         results[name] = (reached, steady)
     print(f"{controller}: reference settles in {settle:.2f} s; (reached within 0.1 m/s after s, steady error m/s) {results}")
