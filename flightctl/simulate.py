@@ -169,9 +169,9 @@ def simulate(
         raise ValueError(f"unknown estimator {estimator!r} (kalman or truth)")
     dt = design.dt_s
     p = plant_model or design.gains.model
-    sim = _LinearPlant(p, dt) if plant == "linear" else _QuadraticDragPlant(p, dt, linear_drag_per_s)
     if plant == "linear" and linear_drag_per_s:
         raise ValueError("linear_drag_per_s applies to the quadratic plant only")
+    sim = _LinearPlant(p, dt) if plant == "linear" else _QuadraticDragPlant(p, dt, linear_drag_per_s)
     ctl = make_controller(controller, design)
     kf = SteadyStateKalman.from_design(design)
     kf.reset()

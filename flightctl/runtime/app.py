@@ -164,7 +164,6 @@ class FlightApp:
         self._tilt_saturated_since: float | None = None
         self._divergent_since: float | None = None
         self._failsafe_since: float | None = None
-        self._stale_events = 0
         self._handed_to_pilot = False
         self._mode_acked: tuple[str, float] | None = None  # (mode, wall time) of the last accepted change
         self._held_attitude: tuple[float, float] | None = None  # what we ask for while the switch is pending
@@ -343,7 +342,6 @@ class FlightApp:
         if inp is not None and self.fc is not None:
             stale = self._stale(wall_now)
             if state is State.MISSION and stale:
-                self._stale_events += 1
                 self.stats["stale_events"] += 1
                 self._failsafe_since = self.clock()  # wall time: the vehicle's clock is what went silent
                 self._enter(State.FAILSAFE_LEVEL)
