@@ -518,13 +518,15 @@ class FlightApp:
             raise
         await self._finish()
 
-    async def _wait(self, cond: Callable[[], bool], timeout_s: float, what: str) -> None:
+    async def _wait(self, cond: Callable[[], bool], timeout_s: float, what: str | Callable[[], str]) -> None:
+        """Wait (wall clock) for ``cond``; ``what`` (or what it returns at the time-out) names it."""
         t_end = self.clock() + timeout_s
         while not cond():
             if self._stop.is_set():
                 raise FlightAbort("stopped by signal")
             if self.clock() > t_end:
-                raise FlightAbort(f"timed out after {timeout_s:g} s waiting for {what}")
+                text = what() if callable(what) else what
+                raise FlightAbort(f"timed out after {timeout_s:g} s waiting for {text}")
             await asyncio.sleep(0.01)
 
     async def _connect(self) -> None:
@@ -581,11 +583,20 @@ class FlightApp:
             await asyncio.sleep(backoff)
             backoff = min(backoff * 2, 4.0)
         self._enter(State.TAKEOFF)
-        result = await self._command(MAV.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, math.nan, math.nan, math.nan, math.nan)
-        if result != MAV.MAV_RESULT_ACCEPTED:
-            raise FlightAbort(f"takeoff refused (MAV_RESULT {result})")
-        await self._wait(lambda: self.tm.position is not None and -self.tm.position.z_m > 0.9 * alt
-                         and self._mode() == "AUTO.LOITER", 60.0, f"takeoff to {alt:g} m")
+        # right after boot PX4 may also refuse the take-off for a moment: retry like the arming
+        for attempt in range(5):
+            result = await self._command(MAV.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, math.nan, math.nan, math.nan, math.nan)
+            if result == MAV.MAV_RESULT_ACCEPTED:
+                break
+            if result not in (None, MAV.MAV_RESULT_TEMPORARILY_REJECTED) or attempt == 4:
+                raise FlightAbort(f"takeoff refused ({_result_text(result)})")
+            self._say(f"takeoff refused ({_result_text(result)}); retrying in {0.5 * 2 ** attempt:g} s")
+            await asyncio.sleep(0.5 * 2 ** attempt)
+        # altitude above where we armed: the estimator's z origin need not be on the ground
+        z_ground = self.tm.position.z_m if self.tm.position is not None else 0.0
+        await self._wait(lambda: self.tm.position is not None and z_ground - self.tm.position.z_m > 0.9 * alt
+                         and self._mode() == "AUTO.LOITER", 60.0,
+                         lambda: f"takeoff to {alt:g} m (at {z_ground - self.tm.position.z_m:.1f} m, mode {self._mode()})")
 
     async def _enter_offboard(self) -> None:
         self._enter(State.PRIMING)

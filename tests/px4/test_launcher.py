@@ -58,7 +58,7 @@ def test_build_dir_px4_arms_after_refusals(px4_source, fly, tmp_path, monkeypatc
                                  tmp_path / "hover.toml")
         flight = fly(sitl, tmp_path / "rec", "--mission", str(mission), "--no-land", takeoff=2.5)
         code = flight.wait(timeout_s=120)
-        assert code == 0, flight.stderr[-2000:]
+        assert code == 0, flight.stdout + flight.stderr[-2000:]
         refusals = [line for line in flight.stderr.splitlines() if "arming refused" in line]
         print("\n".join(refusals))
         # measured: PX4 answers MAV_RESULT_TEMPORARILY_REJECTED 2-3 times in the first seconds
