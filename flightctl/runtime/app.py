@@ -592,11 +592,9 @@ class FlightApp:
                 raise FlightAbort(f"takeoff refused ({_result_text(result)})")
             self._say(f"takeoff refused ({_result_text(result)}); retrying in {0.5 * 2 ** attempt:g} s")
             await asyncio.sleep(0.5 * 2 ** attempt)
-        # altitude above where we armed: the estimator's z origin need not be on the ground
-        z_ground = self.tm.position.z_m if self.tm.position is not None else 0.0
-        await self._wait(lambda: self.tm.position is not None and z_ground - self.tm.position.z_m > 0.9 * alt
+        await self._wait(lambda: self.tm.position is not None and -self.tm.position.z_m > 0.9 * alt
                          and self._mode() == "AUTO.LOITER", 60.0,
-                         lambda: f"takeoff to {alt:g} m (at {z_ground - self.tm.position.z_m:.1f} m, mode {self._mode()})")
+                         lambda: f"takeoff to {alt:g} m (at {-self.tm.position.z_m:.1f} m, mode {self._mode()})")
 
     async def _enter_offboard(self) -> None:
         self._enter(State.PRIMING)

@@ -66,7 +66,10 @@ class Flight:
             if self.proc.poll() is not None:
                 raise AssertionError(f"flightctl exited early: {self.proc.stderr.read()[-2000:]}")
             time.sleep(0.05)
-        raise AssertionError(f"flight record never reached {state!r}")
+        seen = path.read_text().splitlines()[-3:] if path.exists() else []
+        self.proc.kill()
+        out, err = self.proc.communicate()
+        raise AssertionError(f"flight record never reached {state!r}; last rows {seen}; stderr {err[-1500:]}")
 
 
 @pytest.fixture
