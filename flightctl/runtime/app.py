@@ -592,8 +592,15 @@ class FlightApp:
                 raise FlightAbort(f"takeoff refused ({_result_text(result)})")
             self._say(f"takeoff refused ({_result_text(result)}); retrying in {0.5 * 2 ** attempt:g} s")
             await asyncio.sleep(0.5 * 2 ** attempt)
-        await self._wait(lambda: self.tm.position is not None and -self.tm.position.z_m > 0.9 * alt
-                         and self._mode() == "AUTO.LOITER", 60.0,
+        # PX4's take-off altitude is over home; right after boot the estimator's z origin can sit
+        # off the ground (seen: 0.8 m), so accept the height over where we armed as well
+        z_armed = self.tm.position.z_m if self.tm.position is not None else 0.0
+
+        def climbed() -> bool:
+            z = self.tm.position.z_m
+            return max(-z, z_armed - z) > 0.9 * alt
+
+        await self._wait(lambda: climbed() and self._mode() == "AUTO.LOITER", 60.0,
                          lambda: f"takeoff to {alt:g} m (at {-self.tm.position.z_m:.1f} m, mode {self._mode()})")
 
     async def _enter_offboard(self) -> None:
