@@ -17,7 +17,7 @@ import numpy as np
 import scipy.linalg
 
 from flightctl.gains import Gains, ModelParams
-from flightctl.model import DiscreteModel, LinearModel, discretise, velocity_model, zoh
+from flightctl.model import DiscreteModel, LinearModel, discretise, input_invariant, velocity_model, zoh
 
 # Table 2's printed F for Method B, kept to show next to ours (it cannot be reproduced from
 # the printed weights: see lqr_ismc_gain).
@@ -104,8 +104,7 @@ class Design:
     discrete: DiscreteModel
     reference: ReferenceModel
     surface: SlidingSurface
-    kalman_m: np.ndarray  # 4x2 innovation gain M of eq. (9)
-    kalman_p: np.ndarray  # 4x4 steady-state prior covariance
+    kalman: KalmanDesign
     lqr: LqrIsmcDesign
     authority: AuthorityCheck
     warnings: tuple[str, ...] = field(default=())
@@ -113,6 +112,16 @@ class Design:
     @property
     def dt_s(self) -> float:
         return self.discrete.dt_s
+
+    @property
+    def kalman_m(self) -> np.ndarray:
+        """4x2 innovation gain M of eq. (9)."""
+        return self.kalman.m
+
+    @property
+    def kalman_p(self) -> np.ndarray:
+        """4x4 steady-state prior covariance."""
+        return self.kalman.p
 
 
 def reference_model_matrix(k_m: tuple[float, float, float, float]) -> np.ndarray:
@@ -130,7 +139,7 @@ def reference_gains(
     """Eq. (12)-(14): ``K1 = -(C_m A_m^-1 B3)^-1`` and ``K2 = pinv(B3) (A_m - A3)``.
 
     Returns (K1, K2 as a length-3 vector, residual of eq. (12)). Table 2 swaps the labels:
-    the scalar is K1 and the 1x3 vector is K2 (paper-notes.md).
+    the scalar is K1 and the 1x3 vector is K2 (docs/paper-corrections.md).
     """
     k1 = -1.0 / (c_m @ np.linalg.solve(a_m, b3)).item()
     target = a_m - a3
@@ -180,28 +189,64 @@ def build_surface(reference: ReferenceModel, model: LinearModel, s, c: float, de
     return SlidingSurface(s_vec, a_s, b_s, sb, s_vec @ a_s, c, delta, sliding_poles(a_s, b_s, s_vec))
 
 
-def kalman_gain(dm: DiscreteModel, q: float, r: tuple[float, float],
-                disturbance_q: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+@dataclass(frozen=True)
+class KalmanDesign:
+    """Eq. (7)-(9): the steady-state innovation gain ``M`` (4x2) and prior covariance ``P`` (4x4).
+
+    ``radius`` is the spectral radius of the error dynamics ``(I - M H) Phi`` on the states the
+    filter estimates; ``holds_invariant`` says the filter was designed on the three states the
+    noise excites and keeps ``z = g theta - a - d v`` where it starts (0), see :func:`kalman_gain`.
+    """
+
+    m: np.ndarray
+    p: np.ndarray
+    radius: float
+    holds_invariant: bool
+
+
+def solve_dare(a: np.ndarray, b: np.ndarray, q: np.ndarray, r: np.ndarray) -> np.ndarray:
+    """``X = A^T X A - A^T X B (R + B^T X B)^-1 B^T X A + Q``: scipy's pencil method, else doubling.
+
+    Only called on well-posed (stabilisable, detectable) problems, where both agree; doubling
+    covers the rare model whose closed-loop eigenvalues sit close enough to the unit circle
+    for scipy's symmetry check to refuse.
+    """
+    try:
+        return scipy.linalg.solve_discrete_are(a, b, q, r)
+    except (np.linalg.LinAlgError, ValueError):
+        return dare_doubling(a, b, q, r)
+
+
+def kalman_gain(dm: DiscreteModel, q: float, r: tuple[float, ...], disturbance_q: float = 0.0,
+                basis: np.ndarray | None = None) -> KalmanDesign:
     """Eq. (7)-(9): steady-state innovation gain ``M = P H^T (H P H^T + R)^-1``.
 
     ``P`` solves the DARE for ``X[k+1] = Phi X + Gamma u + Gamma w + e_a d`` with
     ``E[w^2] = q``, ``E[d^2] = disturbance_q`` (an acceleration disturbance; not in the paper)
     and measurement noise ``R = diag(r)`` on [theta, v_d] (section 4.2: R = [0.1, 10]).
+
+    With ``basis`` (n x k), the filter is designed on the coordinates ``xi`` of ``X = basis xi``
+    only: ``Phi_r = basis^+ Phi basis`` and so on, then ``M = basis M_r``, ``P = basis P_r basis^T``.
+    That is how the paper's input-only noise is handled (docs/design.md, "The Kalman filter's
+    invariant mode"): the noise never excites ``z = g theta - a - d v`` (an integrator, on the unit
+    circle), so the full DARE has no stabilising solution and whether a solver converges on it
+    depends on rounding. On the three states the noise does excite the problem is well posed.
     """
     rr = np.diag(r)
     qq = dm.gamma @ dm.gamma.T * q
     if disturbance_q:
         qq[1, 1] += disturbance_q
-    try:
-        p = scipy.linalg.solve_discrete_are(dm.phi.T, dm.h.T, qq, rr)
-    except np.linalg.LinAlgError:
-        # Process noise enters only through the input, so the mode g theta - a is (nearly)
-        # unexcited with an eigenvalue just inside the unit circle, which scipy's pencil
-        # method rejects for some models (e.g. the paper's s1). The Riccati recursion
-        # still converges there; doubling gets it in a few dozen steps.
-        p = dare_doubling(dm.phi.T, dm.h.T, qq, rr)
-    m = p @ dm.h.T @ np.linalg.inv(dm.h @ p @ dm.h.T + rr)
-    return m, p
+    phi, h = dm.phi, dm.h
+    if basis is not None:
+        left = np.linalg.pinv(basis)
+        phi, h, qq = left @ phi @ basis, h @ basis, left @ qq @ left.T
+        qq = 0.5 * (qq + qq.T)
+    p = solve_dare(phi.T, h.T, qq, rr)
+    m = p @ h.T @ np.linalg.inv(h @ p @ h.T + rr)
+    radius = float(np.max(np.abs(np.linalg.eigvals((np.eye(len(phi)) - m @ h) @ phi))))
+    if basis is not None:
+        m, p = basis @ m, basis @ p @ basis.T
+    return KalmanDesign(m, p, radius, basis is not None)
 
 
 def dare_doubling(a: np.ndarray, b: np.ndarray, q: np.ndarray, r: np.ndarray,
@@ -234,7 +279,7 @@ def lqr_ismc_gain(p: ModelParams, q_l, r_l: float) -> tuple[np.ndarray, np.ndarr
 
     On [theta, a, v] the pair (A3, B3) is numerically uncontrollable: ``g theta - a`` only
     moves through the tiny drag term 2 C_v/m, so the continuous ARE has no solution and the
-    discrete one leaves a pole at 1 (paper-notes.md). Physically the acceleration is not an
+    discrete one leaves a pole at 1 (docs/design.md, "Method B's LQR"). Physically the acceleration is not an
     independent state: ``a = g theta - (2 C_v/m) v``. We therefore design on ``z = [theta, v]``,
     ``theta' = (K u - theta)/T``, ``v' = g theta - d v``, with the paper's cost on [theta, a, v]
     mapped through ``x = T z``, ``T = [[1, 0], [g, -d], [0, 1]]`` (``Q_z = T^T Q_l T``).
@@ -277,7 +322,7 @@ def authority_check(gains: Gains, reference: ReferenceModel, surface: SlidingSur
 
     At a steady speed v = v_m = r the plant needs theta_r = theta_ss / K (drag), the sliding
     law supplies u_eq + u_sw with |u_sw| < c/|S B_s|. If the miss ``theta_r - u_eq`` exceeds
-    that authority, a steady velocity error remains (last section of paper-notes.md).
+    that authority, a steady velocity error remains (docs/paper-corrections.md, section 7).
     """
     p = gains.model
     v = gains.envelope.max_speed_mps
@@ -316,13 +361,15 @@ def design(gains: Gains) -> Design:
     if np.max(surface.poles.real) >= 0.0:
         poles = ", ".join(f"{z.real:.3g}{z.imag:+.3g}j" for z in surface.poles)
         raise DesignError(f"{gains.name}: [ismc] s gives unstable sliding dynamics (poles {poles})")
+    # the paper's input-only noise cannot excite z = g theta - a - d v: design on the rest
+    basis = None if gains.kalman.disturbance_q > 0 else input_invariant(model)[1]
     try:
-        m, p = kalman_gain(dm, gains.kalman.q, gains.kalman.r, gains.kalman.disturbance_q)
+        kalman = kalman_gain(dm, gains.kalman.q, gains.kalman.r, gains.kalman.disturbance_q, basis)
     except np.linalg.LinAlgError as exc:
         raise DesignError(f"{gains.name}: no steady-state Kalman gain ({exc})") from None
-    kalman_radius = float(np.max(np.abs(np.linalg.eigvals((np.eye(4) - m @ dm.h) @ dm.phi))))
-    if kalman_radius > 1.0 + 1e-6:
-        raise DesignError(f"{gains.name}: the steady-state Kalman filter is unstable (|lambda| = {kalman_radius:.6f})")
+    if not kalman.radius < 1.0:
+        raise DesignError(f"{gains.name}: the steady-state Kalman filter does not converge "
+                          f"(error dynamics |lambda| = {kalman.radius:.6f})")
     try:
         f, f_reduced = lqr_ismc_gain(gains.model, gains.lqr_ismc.q_l, gains.lqr_ismc.r_l)
     except (np.linalg.LinAlgError, ValueError) as exc:
@@ -332,11 +379,6 @@ def design(gains: Gains) -> Design:
     check = authority_check(gains, reference, surface)
 
     warnings = []
-    if kalman_radius > 1.0 - 1e-6:
-        # process noise only through the input cannot excite the integrator mode (the model's
-        # zero at s = 0 cancels it from u), so one error mode of the filter never decays
-        warnings.append("the Kalman filter has an error mode that never decays (|lambda| = 1: input noise alone "
-                        "cannot excite the velocity integrator); set [kalman] disturbance_q > 0")
     if not check.ok:
         worst = max(check.miss_rad, key=abs)
         warnings.append(
@@ -351,7 +393,7 @@ def design(gains: Gains) -> Design:
             f"holding {check.max_speed_mps:g} m/s needs {peak:.3f} rad of attitude target, "
             f"beyond the {gains.ismc.u_max_rad:g} rad limit"
         )
-    return Design(gains, model, dm, reference, surface, m, p, lqr, check, tuple(warnings))
+    return Design(gains, model, dm, reference, surface, kalman, lqr, check, tuple(warnings))
 
 
 def _poles(p: np.ndarray) -> list[list[float]]:
@@ -374,8 +416,9 @@ def design_summary(d: Design) -> dict:
                             "poles": _poles(np.linalg.eigvals(ref.a_m)), "eq12_residual": ref.residual},
         "kalman": {"M": d.kalman_m.tolist(), "P": d.kalman_p.tolist(),
                    "q": d.gains.kalman.q, "r": list(d.gains.kalman.r), "disturbance_q": d.gains.kalman.disturbance_q,
-                   "error_dynamics_radius": float(np.max(np.abs(np.linalg.eigvals(
-                       (np.eye(4) - d.kalman_m @ d.discrete.h) @ d.discrete.phi))))},
+                   "error_dynamics_radius": d.kalman.radius,
+                   "designed_on": ("theta, v, v_d (a = g theta - d v held: input noise cannot excite the rest)"
+                                   if d.kalman.holds_invariant else "theta, a, v, v_d")},
         "ismc": {"S": srf.s.tolist(), "S_B_s": srf.sb, "c": srf.c, "delta": srf.delta,
                  "sliding_poles": _poles(srf.poles), "switching_authority_rad": srf.authority_rad},
         "lqr_ismc": {"F": d.lqr.f.tolist(), "F_reduced_theta_v": d.lqr.f_reduced.tolist(),

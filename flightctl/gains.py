@@ -67,8 +67,8 @@ class IsmcParams:
 class KalmanParams:
     """Input noise variance ``q``, measurement noise variances ``r`` on [theta, v_d], and
     ``disturbance_q``: variance of an unmodelled acceleration disturbance on ``a`` per tick
-    ((m/s^2)^2; drag mismatch, wind). The paper has none; without it one error mode of the
-    filter never decays (|lambda| = 1, reported by the design)."""
+    ((m/s^2)^2; drag mismatch, wind). The paper has none (0): the filter is then designed on
+    the three states input noise excites (docs/design.md, "The Kalman filter's invariant mode")."""
 
     q: float
     r: tuple[float, float]

@@ -7,9 +7,9 @@ target (rad). Outputs ``Y = [theta, v_d]``::
     theta' = (K_att theta_r - theta) / T_att                      eq. (3)
     a'     = -g/T_att theta - 2 C_v/m a + g K_att/T_att theta_r   eq. (4)
     v'     = a
-    v_d'   = (v - v_d) / t_d       # measurement lag (paper-notes: the OCR prints +1/t_d)
+    v_d'   = (v - v_d) / t_d       # measurement lag (docs/paper-corrections.md: the OCR prints +1/t_d)
 
-Every ``8`` in the OCR'd eq. (6) is ``g`` (paper-notes.md).
+Every ``8`` in the OCR'd eq. (6) is ``g`` (docs/paper-corrections.md).
 """
 
 from __future__ import annotations
@@ -77,6 +77,24 @@ def velocity_model(p: ModelParams) -> LinearModel:
     """Eq. (6) from the fitted parameters (m, g, K_att, T_att, C_v, t_d)."""
     a, b = eq5_matrices(p.k_att, p.t_att_s, 2.0 * p.c_v / p.mass_kg, p.t_d_s, p.gravity_mps2)
     return LinearModel(a, b, OUTPUT_MATRIX.copy())
+
+
+def input_invariant(model: LinearModel) -> tuple[np.ndarray, np.ndarray]:
+    """The one direction of eq. (5) that neither the input nor input noise can move.
+
+    With ``d = 2 C_v / m``, eq. (5) gives ``a' = g theta' - d a`` and ``v' = a``, so
+    ``z = g theta - a - d v`` has ``z' = 0`` whatever ``theta_r`` does (``z A = 0``, ``z B = 0``):
+    an uncontrollable integrator. On the vehicle ``z = 0`` (``a`` is the acceleration that
+    attitude and drag produce), so the states the input reaches are exactly ``{X : z X = 0}``.
+
+    Returns ``(z, basis)``: the row ``z`` (4,) and a 4x3 basis of ``z X = 0`` whose coordinates
+    are ``[theta, v, v_d]`` (``X = basis @ [theta, v, v_d]``, i.e. ``a = g theta - d v``).
+    """
+    g = model.a[1, 0] / model.a[0, 0]  # A[1,0] / A[0,0] = (-g/T) / (-1/T)
+    d = -model.a[1, 1]
+    z = np.array([g, -1.0, -d, 0.0])
+    basis = np.array([[1.0, 0.0, 0.0], [g, -d, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]])
+    return z, basis
 
 
 def zoh(a: np.ndarray, b: np.ndarray, dt_s: float) -> tuple[np.ndarray, np.ndarray]:

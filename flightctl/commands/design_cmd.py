@@ -65,6 +65,7 @@ def register(app: typer.Typer) -> None:
         t.add_row("B_m = B3 K1", _fmt_vec(s["reference_model"]["B_m"]))
         t.add_row("reference-model poles", _poles_text(s["reference_model"]["poles"]))
         t.add_row("Kalman gain M (4x2)", "\n".join(_fmt_vec(r) for r in s["M"]))
+        t.add_row("Kalman filter", f"on {s['kalman']['designed_on']}; error radius {s['kalman']['error_dynamics_radius']:.4f}")
         t.add_row("S, S B_s", f"{_fmt_vec(s['ismc']['S'])}, {s['ismc']['S_B_s']:.4f}")
         t.add_row("sliding-dynamics poles", _poles_text(s["ismc"]["sliding_poles"]))
         t.add_row("switching authority c/|S B_s|", f"{s['ismc']['switching_authority_rad']:.3f} rad")

@@ -1,7 +1,7 @@
 """RM-ISMC: reference-model integral sliding mode control, eq. (15)-(23) (corrected).
 
 With ``e = X3 - X_m`` (the paper prints X_m - X3; with that sign the loop diverges, see
-paper-notes.md) and ``e_i`` the integral of ``v - v_m``::
+docs/paper-corrections.md) and ``e_i`` the integral of ``v - v_m``::
 
     sigma = S e_s,            e_s = [e_theta, e_a, e_v, e_i]                  eq. (18)
     u_eq  = -(S B_s)^-1 S A_s e_s + K2 X3 + K1 r                              eq. (20)

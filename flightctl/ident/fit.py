@@ -1,6 +1,6 @@
 """Pure fitting of the velocity model of eq. (5)-(6) (numpy in, numpy out).
 
-Per heading-frame axis the model is (paper-notes.md, corrected signs)::
+Per heading-frame axis the model is (docs/paper-corrections.md, corrected signs)::
 
     theta'  = (K_att theta_r(t - tau) - theta) / T_att        attitude closed loop (rad)
     v'      = g (theta - b) - D v                              D = 2 C_v / m (1/s)

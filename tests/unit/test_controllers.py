@@ -56,7 +56,7 @@ def _law(design, x, x_m, e_i, r, sign):
 
 @pytest.mark.parametrize("sign,converges", [(+1.0, True), (-1.0, False)])
 def test_error_sign_corrected_converges_printed_diverges(paper_design, sign, converges):
-    """paper-notes: with the printed e_X = X_m - X3 the loop runs away; X3 - X_m converges."""
+    """docs/paper-corrections.md: with the printed e_X = X_m - X3 the loop runs away; X3 - X_m converges."""
     dm, ref = paper_design.discrete, paper_design.reference
     x, x_m, e_i = np.zeros(4), np.zeros(3), 0.0
     for _ in range(int(15 / dm.dt_s)):

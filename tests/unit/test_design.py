@@ -20,7 +20,7 @@ from flightctl.design import (
     reference_model_matrix,
     REFERENCE_OUTPUT,
 )
-from flightctl.model import DiscreteModel
+from flightctl.model import DiscreteModel, input_invariant
 
 
 def test_k1_and_k2_within_paper_tolerance(paper_design):
@@ -93,11 +93,16 @@ def test_scalar_kalman_against_closed_form():
     # P^2 + (r - a^2 r - q) P - q r = 0; gain M = P/(P + r)
     a, q, r = 0.9, 0.5, 2.0
     dm = DiscreteModel(np.array([[a]]), np.array([[1.0]]), np.array([[1.0]]), 0.1)
-    m, p = kalman_gain(dm, q, (r,))
+    k = kalman_gain(dm, q, (r,))
     bq = r - a * a * r - q
     p_exact = (-bq + np.sqrt(bq * bq + 4 * q * r)) / 2
-    assert p[0, 0] == pytest.approx(p_exact)
-    assert m[0, 0] == pytest.approx(p_exact / (p_exact + r))
+    assert k.p[0, 0] == pytest.approx(p_exact)
+    assert k.m[0, 0] == pytest.approx(p_exact / (p_exact + r))
+    assert k.radius == pytest.approx(a * (1 - p_exact / (p_exact + r)))
+
+
+def _full_radius(d) -> float:
+    return float(np.max(np.abs(np.linalg.eigvals((np.eye(4) - d.kalman_m @ d.discrete.h) @ d.discrete.phi))))
 
 
 def test_kalman_gain_solves_the_riccati_equation(paper_design):
@@ -105,31 +110,86 @@ def test_kalman_gain_solves_the_riccati_equation(paper_design):
     p, m = paper_design.kalman_p, paper_design.kalman_m
     q = d.gamma @ d.gamma.T * 0.1
     r = np.diag([0.1, 10.0])
+    # designed on the three excited states, P still solves the paper's full 4-state equation
     p_next = d.phi @ (p - p @ d.h.T @ np.linalg.inv(d.h @ p @ d.h.T + r) @ d.h @ p) @ d.phi.T + q
     assert np.allclose(p_next, p, rtol=1e-8, atol=1e-12)
     assert np.allclose(m, p @ d.h.T @ np.linalg.inv(d.h @ p @ d.h.T + r))
-    # the estimator error dynamics (I - M H) Phi: stable but for the one marginal mode that
-    # input-only process noise leaves (see test_marginal_kalman_mode_without_disturbance_noise)
-    assert np.max(np.abs(np.linalg.eigvals((np.eye(4) - m @ d.h) @ d.phi))) <= 1.0 + 1e-9
+    # strictly stable on what it estimates; the invariant direction is held (|lambda| = 1 exactly)
+    assert paper_design.kalman.holds_invariant and paper_design.kalman.radius < 0.99
+    assert _full_radius(paper_design) == pytest.approx(1.0, abs=1e-9)
 
 
-def test_doubling_agrees_with_scipy_where_both_work(paper_design):
+def test_input_noise_cannot_move_the_invariant_and_the_filter_keeps_it(paper_design):
+    """z = g theta - a - d v is untouched by Phi, Gamma and M: an estimate that starts on the
+    physical manifold (z = 0) stays there, whatever the measurements."""
+    z, basis = input_invariant(paper_design.model)
+    d = paper_design.discrete
+    assert np.allclose(z @ paper_design.model.a, 0.0, atol=1e-12) and abs(z @ paper_design.model.b[:, 0]) < 1e-12
+    assert np.allclose(z @ d.phi, z, atol=1e-12) and abs(z @ d.gamma[:, 0]) < 1e-12
+    assert np.allclose(z @ paper_design.kalman_m, 0.0, atol=1e-14)
+    assert np.allclose(z @ basis, 0.0)
+    rng = np.random.default_rng(1)
+    x = np.zeros(4)
+    for _ in range(5000):
+        y = rng.normal(size=2)
+        x = d.phi @ x + d.gamma[:, 0] * rng.normal()
+        x = x + paper_design.kalman_m @ (y - d.h @ x)
+    assert abs(z @ x) < 1e-9
+
+
+# the paper's file and the variants the issue names: k_att 0.8-1.2, T 0.2-0.35 s, 3.96-10.82 kg
+_VARIANTS = [(k, t, m) for k in (0.8, 0.93, 1.0, 1.2) for t in (0.2, 0.27, 0.35) for m in (3.96, 5.96, 10.82)]
+
+
+@pytest.mark.parametrize("k_att,t_att_s,mass_kg", _VARIANTS)
+def test_paper_variants_design_and_both_solvers_agree(paper_gains, k_att, t_att_s, mass_kg):
+    """The design must not depend on rounding: the well-posed reduced problem is solved the same
+    by scipy's pencil method and by doubling, and a 1e-12 nudge of the inputs (a different BLAS,
+    CPU or summation order) moves M by no more than 1e-9."""
+    g = paper_gains.with_model(k_att=k_att, t_att_s=t_att_s, mass_kg=mass_kg)
+    d = design(g)
+    assert d.kalman.holds_invariant and d.kalman.radius < 0.995 and d.warnings == ()
+    _, basis = input_invariant(d.model)
+    left = np.linalg.pinv(basis)
+    phi, h = left @ d.discrete.phi @ basis, d.discrete.h @ basis
+    q = left @ (d.discrete.gamma @ d.discrete.gamma.T * g.kalman.q) @ left.T
+    r = np.diag(g.kalman.r)
+    theirs = scipy.linalg.solve_discrete_are(phi.T, h.T, q, r)
+    ours = dare_doubling(phi.T, h.T, q, r)
+    assert np.allclose(ours, theirs, rtol=1e-8, atol=1e-12)
+    rng = np.random.default_rng(int(k_att * 1000 + t_att_s * 100 + mass_kg))
+    for _ in range(3):
+        nudged = g.with_model(**{name: getattr(g.model, name) * (1 + 1e-12 * rng.standard_normal())
+                                 for name in ("k_att", "t_att_s", "mass_kg", "c_v", "t_d_s")})
+        assert np.allclose(design(nudged).kalman_m, d.kalman_m, rtol=0, atol=1e-9)
+    # K1, K2 and G do not involve the filter: the paper's numbers stay where they were
+    if (k_att, t_att_s, mass_kg) == (0.93, 0.27, 5.96):
+        assert d.reference.k1 == pytest.approx(0.0813, abs=1e-4)
+        assert d.lqr.g == pytest.approx([0.003, 0.0293, 0.0], abs=5e-5)
+
+
+def test_paper_gain_is_the_limit_of_the_full_filter(paper_design):
+    """The 4-state Riccati recursion of the paper, run long, approaches the same M (the invariant
+    direction's covariance decays like 1/k, which is why solvers of the full DARE are fragile)."""
     d = paper_design.discrete
     q = d.gamma @ d.gamma.T * 0.1
     r = np.diag([0.1, 10.0])
-    ours = dare_doubling(d.phi.T, d.h.T, q, r)
-    theirs = scipy.linalg.solve_discrete_are(d.phi.T, d.h.T, q, r)
-    assert np.allclose(ours, theirs, rtol=1e-6, atol=1e-9)
+    p = np.eye(4)
+    for _ in range(20000):
+        s_inv = np.linalg.inv(d.h @ p @ d.h.T + r)
+        p = d.phi @ (p - p @ d.h.T @ s_inv @ d.h @ p) @ d.phi.T + q
+    m = p @ d.h.T @ np.linalg.inv(d.h @ p @ d.h.T + r)
+    assert np.allclose(m, paper_design.kalman_m, rtol=0, atol=2e-3)
 
 
-def test_deviated_model_s1_designs_via_doubling(paper_gains):
-    # scipy's DARE refuses s1 (a mode just inside the unit circle); the design must not
+def test_deviated_model_s1_designs(paper_gains):
+    # scipy's DARE refuses the full 4-state s1 problem on some machines; the design must not
     d = design(paper_gains.with_model(k_att=0.8, t_att_s=0.3, mass_kg=5.0))
-    assert np.max(np.abs(np.linalg.eigvals((np.eye(4) - d.kalman_m @ d.discrete.h) @ d.discrete.phi))) < 1.0
+    assert d.kalman.radius < 1.0
 
 
 def test_authority_check_flags_sih_like_drag(paper_gains):
-    # paper-notes: with 1 N/(m/s) per kg of drag the paper's c = 1.6 cannot hold 5 m/s
+    # docs/paper-corrections.md: with 1 N/(m/s) per kg of drag the paper's c = 1.6 cannot hold 5 m/s
     sih = paper_gains.with_model(k_att=1.06, t_att_s=0.26, mass_kg=1.0, c_v=0.5)
     import dataclasses
 
@@ -143,24 +203,20 @@ def test_authority_check_flags_sih_like_drag(paper_gains):
     assert fixed.authority.ok
 
 
-def test_marginal_kalman_mode_without_disturbance_noise(paper_gains):
-    """Input-only process noise cannot excite the model's integrator mode (its zero at s = 0
-    cancels it from u), so the paper's filter has an error mode that never decays; a small
-    acceleration disturbance makes the filter strictly stable."""
+def test_disturbance_noise_designs_on_all_four_states(paper_gains):
+    """An acceleration disturbance excites z too: the full 4-state DARE is then well posed and
+    the filter estimates every state (strictly stable, no invariant held)."""
     import dataclasses
 
-    def radius(d):
-        return np.max(np.abs(np.linalg.eigvals((np.eye(4) - d.kalman_m @ d.discrete.h) @ d.discrete.phi)))
-
-    paper = design(paper_gains)
-    assert radius(paper) == pytest.approx(1.0, abs=1e-6)
     fixed = design(dataclasses.replace(paper_gains, kalman=dataclasses.replace(paper_gains.kalman, disturbance_q=0.01)))
-    assert radius(fixed) < 0.999 and fixed.warnings == ()
+    assert not fixed.kalman.holds_invariant
+    assert fixed.kalman.radius == pytest.approx(_full_radius(fixed)) and fixed.kalman.radius < 0.999
+    assert fixed.warnings == ()
 
 
 def test_paper_design_has_enough_authority(paper_design):
     assert paper_design.authority.ok
-    assert len(paper_design.warnings) == 1 and "never decays" in paper_design.warnings[0]
+    assert paper_design.warnings == ()
 
 
 def test_summary_is_json(paper_design):
@@ -198,9 +254,8 @@ def test_property_random_valid_parameters_design_or_refuse(paper_gains, model, k
         assert text and "\n" not in text
         return
     assert np.all(d.surface.poles.real < 0)
-    radius = np.max(np.abs(np.linalg.eigvals((np.eye(4) - d.kalman_m @ d.discrete.h) @ d.discrete.phi)))
-    assert radius <= 1 + 1e-6  # the paper's input-only noise leaves one marginal mode, warned about
-    assert radius < 1 - 1e-6 or any("never decays" in w for w in d.warnings)
+    assert d.kalman.radius < 1.0  # strictly stable on what it estimates
+    assert _full_radius(d) <= 1 + 1e-9  # and the held invariant never grows
     assert np.all(np.linalg.eigvals(d.reference.a_m).real < 0)
     assert np.isfinite(d.reference.k1) and np.all(np.isfinite(d.reference.k2))
 

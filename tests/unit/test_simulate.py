@@ -37,7 +37,7 @@ def test_quadratic_plant_and_linear_agree_at_low_speed(paper_design):
 
 
 def test_paper_tunables_fall_short_on_sih_like_drag(paper_gains):
-    """paper-notes: 1 N/(m/s) per kg of drag holds a 5 m/s target at only ~4.1 m/s with c = 1.6."""
+    """docs/paper-corrections.md: 1 N/(m/s) per kg of drag holds a 5 m/s target at only ~4.1 m/s with c = 1.6."""
     import dataclasses
 
     sih = paper_gains.with_model(k_att=1.06, t_att_s=0.26, mass_kg=1.0, c_v=0.5)
