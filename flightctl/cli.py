@@ -16,6 +16,7 @@ app = typer.Typer(
     no_args_is_help=True,
     add_completion=False,
     pretty_exceptions_enable=False,
+    rich_markup_mode=None,  # help texts are plain: "[pid]" is a gains-file section, not markup
 )
 
 # module path of each command group; every module exposes register(app)

@@ -8,12 +8,11 @@ demo and the PX4 comparison are all built from :func:`fly_run`.
 from __future__ import annotations
 
 import asyncio
-import json
-import math
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 from flightctl.design import design
+from flightctl.jsonio import dumps
 from flightctl.gains import load_gains
 from flightctl.mission import Mission
 from flightctl.run_metrics import flight_metrics
@@ -101,14 +100,5 @@ def _fly(spec: RunSpec, gains, url: str, clock: str, console) -> dict:
         "link": vars(app.link.counters),
         "metrics": metrics,
     }
-    (spec.out_dir / "run.json").write_text(json.dumps(summary, indent=2, default=json_default), encoding="utf-8")
+    (spec.out_dir / "run.json").write_text(dumps(summary), encoding="utf-8")
     return summary
-
-
-def json_default(x):
-    """json.dumps default for run summaries: non-finite floats as null, paths as text."""
-    if isinstance(x, float) and not math.isfinite(x):
-        return None
-    if isinstance(x, Path):
-        return str(x)
-    raise TypeError(type(x))

@@ -48,7 +48,7 @@ def _fly(clock: str, speed: str, lockstep: bool, duration_s: float, busy: bool, 
             proc = subprocess.run(
                 [sys.executable, "-m", "flightctl", "fly", "--connect", f"udpin:127.0.0.1:{sitl.client_port}",
                  "--gains", str(REPO / "gains" / "sitl_hexa960.toml"), "--clock", clock, "--takeoff", "5",
-                 "--velocity", "2,0", "--duration", str(duration_s), "--record", tmp, "--no-live",
+                 "--velocity", "2,0", "--duration", str(duration_s), "--out", tmp, "--no-live",
                  "--realtime", str(realtime)],
                 capture_output=True, text=True, cwd=REPO, timeout=duration_s * 3 + 120)
             wall = time.monotonic() - t0

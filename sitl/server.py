@@ -497,7 +497,8 @@ class SitlServer:
     def _handle(self, link: UdpLink, msg, addr: tuple) -> None:
         t = msg.get_type()
         if t == "HEARTBEAT":
-            if msg.get_srcSystem() != self.system_id:
+            # a GCS or a companion (on a vehicle, the companion shares our system id: component 191)
+            if (msg.get_srcSystem(), msg.get_srcComponent()) != (self.system_id, COMPONENT_ID):
                 self.ap.peer_heartbeat()
             return
         if t in ("SET_ATTITUDE_TARGET", "SET_POSITION_TARGET_LOCAL_NED", "COMMAND_LONG",

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import json
-import sys
 from pathlib import Path
 from typing import Optional
 
@@ -12,16 +10,12 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
+from flightctl.commands.common import console as err_console
+from flightctl.commands.common import fail, new_run_dir, print_json
 from flightctl.control.base import CONTROLLERS
 from flightctl.gains import GainsError, load_gains
 
-console = Console()
-
-
-def fail(message: str) -> None:
-    """One-line error on stderr, exit code 2 (bad input, never a traceback)."""
-    print(f"flightctl: error: {message}", file=sys.stderr)
-    raise typer.Exit(2)
+console = Console()  # tables and markdown (stdout, without --json)
 
 
 def _load(path: Path):
@@ -42,7 +36,7 @@ def _poles_text(poles) -> str:
 def register(app: typer.Typer) -> None:
     @app.command("design")
     def design_command(
-        gains: Path = typer.Argument(..., help="gains TOML file, e.g. gains/hexa960.toml"),
+        gains: Path = typer.Argument(..., help="gains file: a path, or a shipped name (hexa960, sitl_hexa960, px4_sih_hex)"),
         as_json: bool = typer.Option(False, "--json", help="print the design as JSON"),
     ) -> None:
         """Derive K1, K2, G, the Kalman gain M and the ISMC gains from a gains file."""
@@ -54,7 +48,7 @@ def register(app: typer.Typer) -> None:
         except DesignError as exc:
             fail(f"{gains}: {exc}")
         if as_json:
-            print(json.dumps(s, indent=2))
+            print_json(s)
             return
         t = Table(title=f"RM-ISMC design: {g.name} at {g.loop_rate_hz:g} Hz")
         t.add_column("quantity")
@@ -131,7 +125,7 @@ def register(app: typer.Typer) -> None:
         if as_json:
             for p, r in runs.items():
                 result[p]["series"] = r.series()
-            print(json.dumps(result))
+            print_json(result)
             return
         t = Table(title=f"{controller}, target {target}, mass {plant_model.mass_kg:g} kg, design {ctl_gains.name}")
         t.add_column("metric")
@@ -143,15 +137,21 @@ def register(app: typer.Typer) -> None:
 
     @app.command("reproduce")
     def reproduce_command(
-        gains: Path = typer.Option(Path("gains/hexa960.toml"), help="the paper's gains file"),
-        out: Path = typer.Option(Path("out/reproduce"), help="output folder for PNG, JSON and markdown"),
+        gains: Path = typer.Option(Path("hexa960"), help="the paper's gains file (a path or a shipped name)"),
+        out: Optional[Path] = typer.Option(None, help="output folder for PNG, JSON and markdown (new or empty; "
+                                           "default runs/<time>-reproduce)"),
+        as_json: bool = typer.Option(False, "--json", help="print the results as JSON on stdout"),
     ) -> None:
         """Regenerate the paper's simulation results: Fig. 6-9, Table 3, Fig. 13."""
+        from rich.markdown import Markdown
+
         from flightctl import reproduce
 
         g = _load(gains)
-        from rich.markdown import Markdown
-
-        rep = reproduce.run(g, out)
-        console.print(Markdown(rep.markdown))
-        console.print(f"[green]wrote[/green] {out}/reproduce.md, reproduce.json and the figures")
+        folder = new_run_dir(out, "reproduce")
+        rep = reproduce.run(g, folder)
+        if as_json:
+            print_json({"out": str(folder), **rep.results})
+        else:
+            console.print(Markdown(rep.markdown))
+        err_console.print(f"wrote {folder}/reproduce.md, reproduce.json and the figures")

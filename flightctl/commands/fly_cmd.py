@@ -3,24 +3,24 @@
 from __future__ import annotations
 
 import asyncio
-import json
-import sys
 from pathlib import Path
 from typing import Optional
 
 import typer
-from rich.console import Console
 
-from flightctl.commands.design_cmd import fail
+from flightctl.commands.common import console, fail, new_run_dir, print_json
 from flightctl.control.base import CONTROLLERS
 from flightctl.gains import GainsError, load_gains
+from flightctl.mavlink.codec import COMPANION_COMPONENT_ID
 
 
 def register(app: typer.Typer) -> None:
     @app.command("fly")
     def fly_command(
-        connect: str = typer.Option("udpin:0.0.0.0:14540", help="udpin:HOST:PORT, udpout:HOST:PORT, tcp:HOST:PORT, serial:DEV:BAUD"),
-        gains: Path = typer.Option(Path("gains/hexa960.toml"), help="gains TOML file"),
+        connect: str = typer.Option("udpin://0.0.0.0:14540", help="udp://:14540, udpin://HOST:PORT, udpout://HOST:PORT, "
+                                    "tcp://HOST:PORT, tcpin://HOST:PORT, serial:///dev/ttyACM0:921600 or /dev/ttyACM0"),
+        baud: Optional[int] = typer.Option(None, help="serial baud rate where the URL gives none (default 115200)"),
+        gains: Path = typer.Option(Path("hexa960"), help="gains file: a path, or a shipped name (hexa960, sitl_hexa960, px4_sih_hex)"),
         controller: str = typer.Option("rmismc", help=f"one of {', '.join(CONTROLLERS)}"),
         mission: Optional[Path] = typer.Option(None, help="mission TOML file"),
         velocity: Optional[str] = typer.Option(None, help="VN,VE: hold this NED velocity (m/s) for --duration"),
@@ -28,14 +28,20 @@ def register(app: typer.Typer) -> None:
         takeoff: Optional[float] = typer.Option(None, help="arm and take off to this altitude (m) first"),
         land: bool = typer.Option(True, help="land when the mission ends"),
         clock: str = typer.Option("wall", help="wall (50 Hz real time), vehicle (pace on time_boot_ms), lockstep (our SITL)"),
-        record: Path = typer.Option(Path("runs/fly"), help="folder for flight.csv and flight.tlog"),
+        out: Optional[Path] = typer.Option(None, "--out", help="run folder for flight.csv and flight.tlog "
+                                           "(new or empty; default runs/<time>-fly)"),
+        system_id: Optional[int] = typer.Option(None, help="our MAVLink system id (default: the vehicle's)"),
+        component_id: int = typer.Option(COMPANION_COMPONENT_ID, help="our MAVLink component id (191: onboard computer)"),
+        target_system: Optional[int] = typer.Option(None, help="the vehicle's system id when several share the link "
+                                                    "(default: the first HEARTBEAT)"),
         max_tilt: float = typer.Option(0.5, help="tilt limit (rad)"),
         tilt_rate: float = typer.Option(4.0, help="tilt rate limit (rad/s)"),
         velocity_source: str = typer.Option("local", help="local (LOCAL_POSITION_NED) or gps (GPS_RAW_INT)"),
         hover_thrust: Optional[float] = typer.Option(None, help="initial hover thrust (default: MPC_THR_HOVER or 0.5)"),
         px4_velocity: bool = typer.Option(False, "--px4-velocity", help="fly the mission with PX4's own velocity controller"),
-        live: bool = typer.Option(True, help="print progress once a second"),
+        live: bool = typer.Option(True, help="print progress once a second (stderr)"),
         realtime: int = typer.Option(0, help="SCHED_FIFO priority for the loop (1-99; needs root/CAP_SYS_NICE); 0 = normal"),
+        as_json: bool = typer.Option(False, "--json", help="print the flight's summary as JSON on stdout"),
     ) -> None:
         """Fly horizontal velocity with RM-ISMC (or a baseline) in OFFBOARD over MAVLink."""
         from flightctl.design import design
@@ -52,8 +58,12 @@ def register(app: typer.Typer) -> None:
             fail(f"--velocity-source must be local or gps (got {velocity_source!r})")
         if not 0.05 <= max_tilt <= 1.0:
             fail(f"--max-tilt must be in [0.05, 1.0] rad (got {max_tilt:g})")
+        for name, value, lo in (("--system-id", system_id, 1), ("--component-id", component_id, 1),
+                                ("--target-system", target_system, 1)):
+            if value is not None and not lo <= value <= 255:
+                fail(f"{name} must be in [{lo}, 255] (got {value})")
         try:
-            parse_url(connect)
+            parse_url(connect, baud)
             g = load_gains(gains)
             if mission and velocity:
                 fail("give --mission or --velocity, not both")
@@ -66,19 +76,27 @@ def register(app: typer.Typer) -> None:
             fail(str(exc))
         except ValueError:
             fail(f"bad --velocity {velocity!r}: use VN,VE in m/s")
-        console = Console(stderr=True)
+        record = new_run_dir(out, "fly")
         opts = FlyOptions(url=connect, controller=controller, takeoff_alt_m=takeoff, land_at_end=land, clock=clock,
                           record_dir=record, limits=Limits(max_tilt_rad=max_tilt, max_tilt_rate_rad_s=tilt_rate),
                           velocity_source=velocity_source, hover_thrust=hover_thrust, live=live,
-                          velocity_command=px4_velocity, realtime_priority=realtime)
-        app_ = FlightApp(design(g), m, opts, console=console)
+                          velocity_command=px4_velocity, realtime_priority=realtime, system_id=system_id,
+                          component_id=component_id, target_system=target_system, baud=baud)
         try:
+            app_ = FlightApp(design(g), m, opts, console=console)
             code = asyncio.run(app_.run())
+        except LinkError as exc:
+            fail(str(exc))
         except OSError as exc:
             fail(f"link {connect}: {exc.strerror or exc}")
-        summary = {"exit_reason": app_.exit_reason, "exit_code": code, "record": str(record / "flight.csv"),
+        summary = {"exit_reason": app_.exit_reason, "exit_code": int(code), "out": str(record),
+                   "record": str(record / "flight.csv"), "tlog": str(record / "flight.tlog"),
+                   "system_id": app_.link.system_id, "component_id": app_.link.component_id,
+                   "vehicle_system_id": app_.tm.system_id,
                    "ticks": app_.stats["ticks"], "sent": app_.stats["sent"], "overruns": app_.stats["overruns"],
                    "recovered_ticks": app_.stats["recovered_ticks"],
                    "link": vars(app_.link.counters), "out_of_order": app_.tm.out_of_order}
-        print(json.dumps(summary))
-        sys.exit(code)
+        if as_json:
+            print_json(summary)
+        console.print(f"flight ended: {app_.exit_reason} (exit {int(code)}); record {record}")
+        raise typer.Exit(int(code))

@@ -2,32 +2,30 @@
 
 from __future__ import annotations
 
-import json
-import time
 from pathlib import Path
 from typing import Optional
 
 import typer
-from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
-from flightctl.commands.design_cmd import fail
+from flightctl.commands.common import console, fail, new_run_dir, print_json
+from flightctl.jsonio import dumps
 from flightctl.control.base import CONTROLLERS
 
-REPO_GAINS = Path(__file__).resolve().parents[2] / "gains"
-console = Console()
-
 mission_app = typer.Typer(help="Fly the paper's missions (tracking, hover, payload, steps) or your own.",
-                          no_args_is_help=True)
+                          no_args_is_help=True, rich_markup_mode=None)
 
 
 def _gains_path(path: Optional[Path], sitl: bool) -> Path:
-    """The gains file: as given, else the SITL's (with --sitl) or the paper's; from the CWD or the repo."""
-    if path is not None:
-        return path
-    name = "sitl_hexa960.toml" if sitl else "hexa960.toml"
-    local = Path("gains") / name
-    return local if local.exists() else REPO_GAINS / name
+    """The gains file (a path or a shipped name), checked; default the SITL's (with --sitl) or the paper's."""
+    from flightctl.gains import GainsError, load_gains, resolve_gains
+
+    chosen = path if path is not None else Path("sitl_hexa960" if sitl else "hexa960")
+    try:
+        load_gains(chosen)
+        return resolve_gains(chosen)
+    except GainsError as exc:
+        fail(str(exc))
 
 
 def _load_mission(name_or_file: str):
@@ -68,28 +66,27 @@ def _sitl_spec(vehicle, payload, wind, cg_offset, seed):
     return SitlSpec(vehicle=vehicle, payload_kg=payload or 0.0, wind_mps=mean, gust_mps=gust, cg_offset_m=cg, seed=seed)
 
 
-def _default_out(name: str) -> Path:
-    return Path("runs") / f"{time.strftime('%Y%m%d-%H%M%S')}-{name}"
-
-
 def _progress() -> Progress:
     return Progress(TextColumn("{task.description}"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
                     TimeElapsedColumn(), console=console, transient=False)
 
 
-def run_payload_campaign(mission, gains: Path, out: Path, base, payload_kg: float, jobs: int) -> tuple[Path, dict]:
+def run_payload_campaign(mission, gains: Path, out: Path, base, payload_kg: float, jobs: int) -> tuple[Path, dict, int]:
+    """Fly the payload pairs; (report path, Table 4, the first non-zero flight exit code or 0)."""
     from flightctl.campaigns import payload_specs, run_specs
     from flightctl.report import table4, load_run, write_report
 
     specs = payload_specs(mission, gains, out, base, payload_kg)
     with _progress() as prog:
         task = prog.add_task(f"flying {mission.name} with and without +{payload_kg:g} kg", total=len(specs))
-        run_specs(specs, jobs=jobs, on_done=lambda r: prog.advance(task))
+        results = run_specs(specs, jobs=jobs, on_done=lambda r: prog.advance(task))
     report = write_report([s.out_dir for s in specs], out, title=f"Payload: {mission.name}, +{payload_kg:g} kg")
-    return report, table4([load_run(s.out_dir) for s in specs])
+    code = next((int(r["exit_code"]) for r in results if r["exit_code"]), 0)
+    return report, table4([load_run(s.out_dir) for s in specs]), code
 
 
 def print_table4(t4: dict) -> None:
+    """Table 4 for a human (stderr)."""
     from flightctl.report import table4_markdown
     from rich.markdown import Markdown
 
@@ -110,14 +107,15 @@ def mission_run(
     wind: Optional[str] = typer.Option(None, help="SITL wind MEAN[,GUST] (m/s)"),
     cg_offset: Optional[str] = typer.Option(None, help="SITL CG offset X,Y,Z (m, FRD), e.g. 0,0.04,0"),
     controller: str = typer.Option("rmismc", help=f"one of {', '.join(CONTROLLERS)}"),
-    gains: Optional[Path] = typer.Option(None, help="gains file (default: gains/sitl_hexa960.toml with --sitl)"),
-    out: Optional[Path] = typer.Option(None, help="run folder (default runs/<time>-<mission>)"),
+    gains: Optional[Path] = typer.Option(None, help="gains file or shipped name (default: sitl_hexa960 with --sitl, else hexa960)"),
+    out: Optional[Path] = typer.Option(None, help="run folder, new or empty (default runs/<time>-<mission>)"),
     seed: int = typer.Option(0, help="SITL seed"),
     takeoff: float = typer.Option(5.0, help="take-off altitude (m)"),
     jobs: int = typer.Option(1, help="parallel flights for the payload mission"),
+    as_json: bool = typer.Option(False, "--json", help="print the run's summary as JSON on stdout"),
 ) -> None:
     """Fly a mission and leave a run folder (flight record, tlog, report)."""
-    from flightctl.gains import GainsError, load_gains
+    from flightctl.exits import ExitCode
     from flightctl.runs import RunSpec, fly_run
     from flightctl.report import write_report
 
@@ -126,32 +124,35 @@ def mission_run(
     if sitl == (connect is not None):
         fail("give exactly one of --sitl or --connect URL")
     gains_path = _gains_path(gains, sitl)
-    try:
-        load_gains(gains_path)
-    except GainsError as exc:
-        fail(str(exc))
-    out = out or _default_out(mission)
     base = _sitl_spec(vehicle, None if mission == "payload" else payload, wind, cg_offset, seed)
     if mission == "payload":
         if not sitl:
             fail("the payload mission adds mass in the SITL: use --sitl")
-        report, t4 = run_payload_campaign(_load_mission("tracking"), gains_path, out, base, payload or 4.86, jobs)
+        m = _load_mission("tracking")
+        out = new_run_dir(out, mission)
+        report, t4, code = run_payload_campaign(m, gains_path, out, base, payload or 4.86, jobs)
         print_table4(t4)
         console.print(f"report: {report}")
-        return
+        if as_json:
+            print_json({"mission": "payload", "out": str(out), "report": str(report), "exit_code": code, "table4": t4})
+        raise typer.Exit(code)
     m = _load_mission(mission)
+    out = new_run_dir(out, m.name)
     spec = RunSpec(m, gains_path, out, controller=controller, connect=connect, sitl=base if sitl else None,
                    takeoff_alt_m=takeoff, label=f"{controller} {m.name}")
     with _progress() as prog:
         prog.add_task(f"flying {m.name} ({m.duration_s:g} s) with {controller}", total=None)
         summary = fly_run(spec, console=None)
-    write_report([out], out, title=f"{m.name} with {controller}")
-    console.print(json.dumps({k: summary[k] for k in ("exit_reason", "exit_code")} | {
+    report = write_report([out], out, title=f"{m.name} with {controller}")
+    headline = {k: summary[k] for k in ("exit_reason", "exit_code")} | {
         k: summary["metrics"].get(k) for k in ("abs_error_mean_mps", "rms_error_mps", "error_mean_mps", "error_var",
-                                               "peak_tilt_rad", "altitude_max_dev_m")}, default=str))
-    console.print(f"run folder: {out}  report: {out / 'report.md'}")
-    if summary["exit_code"]:
-        raise typer.Exit(summary["exit_code"])
+                                               "peak_tilt_rad", "altitude_max_dev_m")}
+    console.print(", ".join(f"{k} {v:.4g}" if isinstance(v, float) else f"{k} {v}" for k, v in headline.items()))
+    console.print(f"run folder: {out}  report: {report}")
+    if as_json:
+        print_json(summary | {"out": str(out), "report": str(report)})
+    if summary["exit_code"] != ExitCode.OK:
+        raise typer.Exit(int(summary["exit_code"]))
 
 
 @mission_app.command("sweep")
@@ -160,10 +161,11 @@ def mission_sweep(
     payload: str = typer.Option("0:6:0.5", help="payloads LO:HI:STEP or a list (kg)"),
     seeds: int = typer.Option(2, help="seeds (gusts/noise) per payload"),
     jobs: int = typer.Option(2, help="parallel SITL flights"),
-    gains: Optional[Path] = typer.Option(None, help="gains file (default gains/sitl_hexa960.toml)"),
+    gains: Optional[Path] = typer.Option(None, help="gains file or shipped name (default sitl_hexa960)"),
     wind: Optional[str] = typer.Option("2,0.5", help="wind MEAN[,GUST] for every flight"),
-    out: Optional[Path] = typer.Option(None, help="output folder"),
+    out: Optional[Path] = typer.Option(None, help="output folder, new or empty (default runs/<time>-sweep)"),
     short: bool = typer.Option(False, "--short", help="a short tracking mission (for quick checks)"),
+    as_json: bool = typer.Option(False, "--json", help="print the sweep's summary as JSON on stdout"),
 ) -> None:
     """Monte Carlo: many SITL flights over payloads and seeds; plots the error change for A and C."""
     from flightctl.campaigns import parse_range, plot_sweep, run_specs, sweep_specs, sweep_summary
@@ -185,19 +187,22 @@ def mission_sweep(
         from flightctl.mission import Mission
 
         m = Mission("tracking-short", m.segments[:4])
-    out = out or _default_out("sweep")
+    gains_path = _gains_path(gains, True)
     base = _sitl_spec(None, None, wind, None, 0)
-    specs = sweep_specs(m, _gains_path(gains, True), out, payloads, seeds, base)
+    out = new_run_dir(out, "sweep")
+    specs = sweep_specs(m, gains_path, out, payloads, seeds, base)
     with _progress() as prog:
         task = prog.add_task(f"{len(specs)} SITL flights, {jobs} at a time", total=len(specs))
         results = run_specs(specs, jobs=jobs, on_done=lambda r: prog.advance(task))
     summary = sweep_summary(results)
-    (out / "sweep.json").write_text(json.dumps(summary, indent=2), encoding="utf-8")
+    (out / "sweep.json").write_text(dumps(summary), encoding="utf-8")
     plot_sweep(summary, out / "sweep.png")
     for ctl, s in summary.items():
         changes = ", ".join(f"{kg:g} kg {p:+.1f} %" for kg, p in zip(s["payload_kg"], s["pct_change"]) if p is not None)
         console.print(f"{ctl}: {changes}")
     console.print(f"sweep: {out / 'sweep.json'}, plot {out / 'sweep.png'}")
+    if as_json:
+        print_json({"out": str(out), "flights": len(results), "summary": summary})
 
 
 def register(app: typer.Typer) -> None:
@@ -206,26 +211,39 @@ def register(app: typer.Typer) -> None:
     @app.command("report")
     def report_command(
         run_dirs: list[Path] = typer.Argument(..., help="run folders (each with run.json and flight.csv)"),
-        out: Path = typer.Option(Path("report"), help="output folder"),
+        out: Optional[Path] = typer.Option(None, help="output folder, new or empty (default runs/<time>-report)"),
+        as_json: bool = typer.Option(False, "--json", help="print the report's paths and Table 4 as JSON on stdout"),
     ) -> None:
         """Plots and a markdown/HTML report of flown runs, with the paper's numbers beside them."""
-        from flightctl.report import ReportError, write_report
+        from flightctl.report import ReportError, load_run, table4, write_report
 
         try:
-            path = write_report(run_dirs, out)
+            runs = [load_run(p) for p in run_dirs]  # refuse a bad folder before creating anything
+            folder = new_run_dir(out, "report")
+            path = write_report(run_dirs, folder)
         except ReportError as exc:
             fail(str(exc))
         console.print(f"report: {path} and {path.with_suffix('.html')}")
+        if as_json:
+            print_json({"out": str(folder), "report": str(path), "html": str(path.with_suffix(".html")),
+                        "runs": [{"folder": str(p), "label": r["label"], "controller": r["controller"],
+                                  "exit_code": r["exit_code"], "metrics": r["metrics"]} for p, r in zip(run_dirs, runs)],
+                        "table4": table4(runs)})
 
     @app.command("demo")
     def demo_command(
-        out: Optional[Path] = typer.Option(None, help="output folder (default runs/<time>-demo)"),
+        out: Optional[Path] = typer.Option(None, help="output folder, new or empty (default runs/<time>-demo)"),
         jobs: int = typer.Option(2, help="parallel flights"),
+        as_json: bool = typer.Option(False, "--json", help="print Table 4 and the report path as JSON on stdout"),
     ) -> None:
         """Start the SITL, fly the payload mission with RM-ISMC and PID, print Table 4 and the report path."""
         from flightctl.runs import SitlSpec
 
-        out = out or _default_out("demo")
-        report, t4 = run_payload_campaign(_load_mission("tracking"), _gains_path(None, True), out, SitlSpec(), 4.86, jobs)
+        gains_path = _gains_path(None, True)
+        out = new_run_dir(out, "demo")
+        report, t4, code = run_payload_campaign(_load_mission("tracking"), gains_path, out, SitlSpec(), 4.86, jobs)
         print_table4(t4)
         console.print(f"report: {report}")
+        if as_json:
+            print_json({"out": str(out), "report": str(report), "exit_code": code, "table4": t4})
+        raise typer.Exit(code)

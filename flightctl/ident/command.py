@@ -8,7 +8,6 @@ failure is one line on stderr and exit code 2.
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
 import sys
 from pathlib import Path
@@ -16,20 +15,13 @@ from typing import Any, Optional
 
 import typer
 
-EXIT_BAD_INPUT = 2
-DEFAULT_GAINS = Path("gains") / "hexa960.toml"
+from flightctl.commands.common import fail, print_json
+
+DEFAULT_GAINS = Path("hexa960")  # a shipped gains file, found from any directory
 
 
 class _Refused(Exception):
     """Internal: stop with a one-line message and exit code 2."""
-
-
-def _default_gains_path() -> Path:
-    # the repo's nominal file, also when run from another directory
-    if DEFAULT_GAINS.exists():
-        return DEFAULT_GAINS
-    repo = Path(__file__).resolve().parents[2] / DEFAULT_GAINS
-    return repo if repo.exists() else DEFAULT_GAINS
 
 
 def _fmt(x: float, ci: float | None = None, digits: int = 3) -> str:
@@ -37,17 +29,6 @@ def _fmt(x: float, ci: float | None = None, digits: int = 3) -> str:
         return f"{x:.{digits}g}"
     ci_text = "inf" if not math.isfinite(ci) else f"{ci:.2g}"
     return f"{x:.{digits}g} +/- {ci_text}"
-
-
-def _finite_or_none(obj: Any) -> Any:
-    """Strict JSON has no NaN or Infinity: an undetermined interval becomes null."""
-    if isinstance(obj, float):
-        return obj if math.isfinite(obj) else None
-    if isinstance(obj, dict):
-        return {k: _finite_or_none(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_finite_or_none(v) for v in obj]
-    return obj
 
 
 def _result_dict(r: Any) -> dict[str, Any]:
@@ -167,13 +148,12 @@ def identify_command(
     try:
         _run(log, axis, t_from_s, t_to_s, gains, mass_kg, out, plot, as_json, velocity, attitude_only)
     except _Refused as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        raise typer.Exit(EXIT_BAD_INPUT) from None
+        fail(str(exc))
 
 
 def _run(log: Path, axis: str, t_from_s: float | None, t_to_s: float | None, gains: Path | None, mass_kg: float | None,
          out: Path | None, plot: Path | None, as_json: bool, velocity: str, attitude_only: bool) -> None:
-    from flightctl.gains import GainsError, load_gains
+    from flightctl.gains import GainsError, load_gains, resolve_gains
     from flightctl.ident.identify import IdentError, combined_model, identify_axis
     from flightctl.ident.logs import VELOCITY_SOURCES, LogError, read_flight
 
@@ -185,8 +165,10 @@ def _run(log: Path, axis: str, t_from_s: float | None, t_to_s: float | None, gai
         raise _Refused(f"--to ({t_to_s:g}) must be after --from ({t_from_s:g})")
     if mass_kg is not None and not (math.isfinite(mass_kg) and mass_kg > 0):
         raise _Refused(f"--mass must be > 0 kg (got {mass_kg:g})")
-    base_path = gains if gains is not None else _default_gains_path()
+    if out is not None and out.exists():
+        raise _Refused(f"--out {out}: already exists (a run never overwrites an earlier one; choose a new file)")
     try:
+        base_path = resolve_gains(gains if gains is not None else DEFAULT_GAINS)
         base = load_gains(base_path)
     except GainsError as exc:
         raise _Refused(str(exc)) from None
@@ -208,7 +190,7 @@ def _run(log: Path, axis: str, t_from_s: float | None, t_to_s: float | None, gai
         doc = {"log": str(log), "mass_kg": mass, "gravity_mps2": g, "axes": [_result_dict(r) for r in results],
                "model": combined_model(results) if not refused else None, "notes": notes,
                "error": (refused[0] + "; use --attitude-only to fit the attitude loop alone") if refused else None}
-        print(json.dumps(_finite_or_none(doc), indent=2, allow_nan=False))
+        print_json(doc)
     else:
         _print_table(results, str(log))
     for n in notes:

@@ -1,8 +1,9 @@
 """Pure MAVLink 2 codec for the offboard client: no sockets, no clock.
 
-Typed telemetry out of pymavlink messages, SET_ATTITUDE_TARGET and command encoding,
-PX4 custom modes (``custom_mode = main << 16 | sub << 24``, px4_custom_mode.h) and the
-attitude quaternion (w, x, y, z; FRD body -> NED world).
+Typed telemetry out of pymavlink messages; the messages flightctl sends (SET_ATTITUDE_TARGET,
+commands, HEARTBEAT) as pymavlink message objects, which the link frames with its own identity
+and sequence number (:func:`frame`); PX4 custom modes (``custom_mode = main << 16 | sub << 24``,
+px4_custom_mode.h) and the attitude quaternion (w, x, y, z; FRD body -> NED world).
 """
 
 from __future__ import annotations
@@ -17,9 +18,11 @@ from pymavlink.dialects.v20 import common as mavlink2  # noqa: E402
 
 MAV = mavlink2
 
-# our identity on the link: a companion computer (MAVSDK uses 245 for GCS, PX4 is 1)
-CLIENT_SYSTEM_ID = 246
-CLIENT_COMPONENT_ID = MAV.MAV_COMP_ID_ONBOARD_COMPUTER
+# Our identity on the link: a component of the vehicle we fly, so its system id (learnt from
+# its first HEARTBEAT; PX4's default until then) and the companion computer's component id.
+DEFAULT_SYSTEM_ID = 1
+COMPANION_COMPONENT_ID = MAV.MAV_COMP_ID_ONBOARD_COMPUTER  # 191
+AUTOPILOT_COMPONENT_ID = MAV.MAV_COMP_ID_AUTOPILOT1  # 1: where commands and setpoints go
 
 # PX4 main modes and AUTO sub modes
 PX4_MAIN = {"MANUAL": 1, "ALTCTL": 2, "POSCTL": 3, "AUTO": 4, "ACRO": 5, "OFFBOARD": 6, "STABILIZED": 7}
@@ -141,11 +144,22 @@ def decode(msg, vehicle_system_id: int | None = None):
     return None
 
 
-def new_mavlink() -> MAV.MAVLink:
+def new_mavlink(system_id: int = DEFAULT_SYSTEM_ID, component_id: int = COMPANION_COMPONENT_ID) -> MAV.MAVLink:
     """Encoder/decoder with no file (we own the sockets) and robust parsing."""
-    mav = MAV.MAVLink(None, srcSystem=CLIENT_SYSTEM_ID, srcComponent=CLIENT_COMPONENT_ID)
+    mav = MAV.MAVLink(None, srcSystem=system_id, srcComponent=component_id)
     mav.robust_parsing = True
     return mav
+
+
+def frame(mav: MAV.MAVLink, msg) -> bytes:
+    """``msg`` as a frame from ``mav``'s identity, then advance its sequence number.
+
+    pymavlink's ``msg.pack(mav)`` stamps ``mav.seq`` but leaves it where it was (only
+    ``mav.send`` advances it); receivers count lost frames from gaps in this number.
+    """
+    data = msg.pack(mav)
+    mav.seq = (mav.seq + 1) % 256
+    return data
 
 
 def reset_parser(mav: MAV.MAVLink) -> None:
@@ -160,54 +174,68 @@ def reset_parser(mav: MAV.MAVLink) -> None:
     mav.have_prefix_error = False
 
 
-ATTITUDE_TYPE_MASK = 7  # ignore body rates: quaternion + thrust, what MAVSDK's set_attitude sends
+ATTITUDE_TYPE_MASK = (MAV.ATTITUDE_TARGET_TYPEMASK_BODY_ROLL_RATE_IGNORE
+                      | MAV.ATTITUDE_TARGET_TYPEMASK_BODY_PITCH_RATE_IGNORE
+                      | MAV.ATTITUDE_TARGET_TYPEMASK_BODY_YAW_RATE_IGNORE)  # quaternion + thrust, as MAVSDK's set_attitude
+
+# SET_POSITION_TARGET_LOCAL_NED: horizontal velocity and yaw (vz 0), or with an altitude to hold
+_IGNORE = {name: getattr(MAV, f"POSITION_TARGET_TYPEMASK_{name}_IGNORE")
+           for name in ("X", "Y", "Z", "VX", "VY", "VZ", "AX", "AY", "AZ", "YAW_RATE")}
+VELOCITY_TYPE_MASK = sum(_IGNORE[n] for n in ("X", "Y", "Z", "AX", "AY", "AZ", "YAW_RATE"))
+VELOCITY_ALTITUDE_TYPE_MASK = sum(_IGNORE[n] for n in ("X", "Y", "VZ", "AX", "AY", "AZ", "YAW_RATE"))
 
 
-def attitude_target(mav, time_boot_ms: int, target_system: int, roll_rad: float, pitch_rad: float,
-                    yaw_rad: float, thrust_norm: float) -> bytes:
-    """SET_ATTITUDE_TARGET bytes: attitude quaternion and normalized collective thrust 0..1."""
+def attitude_target(time_boot_ms: int, target_system: int, roll_rad: float, pitch_rad: float,
+                    yaw_rad: float, thrust_norm: float):
+    """SET_ATTITUDE_TARGET: attitude quaternion and normalized collective thrust 0..1."""
     q = quaternion_from_euler(roll_rad, pitch_rad, yaw_rad)
-    msg = mav.set_attitude_target_encode(int(time_boot_ms) & 0xFFFFFFFF, target_system, 1, ATTITUDE_TYPE_MASK,
-                                         list(q), 0.0, 0.0, 0.0, float(thrust_norm))
-    return msg.pack(mav)
+    return MAV.MAVLink_set_attitude_target_message(int(time_boot_ms) & 0xFFFFFFFF, target_system,
+                                                   AUTOPILOT_COMPONENT_ID, ATTITUDE_TYPE_MASK, list(q),
+                                                   0.0, 0.0, 0.0, float(thrust_norm))
 
 
-def velocity_target(mav, time_boot_ms: int, target_system: int, vn_mps: float, ve_mps: float, vd_mps: float,
-                    yaw_rad: float, z_m: float | None = None) -> bytes:
-    """SET_POSITION_TARGET_LOCAL_NED bytes with velocity and yaw only (PX4's own velocity loop).
+def velocity_target(time_boot_ms: int, target_system: int, vn_mps: float, ve_mps: float, vd_mps: float,
+                    yaw_rad: float, z_m: float | None = None):
+    """SET_POSITION_TARGET_LOCAL_NED with velocity and yaw only (PX4's own velocity loop).
 
     With ``z_m``: horizontal velocity plus an altitude (NED z) to hold, vertical velocity ignored;
     PX4 then holds altitude with its own position loop, as it does for flightctl's attitude
     setpoints' altitude hold (a velocity-only vz = 0 lets the altitude drift).
     """
-    if z_m is None:
-        mask = 0b0000_1001_1100_0111  # ignore position, acceleration and yaw rate
-        z = 0.0
-    else:
-        mask = 0b0000_1001_1110_0011  # ignore x, y, vz, acceleration and yaw rate
-        z = float(z_m)
-    msg = mav.set_position_target_local_ned_encode(int(time_boot_ms) & 0xFFFFFFFF, target_system, 1,
-                                                   MAV.MAV_FRAME_LOCAL_NED, mask, 0, 0, z,
-                                                   vn_mps, ve_mps, vd_mps, 0, 0, 0, yaw_rad, 0)
-    return msg.pack(mav)
+    mask, z = (VELOCITY_TYPE_MASK, 0.0) if z_m is None else (VELOCITY_ALTITUDE_TYPE_MASK, float(z_m))
+    return MAV.MAVLink_set_position_target_local_ned_message(
+        int(time_boot_ms) & 0xFFFFFFFF, target_system, AUTOPILOT_COMPONENT_ID, MAV.MAV_FRAME_LOCAL_NED, mask,
+        0.0, 0.0, z, vn_mps, ve_mps, vd_mps, 0.0, 0.0, 0.0, yaw_rad, 0.0)
 
 
-def command_long(mav, target_system: int, command: int, *params: float, confirmation: int = 0) -> bytes:
-    p = list(params) + [0.0] * (7 - len(params))
-    return mav.command_long_encode(target_system, 1, command, confirmation, *p).pack(mav)
+def command_long(target_system: int, command: int, *params: float, confirmation: int = 0):
+    p = [float(v) for v in params] + [0.0] * (7 - len(params))
+    return MAV.MAVLink_command_long_message(target_system, AUTOPILOT_COMPONENT_ID, command, confirmation, *p)
 
 
-def set_mode_command(mav, target_system: int, mode: str) -> bytes:
+def set_mode_command(target_system: int, mode: str, confirmation: int = 0):
     """MAV_CMD_DO_SET_MODE with a PX4 custom mode (what QGC and MAVSDK send)."""
     custom = px4_custom_mode(mode)
-    return command_long(mav, target_system, MAV.MAV_CMD_DO_SET_MODE, MAV.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
-                        (custom >> 16) & 0xFF, (custom >> 24) & 0xFF)
+    return command_long(target_system, MAV.MAV_CMD_DO_SET_MODE, MAV.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
+                        (custom >> 16) & 0xFF, (custom >> 24) & 0xFF, confirmation=confirmation)
 
 
-def heartbeat(mav) -> bytes:
-    return mav.heartbeat_encode(MAV.MAV_TYPE_ONBOARD_CONTROLLER, MAV.MAV_AUTOPILOT_INVALID, 0, 0,
-                                MAV.MAV_STATE_ACTIVE).pack(mav)
+def heartbeat():
+    """The companion computer's HEARTBEAT (type onboard controller, no autopilot)."""
+    return MAV.MAVLink_heartbeat_message(MAV.MAV_TYPE_ONBOARD_CONTROLLER, MAV.MAV_AUTOPILOT_INVALID, 0, 0,
+                                         MAV.MAV_STATE_ACTIVE, 3)
 
 
-def message_interval(mav, target_system: int, message_id: int, rate_hz: float) -> bytes:
-    return command_long(mav, target_system, MAV.MAV_CMD_SET_MESSAGE_INTERVAL, message_id, 1e6 / rate_hz)
+def message_interval(target_system: int, message_id: int, rate_hz: float):
+    """MAV_CMD_SET_MESSAGE_INTERVAL; ``rate_hz <= 0`` stops the stream (interval -1)."""
+    return command_long(target_system, MAV.MAV_CMD_SET_MESSAGE_INTERVAL, message_id,
+                        1e6 / rate_hz if rate_hz > 0 else -1.0)
+
+
+def param_request_read(target_system: int, name: str):
+    return MAV.MAVLink_param_request_read_message(target_system, AUTOPILOT_COMPONENT_ID, name.encode(), -1)
+
+
+def param_set(target_system: int, name: str, value: float):
+    return MAV.MAVLink_param_set_message(target_system, AUTOPILOT_COMPONENT_ID, name.encode(), float(value),
+                                         MAV.MAV_PARAM_TYPE_REAL32)

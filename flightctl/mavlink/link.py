@@ -1,10 +1,13 @@
-"""The MAVLink link of the companion computer: it owns the socket, nothing else does.
+"""The MAVLink link of the companion computer: it owns the socket (or serial port), nothing else does.
 
-Bytes arrive through asyncio (a datagram protocol for UDP, a stream for TCP, a reader thread
+Bytes arrive through asyncio (a datagram protocol for UDP, streams for TCP, a reader thread
 for serial), are parsed with ``MAVLink(file=None).parse_buffer`` (never the blocking
 ``recv_match``) and handed to a callback with their arrival time. Malformed input is counted
-and dropped. Every frame in or out can go to a ``.tlog`` (8-byte big-endian microseconds,
-then the raw frame: the format MAVProxy and QGroundControl read).
+and dropped. Every message goes out through :meth:`MavlinkLink.send`, which frames it with the
+link's identity (the vehicle's system id, component 191 by default) and advances the link's
+sequence number, so the receiver can count lost frames. Every frame in or out can go to a
+``.tlog`` (8-byte big-endian microseconds, then the raw frame: what MAVProxy and QGroundControl
+read); a tlog is created for one flight and never appended to.
 """
 
 from __future__ import annotations
@@ -17,43 +20,80 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
 
-from flightctl.mavlink.codec import new_mavlink, reset_parser
+from flightctl.mavlink.codec import COMPANION_COMPONENT_ID, DEFAULT_SYSTEM_ID, new_mavlink, reset_parser
 
 MessageCallback = Callable[[object, float], None]
 
+DEFAULT_BAUD = 115200  # pymavlink's default; USB (ttyACM) ignores it
+URL_FORMS = ("udpin://HOST:PORT (udp://:14540, udpin:0.0.0.0:14540), udpout://HOST:PORT, "
+             "tcpout://HOST:PORT (tcp://), tcpin://HOST:PORT, serial:///dev/ttyACM0:921600, /dev/ttyACM0")
+
 
 class LinkError(ValueError):
-    """A connection URL that cannot be used (one line)."""
+    """A connection URL or device that cannot be used (one line)."""
 
 
 @dataclass(frozen=True)
 class Endpoint:
-    kind: str  # udpin, udpout, tcp, serial
-    host: str
-    port: int
+    kind: str  # udpin, udpout, tcpin, tcpout, serial
+    host: str = ""
+    port: int = 0
     device: str = ""
     baud: int = 0
 
+    def __str__(self) -> str:
+        if self.kind == "serial":
+            return f"serial {self.device} at {self.baud} baud"
+        return f"{self.kind} {self.host}:{self.port}"
 
-def parse_url(url: str) -> Endpoint:
-    """``udpin:0.0.0.0:14540``, ``udpin://0.0.0.0:14540``, ``udpout:host:port``, ``udp:`` (= udpin),
-    ``tcp:host:port``, ``serial:/dev/ttyUSB0:921600`` (pymavlink and MAVSDK forms)."""
-    scheme, sep, rest = url.partition(":")
-    if not sep:
-        raise LinkError(f"bad connection URL {url!r}: expected e.g. udpin:0.0.0.0:14540")
+
+# MAVSDK's and pymavlink's scheme names -> ours: udp:// and udp: listen, tcp:// and tcp: connect
+_SCHEMES = {"udp": "udpin", "udpin": "udpin", "udpout": "udpout", "tcp": "tcpout", "tcpout": "tcpout",
+            "tcpin": "tcpin", "serial": "serial"}
+
+
+def parse_url(url: str, baud: int | None = None) -> Endpoint:
+    """Every form MAVSDK and pymavlink users type.
+
+    ``udp://:14540`` and ``udpin://0.0.0.0:14540`` (listen; an empty host is every interface),
+    ``udpout://HOST:PORT``, ``tcp://HOST:PORT`` and ``tcpout:`` (connect), ``tcpin://HOST:PORT``
+    (listen for one connection), ``serial:///dev/ttyACM0:921600``, ``serial:/dev/ttyACM0``, and a
+    bare device ``/dev/ttyACM0`` or ``/dev/ttyACM0,921600`` (pymavlink). Each scheme also takes
+    the single-colon form (``udpin:0.0.0.0:14540``). ``baud`` applies where the URL gives none.
+    """
+    text = url.strip()
+    if text.startswith("/"):
+        device, _, rate = text.partition(",")
+        return Endpoint("serial", device=device, baud=_baud(url, rate, baud))
+    scheme, sep, rest = text.partition(":")
+    kind = _SCHEMES.get(scheme.lower())
+    if not sep or kind is None:
+        raise LinkError(f"bad connection URL {url!r}: expected one of {URL_FORMS}")
     rest = rest[2:] if rest.startswith("//") else rest
-    scheme = {"udp": "udpin"}.get(scheme, scheme)
-    if scheme in ("udpin", "udpout", "tcp"):
-        host, _, port = rest.rpartition(":")
-        if not host or not port.isdigit() or not 0 < int(port) < 65536:
-            raise LinkError(f"bad connection URL {url!r}: expected {scheme}:HOST:PORT")
-        return Endpoint(scheme, host, int(port))
-    if scheme == "serial":
-        device, _, baud = rest.rpartition(":")
-        if not device or not baud.isdigit():
-            raise LinkError(f"bad connection URL {url!r}: expected serial:/dev/ttyXXX:BAUD")
-        return Endpoint("serial", "", 0, device, int(baud))
-    raise LinkError(f"bad connection URL {url!r}: scheme must be udpin, udpout, tcp or serial")
+    if kind == "serial":
+        device, rate = rest, ""
+        head, colon, tail = rest.rpartition(":")
+        if colon and tail.isdigit():
+            device, rate = head, tail
+        if not device.startswith("/") and not device.upper().startswith("COM"):
+            raise LinkError(f"bad connection URL {url!r}: expected serial:///dev/ttyXXX[:BAUD]")
+        return Endpoint("serial", device=device, baud=_baud(url, rate, baud))
+    host, colon, port = rest.rpartition(":")
+    if not colon or not port.isdigit() or not 0 < int(port) < 65536:
+        raise LinkError(f"bad connection URL {url!r}: expected {kind}://HOST:PORT with a port in 1-65535")
+    if not host:
+        if kind in ("udpout", "tcpout"):
+            raise LinkError(f"bad connection URL {url!r}: {kind} needs the host to send to")
+        host = "0.0.0.0"
+    return Endpoint(kind, host, int(port))
+
+
+def _baud(url: str, text: str, default: int | None) -> int:
+    if not text:
+        return default or DEFAULT_BAUD
+    if not text.isdigit() or not 50 <= int(text) <= 20_000_000:
+        raise LinkError(f"bad connection URL {url!r}: baud rate {text!r} is not a number in 50-20000000")
+    return int(text)
 
 
 @dataclass
@@ -63,17 +103,19 @@ class LinkCounters:
     rx_bad: int = 0
     tx_messages: int = 0
     tx_errors: int = 0
+    tx_no_peer: int = 0  # frames that had nowhere to go yet (udpin before the vehicle spoke)
     last_rx_s: float = field(default=0.0)
+    last_error: str = ""
 
 
 class TlogWriter:
     """Raw MAVLink log: ``>Q`` microseconds since the epoch, then the frame. Flushed on request."""
 
     def __init__(self, path: Path):
-        self._f = open(path, "ab", buffering=64 * 1024)
+        self._f = open(path, "xb", buffering=64 * 1024)  # one flight per file: never append
 
-    def write(self, frame: bytes) -> None:
-        self._f.write(struct.pack(">Q", int(time.time() * 1e6)) + frame)
+    def write(self, data: bytes) -> None:
+        self._f.write(struct.pack(">Q", int(time.time() * 1e6)) + data)
 
     def flush(self) -> None:
         self._f.flush()
@@ -83,21 +125,44 @@ class TlogWriter:
 
 
 class MavlinkLink:
-    """One MAVLink connection; ``on_message(msg, arrival_monotonic_s)`` runs in the event loop."""
+    """One MAVLink connection; ``on_message(msg, arrival_monotonic_s)`` runs in the event loop.
+
+    ``system_id``: our system id; None follows the vehicle (:meth:`follow_vehicle`), starting at
+    PX4's default 1. ``component_id``: MAV_COMP_ID_ONBOARD_COMPUTER unless told otherwise.
+    """
 
     def __init__(self, url: str, on_message: MessageCallback, tlog: Path | None = None,
-                 clock: Callable[[], float] = time.monotonic):
-        self.endpoint = parse_url(url)
+                 clock: Callable[[], float] = time.monotonic, system_id: int | None = None,
+                 component_id: int = COMPANION_COMPONENT_ID, baud: int | None = None):
+        self.endpoint = parse_url(url, baud)
         self.on_message = on_message
         self.counters = LinkCounters()
         self._clock = clock
-        self._parser = new_mavlink()
+        self._fixed_system_id = system_id is not None
+        self.tx = new_mavlink(system_id if system_id is not None else DEFAULT_SYSTEM_ID, component_id)
+        self._rx = new_mavlink()
         self._tlog = TlogWriter(tlog) if tlog else None
         self._transport = None
-        self._writer = None
+        self._writer: asyncio.StreamWriter | None = None
+        self._server: asyncio.AbstractServer | None = None
         self._serial = None
         self._remote: tuple | None = None
         self._tasks: list[asyncio.Task] = []
+        self._closed = False
+
+    # -- identity --------------------------------------------------------------------------
+    @property
+    def system_id(self) -> int:
+        return self.tx.srcSystem
+
+    @property
+    def component_id(self) -> int:
+        return self.tx.srcComponent
+
+    def follow_vehicle(self, vehicle_system_id: int) -> None:
+        """Speak as a component of the vehicle we fly (unless a system id was given)."""
+        if not self._fixed_system_id:
+            self.tx.srcSystem = vehicle_system_id
 
     # -- receiving -------------------------------------------------------------------------
     def feed(self, data: bytes, datagram: bool = False) -> None:
@@ -108,15 +173,15 @@ class MavlinkLink:
         now = self._clock()
         self.counters.rx_bytes += len(data)
         try:
-            msgs = self._parser.parse_buffer(data) or []
-        except Exception:  # pymavlink raises on some malformed headers: drop the datagram
+            msgs = self._rx.parse_buffer(data) or []
+        except Exception:  # pymavlink raises on some malformed headers: drop what it held
             self.counters.rx_bad += 1
-            self._parser = new_mavlink()
+            reset_parser(self._rx)
             return
         if datagram:
-            if len(self._parser.buf) > self._parser.buf_index:
+            if len(self._rx.buf) > self._rx.buf_index:
                 self.counters.rx_bad += 1  # a torn or fake frame
-            reset_parser(self._parser)
+            reset_parser(self._rx)
         for msg in msgs:
             if msg.get_type() == "BAD_DATA":
                 self.counters.rx_bad += 1
@@ -131,34 +196,47 @@ class MavlinkLink:
                 self.counters.rx_bad += 1
 
     # -- sending ---------------------------------------------------------------------------
-    def send(self, frame: bytes) -> bool:
-        """Queue one frame without blocking; False if there is nowhere to send it yet."""
+    def send(self, msg) -> bool:
+        """Frame ``msg`` as us and queue it without blocking; False if there is nowhere to send
+        it yet (the sequence number only advances for frames that leave)."""
+        if not self._can_send():
+            self.counters.tx_no_peer += 1
+            return False
+        data = msg.pack(self.tx)
+        if not self._write(data):
+            return False
+        self.tx.seq = (self.tx.seq + 1) % 256
+        return True
+
+    def _can_send(self) -> bool:
+        if self._transport is not None:
+            return self.endpoint.kind != "udpin" or self._remote is not None
+        return self._writer is not None or self._serial is not None
+
+    def _write(self, data: bytes) -> bool:
         try:
             if self._transport is not None:
                 if self.endpoint.kind == "udpin":
-                    if self._remote is None:
-                        return False
-                    self._transport.sendto(frame, self._remote)
+                    self._transport.sendto(data, self._remote)
                 else:
-                    self._transport.sendto(frame)
+                    self._transport.sendto(data)
             elif self._writer is not None:
-                self._writer.write(frame)
-            elif self._serial is not None:
-                self._serial.write(frame)
+                self._writer.write(data)
             else:
-                return False
-        except OSError:
+                self._serial.write(data)
+        except Exception as exc:  # OSError, serial.SerialException, a closed transport
             self.counters.tx_errors += 1
+            self.counters.last_error = f"{exc.__class__.__name__}: {exc}"
             return False
         self.counters.tx_messages += 1
         if self._tlog:
-            self._tlog.write(frame)
+            self._tlog.write(data)
         return True
 
     @property
     def mav(self):
-        """The encoder for frames sent on this link."""
-        return self._parser
+        """The encoder with this link's identity (for tests; send messages with :meth:`send`)."""
+        return self.tx
 
     # -- lifecycle -------------------------------------------------------------------------
     async def open(self) -> None:
@@ -175,29 +253,62 @@ class MavlinkLink:
 
                 def error_received(self, exc):
                     link.counters.tx_errors += 1
+                    link.counters.last_error = f"{exc.__class__.__name__}: {exc}"
 
             if ep.kind == "udpin":
                 self._transport, _ = await loop.create_datagram_endpoint(_Proto, local_addr=(ep.host, ep.port))
             else:
                 self._transport, _ = await loop.create_datagram_endpoint(_Proto, remote_addr=(ep.host, ep.port))
-        elif ep.kind == "tcp":
-            reader, self._writer = await asyncio.open_connection(ep.host, ep.port)
-            self._tasks.append(asyncio.create_task(self._read_stream(reader)))
+        elif ep.kind == "tcpin":
+            self._server = await asyncio.start_server(self._serve_client, ep.host, ep.port)
+        elif ep.kind == "tcpout":
+            self._tasks.append(asyncio.create_task(self._keep_connected(), name="mavlink-tcp"))
         else:
             self._open_serial(loop)
+
+    async def _serve_client(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        """tcpin: the newest connection is the link (a router or autopilot that reconnects)."""
+        if self._writer is not None:
+            self._writer.close()
+        self._writer = writer
+        reset_parser(self._rx)
+        try:
+            await self._read_stream(reader)
+        finally:
+            if self._writer is writer:
+                self._writer = None
+            writer.close()
+
+    async def _keep_connected(self) -> None:
+        """tcpout: connect, read until the peer closes, reconnect once a second (a restarted router)."""
+        ep = self.endpoint
+        while not self._closed:
+            try:
+                reader, self._writer = await asyncio.open_connection(ep.host, ep.port)
+            except OSError as exc:
+                self.counters.last_error = f"cannot connect to {ep}: {exc.strerror or exc}"
+                await asyncio.sleep(1.0)
+                continue
+            reset_parser(self._rx)
+            try:
+                await self._read_stream(reader)
+            except OSError as exc:
+                self.counters.last_error = f"{ep}: {exc.strerror or exc}"
+            finally:
+                self._writer.close()
+                self._writer = None
+            await asyncio.sleep(1.0)
 
     async def _read_stream(self, reader: asyncio.StreamReader) -> None:
         while data := await reader.read(4096):
             self.feed(data)
 
     def _open_serial(self, loop: asyncio.AbstractEventLoop) -> None:
+        import serial  # pyserial, which pymavlink uses for serial ports too
+
         try:
-            import serial  # pyserial, which pymavlink uses for serial ports
-        except ImportError:
-            raise LinkError("serial links need pyserial: pip install pyserial") from None
-        try:
-            self._serial = serial.Serial(self.endpoint.device, self.endpoint.baud, timeout=0.05)
-        except (OSError, ValueError) as exc:
+            self._serial = serial.Serial(self.endpoint.device, self.endpoint.baud, timeout=0.05, write_timeout=0.5)
+        except (OSError, ValueError, serial.SerialException) as exc:
             raise LinkError(f"cannot open {self.endpoint.device}: {exc}") from None
         port = self._serial
 
@@ -205,10 +316,13 @@ class MavlinkLink:
             while port.is_open:
                 try:
                     data = port.read(4096)
-                except (OSError, TypeError):
+                except (OSError, TypeError, serial.SerialException):
                     return
                 if data:
-                    loop.call_soon_threadsafe(self.feed, data)
+                    try:
+                        loop.call_soon_threadsafe(self.feed, data)
+                    except RuntimeError:  # the loop closed under us
+                        return
 
         threading.Thread(target=reader, name="mavlink-serial", daemon=True).start()
 
@@ -217,12 +331,15 @@ class MavlinkLink:
             self._tlog.flush()
 
     def close(self) -> None:
+        self._closed = True
         for t in self._tasks:
             t.cancel()
         if self._transport is not None:
             self._transport.close()
         if self._writer is not None:
             self._writer.close()
+        if self._server is not None:
+            self._server.close()
         if self._serial is not None:
             self._serial.close()
         if self._tlog:

@@ -6,16 +6,13 @@ each flight starts a fresh PX4 (SIH hexacopter) on instance ``--instance`` (port
 
 from __future__ import annotations
 
-import sys
 from pathlib import Path
 from typing import Optional
 
 import typer
 
-
-def _fail(message: str) -> None:
-    print(f"flightctl: error: {message}", file=sys.stderr)
-    raise typer.Exit(2)
+from flightctl.commands.common import console, fail as _fail, new_run_dir, print_json
+from flightctl.exits import ExitCode
 
 
 def register(app: typer.Typer) -> None:
@@ -24,11 +21,13 @@ def register(app: typer.Typer) -> None:
         px4: bool = typer.Option(False, "--px4", help="fly the comparison on a real PX4 SITL (SIH hexacopter)"),
         mission: Optional[Path] = typer.Option(None, help="mission TOML (default: 5 m/s steps on each axis, a diagonal, a sine, hover)"),
         mass: float = typer.Option(1.815, help="payload run: SIH_MASS in kg (nominal 1.0; 1.815 = +81.5 %); 0 skips it"),
-        gains: Path = typer.Option(Path("gains/px4_sih_hex.toml"), help="gains file for RM-ISMC and the PID ([pid])"),
-        out: Path = typer.Option(Path("out/px4-compare"), help="folder for the report, plots, JSON and every flight"),
+        gains: Path = typer.Option(Path("px4_sih_hex"), help="gains file or shipped name for RM-ISMC and the PID ([pid])"),
+        out: Optional[Path] = typer.Option(None, help="folder for the report, plots, JSON and every flight "
+                                           "(new or empty; default runs/<time>-px4-compare)"),
         controllers: str = typer.Option("rmismc,pid,px4", help="comma list of rmismc, pid, px4"),
         instance: int = typer.Option(4, help="PX4_INSTANCE (ports 14540+N); keep it free of other PX4s"),
         speed: float = typer.Option(4.0, help="PX4_SIM_SPEED_FACTOR (lockstep; flightctl paces on PX4's clock; lower it on a loaded machine)"),
+        as_json: bool = typer.Option(False, "--json", help="print the comparison (compare.json) on stdout"),
     ) -> None:
         """Fly the same velocity profile with RM-ISMC, PID and PX4's velocity controller, nominal and with payload."""
         import tomllib
@@ -66,7 +65,7 @@ def register(app: typer.Typer) -> None:
         source, why = locate()
         if source is None:
             _fail(why)
-        console = Console(stderr=True)
+        out = new_run_dir(out, "px4-compare")
         masses = (cmp.NOMINAL_MASS_KG,) + ((mass,) if mass else ())
         spec = cmp.CompareSpec(out_dir=out, gains=gains, mission=doc, masses_kg=masses, controllers=ctls,
                                instance=instance, speed_factor=speed)
@@ -74,55 +73,61 @@ def register(app: typer.Typer) -> None:
             results = cmp.run_comparison(spec, progress=lambda s: console.print(f"[bold cyan]compare[/bold cyan] {s}"))
         except Px4Error as exc:
             _fail(str(exc))
-        out_console = Console(width=180)
+        out_console = console if as_json else Console(width=180)
         for t in cmp.rich_tables(results, spec):
             out_console.print(t)
         for v in results["verdict"]:
             out_console.print(f"- {v}")
-        out_console.print(f"[green]wrote[/green] {out}/report.md, compare.json, figures.png, velocity_*.png")
-        failed = [f"{m}/{c}" for m, runs in results["runs"].items() for c, r in runs.items() if r["exit_code"] != 0]
+        console.print(f"wrote {out}/report.md, compare.json, figures.png, velocity_*.png")
+        if as_json:
+            print_json({"out": str(out)} | results)
+        failed = [(f"{m}/{c}", r["exit_code"]) for m, runs in results["runs"].items() for c, r in runs.items()
+                  if r["exit_code"] != 0]
         if failed:
-            print(f"flightctl: flights that did not end cleanly: {', '.join(failed)}", file=sys.stderr)
-            raise typer.Exit(1)
+            console.print(f"flights that did not end cleanly: {', '.join(name for name, _ in failed)}")
+            raise typer.Exit(int(failed[0][1]))
 
 
     @app.command("px4-identify")
     def px4_identify_command(
-        gains: Path = typer.Option(Path("gains/px4_sih_hex.toml"), help="base gains file (tunables; flies the excitation)"),
-        out: Path = typer.Option(Path("out/px4-identify/px4_sih_hex.toml"), help="designed gains file to write"),
+        gains: Path = typer.Option(Path("px4_sih_hex"), help="base gains file or shipped name (tunables; flies the excitation)"),
+        out: Optional[Path] = typer.Option(None, help="folder for the designed gains file, the ULog, figure and JSON "
+                                           "(new or empty; default runs/<time>-px4-identify)"),
         mass: float = typer.Option(1.0, help="vehicle mass (kg): SIH_MASS for the flight and C_v = D m / 2"),
         instance: int = typer.Option(4, help="PX4_INSTANCE (ports 14540+N)"),
         speed: float = typer.Option(5.0, help="PX4_SIM_SPEED_FACTOR"),
+        as_json: bool = typer.Option(False, "--json", help="print the identified model and design as JSON on stdout"),
     ) -> None:
         """The paper's pipeline on PX4: excitation flight, identify PX4's ULog, design (raise c if short of authority)."""
-        import json
-
-        from rich.console import Console
-
         from flightctl.gains import GainsError, load_gains
+        from flightctl.jsonio import dumps
         from flightctl.px4 import pipeline
         from flightctl.px4.sitl import Px4Error, Px4Sitl, locate
 
         try:
-            load_gains(gains)
+            base = load_gains(gains)
         except GainsError as exc:
             _fail(str(exc))
         if locate()[0] is None:
             _fail(locate()[1])
-        console = Console(stderr=True)
-        folder = out.parent
+        folder = new_run_dir(out, "px4-identify")
+        designed = folder / f"{base.name}.toml"
         params = {} if abs(mass - 1.0) < 1e-9 else {"SIH_MASS": mass}
         try:
             with Px4Sitl(instance=instance, speed_factor=speed, params=params, run_dir=folder / "px4") as px4:
-                console.print("[bold cyan]px4-identify[/bold cyan] flying the excitation on a fresh PX4")
+                console.print("px4-identify: flying the excitation on a fresh PX4")
                 ulog, _ = pipeline.fly_excitation(px4, folder, gains)
         except (Px4Error, RuntimeError) as exc:
-            _fail(str(exc))
-        console.print(f"[bold cyan]px4-identify[/bold cyan] identifying {ulog}")
+            _fail(str(exc), ExitCode.NOT_FLOWN)
+        console.print(f"px4-identify: identifying {ulog}")
         try:
-            doc = pipeline.identify(ulog, gains, out, mass, plot=folder / "identify.png")
+            doc = pipeline.identify(ulog, gains, designed, mass, plot=folder / "identify.png")
         except RuntimeError as exc:
             _fail(str(exc))
-        info = pipeline.raise_c_for_authority(out)
-        (folder / "identify.json").write_text(json.dumps({"identify": doc, "design": info}, indent=2, default=str))
-        print(json.dumps({"ulog": str(ulog), "model": doc["model"], "design": info}, indent=2, default=str))
+        info = pipeline.raise_c_for_authority(designed)
+        (folder / "identify.json").write_text(dumps({"identify": doc, "design": info}), encoding="utf-8")
+        result = {"out": str(folder), "gains": str(designed), "ulog": str(ulog), "model": doc["model"], "design": info}
+        if as_json:
+            print_json(result)
+        else:
+            console.print(f"designed gains: {designed} (model {doc['model']})")

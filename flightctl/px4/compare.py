@@ -14,7 +14,6 @@ Payload: the same flights with ``SIH_MASS`` raised (1.815 kg = +81.5 %), the gai
 
 from __future__ import annotations
 
-import json
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -23,7 +22,7 @@ import numpy as np
 
 from flightctl.px4 import missions
 from flightctl.px4.sitl import Px4Sitl
-from flightctl.runs import json_default
+from flightctl.jsonio import dumps
 
 CONTROLLERS = ("rmismc", "pid", "px4")
 LABELS = {"rmismc": "RM-ISMC (flightctl)", "pid": "PID (flightctl)", "px4": "PX4 velocity (mc_pos_control)"}
@@ -61,7 +60,7 @@ def fly_one(spec: CompareSpec, controller: str, mass_kg: float, console=None) ->
         summary = _fly(run, console=console)
         summary["px4_params"] = params
         summary["ulogs"] = [str(p) for p in px4.ulogs()]
-    (out / "run.json").write_text(json.dumps(summary, indent=2, default=json_default), encoding="utf-8")
+    (out / "run.json").write_text(dumps(summary), encoding="utf-8")
     return summary
 
 
@@ -174,7 +173,7 @@ def run_comparison(spec: CompareSpec, console=None, progress=None) -> dict:
             | {"rms_error_mps": results["runs"][heavy][ctl]["rms_error_mps"] - results["runs"][base][ctl]["rms_error_mps"]}
             for ctl in spec.controllers}
     results["verdict"] = verdict(results, spec)
-    (spec.out_dir / "compare.json").write_text(json.dumps(results, indent=2, default=json_default), encoding="utf-8")
+    (spec.out_dir / "compare.json").write_text(dumps(results), encoding="utf-8")
     plot_all(results, spec)
     (spec.out_dir / "report.md").write_text(markdown(results, spec), encoding="utf-8")
     return results

@@ -24,6 +24,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
 
+from flightctl.exits import ExitCode
 from flightctl.mavlink import codec
 from flightctl.mavlink.codec import MAV
 from flightctl.mavlink.link import MavlinkLink
@@ -111,13 +112,18 @@ class FlyOptions:
     velocity_command: bool = False  # fly the mission with PX4's own velocity controller instead
     vertical: VerticalGains | None = None  # None: by the gains file's velocity lag (see UNLAGGED_VERTICAL)
     trim_streams: bool = True  # ask the autopilot to stop streams the runtime never reads (CPU at speed factor > 1)
+    system_id: int | None = None  # ours; None: the vehicle's (a component of the vehicle we fly)
+    component_id: int = codec.COMPANION_COMPONENT_ID
+    target_system: int | None = None  # the vehicle to fly when several share the link; None: the first heard
+    baud: int | None = None  # serial links whose URL gives no baud rate
 
 
 @dataclass
 class Telemetry:
     """Latest values from the vehicle; written only by the link callback."""
 
-    system_id: int | None = None
+    system_id: int | None = None  # the vehicle's autopilot: system and component of its HEARTBEAT
+    component_id: int | None = None
     heartbeat: codec.Heartbeat | None = None
     heartbeat_wall_s: float = -math.inf
     attitude: codec.Attitude | None = None
@@ -145,13 +151,14 @@ class FlightApp:
         self.tm = Telemetry()
         self.state = State.CONNECTING
         self.exit_reason = ""
-        self.exit_code = 0
+        self.exit_code = ExitCode.OK
         self.fc: FlightControl | None = None
         self.dt_s = design.dt_s
         options.record_dir.mkdir(parents=True, exist_ok=True)
         self.record = FlightRecord(options.record_dir / "flight.csv")
         self.link = MavlinkLink(options.url, self._on_message,
-                                tlog=options.record_dir / "flight.tlog" if options.raw_tlog else None, clock=clock)
+                                tlog=options.record_dir / "flight.tlog" if options.raw_tlog else None, clock=clock,
+                                system_id=options.system_id, component_id=options.component_id, baud=options.baud)
         self._tick_event = asyncio.Event()
         self._next_vehicle_tick_s = 0.0
         self._last_tick_vehicle_s = -math.inf
@@ -180,13 +187,16 @@ class FlightApp:
         tm = self.tm
         value = codec.decode(msg, tm.system_id)
         kind = msg.get_type()
+        source = (msg.get_srcSystem(), msg.get_srcComponent())
         if isinstance(value, codec.Heartbeat):
-            if tm.system_id is None:
-                tm.system_id = value.system_id
-            tm.heartbeat, tm.heartbeat_wall_s = value, arrival_s
+            if tm.system_id is None and self.opt.target_system in (None, value.system_id):
+                tm.system_id, tm.component_id = source  # the autopilot: its mode, its telemetry
+                self.link.follow_vehicle(value.system_id)
+            if source == (tm.system_id, tm.component_id):
+                tm.heartbeat, tm.heartbeat_wall_s = value, arrival_s
             return
-        if tm.system_id is not None and msg.get_srcSystem() != tm.system_id:
-            return
+        if tm.system_id is not None and source != (tm.system_id, tm.component_id):
+            return  # another vehicle, or another component of ours (a camera, a second companion)
         t_boot = getattr(msg, "time_boot_ms", None)
         if t_boot is not None:
             tm.vehicle_time_s = max(tm.vehicle_time_s, t_boot / 1000.0)
@@ -242,8 +252,8 @@ class FlightApp:
         self.state = state
         self._state_entered_s = self._now()
 
-    def _send(self, frame: bytes) -> None:
-        self.link.send(frame)
+    def _send(self, msg) -> None:
+        self.link.send(msg)
 
     def _target(self) -> int:
         return self.tm.system_id or 1
@@ -258,7 +268,7 @@ class FlightApp:
         """COMMAND_LONG with PX4/MAVSDK-style retries; returns the MAV_RESULT or None on time-out."""
         for attempt in range(retries):
             self.tm.acks.pop(command, None)
-            self._send(codec.command_long(self.link.mav, self._target(), command, *params, confirmation=attempt))
+            self._send(codec.command_long(self._target(), command, *params, confirmation=attempt))
             t_end = self.clock() + timeout_s
             while self.clock() < t_end:
                 if command in self.tm.acks:
@@ -346,7 +356,7 @@ class FlightApp:
                 self._failsafe_since = self.clock()  # wall time: the vehicle's clock is what went silent
                 self._enter(State.FAILSAFE_LEVEL)
                 self.exit_reason = "telemetry stale: levelled, then handed back to the autopilot's hold"
-                self.exit_code = 1
+                self.exit_code = ExitCode.FAILSAFE
                 state = self.state
             if state is State.MISSION and self._mode() != "OFFBOARD":
                 pass  # the pilot or GCS took the vehicle: not one more setpoint (the supervisor ends the flight)
@@ -375,11 +385,11 @@ class FlightApp:
                 else:
                     ms = round(self.tm.vehicle_time_s * 1000)  # the batch stamp exactly (int() truncates 4.18 s to 4179)
                     if self.opt.velocity_command and state is State.MISSION:
-                        self._send(codec.velocity_target(self.link.mav, ms, self._target(), inp.target_vn_mps,
+                        self._send(codec.velocity_target(ms, self._target(), inp.target_vn_mps,
                                                          inp.target_ve_mps, 0.0, self.fc.yaw_hold_rad,
                                                          z_m=self.fc.z_hold_m))
                     else:
-                        self._send(codec.attitude_target(self.link.mav, ms, self._target(), out.roll_sp_rad,
+                        self._send(codec.attitude_target(ms, self._target(), out.roll_sp_rad,
                                                          out.pitch_sp_rad, out.yaw_sp_rad, out.thrust_norm))
                     sent = True
                     self.stats["sent"] += 1
@@ -406,7 +416,7 @@ class FlightApp:
             why = "velocity estimate diverging from the measurement"
         if why:
             self.exit_reason = f"{why}: handed back to the autopilot's hold"
-            self.exit_code = 1
+            self.exit_code = ExitCode.FAILSAFE
             self._enter(State.HANDING_BACK)
 
     def _record(self, inp, out, sent, wall_now, deadline) -> None:
@@ -513,7 +523,8 @@ class FlightApp:
             await self._fly_mission()
         except FlightAbort as exc:
             self.exit_reason = str(exc)
-            self.exit_code = self.exit_code or 1
+            if not self.exit_code:
+                self.exit_code = ExitCode.OK if self._stop.is_set() else ExitCode.NOT_FLOWN
         except asyncio.CancelledError:
             raise
         await self._finish()
@@ -531,21 +542,20 @@ class FlightApp:
 
     async def _connect(self) -> None:
         self._enter(State.CONNECTING)
-        await self._wait(lambda: self.tm.heartbeat is not None, self.opt.connect_timeout_s, "a vehicle HEARTBEAT")
+        await self._wait(lambda: self.tm.heartbeat is not None, self.opt.connect_timeout_s, self._no_vehicle_text)
         hb = self.tm.heartbeat
         self._say(f"vehicle {hb.system_id}: autopilot {hb.autopilot}, type {hb.vehicle_type}, mode {hb.mode}")
         # ask for the streams at the loop rate: PX4 sends LOCAL_POSITION_NED at ~30 Hz on the onboard link
         rate = 1.0 / self.dt_s
         for msg_id, hz in ((MAV.MAVLINK_MSG_ID_LOCAL_POSITION_NED, rate), (MAV.MAVLINK_MSG_ID_ATTITUDE, rate),
                            (MAV.MAVLINK_MSG_ID_ATTITUDE_TARGET, 10.0)):
-            self._send(codec.message_interval(self.link.mav, self._target(), msg_id, hz))
+            self._send(codec.message_interval(self._target(), msg_id, hz))
         if self.opt.trim_streams:
             # PX4's onboard link sends ~420 messages/s, of which we read ~115: at PX4_SIM_SPEED_FACTOR 5
             # parsing the rest costs more CPU than the controller (interval -1 disables a stream)
             for msg_id in UNUSED_STREAMS:
-                self._send(codec.command_long(self.link.mav, self._target(), MAV.MAV_CMD_SET_MESSAGE_INTERVAL,
-                                              msg_id, -1.0))
-        self._send(self.link.mav.param_request_read_encode(self._target(), 1, b"MPC_THR_HOVER", -1).pack(self.link.mav))
+                self._send(codec.message_interval(self._target(), msg_id, 0.0))
+        self._send(codec.param_request_read(self._target(), "MPC_THR_HOVER"))
         await self._wait(lambda: self.tm.attitude is not None and self.tm.position is not None,
                          self.opt.connect_timeout_s, "attitude and local position (a valid estimate)")
         wall0, vehicle0 = self.clock(), self.tm.vehicle_time_s
@@ -562,11 +572,15 @@ class FlightApp:
         self.fc = FlightControl(self.design, self.opt.controller, self.opt.limits, vertical=vertical, hover_thrust=hover)
         self._say(f"hover thrust {hover:.3f}, controller {self.opt.controller}")
 
+    def _no_vehicle_text(self) -> str:
+        which = f"system {self.opt.target_system}" if self.opt.target_system is not None else "a vehicle"
+        error = f" (last link error: {self.link.counters.last_error})" if self.link.counters.last_error else ""
+        return f"a HEARTBEAT from {which} on {self.link.endpoint}{error}"
+
     async def _arm_and_take_off(self) -> None:
         self._enter(State.ARMING)
         alt = self.opt.takeoff_alt_m
-        self._send(self.link.mav.param_set_encode(self._target(), 1, b"MIS_TAKEOFF_ALT", alt,
-                                                  MAV.MAV_PARAM_TYPE_REAL32).pack(self.link.mav))
+        self._send(codec.param_set(self._target(), "MIS_TAKEOFF_ALT", alt))
         backoff, t_end = 0.5, self.clock() + self.opt.arm_timeout_s
         while not (self.tm.heartbeat and self.tm.heartbeat.armed):
             n_text = len(self.tm.statustext)
@@ -637,7 +651,7 @@ class FlightApp:
             if self._mode() != "OFFBOARD":
                 # the pilot or GCS took the vehicle: stop commanding at once
                 self.exit_reason = f"mode taken away ({self._mode()}): stopped commanding"
-                self.exit_code = 3
+                self.exit_code = ExitCode.TAKEN_OVER
                 self._handed_to_pilot = True
                 self._enter(State.HANDING_BACK)
                 return
@@ -681,7 +695,7 @@ class FlightApp:
     # ---------------------------------------------------------------- housekeeping
     async def _housekeeping(self) -> None:
         while not self._done():
-            self._send(codec.heartbeat(self.link.mav))
+            self._send(codec.heartbeat())
             self.link.flush_log()
             if self.console is not None and self.opt.live:
                 self._live()

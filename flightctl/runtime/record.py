@@ -34,7 +34,7 @@ class FlightRecord:
     def __init__(self, path: Path, flush_interval_s: float = 0.5):
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._f = open(self.path, "w", newline="", encoding="utf-8")
+        self._f = open(self.path, "x", newline="", encoding="utf-8")  # one flight per file: never overwrite
         self._w = csv.DictWriter(self._f, fieldnames=COLUMNS, extrasaction="ignore", restval="")
         self._w.writeheader()
         self._flush_interval_s = flush_interval_s

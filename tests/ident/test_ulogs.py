@@ -25,7 +25,7 @@ def _one_line_error(res, needle: str) -> None:
     assert res.exit_code == 2, res.output
     # warnings may come first; the error itself is exactly one line
     errors = [line for line in res.stderr.splitlines() if not line.startswith("warning: ")]
-    assert len(errors) == 1 and errors[0].startswith("error: ") and needle in errors[0], res.stderr
+    assert len(errors) == 1 and errors[0].startswith("flightctl: error: ") and needle in errors[0], res.stderr
     assert "Traceback" not in res.output
 
 

@@ -130,7 +130,7 @@ class Fly:
     def __init__(self, px4: Px4Sitl, record: Path, *args: str, gains: Path = GAINS, takeoff: float | None = 5.0):
         self.record = record
         cmd = [sys.executable, "-m", "flightctl", "fly", "--connect", px4.offboard_url, "--gains", str(gains),
-               "--clock", "vehicle", "--record", str(record), "--no-live", "--max-tilt", f"{MAX_TILT_RAD:g}", *args]
+               "--clock", "vehicle", "--out", str(record), "--no-live", "--max-tilt", f"{MAX_TILT_RAD:g}", *args]
         if takeoff is not None:
             cmd += ["--takeoff", f"{takeoff:g}"]
         self.cmd = cmd

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import contextlib
 import csv
+import json
 import os
 import subprocess
 import sys
@@ -42,7 +43,7 @@ class Flight:
     def __init__(self, sitl, record: Path, *args: str, url: str | None = None, gains: Path = SITL_GAINS):
         self.record = record
         cmd = [sys.executable, "-m", "flightctl", "fly", "--connect", url or f"udpin:127.0.0.1:{sitl.client_port}",
-               "--gains", str(gains), "--clock", "lockstep", "--record", str(record), "--no-live", *args]
+               "--gains", str(gains), "--clock", "lockstep", "--out", str(record), "--no-live", "--json", *args]
         self.proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO,
                                      env=dict(os.environ, PYTHONUNBUFFERED="1"))
 
@@ -54,6 +55,8 @@ class Flight:
             out, err = self.proc.communicate()
             raise AssertionError(f"flightctl fly did not finish in {timeout_s} s:\n{err[-3000:]}")
         self.stdout, self.stderr = out, err
+        # --json: stdout is exactly one JSON document, whatever the terminal
+        self.summary = json.loads(out) if out.strip() else None
         return self.proc.returncode
 
     def wait_for_state(self, state: str, timeout_s: float = 60.0) -> None:

@@ -41,7 +41,7 @@ def test_telemetry_cut_levels_then_hands_back_to_hold(sitl_factory, fly, tmp_pat
         proxy.cut_downlink = True
         code = f.wait(60)
         assert code == 1, f.stderr[-2000:]
-        assert "telemetry stale" in f.stdout
+        assert "telemetry stale" in f.summary["exit_reason"]
         # the vehicle holds (our LOITER request or its own offboard-loss failsafe), then lands
         gcs.wait_until(lambda hb: codec.px4_mode_name(hb.custom_mode) in ("AUTO.LOITER", "AUTO.LAND"), 30,
                        "hold after the link loss")
@@ -63,7 +63,7 @@ def test_gcs_mode_change_stops_commanding_at_once(sitl_factory, fly, tmp_path):
     gcs.wait_until(lambda hb: codec.px4_mode_name(hb.custom_mode) == "OFFBOARD", 20, "OFFBOARD")
     gcs.set_mode("AUTO.LOITER")
     assert f.wait(60) == 3, f.stderr[-2000:]
-    assert "mode taken away (AUTO.LOITER)" in f.stdout
+    assert "mode taken away (AUTO.LOITER)" in f.summary["exit_reason"]
     gcs.wait_until(lambda hb: codec.px4_mode_name(hb.custom_mode) == "AUTO.LOITER", 10, "LOITER stays")
     gcs.close()
     rows = _record_ok(tmp_path / "run" / "flight.csv")
@@ -80,7 +80,7 @@ def test_sigterm_in_flight_holds_lands_and_exits_cleanly(sitl_factory, fly, tmp_
     gcs.wait_until(lambda hb: codec.px4_mode_name(hb.custom_mode) == "OFFBOARD", 20, "OFFBOARD")
     f.proc.send_signal(signal.SIGTERM)
     assert f.wait(90) == 0, f.stderr[-2000:]
-    assert "signal: hold, then land" in f.stdout
+    assert "signal: hold, then land" in f.summary["exit_reason"]
     gcs.wait_until(lambda hb: not hb.base_mode & 128, 60, "landed and disarmed")
     gcs.close()
     rows = _record_ok(tmp_path / "run" / "flight.csv")
@@ -90,24 +90,26 @@ def test_sigterm_in_flight_holds_lands_and_exits_cleanly(sitl_factory, fly, tmp_
 def test_corrupt_and_hostile_packets_do_not_disturb_the_flight(sitl_factory, fly, tmp_path):
     sitl = sitl_factory()
     port = _free_port()
-    mav = codec.new_mavlink()
+    other_vehicle = codec.new_mavlink(2, 1)
+    other_companion = codec.new_mavlink(1, codec.COMPANION_COMPONENT_ID)  # on our vehicle, not its autopilot
     with UdpProxy(sitl.client_port, port, seed=3) as proxy:
         proxy.corrupt_fraction = 0.05
         proxy.garbage_every = 7
         f = fly(sitl, tmp_path / "run", "--takeoff", "5", "--velocity", "4,0", "--duration", "12",
                 url=f"udpin:127.0.0.1:{port}")
         f.wait_for_state("mission")
-        # hostile but well-formed: NaN attitude, an old position from the vehicle's system id,
-        # and a HEARTBEAT from another system claiming OFFBOARD is over
+        # hostile but well-formed: NaN attitude, an old position from the vehicle's autopilot id,
+        # HEARTBEATs from another vehicle and from another component of ours claiming OFFBOARD is over,
+        # and a 99 m/s position from that other component
         spoof = codec.MAV.MAVLink(None, srcSystem=1, srcComponent=1)
         proxy.inject += [spoof.attitude_encode(1, float("nan"), 0, 0, 0, 0, 0).pack(spoof),
                          spoof.local_position_ned_encode(1, 0, 0, 0, 99.0, 0, 0).pack(spoof),
-                         mav.heartbeat_encode(2, 12, 1, 0, 4).pack(mav)]
+                         other_vehicle.heartbeat_encode(2, 12, 1, 0, 4).pack(other_vehicle),
+                         other_companion.heartbeat_encode(2, 12, 1, 0, 4).pack(other_companion),
+                         other_companion.local_position_ned_encode(10**7, 0, 0, 0, 99.0, 0, 0).pack(other_companion)]
         code = f.wait(120)
     assert code == 0, f.stdout + f.stderr[-2000:]
-    import json
-
-    summary = json.loads(f.stdout.strip().splitlines()[-1])
+    summary = f.summary
     assert summary["link"]["rx_bad"] > 10 and summary["out_of_order"] >= 1
     assert proxy.corrupted > 10
     rows = _record_ok(tmp_path / "run" / "flight.csv")
@@ -123,7 +125,7 @@ def test_tilt_saturated_too_long_hands_back_to_hold(sitl_factory, fly, tmp_path)
     f = fly(sitl, tmp_path / "run", "--takeoff", "5", "--velocity", "15,0", "--duration", "30", "--max-tilt", "0.15")
     code = f.wait(120)
     assert code == 1, f.stdout + f.stderr[-2000:]
-    assert "tilt saturated for more than 3 s" in f.stdout
+    assert "tilt saturated for more than 3 s" in f.summary["exit_reason"]
     rows = _record_ok(tmp_path / "run" / "flight.csv")
     mission = [r for r in rows if r["state"] == "mission" and r["sent"] == 1.0]
     assert mission and max(abs(r["pitch_sp_rad"]) for r in mission) <= 0.15 + 1e-9

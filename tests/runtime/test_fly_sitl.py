@@ -71,4 +71,4 @@ def test_steps_on_each_axis_and_diagonal(sitl_factory, fly, tmp_path, controller
                 assert reached <= settle + 1.0, (name, reached)
     # the vehicle landed and disarmed at the end
     assert rows[-1]["state"] == "done"
-    assert "mission complete" in f.stdout
+    assert f.summary["exit_reason"] == "mission complete"

@@ -32,12 +32,21 @@ def test_px4_modes():
 
 def test_attitude_target_frame_decodes():
     mav = codec.new_mavlink()
-    frame = codec.attitude_target(mav, 1234, 1, 0.1, -0.2, 0.3, 0.55)
+    frame = codec.frame(mav, codec.attitude_target(1234, 1, 0.1, -0.2, 0.3, 0.55))
     parser = codec.new_mavlink()
     (msg,) = parser.parse_buffer(frame)
     assert msg.get_type() == "SET_ATTITUDE_TARGET" and msg.type_mask == 7 and msg.time_boot_ms == 1234
     assert codec.euler_from_quaternion(msg.q) == pytest.approx((0.1, -0.2, 0.3), abs=1e-6)
     assert msg.thrust == pytest.approx(0.55)
+    assert (msg.get_srcSystem(), msg.get_srcComponent()) == (1, 191) and msg.target_component == 1
+
+
+def test_frames_advance_the_sequence_number_and_wrap():
+    """pymavlink's pack() alone stamps the same number every time; frame() advances it."""
+    mav = codec.new_mavlink(7, 191)
+    parser = codec.new_mavlink()
+    seqs = [parser.parse_buffer(codec.frame(mav, codec.heartbeat()))[0].get_seq() for _ in range(300)]
+    assert seqs == [k % 256 for k in range(300)]
 
 
 def test_decode_drops_nan_and_foreign_systems():
@@ -47,20 +56,88 @@ def test_decode_drops_nan_and_foreign_systems():
     assert codec.decode(att) is None
     (pos,) = parser.parse_buffer(mav.local_position_ned_encode(20, 1, 2, -3, 4, 5, 6).pack(mav))
     assert codec.decode(pos) == codec.LocalPosition(0.02, 1, 2, -3, 4, 5, 6)
-    assert codec.decode(pos, vehicle_system_id=7) is None  # from our own sysid, not the vehicle's
+    assert codec.decode(pos, vehicle_system_id=7) is None  # from another system, not the vehicle's
 
 
-@pytest.mark.parametrize("url,kind", [("udpin:0.0.0.0:14540", "udpin"), ("udpin://0.0.0.0:14540", "udpin"),
-                                      ("udp:127.0.0.1:14550", "udpin"), ("udpout:127.0.0.1:14580", "udpout"),
-                                      ("tcp:localhost:5760", "tcp"), ("serial:/dev/ttyUSB0:921600", "serial")])
-def test_urls(url, kind):
-    assert parse_url(url).kind == kind
+@pytest.mark.parametrize("url,expected", [
+    # MAVSDK's forms
+    ("udp://:14540", ("udpin", "0.0.0.0", 14540)), ("udpin://0.0.0.0:14540", ("udpin", "0.0.0.0", 14540)),
+    ("udpin://:14540", ("udpin", "0.0.0.0", 14540)), ("udpout://10.0.0.2:14580", ("udpout", "10.0.0.2", 14580)),
+    ("tcp://127.0.0.1:5760", ("tcpout", "127.0.0.1", 5760)), ("tcpout://127.0.0.1:5760", ("tcpout", "127.0.0.1", 5760)),
+    ("tcpin://0.0.0.0:5760", ("tcpin", "0.0.0.0", 5760)),
+    # pymavlink's forms
+    ("udpin:0.0.0.0:14540", ("udpin", "0.0.0.0", 14540)), ("udp:127.0.0.1:14550", ("udpin", "127.0.0.1", 14550)),
+    ("udpout:127.0.0.1:14580", ("udpout", "127.0.0.1", 14580)), ("tcp:localhost:5760", ("tcpout", "localhost", 5760)),
+    ("tcpin:0.0.0.0:5760", ("tcpin", "0.0.0.0", 5760)), ("tcpout:localhost:5760", ("tcpout", "localhost", 5760)),
+])
+def test_network_urls(url, expected):
+    ep = parse_url(url)
+    assert (ep.kind, ep.host, ep.port) == expected
 
 
-@pytest.mark.parametrize("url", ["14540", "udpin:0.0.0.0", "udpin:host:99999", "ftp:x:1", "serial:/dev/x"])
+@pytest.mark.parametrize("url,baud,expected", [
+    ("serial:///dev/ttyACM0:921600", None, ("/dev/ttyACM0", 921600)),
+    ("serial:/dev/ttyUSB0:57600", None, ("/dev/ttyUSB0", 57600)),
+    ("serial:///dev/ttyACM0", 460800, ("/dev/ttyACM0", 460800)),
+    ("/dev/ttyACM0", None, ("/dev/ttyACM0", 115200)), ("/dev/ttyACM0", 921600, ("/dev/ttyACM0", 921600)),
+    ("/dev/ttyS1,57600", None, ("/dev/ttyS1", 57600)),
+])
+def test_serial_urls(url, baud, expected):
+    ep = parse_url(url, baud)
+    assert (ep.kind, ep.device, ep.baud) == ("serial", *expected)
+
+
+@pytest.mark.parametrize("url", ["14540", "udpin:0.0.0.0", "udpin:host:99999", "ftp:x:1", "serial:ttyUSB0",
+                                 "udpout://:14580", "tcp://:5760", "/dev/ttyACM0,fast", "udp://host:port"])
 def test_bad_urls(url):
     with pytest.raises(LinkError, match="bad connection URL"):
         parse_url(url)
+
+
+async def test_link_speaks_as_the_vehicles_companion_with_consecutive_sequence_numbers():
+    """udpout to a plain socket: frames carry component 191, the vehicle's system id once known
+    (or the one given), and a sequence number that advances by one per frame sent."""
+    import asyncio
+    import socket
+
+    sink = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sink.bind(("127.0.0.1", 0))
+    sink.setblocking(False)
+    parser = codec.new_mavlink()
+    try:
+        for fixed, expected_sys in ((None, 42), (200, 200)):
+            link = MavlinkLink(f"udpout://127.0.0.1:{sink.getsockname()[1]}", lambda m, t: None, system_id=fixed)
+            await link.open()
+            msgs = []
+
+            async def drain():
+                await asyncio.sleep(0.05)
+                while True:
+                    try:
+                        msgs.extend(parser.parse_buffer(sink.recv(65535)) or [])
+                    except BlockingIOError:
+                        return
+
+            for _ in range(150):
+                link.send(codec.heartbeat())
+            await drain()
+            link.follow_vehicle(42)
+            for _ in range(150):
+                link.send(codec.attitude_target(0, 42, 0.0, 0.0, 0.0, 0.5))
+            await drain()
+            link.close()
+            assert len(msgs) == 300 and link.counters.tx_messages == 300
+            assert [m.get_seq() for m in msgs] == [k % 256 for k in range(300)]
+            assert {m.get_srcComponent() for m in msgs} == {191}
+            assert {m.get_srcSystem() for m in msgs[150:]} == {expected_sys}
+            assert {m.get_srcSystem() for m in msgs[:150]} == {fixed or 1}
+    finally:
+        sink.close()
+
+
+def test_udpin_link_sends_nothing_before_the_vehicle_speaks():
+    link = MavlinkLink("udpin://127.0.0.1:14999", lambda m, t: None)  # never opened
+    assert link.send(codec.heartbeat()) is False and link.tx.seq == 0 and link.counters.tx_no_peer == 1
 
 
 def test_link_counts_garbage_and_keeps_parsing():

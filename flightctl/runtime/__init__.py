@@ -1,0 +1,1 @@
+"""The 50 Hz offboard runtime: flight control, telemetry, supervisor, flight record."""
