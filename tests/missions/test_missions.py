@@ -45,6 +45,22 @@ def test_bad_mission_file_one_line_error(tmp_path):
     assert r.returncode == 2 and "not a run folder" in r.stderr
 
 
+def _reference_shortfall_rms(step_mps: float, t_from_s: float, t_to_s: float) -> float:
+    """RMS of (target - reference velocity) over [t_from, t_to] after a step, at the SITL gains' loop rate."""
+    import numpy as np
+
+    from flightctl.design import design
+    from flightctl.gains import load_gains
+
+    d = design(load_gains(SITL_GAINS))
+    x, errs = np.zeros(3), []
+    for k in range(1, int(round(t_to_s / d.dt_s)) + 1):
+        x = d.reference.phi_m @ x + d.reference.gamma_m[:, 0] * step_mps
+        if k * d.dt_s >= t_from_s:
+            errs.append(step_mps - x[2])
+    return float(np.sqrt(np.mean(np.square(errs))))
+
+
 @pytest.mark.sitl
 def test_short_tracking_with_cg_offset_leaves_a_run_folder(tmp_path):
     m = tmp_path / "short.toml"
@@ -57,7 +73,7 @@ amplitude_mps = 2.0
 period_s = 6.0
 [[segment]]
 kind = "velocity"
-duration_s = 6
+duration_s = 8
 velocity_ned_mps = [0.0, 4.0]
 [[segment]]
 kind = "hold"
@@ -71,7 +87,12 @@ duration_s = 5
     run = json.loads((out / "run.json").read_text())
     assert run["sitl"]["cg_offset_m"] == [0.0, 0.04, 0.0] and run["exit_reason"] == "mission complete"
     steps = [s for s in run["metrics"]["steps"] if s["step_mps"] > 1]
-    assert steps and steps[0]["steady_rms_mps"] < 0.15
+    # "steady" is the last 2 s of the 8 s step. The bound: what the reference model itself still lacks
+    # there (RM-ISMC follows the reference, not the raw target), plus 0.1 m/s for tracking it under the
+    # CG offset and the SITL's 0.02 m/s RTK noise. Ten runs measured 0.034-0.050 m/s (with a 6 s step,
+    # where the reference alone lacks 0.07 m/s, they spread over 0.144-0.164 and a fixed 0.15 failed).
+    bound = _reference_shortfall_rms(4.0, 6.0, 8.0) + 0.10
+    assert steps and steps[0]["steady_rms_mps"] < bound, (steps[0], bound)
 
 
 @pytest.mark.sitl

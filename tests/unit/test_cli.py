@@ -88,3 +88,43 @@ def test_reproduce_writes_everything(tmp_path):
     for fig in ("fig6_reference_model", "fig7_rmismc_step", "fig8_lqr_ismc_step", "fig9_pid_step",
                 "fig10_12_mass_cases", "fig13_model_robustness"):
         assert (tmp_path / f"{fig}.png").stat().st_size > 10_000
+
+
+def test_help_shows_gains_sections_verbatim():
+    """Help texts are plain text: "[pid]" names a gains-file section, it is not rich markup."""
+    r = subprocess.run([sys.executable, "-m", "flightctl", "compare", "--help"], cwd=REPO, capture_output=True,
+                       text=True, timeout=60, env={**__import__("os").environ, "COLUMNS": "200"})
+    assert r.returncode == 0 and "the PID ([pid])" in " ".join(r.stdout.split()), r.stdout
+
+
+def test_design_by_shipped_name_from_any_directory(tmp_path):
+    for name in ("hexa960", "hexa960.toml", "gains/hexa960.toml"):
+        r = flightctl("design", name, "--json", cwd=tmp_path)
+        assert r.returncode == 0, r.stderr
+        assert json.loads(r.stdout)["gains"] == "hexa960"
+    r = flightctl("design", "gains/nonesuch.toml", cwd=tmp_path)
+    assert r.returncode == 2 and "give a path, or one of hexa960, px4_sih_hex, sitl_hexa960" in r.stderr
+
+
+def test_json_is_one_document_on_stdout_whatever_the_width(tmp_path):
+    """rich wraps at 80 columns when stdout is not a terminal: --json must not go through it."""
+    r = subprocess.run([sys.executable, "-m", "flightctl", "reproduce", "--out", tmp_path / "rep", "--json"], cwd=REPO,
+                       capture_output=True, text=True, timeout=120, env={**__import__("os").environ, "COLUMNS": "40"})
+    assert r.returncode == 0, r.stderr
+    doc = json.loads(r.stdout)
+    assert doc["out"] == str(tmp_path / "rep") and "table3_mass_sensitivity_ratio_A_over_C" in doc
+    assert "wrote" in r.stderr
+
+
+def test_runs_never_overwrite_an_earlier_run(tmp_path):
+    """Two runs without --out get two folders; --out naming a folder with files is refused."""
+    for _ in range(2):
+        r = flightctl("reproduce", cwd=tmp_path)
+        assert r.returncode == 0, r.stderr
+    folders = sorted(p.name for p in (tmp_path / "runs").iterdir())
+    assert len(folders) == 2 and all(f.endswith("reproduce") or f.endswith("reproduce-2") for f in folders), folders
+    earlier = tmp_path / "runs" / folders[0]
+    before = {p.name: p.stat().st_mtime_ns for p in earlier.iterdir()}
+    r = flightctl("reproduce", "--out", earlier)
+    assert r.returncode == 2 and "already holds an earlier run" in r.stderr
+    assert {p.name: p.stat().st_mtime_ns for p in earlier.iterdir()} == before
