@@ -71,6 +71,9 @@ def test_rmismc_steps_then_sigterm_hands_back(px4, fly, tmp_path):
     assert t[-1] - t[0] >= 24.0
     m = flight_metrics(path)
     north, east = m["steps"][0], m["steps"][2]
+    print("PX4 steps:", {k: {f: round(s[f], 3) for f in ("t90_s", "overshoot_mps", "steady_rms_mps")}
+                         for k, s in (("north", north), ("east", east))},
+          "altitude dev", round(m["altitude_max_dev_m"], 3), "peak tilt", round(m["peak_tilt_rad"], 3))
     assert north["target_ned_mps"] == [5.0, 0.0] and east["target_ned_mps"] == [0.0, 5.0]
     for step in (north, east):
         assert step["t90_s"] < 5.0, step

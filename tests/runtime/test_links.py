@@ -135,3 +135,26 @@ def test_unopenable_serial_device_is_one_line(tmp_path):
                         "--out", str(tmp_path / "run"), "--no-live"], capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and "cannot open /dev/does-not-exist" in r.stderr
     assert len(r.stderr.strip().splitlines()) == 1, r.stderr
+
+
+def test_two_flights_leave_two_run_folders(sitl_factory, tmp_path):
+    """`flightctl fly` without --out: each flight gets its own runs/<time>-fly/ (a tlog is never
+    appended to, a record never overwritten)."""
+    import subprocess
+    import sys
+
+    mission = tmp_path / "mission.toml"
+    mission.write_text(MISSION)
+    for _ in range(2):
+        sitl = sitl_factory(gcs=False)
+        r = subprocess.run([sys.executable, "-m", "flightctl", "fly", "--connect", sitl.pymavlink_url, "--gains",
+                            "sitl_hexa960", "--clock", "lockstep", "--mission", str(mission), "--no-live", "--json"],
+                           cwd=tmp_path, capture_output=True, text=True, timeout=120)
+        assert r.returncode == 0, r.stderr[-2000:]
+    folders = sorted((tmp_path / "runs").iterdir())
+    assert len(folders) == 2 and all(f.name.split("-", 2)[-1].startswith("fly") for f in folders), folders
+    sizes = [(f / "flight.tlog").stat().st_size for f in folders]
+    assert all(s > 10_000 for s in sizes)
+    for f in folders:  # one flight per record: the vehicle's clock never jumps back within it
+        t = [r["vehicle_time_s"] for r in read_record(f / "flight.csv")]
+        assert len(t) > 50 and all(b >= a for a, b in zip(t, t[1:]))
