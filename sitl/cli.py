@@ -6,6 +6,7 @@ Examples::
     sitl --speed max --lockstep            # as fast as the offboard client allows
     sitl --instance 1 --payload-at 0       # second vehicle (sysid 2, ports +1), 10.82 kg
     sitl --wind 4 --wind-from 270 --gust 1 # the paper's 3-5 m/s gusts
+    sitl --signing-key key.bin             # MAVLink 2 signing required (32- or 40-byte key)
 """
 
 from __future__ import annotations
@@ -78,6 +79,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--gust", type=float, default=None, help="gust std (m/s, Dryden form)")
     p.add_argument("--param", type=_param, action="append", default=[], metavar="NAME=VALUE",
                    help="set a parameter at start, e.g. COM_OF_LOSS_T=0.5 (repeatable)")
+    p.add_argument("--signing-key", metavar="FILE",
+                   help="MAVLink 2 signing key (32 bytes, or PX4's 40-byte "
+                        "mavlink-signing-key.bin): sign every frame, drop unsigned input")
     p.add_argument("--quiet", action="store_true",
                    help="no exit summary (the 'SITL ready' start-up line is always printed)")
     return p
@@ -97,7 +101,8 @@ def options_from_args(args: argparse.Namespace) -> SitlOptions:
         cg_offset_m=args.cg_offset,
         wind_ned_mps=wind_from_speed_direction(args.wind, args.wind_from)
         if args.wind is not None else None,
-        gust_sigma_mps=args.gust, params=dict(args.param), quiet=args.quiet)
+        gust_sigma_mps=args.gust, params=dict(args.param), signing_key_file=args.signing_key,
+        quiet=args.quiet)
 
 
 def main(argv: list[str] | None = None) -> int:

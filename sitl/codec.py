@@ -1,10 +1,13 @@
-"""Pure MAVLink 2 codec (pymavlink common dialect): bytes <-> messages, no sockets, no clock.
+"""Pure MAVLink 2 codec (pymavlink common dialect): bytes <-> messages, no sockets.
 
 * :func:`new_mavlink` gives an encoder/decoder ``MAVLink(file=None)``; encoding is
-  ``mav.<msg>_encode(...).pack(mav)`` (bytes), decoding is ``parse_buffer``.
-* :func:`parse_datagram` decodes one UDP datagram and classifies what was wrong with it
-  (bad CRC, garbage bytes); the parser is reset afterwards, so a torn or hostile datagram
-  cannot corrupt the next one.
+  ``mav.<msg>_encode(...).pack(mav)`` (bytes), decoding is ``parse_buffer``. With a
+  :class:`~sitl.signing.SigningConfig` it signs every frame it packs and accepts only
+  correctly signed ones (the signing timestamp is the one use of a clock: the wall clock).
+* :func:`parse_datagram_counts` decodes one UDP datagram and classifies what was wrong with
+  it (bad CRC, garbage bytes, unsigned, bad signature); the parser is reset afterwards, so a
+  torn or hostile datagram cannot corrupt the next one. :func:`parse_datagram` is the same
+  with the older (messages, bad CRC, garbage) result.
 * :func:`decode_attitude_target` / :func:`decode_position_target` turn offboard setpoints into
   plain tuples and reject NaN/inf or unsupported combinations with :class:`SetpointError`.
 
@@ -15,10 +18,13 @@ from __future__ import annotations
 
 import math
 import os
+from collections import Counter
 
 os.environ.setdefault("MAVLINK20", "1")
 
 from pymavlink.dialects.v20 import common as mavlink2  # noqa: E402
+
+from . import signing as _signing  # noqa: E402
 
 try:        # the C CRC pymavlink itself uses when available; one call per frame
     from fastcrc.crc16 import mcrf4xx as _mcrf4xx
@@ -57,9 +63,17 @@ class SetpointError(ValueError):
         self.counter = counter
 
 
-def new_mavlink(system_id: int = 1, component_id: int = 1) -> MAV.MAVLink:
-    """A MAVLink 2 encoder/decoder with no file attached and robust parsing."""
-    mav = MAV.MAVLink(None, srcSystem=system_id, srcComponent=component_id)
+def new_mavlink(system_id: int = 1, component_id: int = 1,
+                signing: _signing.SigningConfig | None = None, link_id: int = 0) -> MAV.MAVLink:
+    """A MAVLink 2 encoder/decoder with no file attached and robust parsing.
+
+    With ``signing``: frames it packs are signed with ``link_id``, frames it parses must be
+    signed with the key (others come back as BAD_DATA "Invalid signature")."""
+    if signing is None:
+        mav = MAV.MAVLink(None, srcSystem=system_id, srcComponent=component_id)
+    else:
+        mav = _signing.SignedMAVLink(None, srcSystem=system_id, srcComponent=component_id)
+        signing.apply(mav, link_id)
     mav.robust_parsing = True
     return mav
 
@@ -74,10 +88,11 @@ def pack(mav: MAV.MAVLink, msg) -> bytes:
 class FastFrame:
     """Precomputed MAVLink 2 framing for one fixed-size message type (the high-rate streams).
 
-    Produces byte-identical frames to pymavlink's ``encode(...).pack(mav)`` (checked in
-    tests/sitl/test_config_codec.py) without building a message object each time: the payload
-    struct, field order and CRC extra are looked up once. Arguments are in the order of
-    pymavlink's ``<msg>_encode``; array fields as sequences.
+    Produces byte-identical frames to pymavlink's ``encode(...).pack(mav)``, signed when
+    ``mav.signing.sign_outgoing`` (checked in tests/sitl/test_config_codec.py and
+    test_signing.py) without building a message object each time: the payload struct, field
+    order and CRC extra are looked up once. Arguments are in the order of pymavlink's
+    ``<msg>_encode``; array fields as sequences.
     """
 
     def __init__(self, cls):
@@ -108,12 +123,15 @@ class FastFrame:
             n -= 1
         payload = payload[:n]
         mid = self.msg_id
-        hdr = self._hdr.pack(0xFD, n, 0, 0, mav.seq, mav.srcSystem, mav.srcComponent,
-                             mid & 0xFFFF, mid >> 16)
+        signed = mav.signing.sign_outgoing
+        flags = MAV.MAVLINK_IFLAG_SIGNED if signed else 0
+        hdr = self._hdr.pack(MAV.PROTOCOL_MARKER_V2, n, flags, 0, mav.seq, mav.srcSystem,
+                             mav.srcComponent, mid & 0xFFFF, mid >> 16)
         mav.seq = (mav.seq + 1) % 256
         body = hdr + payload
         crc = _mcrf4xx(body[1:] + self.crc_extra, 0xFFFF)
-        return body + self._crc.pack(crc)
+        frame = body + self._crc.pack(crc)
+        return (frame + _signing.signature_block(mav, frame)) if signed else frame
 
 
 FAST_ATTITUDE = FastFrame(MAV.MAVLink_attitude_message)
@@ -130,29 +148,46 @@ def reset_parser(mav: MAV.MAVLink) -> None:
     mav.have_prefix_error = False
 
 
-def parse_datagram(mav: MAV.MAVLink, data: bytes) -> tuple[list, int, int]:
-    """Decode one datagram: (messages, frames with bad CRC, garbage chunks)."""
+def parse_datagram_counts(mav: MAV.MAVLink, data: bytes) -> tuple[list, Counter]:
+    """Decode one datagram: (messages, Counter of rejects by drop counter name).
+
+    Counter keys: rx_bad_crc, rx_garbage, rx_unsigned, rx_bad_signature (the last two only
+    when the parser has a signing key)."""
     good: list = []
-    bad_crc = garbage = 0
+    counts: Counter = Counter()
     try:
         msgs = mav.parse_buffer(data) or []
     except Exception:                 # pymavlink raises on some malformed headers
         msgs = []
-        garbage += 1
+        counts["rx_garbage"] += 1
     for m in msgs:
         if m.get_type() == "BAD_DATA":
-            reason = getattr(m, "reason", "")
-            if "CRC" in reason or "crc" in reason:
-                bad_crc += 1
-            else:
-                garbage += 1
+            counts[_reject_counter(m)] += 1
         else:
             good.append(m)
     # anything left over is an incomplete (torn or fake) frame
     if len(mav.buf) - mav.buf_index > 0:
-        garbage += 1
+        counts["rx_garbage"] += 1
     reset_parser(mav)
-    return good, bad_crc, garbage
+    return good, counts
+
+
+def _reject_counter(bad) -> str:
+    """The drop counter for one BAD_DATA from pymavlink's robust parser."""
+    reason = getattr(bad, "reason", "")
+    if "CRC" in reason or "crc" in reason:
+        return "rx_bad_crc"
+    if reason == "Invalid signature":
+        # the same reason for "no signature" and "signature wrong / replayed": the signed flag
+        # in the frame's own header tells them apart
+        return "rx_bad_signature" if _signing.frame_is_signed(bad.data) else "rx_unsigned"
+    return "rx_garbage"
+
+
+def parse_datagram(mav: MAV.MAVLink, data: bytes) -> tuple[list, int, int]:
+    """Decode one datagram: (messages, frames with bad CRC, other rejects and garbage)."""
+    good, counts = parse_datagram_counts(mav, data)
+    return good, counts["rx_bad_crc"], sum(counts.values()) - counts["rx_bad_crc"]
 
 
 def _finite(*vals: float) -> bool:

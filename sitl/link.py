@@ -4,6 +4,8 @@ A :class:`UdpLink` is one PX4-style MAVLink port: it binds a local port, always 
 configured remote (e.g. 127.0.0.1:14540), and once it hears from a peer it also sends to that
 peer's address (PX4 SITL behaviour, so ``udpout`` clients work as well as ``udpin`` ones).
 Each link has its own encoder (its own sequence numbers) and a parser per peer address.
+With a :class:`~sitl.signing.SigningConfig` the encoder signs every frame with the link's own
+link id and every parser (peers' and the throwaway one for unknown senders) requires the key.
 """
 
 from __future__ import annotations
@@ -13,6 +15,7 @@ import socket
 from collections import Counter, OrderedDict
 
 from . import codec
+from .signing import SigningConfig
 
 MAX_PEERS = 8
 BUNDLE_BYTES = 1200        # several MAVLink frames per datagram, like PX4's UDP send buffer
@@ -20,8 +23,11 @@ BUNDLE_BYTES = 1200        # several MAVLink frames per datagram, like PX4's UDP
 
 class UdpLink:
     def __init__(self, name: str, bind_host: str, bind_port: int, remote: tuple[str, int] | None,
-                 system_id: int, component_id: int = 1):
+                 system_id: int, component_id: int = 1, signing: SigningConfig | None = None,
+                 link_id: int = 0):
         self.name = name
+        self.signing = signing
+        self.link_id = link_id
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.sock.setblocking(False)
         try:
@@ -33,7 +39,7 @@ class UdpLink:
         self.local_port = self.sock.getsockname()[1]
         self.remote = remote
         self.peers: OrderedDict[tuple, codec.MAV.MAVLink] = OrderedDict()
-        self.mav = codec.new_mavlink(system_id, component_id)
+        self.mav = codec.new_mavlink(system_id, component_id, signing, link_id)
         self.counters: Counter = Counter()
         self.last_rx_addr: tuple | None = None
         self._out = bytearray()
@@ -102,9 +108,8 @@ class UdpLink:
                 self.counters["rx_oversize"] += 1
                 continue
             parser = self._parser_for(addr)
-            msgs, bad_crc, garbage = codec.parse_datagram(parser, data)
-            self.counters["rx_bad_crc"] += bad_crc
-            self.counters["rx_garbage"] += garbage
+            msgs, rejects = codec.parse_datagram_counts(parser, data)
+            self.counters.update(rejects)
             if msgs:
                 self.last_rx_addr = addr
                 self._learn(addr)
@@ -116,7 +121,7 @@ class UdpLink:
     def _parser_for(self, addr: tuple):
         p = self.peers.get(addr)
         if p is None:
-            return codec.new_mavlink(0, 0)    # unknown sender: parse with a throwaway
+            return self._new_parser()         # unknown sender: parse with a throwaway
         return p
 
     def _learn(self, addr: tuple) -> None:
@@ -124,9 +129,13 @@ class UdpLink:
         if addr in self.peers:
             self.peers.move_to_end(addr)
             return
-        self.peers[addr] = codec.new_mavlink(0, 0)
+        self.peers[addr] = self._new_parser()
         while len(self.peers) > MAX_PEERS:
             self.peers.popitem(last=False)
+
+    def _new_parser(self):
+        # with signing, every parser shares the vehicle's replay table (SigningConfig.streams)
+        return codec.new_mavlink(0, 0, self.signing)
 
     def close(self) -> None:
         self.sock.close()

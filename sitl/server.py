@@ -29,9 +29,14 @@ from .config import load_vehicle
 from .link import UdpLink, wait_readable
 from .params import ParamStore
 from .sensors import ned_to_geodetic
+from .signing import SigningConfig
 from .vehicle import Vehicle
 
 COMPONENT_ID = 1
+# signing link ids (the signature's stream id): one per link, so a receiver sees the vehicle's
+# two links as two signing streams, each with its own strictly increasing timestamps
+OFFBOARD_LINK_ID = 0
+GCS_LINK_ID = 1
 FREE_RUN_CHUNK_S = 0.01
 LOCKSTEP_RESEND_S = 0.05         # wall: repeat the batch terminator while waiting for a reply
 
@@ -64,12 +69,13 @@ MSG_IDS["AUTOPILOT_VERSION"] = MAV.MAVLINK_MSG_ID_AUTOPILOT_VERSION
 NAMES_BY_ID = {v: k for k, v in MSG_IDS.items()}
 
 DROP_COUNTERS = ("rx_bad_crc", "rx_garbage", "rx_oversize", "rx_nan", "rx_wrong_target",
-                 "rx_bad_setpoint", "rx_unsupported", "rx_handler_error")
+                 "rx_bad_setpoint", "rx_unsupported", "rx_handler_error", "rx_unsigned",
+                 "rx_bad_signature")
 
 # short labels for the 50-character STATUSTEXT report ("rx drop crc=1 junk=3 ...")
 DROP_LABELS = {"rx_bad_crc": "crc", "rx_garbage": "junk", "rx_oversize": "big", "rx_nan": "nan",
                "rx_wrong_target": "tgt", "rx_bad_setpoint": "badsp", "rx_unsupported": "unsup",
-               "rx_handler_error": "err"}
+               "rx_handler_error": "err", "rx_unsigned": "unsig", "rx_bad_signature": "badsig"}
 
 
 @dataclass
@@ -98,6 +104,7 @@ class SitlOptions:
     gust_sigma_mps: float | None = None
     payload_mass_kg: float | None = None    # payload mass; inertia scales with it
     params: dict = field(default_factory=dict)
+    signing_key_file: str | None = None     # 32/40-byte key file: sign and require signing
     quiet: bool = False
     announce: bool = True                   # print the "SITL ready" line
 
@@ -157,20 +164,25 @@ class _Stream:
 class SitlServer:
     def __init__(self, opts: SitlOptions, autopilot: Autopilot | None = None):
         self.opts = opts
+        # the key first: a bad key file must fail before any port is bound
+        self.signing = (SigningConfig.from_file(opts.signing_key_file)
+                        if opts.signing_key_file else None)
         self.ap = autopilot or build_autopilot(opts)
         self.v = self.ap.vehicle
         self.system_id = opts.instance + 1
         ports = opts.ports()
         self.links: list[UdpLink] = []
         self.offboard = UdpLink("offboard", opts.bind_host, ports["offboard_local"],
-                                (opts.remote_host, ports["offboard_remote"]), self.system_id)
+                                (opts.remote_host, ports["offboard_remote"]), self.system_id,
+                                signing=self.signing, link_id=OFFBOARD_LINK_ID)
         self.links.append(self.offboard)
         self.streams: dict[UdpLink, dict[str, _Stream]] = {
             self.offboard: {n: _Stream(n, r) for n, r in ONBOARD_RATES_HZ.items()}}
         self.gcs: UdpLink | None = None
         if ports["gcs_remote"] is not None:
             self.gcs = UdpLink("gcs", opts.bind_host, ports["gcs_local"],
-                               (opts.remote_host, ports["gcs_remote"]), self.system_id)
+                               (opts.remote_host, ports["gcs_remote"]), self.system_id,
+                               signing=self.signing, link_id=GCS_LINK_ID)
             self.links.append(self.gcs)
             self.streams[self.gcs] = {n: _Stream(n, r) for n, r in GCS_RATES_HZ.items()}
         self.counters: Counter = Counter()
@@ -236,7 +248,8 @@ class SitlServer:
                   f" -> {p['offboard_remote']}, gcs "
                   f"{self.gcs.local_port if self.gcs else '-'} -> {p['gcs_remote']}, "
                   f"speed {'max' if math.isinf(speed) else speed}, "
-                  f"lockstep {'on' if o.lockstep else 'off'}", flush=True)
+                  f"lockstep {'on' if o.lockstep else 'off'}"
+                  f"{', signing required' if self.signing else ''}", flush=True)
         wait_started = time.monotonic()
         starting = False
         if o.lockstep:
