@@ -30,3 +30,52 @@ _MEANING = {
     ExitCode.NOT_FLOWN: "no vehicle, or it refused to arm, take off or enter OFFBOARD",
     ExitCode.INTERNAL_ERROR: "a crash inside flightctl; the flight was handed back to hold and the record kept",
 }
+
+
+class ExitStatus(enum.Enum):
+    """How a flight ended: the exit code, what flightctl did about it, and the reason's wording.
+
+    ``action``: ``land`` (hold, then land if asked), ``level`` (wings level for a moment, then the
+    autopilot's hold), ``hold`` (the autopilot's hold), ``release`` (send nothing more: someone
+    else flies the vehicle), ``none`` (flightctl never took control).
+    """
+
+    MISSION_COMPLETE = (ExitCode.OK, "land", "mission complete")
+    STOPPED_BY_SIGNAL = (ExitCode.OK, "land", "signal: hold, then land")
+    STALE_TELEMETRY = (ExitCode.FAILSAFE, "level", "telemetry stale: levelled, then handed back to the autopilot's hold")
+    TILT_SATURATED = (ExitCode.FAILSAFE, "hold", "tilt saturated: handed back to the autopilot's hold")
+    DIVERGING = (ExitCode.FAILSAFE, "hold",
+                 "velocity estimate diverging from the measurement: handed back to the autopilot's hold")
+    TAKEN_OVER = (ExitCode.TAKEN_OVER, "release", "mode taken away: stopped commanding")
+    NOT_FLOWN = (ExitCode.NOT_FLOWN, "none", "the vehicle was not flown")
+    INTERNAL_ERROR = (ExitCode.INTERNAL_ERROR, "hold", "internal error: handed back to the autopilot's hold")
+
+    def __init__(self, code: ExitCode, action: str, reason: str):
+        self.code = code
+        self.action = action
+        self.reason = reason
+
+
+class Exit:
+    """One flight's outcome: a status and, where the rule knows more, the reason in full."""
+
+    __slots__ = ("status", "detail")
+
+    def __init__(self, status: ExitStatus, detail: str = ""):
+        self.status = status
+        self.detail = detail
+
+    @property
+    def code(self) -> ExitCode:
+        return self.status.code
+
+    @property
+    def reason(self) -> str:
+        if not self.detail:
+            return self.status.reason
+        if self.status.action in ("hold", "level") and "handed back" not in self.detail:
+            return f"{self.detail}: handed back to the autopilot's hold"
+        return self.detail
+
+    def __repr__(self) -> str:
+        return f"Exit({self.status.name}, {self.reason!r})"

@@ -1,8 +1,10 @@
 """One flight as a unit of work: (optionally) start the SITL, fly a mission, leave a run folder.
 
-A run folder holds ``flight.csv`` (the flight record), ``flight.tlog`` (raw MAVLink),
-``run.json`` (what was flown, how it ended, the metrics). Missions, reports, sweeps, the
-demo and the PX4 comparison are all built from :func:`fly_run`.
+:func:`fly` runs the runtime once and returns the summary every caller reports (``flightctl
+fly``, missions, the PX4 comparison, the benches). :func:`fly_run` adds the SITL and the run
+folder: ``flight.csv`` (the flight record), ``flight.tlog`` (raw MAVLink), ``run.json`` (what
+was flown, how it ended, the metrics). Missions, reports, sweeps, the demo and the PX4
+comparison are all built from it.
 """
 
 from __future__ import annotations
@@ -17,6 +19,7 @@ from flightctl.gains import load_gains
 from flightctl.mission import Mission
 from flightctl.run_metrics import flight_metrics
 from flightctl.runtime.app import FlightApp, FlyOptions
+from flightctl.runtime.flight_control import Limits
 
 
 @dataclass(frozen=True)
@@ -62,6 +65,7 @@ class RunSpec:
     takeoff_alt_m: float | None = 5.0
     velocity_command: bool = False  # PX4's own velocity controller flies the mission
     label: str = ""
+    max_tilt_rad: float | None = None  # the runtime's tilt limit (default: Limits'); PX4 flights use u_max_rad
 
 
 def fly_run(spec: RunSpec, console=None) -> dict:
@@ -81,12 +85,33 @@ def fly_run(spec: RunSpec, console=None) -> dict:
     return summary
 
 
-def _fly(spec: RunSpec, gains, url: str, clock: str, console) -> dict:
-    opts = FlyOptions(url=url, controller=spec.controller, takeoff_alt_m=spec.takeoff_alt_m, clock=clock,
-                      record_dir=spec.out_dir, velocity_command=spec.velocity_command)
-    app = FlightApp(design(gains), spec.mission, opts, console=console)
+def fly(options: FlyOptions, gains, targets, console=None) -> dict:
+    """Fly once with the runtime and return its summary (how it ended, the loop's and link's counts)."""
+    app = FlightApp(design(gains), targets, options, console=console)
     code = asyncio.run(app.run())
-    metrics = flight_metrics(spec.out_dir / "flight.csv")
+    stats = app.stats
+    return {
+        "exit_code": int(code),
+        "exit_status": app.exit.status.name,
+        "exit_reason": app.exit_reason,
+        "out": str(options.record_dir),
+        "record": str(options.record_dir / "flight.csv"),
+        "tlog": str(options.record_dir / "flight.tlog") if options.raw_tlog else None,
+        "system_id": app.link.system_id,
+        "component_id": app.link.component_id,
+        "vehicle_system_id": app.tm.system_id,
+        **{k: stats[k] for k in ("ticks", "sent", "overruns", "recovered_ticks", "dropped_stale_setpoints")},
+        "link": vars(app.link.counters),
+        "gcs_link": vars(app.gcs.counters) if app.gcs is not None else None,
+        "out_of_order": app.tm.out_of_order,
+    }
+
+
+def _fly(spec: RunSpec, gains, url: str, clock: str, console) -> dict:
+    limits = Limits() if spec.max_tilt_rad is None else Limits(max_tilt_rad=spec.max_tilt_rad)
+    opts = FlyOptions(url=url, controller=spec.controller, takeoff_alt_m=spec.takeoff_alt_m, clock=clock,
+                      record_dir=spec.out_dir, velocity_command=spec.velocity_command, limits=limits)
+    flown = fly(opts, gains, spec.mission, console)
     summary = {
         "label": spec.label or spec.controller,
         "controller": "px4-velocity" if spec.velocity_command else spec.controller,
@@ -94,11 +119,9 @@ def _fly(spec: RunSpec, gains, url: str, clock: str, console) -> dict:
         "gains": str(spec.gains),
         "sitl": asdict(spec.sitl) if spec.connect is None and spec.sitl else None,
         "connect": url,
-        "exit_code": code,
-        "exit_reason": app.exit_reason,
-        "ticks": app.stats["ticks"],
-        "link": vars(app.link.counters),
-        "metrics": metrics,
+        "max_tilt_rad": limits.max_tilt_rad,
+        **{k: flown[k] for k in ("exit_code", "exit_status", "exit_reason", "ticks", "link")},
+        "metrics": flight_metrics(spec.out_dir / "flight.csv"),
     }
     (spec.out_dir / "run.json").write_text(dumps(summary), encoding="utf-8")
     return summary

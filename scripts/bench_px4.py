@@ -11,7 +11,6 @@ sent), messages parsed per wall second, and the step's t90 / steady RMS.
 
 from __future__ import annotations
 
-import asyncio
 import csv
 import json
 import os
@@ -30,12 +29,12 @@ SPEED = float(os.environ.get("FLIGHTCTL_PX4_SPEED", "5"))
 
 
 def _flight(trim: bool, out: Path) -> dict:
-    from flightctl.design import design
     from flightctl.gains import load_gains
     from flightctl.mission import mission_from_dict
     from flightctl.px4.sitl import Px4Sitl
     from flightctl.run_metrics import flight_metrics
-    from flightctl.runtime.app import FlightApp, FlyOptions
+    from flightctl.runs import fly
+    from flightctl.runtime.app import FlyOptions
     from flightctl.runtime.flight_control import Limits
 
     gains = load_gains(REPO / "gains" / "px4_sih_hex.toml")
@@ -46,9 +45,8 @@ def _flight(trim: bool, out: Path) -> dict:
         t_start = time.monotonic() - t0
         opts = FlyOptions(url=px4.offboard_url, takeoff_alt_m=5.0, clock="vehicle", record_dir=out, land_at_end=False,
                           trim_streams=trim, limits=Limits(max_tilt_rad=gains.ismc.u_max_rad))
-        app = FlightApp(design(gains), mission, opts)
         t1 = time.monotonic()
-        code = asyncio.run(app.run())
+        flown = fly(opts, gains, mission)
         t_fly = time.monotonic() - t1
     rows = [r for r in csv.DictReader(open(out / "flight.csv")) if r["state"] == "mission" and r["sent"] == "1"]
     t = np.array([float(r["t_s"]) for r in rows])
@@ -57,14 +55,14 @@ def _flight(trim: bool, out: Path) -> dict:
     lat = np.array([float(r["latency_s"]) for r in rows if r["latency_s"]])
     m = flight_metrics(out / "flight.csv")
     return {
-        "trim_streams": trim, "exit_code": code, "px4_start_s": round(t_start, 2), "flight_wall_s": round(t_fly, 2),
+        "trim_streams": trim, "exit_code": flown["exit_code"], "px4_start_s": round(t_start, 2), "flight_wall_s": round(t_fly, 2),
         "px4_clock_rate_x": round(float((t[-1] - t[0]) / (w[-1] - w[0])), 2),
         "tick_period_median_ms": round(float(np.median(dt)) * 1e3, 1),
         "tick_period_p99_ms": round(float(np.percentile(dt, 99)) * 1e3, 1),
         "skipped_period_fraction": round(float(np.mean(dt > 1.5 * gains.dt_s)), 3),
         "velocity_fresh_fraction": round(float(np.mean([int(r["velocity_fresh"]) for r in rows])), 3),
         "latency_p50_ms": round(float(np.median(lat)) * 1e3, 3), "latency_p99_ms": round(float(np.percentile(lat, 99)) * 1e3, 3),
-        "rx_messages_per_wall_s": round(app.link.counters.rx_messages / t_fly, 0),
+        "rx_messages_per_wall_s": round(flown["link"]["rx_messages"] / t_fly, 0),
         "step_t90_s": round(m["steps"][0]["t90_s"], 2), "step_steady_rms_mps": round(m["steps"][0]["steady_rms_mps"], 3),
         "load_avg_1min": os.getloadavg()[0],
     }

@@ -41,13 +41,19 @@ def register(app: typer.Typer) -> None:
         px4_velocity: bool = typer.Option(False, "--px4-velocity", help="fly the mission with PX4's own velocity controller"),
         live: bool = typer.Option(True, help="print progress once a second (stderr)"),
         realtime: int = typer.Option(0, help="SCHED_FIFO priority for the loop (1-99; needs root/CAP_SYS_NICE); 0 = normal"),
+        gcs: Optional[str] = typer.Option(None, help="a ground station to share the vehicle link with (any URL form, "
+                                          "e.g. udpout://127.0.0.1:14550): everything forwarded both ways"),
+        signing_key_file: Optional[Path] = typer.Option(None, "--signing-key", help="MAVLink 2 signing: the 32-byte "
+                                                        "secret key file (or PX4's mavlink-signing-key.bin); sign ours, "
+                                                        "drop unsigned frames"),
         as_json: bool = typer.Option(False, "--json", help="print the flight's summary as JSON on stdout"),
     ) -> None:
         """Fly horizontal velocity with RM-ISMC (or a baseline) in OFFBOARD over MAVLink."""
-        from flightctl.design import design
         from flightctl.mavlink.link import LinkError, parse_url
+        from flightctl.mavlink.signing import SigningKeyError, load_key
         from flightctl.mission import MissionError, constant_velocity, load_mission
-        from flightctl.runtime.app import FlightApp, FlyOptions
+        from flightctl.runs import fly
+        from flightctl.runtime.app import FlyOptions
         from flightctl.runtime.flight_control import Limits
 
         if controller not in CONTROLLERS:
@@ -76,27 +82,31 @@ def register(app: typer.Typer) -> None:
             fail(str(exc))
         except ValueError:
             fail(f"bad --velocity {velocity!r}: use VN,VE in m/s")
+        signing_key = None
+        if signing_key_file is not None:
+            try:
+                signing_key = load_key(signing_key_file)
+            except SigningKeyError as exc:
+                fail(str(exc))
+        if gcs is not None:
+            try:
+                parse_url(gcs)
+            except LinkError as exc:
+                fail(f"--gcs: {exc}")
         record = new_run_dir(out, "fly")
         opts = FlyOptions(url=connect, controller=controller, takeoff_alt_m=takeoff, land_at_end=land, clock=clock,
                           record_dir=record, limits=Limits(max_tilt_rad=max_tilt, max_tilt_rate_rad_s=tilt_rate),
                           velocity_source=velocity_source, hover_thrust=hover_thrust, live=live,
                           velocity_command=px4_velocity, realtime_priority=realtime, system_id=system_id,
-                          component_id=component_id, target_system=target_system, baud=baud)
+                          component_id=component_id, target_system=target_system, baud=baud, gcs_url=gcs,
+                          signing_key=signing_key)
         try:
-            app_ = FlightApp(design(g), m, opts, console=console)
-            code = asyncio.run(app_.run())
+            summary = fly(opts, g, m, console=console)
         except LinkError as exc:
             fail(str(exc))
         except OSError as exc:
             fail(f"link {connect}: {exc.strerror or exc}")
-        summary = {"exit_reason": app_.exit_reason, "exit_code": int(code), "out": str(record),
-                   "record": str(record / "flight.csv"), "tlog": str(record / "flight.tlog"),
-                   "system_id": app_.link.system_id, "component_id": app_.link.component_id,
-                   "vehicle_system_id": app_.tm.system_id,
-                   "ticks": app_.stats["ticks"], "sent": app_.stats["sent"], "overruns": app_.stats["overruns"],
-                   "recovered_ticks": app_.stats["recovered_ticks"],
-                   "link": vars(app_.link.counters), "out_of_order": app_.tm.out_of_order}
         if as_json:
             print_json(summary)
-        console.print(f"flight ended: {app_.exit_reason} (exit {int(code)}); record {record}")
-        raise typer.Exit(int(code))
+        console.print(f"flight ended: {summary['exit_reason']} (exit {summary['exit_code']}); record {record}")
+        raise typer.Exit(summary["exit_code"])

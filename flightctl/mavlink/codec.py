@@ -113,8 +113,61 @@ class GpsVelocity:
     fix_type: int
 
 
+@dataclass(frozen=True)
+class SystemTime:
+    """SYSTEM_TIME: the vehicle's clock (our SITL ends each lockstep batch with one)."""
+
+    time_boot_s: float
+
+
+@dataclass(frozen=True)
+class AutopilotThrust:
+    """ATTITUDE_TARGET's collective: while the autopilot holds, that is its hover thrust."""
+
+    thrust_norm: float
+
+
+@dataclass(frozen=True)
+class LandedState:
+    """EXTENDED_SYS_STATE's landed state (MAV_LANDED_STATE_*)."""
+
+    landed_state: int
+
+    @property
+    def airborne(self) -> bool:
+        return self.landed_state in (MAV.MAV_LANDED_STATE_IN_AIR, MAV.MAV_LANDED_STATE_TAKEOFF,
+                                     MAV.MAV_LANDED_STATE_LANDING)
+
+
+@dataclass(frozen=True)
+class CommandAck:
+    """COMMAND_ACK: MAV_RESULT for a command, and to whom (0: to everyone)."""
+
+    command: int
+    result: int
+    target_system: int
+    target_component: int
+
+
+@dataclass(frozen=True)
+class StatusText:
+    severity: int
+    text: str
+
+
+@dataclass(frozen=True)
+class ParamValue:
+    name: str
+    value: float
+
+
 def _finite(*values: float) -> bool:
     return all(math.isfinite(v) for v in values)
+
+
+def _text(field) -> str:
+    raw = field if isinstance(field, str) else bytes(field).decode("utf-8", "replace")
+    return raw.split("\x00", 1)[0].strip()
 
 
 def decode(msg, vehicle_system_id: int | None = None):
@@ -141,12 +194,43 @@ def decode(msg, vehicle_system_id: int | None = None):
             return None
         speed, course = msg.vel / 100.0, math.radians(msg.cog / 100.0)
         return GpsVelocity(msg.time_usec / 1e6, speed * math.cos(course), speed * math.sin(course), msg.fix_type)
+    if kind == "SYSTEM_TIME":
+        return SystemTime(msg.time_boot_ms / 1000.0)
+    if kind == "ATTITUDE_TARGET":
+        return AutopilotThrust(msg.thrust) if math.isfinite(msg.thrust) and 0.0 < msg.thrust < 1.0 else None
+    if kind == "EXTENDED_SYS_STATE":
+        return LandedState(msg.landed_state)
+    if kind == "COMMAND_ACK":
+        return CommandAck(msg.command, msg.result, getattr(msg, "target_system", 0), getattr(msg, "target_component", 0))
+    if kind == "STATUSTEXT":
+        return StatusText(msg.severity, _text(msg.text))
+    if kind == "PARAM_VALUE":
+        return ParamValue(_text(msg.param_id), msg.param_value) if math.isfinite(msg.param_value) else None
     return None
 
 
+class SigningMAVLink(MAV.MAVLink):
+    """pymavlink's MAVLink, except that a frame with a bad signature leaves the stream's timestamp
+    alone. pymavlink records a new timestamp before it compares the signature, so one forged frame
+    stamped an hour ahead would make every genuine frame after it look replayed."""
+
+    def check_signature(self, msgbuf, srcSystem, srcComponent) -> bool:
+        stream = (msgbuf[-13], srcSystem, srcComponent)
+        before = self.signing.stream_timestamps.get(stream)
+        ok = super().check_signature(msgbuf, srcSystem, srcComponent)
+        if not ok:
+            if before is None:
+                self.signing.stream_timestamps.pop(stream, None)
+            else:
+                self.signing.stream_timestamps[stream] = before
+        return ok
+
+
+
 def new_mavlink(system_id: int = DEFAULT_SYSTEM_ID, component_id: int = COMPANION_COMPONENT_ID) -> MAV.MAVLink:
-    """Encoder/decoder with no file (we own the sockets) and robust parsing."""
-    mav = MAV.MAVLink(None, srcSystem=system_id, srcComponent=component_id)
+    """Encoder/decoder with no file (we own the sockets) and robust parsing (signing: see
+    :mod:`flightctl.mavlink.signing`)."""
+    mav = SigningMAVLink(None, srcSystem=system_id, srcComponent=component_id)
     mav.robust_parsing = True
     return mav
 

@@ -13,6 +13,7 @@ read); a tlog is created for one flight and never appended to.
 from __future__ import annotations
 
 import asyncio
+import socket
 import struct
 import threading
 import time
@@ -20,6 +21,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
 
+from flightctl.mavlink import signing
 from flightctl.mavlink.codec import COMPANION_COMPONENT_ID, DEFAULT_SYSTEM_ID, new_mavlink, reset_parser
 
 MessageCallback = Callable[[object, float], None]
@@ -104,6 +106,8 @@ class LinkCounters:
     tx_messages: int = 0
     tx_errors: int = 0
     tx_no_peer: int = 0  # frames that had nowhere to go yet (udpin before the vehicle spoke)
+    rx_unsigned: int = 0  # dropped by a signing link: no signature
+    rx_bad_signature: int = 0  # dropped by a signing link: wrong key, or a replayed (old) timestamp
     last_rx_s: float = field(default=0.0)
     last_error: str = ""
 
@@ -129,11 +133,14 @@ class MavlinkLink:
 
     ``system_id``: our system id; None follows the vehicle (:meth:`follow_vehicle`), starting at
     PX4's default 1. ``component_id``: MAV_COMP_ID_ONBOARD_COMPUTER unless told otherwise.
+    ``signing_key``: sign what we send (signature link id ``link_id``) and drop whatever arrives
+    unsigned, badly signed or replayed.
     """
 
     def __init__(self, url: str, on_message: MessageCallback, tlog: Path | None = None,
                  clock: Callable[[], float] = time.monotonic, system_id: int | None = None,
-                 component_id: int = COMPANION_COMPONENT_ID, baud: int | None = None):
+                 component_id: int = COMPANION_COMPONENT_ID, baud: int | None = None,
+                 signing_key: bytes | None = None, link_id: int = 0):
         self.endpoint = parse_url(url, baud)
         self.on_message = on_message
         self.counters = LinkCounters()
@@ -141,6 +148,10 @@ class MavlinkLink:
         self._fixed_system_id = system_id is not None
         self.tx = new_mavlink(system_id if system_id is not None else DEFAULT_SYSTEM_ID, component_id)
         self._rx = new_mavlink()
+        self.signed = signing_key is not None
+        if signing_key is not None:
+            signing.sign_outgoing(self.tx, signing_key, link_id)
+            signing.require_signed(self._rx, signing_key)
         self._tlog = TlogWriter(tlog) if tlog else None
         self._transport = None
         self._writer: asyncio.StreamWriter | None = None
@@ -184,7 +195,8 @@ class MavlinkLink:
             reset_parser(self._rx)
         for msg in msgs:
             if msg.get_type() == "BAD_DATA":
-                self.counters.rx_bad += 1
+                if not self.signed or "signature" not in getattr(msg, "reason", ""):
+                    self.counters.rx_bad += 1
                 continue
             self.counters.rx_messages += 1
             self.counters.last_rx_s = now
@@ -194,6 +206,8 @@ class MavlinkLink:
                 self.on_message(msg, now)
             except Exception:  # a consumer bug must not kill the link; count it
                 self.counters.rx_bad += 1
+        if self.signed:
+            self.counters.rx_unsigned, self.counters.rx_bad_signature = signing.rejected(self._rx)
 
     # -- sending ---------------------------------------------------------------------------
     def send(self, msg) -> bool:
@@ -202,11 +216,20 @@ class MavlinkLink:
         if not self._can_send():
             self.counters.tx_no_peer += 1
             return False
+        if self.signed:
+            signing.keep_time(self.tx)
         data = msg.pack(self.tx)
         if not self._write(data):
             return False
         self.tx.seq = (self.tx.seq + 1) % 256
         return True
+
+    def send_raw(self, data: bytes) -> bool:
+        """Forward someone else's frame verbatim (its own identity, sequence and signature)."""
+        if not self._can_send():
+            self.counters.tx_no_peer += 1
+            return False
+        return self._write(data)
 
     def _can_send(self) -> bool:
         if self._transport is not None:
@@ -259,6 +282,11 @@ class MavlinkLink:
                 self._transport, _ = await loop.create_datagram_endpoint(_Proto, local_addr=(ep.host, ep.port))
             else:
                 self._transport, _ = await loop.create_datagram_endpoint(_Proto, remote_addr=(ep.host, ep.port))
+            sock = self._transport.get_extra_info("socket")
+            try:  # room for a burst (a lockstep SITL at full speed, PX4 at a speed factor) while we compute
+                sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
+            except OSError:
+                pass
         elif ep.kind == "tcpin":
             self._server = await asyncio.start_server(self._serve_client, ep.host, ep.port)
         elif ep.kind == "tcpout":

@@ -47,8 +47,13 @@ def mass_key(mass_kg: float) -> str:
 
 
 def fly_one(spec: CompareSpec, controller: str, mass_kg: float, console=None) -> dict:
-    """One flight on a fresh PX4; returns the run summary (also ``run.json`` in its folder)."""
-    from flightctl.runs import RunSpec
+    """One flight on a fresh PX4; returns the run summary (also ``run.json`` in its folder).
+
+    Both flightctl controllers fly with the runtime's tilt limit at the gains file's ``u_max_rad``;
+    PX4's own loop with its MPC_TILTMAX_AIR 45 deg.
+    """
+    from flightctl.gains import load_gains
+    from flightctl.runs import RunSpec, fly_run
 
     out = spec.out_dir / mass_key(mass_kg) / controller
     params = {} if abs(mass_kg - NOMINAL_MASS_KG) < 1e-9 else {"SIH_MASS": mass_kg}
@@ -56,37 +61,13 @@ def fly_one(spec: CompareSpec, controller: str, mass_kg: float, console=None) ->
                  run_dir=out / "px4") as px4:
         run = RunSpec(missions.mission(spec.mission), spec.gains, out, controller="pid" if controller == "pid" else "rmismc",
                       connect=px4.offboard_url, sitl=None, clock="vehicle", takeoff_alt_m=spec.takeoff_alt_m,
-                      velocity_command=controller == "px4", label=f"{controller}@{mass_kg:g}kg")
-        summary = _fly(run, console=console)
+                      velocity_command=controller == "px4", label=f"{controller}@{mass_kg:g}kg",
+                      max_tilt_rad=load_gains(spec.gains).ismc.u_max_rad)
+        summary = fly_run(run, console=console)
         summary["px4_params"] = params
         summary["ulogs"] = [str(p) for p in px4.ulogs()]
     (out / "run.json").write_text(dumps(summary), encoding="utf-8")
     return summary
-
-
-def _fly(run, console=None) -> dict:
-    """:func:`flightctl.runs.fly_run` for a PX4 flight, with the runtime's tilt limit at the gains
-    file's ``u_max_rad`` (both flightctl controllers fly with the same limit; PX4 with its own
-    MPC_TILTMAX_AIR 45 deg)."""
-    import asyncio
-
-    from flightctl.design import design
-    from flightctl.gains import load_gains
-    from flightctl.run_metrics import flight_metrics
-    from flightctl.runtime.app import FlightApp, FlyOptions
-    from flightctl.runtime.flight_control import Limits
-
-    run.out_dir.mkdir(parents=True, exist_ok=True)
-    gains = load_gains(run.gains)
-    opts = FlyOptions(url=run.connect, controller=run.controller, takeoff_alt_m=run.takeoff_alt_m, clock="vehicle",
-                      record_dir=run.out_dir, velocity_command=run.velocity_command,
-                      limits=Limits(max_tilt_rad=gains.ismc.u_max_rad))
-    app = FlightApp(design(gains), run.mission, opts, console=console)
-    code = asyncio.run(app.run())
-    return {"label": run.label, "controller": "px4-velocity" if run.velocity_command else run.controller,
-            "mission": run.mission.name, "gains": str(run.gains), "connect": run.connect, "exit_code": code,
-            "exit_reason": app.exit_reason, "ticks": app.stats["ticks"], "link": vars(app.link.counters),
-            "max_tilt_rad": gains.ismc.u_max_rad, "metrics": flight_metrics(run.out_dir / "flight.csv")}
 
 
 def sine_rms(record: Path) -> float:

@@ -123,17 +123,27 @@ class TickInput:
 
 @dataclass
 class TickOutput:
+    """The setpoint and everything the record and the failsafe monitors need to know of the tick
+    (nothing outside reads the control law's internals)."""
+
     roll_sp_rad: float
     pitch_sp_rad: float
     yaw_sp_rad: float
     thrust_norm: float
-    v_fwd_mps: float
+    v_fwd_mps: float  # measured velocity, heading frame
     v_right_mps: float
     target_fwd_mps: float
     target_right_mps: float
-    u_fwd_rad: float
+    u_fwd_rad: float  # the laws' outputs before the tilt limits
     u_right_rad: float
     tilt_limited: bool
+    est_fwd: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)  # Kalman estimate [theta, a, v, v_d]
+    est_right: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)
+    ref_fwd_v_mps: float = 0.0  # reference-model velocity
+    ref_right_v_mps: float = 0.0
+    sigma_fwd: float = 0.0  # sliding variable
+    sigma_right: float = 0.0
+    hover_thrust: float = 0.0  # the altitude loop's hover-thrust estimate
 
 
 class FlightControl:
@@ -185,12 +195,12 @@ class FlightControl:
         the autopilot switches to OFFBOARD nothing changes for the vehicle (e.g. it keeps
         leaning into the wind); the altitude loop runs as usual."""
         thrust = self._thrust(inp, roll_rad, pitch_rad)
-        return TickOutput(roll_rad, pitch_rad, self.yaw_hold_rad, thrust, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, False)
+        return self._output(roll_rad, pitch_rad, thrust, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, False)
 
     def level_hold(self, inp: TickInput) -> TickOutput:
         """Failsafe setpoint: wings level, held yaw, hover thrust with the altitude loop."""
         thrust = self._thrust(inp, 0.0, 0.0)
-        return TickOutput(0.0, 0.0, self.yaw_hold_rad, thrust, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, False)
+        return self._output(0.0, 0.0, thrust, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, False)
 
     def tick(self, inp: TickInput) -> TickOutput:
         c, s = math.cos(self.yaw_hold_rad), math.sin(self.yaw_hold_rad)
@@ -205,8 +215,12 @@ class FlightControl:
         self.forward.predict(-pitch_sp)
         self.right.predict(roll_sp)
         thrust = self._thrust(inp, roll_sp, pitch_sp)
-        return TickOutput(roll_sp, pitch_sp, self.yaw_hold_rad, thrust, v_fwd, v_right, r_fwd, r_right,
-                          u_fwd, u_right, limited)
+        return self._output(roll_sp, pitch_sp, thrust, v_fwd, v_right, r_fwd, r_right, u_fwd, u_right, limited)
+
+    def _output(self, roll_sp, pitch_sp, thrust, v_fwd, v_right, r_fwd, r_right, u_fwd, u_right, limited) -> TickOutput:
+        f, r = self.forward, self.right
+        return TickOutput(roll_sp, pitch_sp, self.yaw_hold_rad, thrust, v_fwd, v_right, r_fwd, r_right, u_fwd, u_right,
+                          limited, f.estimate, r.estimate, f.v_ref_mps, r.v_ref_mps, f.sigma, r.sigma, self.hover_thrust)
 
     def _limit_attitude(self, roll: float, pitch: float) -> tuple[float, float, bool]:
         lim = self.limits

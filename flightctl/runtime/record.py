@@ -13,6 +13,7 @@ from __future__ import annotations
 import csv
 import math
 import os
+import time
 from pathlib import Path
 
 COLUMNS = (
@@ -56,3 +57,37 @@ class FlightRecord:
         if not self._f.closed:
             self.flush()
             self._f.close()
+
+
+_EST = ("theta_rad", "a_mps2", "v_mps", "vd_mps")
+
+
+def tick_row(t_s: float, wall_s: float, deadline_s: float, tm, mode: str, state: str, sent: bool, overruns: int,
+             inp=None, out=None, latency_s: float | None = None, period_s: float | None = None) -> dict:
+    """One record row: the tick's timing, what the vehicle said (``tm``, ``inp``) and what the
+    control loop did (``out``, a :class:`~flightctl.runtime.flight_control.TickOutput`)."""
+    row = {"t_s": f"{t_s:.4f}", "wall_s": f"{wall_s:.6f}", "vehicle_time_s": f"{tm.vehicle_time_s:.3f}",
+           "mode": mode, "state": state, "sent": int(sent), "tick_lateness_s": f"{wall_s - deadline_s:.6f}",
+           "overruns": overruns, "cpu_s": f"{time.process_time():.4f}",  # this process's CPU: the loop's cost
+           "airborne": int(tm.airborne)}
+    if latency_s is not None:
+        row["latency_s"] = f"{latency_s:.6f}"
+    if period_s is not None:
+        row["tick_period_s"] = f"{period_s:.6f}"
+    if inp is not None:
+        row.update(roll_rad=inp.roll_rad, pitch_rad=inp.pitch_rad, yaw_rad=inp.yaw_rad, vn_mps=inp.vn_mps,
+                   ve_mps=inp.ve_mps, vd_mps=inp.vd_mps, z_m=inp.z_m, velocity_fresh=int(inp.velocity_fresh),
+                   target_vn_mps=inp.target_vn_mps, target_ve_mps=inp.target_ve_mps,
+                   x_m=tm.position.x_m, y_m=tm.position.y_m,
+                   velocity_age_s=f"{tm.vehicle_time_s - tm.position.time_boot_s:.3f}")
+    if out is not None:
+        row.update(roll_sp_rad=out.roll_sp_rad, pitch_sp_rad=out.pitch_sp_rad, yaw_sp_rad=out.yaw_sp_rad,
+                   thrust_norm=out.thrust_norm, hover_thrust=out.hover_thrust,
+                   target_fwd_mps=out.target_fwd_mps, target_right_mps=out.target_right_mps,
+                   v_fwd_mps=out.v_fwd_mps, v_right_mps=out.v_right_mps, u_fwd_rad=out.u_fwd_rad,
+                   u_right_rad=out.u_right_rad, tilt_limited=int(out.tilt_limited),
+                   ref_fwd_v_mps=out.ref_fwd_v_mps, ref_right_v_mps=out.ref_right_v_mps, sigma_fwd=out.sigma_fwd,
+                   sigma_right=out.sigma_right,
+                   **{f"est_fwd_{k}": v for k, v in zip(_EST, out.est_fwd)},
+                   **{f"est_right_{k}": v for k, v in zip(_EST, out.est_right)})
+    return row

@@ -53,15 +53,18 @@ def _tlog_sources(path):
     return seqs
 
 
-def _mavloss_total(path) -> tuple[int, int]:
-    """pymavlink's own loss count (its mavloss tool, what users run on a tlog): (packets, lost)."""
+def _mavloss_total(path, system_id: int, component_id: int) -> tuple[int, int]:
+    """pymavlink's own loss count for one sender (its mavloss tool, what users run on a tlog):
+    (packets, lost). (The vehicle's frames may really be lost: UDP drops them when a busy
+    receiver's socket buffer is full; ours are logged as they leave.)"""
     import re
     import subprocess
     import sys
 
-    r = subprocess.run([sys.executable, "-m", "pymavlink.tools.mavloss", "--dialect", "common", str(path)],
+    r = subprocess.run([sys.executable, "-m", "pymavlink.tools.mavloss", "--dialect", "common", "--sysid",
+                        str(system_id), "--compid", str(component_id), str(path)],
                        capture_output=True, text=True, timeout=120)
-    m = re.search(r"Total: (\d+) packets, (\d+) lost", r.stdout)
+    m = re.search(r"Total \[.*\]: (\d+) packets, (\d+) lost", r.stdout)
     assert m, r.stdout + r.stderr
     return int(m.group(1)), int(m.group(2))
 
@@ -82,9 +85,8 @@ def test_udp_forms_fly_and_the_tlog_shows_no_lost_frames(sitl_factory, fly, tmp_
     ours = sources[(sitl.system_id, codec.COMPANION_COMPONENT_ID)]
     assert len(ours) > 100  # heartbeats, commands and every setpoint
     _assert_consecutive(ours)
-    _assert_consecutive(sources[(sitl.system_id, 1)])  # and the vehicle's
-    packets, lost = _mavloss_total(tmp_path / "run" / "flight.tlog")
-    assert packets == sum(len(v) for v in sources.values()) and lost == 0
+    packets, lost = _mavloss_total(tmp_path / "run" / "flight.tlog", sitl.system_id, codec.COMPANION_COMPONENT_ID)
+    assert packets == len(ours) and lost == 0
 
 
 def test_system_and_component_ids_can_be_chosen(sitl_factory, fly, tmp_path):

@@ -1,0 +1,129 @@
+"""The command and mode protocol a PX4 client speaks: one implementation for the runtime, the
+ground station (:mod:`flightctl.mavlink.gcs`) and the tests.
+
+* :meth:`Offboard.command`: COMMAND_LONG with MAVSDK's retries (time-out, resend with the
+  confirmation count raised), answered by the COMMAND_ACK addressed to us.
+* :meth:`Offboard.set_mode`: MAV_CMD_DO_SET_MODE with a PX4 custom mode; the HEARTBEAT is the
+  truth about the mode, but an accepted change may be trusted until the next HEARTBEAT (PX4
+  reports OFFBOARD in a 1 Hz heartbeat, long after it switched).
+* :meth:`Offboard.arm` and :meth:`Offboard.take_off`: PX4's temporary refusals right after boot
+  (estimator not settled) are retried with back-off.
+
+Knows nothing of sockets: it sends through ``send(msg)`` and reads acknowledgements, mode and
+status texts from a :class:`~flightctl.runtime.telemetry.Telemetry`-like object.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import math
+import time
+from typing import Callable
+
+from flightctl.mavlink import codec
+from flightctl.mavlink.codec import MAV
+
+
+class CommandRefused(RuntimeError):
+    """The vehicle refused (or never answered) a command it must accept (one line)."""
+
+
+def result_text(result: int | None) -> str:
+    """``COMMAND_ACK MAV_RESULT_DENIED`` (or no ACK) for a refusal that came without a STATUSTEXT."""
+    if result is None:
+        return "no COMMAND_ACK"
+    entry = MAV.enums["MAV_RESULT"].get(result)
+    return f"COMMAND_ACK {entry.name if entry else result}"
+
+
+class Offboard:
+    """``send(msg)``: frame and send a message; ``tm``: the telemetry (``acks``, ``heartbeat``,
+    ``heartbeat_wall_s``, ``statustext``); ``target()``: the vehicle's system id."""
+
+    def __init__(self, send: Callable[[object], object], tm, target: Callable[[], int],
+                 clock: Callable[[], float] = time.monotonic, say: Callable[[str], None] = lambda text: None):
+        self.send = send
+        self.tm = tm
+        self.target = target
+        self.clock = clock
+        self.say = say
+        self._mode_accepted: tuple[str, float] | None = None  # (mode, clock time) of the last accepted change
+
+    def mode(self) -> str:
+        """The vehicle's mode: its last heartbeat, unless an accepted mode change is newer."""
+        if self._mode_accepted is not None and self.tm.heartbeat_wall_s <= self._mode_accepted[1]:
+            return self._mode_accepted[0]
+        return self.tm.heartbeat.mode if self.tm.heartbeat else ""
+
+    async def command(self, command: int, *params: float, timeout_s: float = 1.0, retries: int = 3) -> int | None:
+        """COMMAND_LONG with retries; the MAV_RESULT, or None when no ACK came."""
+        for attempt in range(retries):
+            self.tm.acks.pop(command, None)
+            self.send(codec.command_long(self.target(), command, *params, confirmation=attempt))
+            t_end = self.clock() + timeout_s
+            while self.clock() < t_end:
+                result = self.tm.acks.pop(command, None)
+                if result is not None and result != MAV.MAV_RESULT_IN_PROGRESS:
+                    return result
+                await asyncio.sleep(0.01)
+        return None
+
+    async def set_mode(self, mode: str, timeout_s: float = 3.0, trust_ack: bool = False) -> bool:
+        """Ask for a PX4 mode; True once the heartbeat shows it (or, with ``trust_ack``, once the
+        autopilot accepted it)."""
+        custom = codec.px4_custom_mode(mode)
+        t_end = self.clock() + timeout_s
+        while self.clock() < t_end:
+            result = await self.command(MAV.MAV_CMD_DO_SET_MODE, MAV.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
+                                        (custom >> 16) & 0xFF, (custom >> 24) & 0xFF, timeout_s=0.5, retries=1)
+            if trust_ack and result == MAV.MAV_RESULT_ACCEPTED:
+                self._mode_accepted = (mode, self.clock())
+                return True
+            for _ in range(50):  # the heartbeat, not the ack, is the truth about the mode
+                if self.mode() == mode:
+                    return True
+                await asyncio.sleep(0.01)
+            if result not in (None, MAV.MAV_RESULT_ACCEPTED, MAV.MAV_RESULT_TEMPORARILY_REJECTED):
+                return False
+        return self.mode() == mode
+
+    async def arm(self, timeout_s: float) -> None:
+        """Arm, retrying refusals with back-off (0.5 s doubling to 4 s) for ``timeout_s``."""
+        backoff, t_end = 0.5, self.clock() + timeout_s
+        while not (self.tm.heartbeat and self.tm.heartbeat.armed):
+            n_text = len(self.tm.statustext)
+            result = await self.command(MAV.MAV_CMD_COMPONENT_ARM_DISARM, 1.0)
+            if result == MAV.MAV_RESULT_ACCEPTED:
+                await self.wait_for(lambda: self.tm.heartbeat.armed, 3.0, "the armed flag")
+                return
+            # PX4 (v1.14+) reports arming-check failures as EVENTs, not STATUSTEXT: name the ACK then
+            new_text = self.tm.statustext[n_text:]
+            reason = new_text[-1] if new_text else result_text(result)
+            if self.clock() + backoff > t_end:
+                raise CommandRefused(f"arming refused for {timeout_s:g} s: {reason}")
+            self.say(f"arming refused ({reason}); retrying in {backoff:g} s")
+            await asyncio.sleep(backoff)
+            backoff = min(backoff * 2, 4.0)
+
+    async def take_off(self, attempts: int = 5) -> None:
+        """MAV_CMD_NAV_TAKEOFF to MIS_TAKEOFF_ALT; PX4 may refuse for a moment right after boot."""
+        for attempt in range(attempts):
+            result = await self.command(MAV.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, math.nan, math.nan, math.nan, math.nan)
+            if result == MAV.MAV_RESULT_ACCEPTED:
+                return
+            if result not in (None, MAV.MAV_RESULT_TEMPORARILY_REJECTED) or attempt == attempts - 1:
+                raise CommandRefused(f"takeoff refused ({result_text(result)})")
+            self.say(f"takeoff refused ({result_text(result)}); retrying in {0.5 * 2 ** attempt:g} s")
+            await asyncio.sleep(0.5 * 2 ** attempt)
+
+    async def wait_for(self, cond: Callable[[], bool], timeout_s: float, what: str | Callable[[], str],
+                       stop: asyncio.Event | None = None) -> None:
+        """Wait (this clock) for ``cond``; a time-out names ``what`` (or what it returns then)."""
+        t_end = self.clock() + timeout_s
+        while not cond():
+            if stop is not None and stop.is_set():
+                raise CommandRefused("stopped by signal")
+            if self.clock() > t_end:
+                text = what() if callable(what) else what
+                raise CommandRefused(f"timed out after {timeout_s:g} s waiting for {text}")
+            await asyncio.sleep(0.01)

@@ -1,0 +1,140 @@
+"""What the vehicle tells us: the latest values, fed only by the codec.
+
+:class:`TelemetryReader` is the link's message callback. Every message goes through
+:func:`flightctl.mavlink.codec.decode` (NaN and unusable values never get past it); the reader
+keeps only what comes from the vehicle's autopilot (the system and component of the first
+autopilot HEARTBEAT, or of ``--target-system``), never an older sample than the one it has, and
+only the COMMAND_ACKs addressed to us. Pure bookkeeping: no asyncio, no sockets; pacing hooks
+(``on_attitude``, ``on_batch``) tell the control loop's clock that a tick may be due.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Callable
+
+from flightctl.mavlink import codec
+from flightctl.mavlink.codec import MAV
+
+
+@dataclass
+class Telemetry:
+    """Latest values from the vehicle; written only by :class:`TelemetryReader`."""
+
+    system_id: int | None = None  # the vehicle's autopilot: system and component of its HEARTBEAT
+    component_id: int | None = None
+    heartbeat: codec.Heartbeat | None = None
+    heartbeat_wall_s: float = -math.inf
+    attitude: codec.Attitude | None = None
+    attitude_wall_s: float = -math.inf
+    position: codec.LocalPosition | None = None
+    position_wall_s: float = -math.inf
+    gps: codec.GpsVelocity | None = None
+    landed_state: int = MAV.MAV_LANDED_STATE_UNDEFINED
+    autopilot_thrust: float | None = None  # the autopilot's own collective (its hover thrust while it holds)
+    vehicle_time_s: float = 0.0
+    out_of_order: int = 0
+    acks: dict = field(default_factory=dict)  # command -> MAV_RESULT, acks addressed to us only
+    statustext: list = field(default_factory=list)
+    params: dict = field(default_factory=dict)
+
+    @property
+    def airborne(self) -> bool:
+        return codec.LandedState(self.landed_state).airborne
+
+
+class TelemetryReader:
+    """``on_message(msg, arrival_s)`` for a :class:`~flightctl.mavlink.link.MavlinkLink`.
+
+    ``us()``: our (system, component), for the acks; ``target_system``: the vehicle to follow
+    (None: the first autopilot heard); ``on_vehicle(system_id)``: called once it is found.
+    """
+
+    def __init__(self, tm: Telemetry, us: Callable[[], tuple[int, int]], target_system: int | None = None,
+                 on_vehicle: Callable[[int], None] | None = None):
+        self.tm = tm
+        self.us = us
+        self.target_system = target_system
+        self.on_vehicle = on_vehicle
+        self.on_attitude: Callable[[float, float], None] | None = None  # (time_boot_s, arrival_s)
+        self.on_batch: Callable[[float, float], None] | None = None  # SYSTEM_TIME (lockstep batch end)
+
+    def on_message(self, msg, arrival_s: float) -> None:
+        tm = self.tm
+        value = codec.decode(msg)
+        if value is None:
+            return
+        source = (msg.get_srcSystem(), msg.get_srcComponent())
+        if isinstance(value, codec.Heartbeat):
+            if tm.system_id is None and self.target_system in (None, value.system_id):
+                tm.system_id, tm.component_id = source
+                if self.on_vehicle is not None:
+                    self.on_vehicle(value.system_id)
+            if source == (tm.system_id, tm.component_id):
+                tm.heartbeat, tm.heartbeat_wall_s = value, arrival_s
+            return
+        if tm.system_id is None or source != (tm.system_id, tm.component_id):
+            return  # before the vehicle, another vehicle, or another component of ours (a camera)
+        t_boot = getattr(msg, "time_boot_ms", None)
+        if t_boot is not None:
+            tm.vehicle_time_s = max(tm.vehicle_time_s, t_boot / 1000.0)
+        handler = _HANDLERS.get(type(value))
+        if handler is not None:
+            handler(self, value, arrival_s)
+
+    # -- one handler per typed value -------------------------------------------------------
+    def _attitude(self, value: codec.Attitude, arrival_s: float) -> None:
+        tm = self.tm
+        if tm.attitude and value.time_boot_s < tm.attitude.time_boot_s:
+            tm.out_of_order += 1  # an old datagram overtaken on the way: never use it
+            return
+        tm.attitude, tm.attitude_wall_s = value, arrival_s
+        if self.on_attitude is not None:
+            self.on_attitude(value.time_boot_s, arrival_s)
+
+    def _position(self, value: codec.LocalPosition, arrival_s: float) -> None:
+        tm = self.tm
+        if tm.position and value.time_boot_s < tm.position.time_boot_s:
+            tm.out_of_order += 1
+            return
+        tm.position, tm.position_wall_s = value, arrival_s
+
+    def _gps(self, value: codec.GpsVelocity, arrival_s: float) -> None:
+        self.tm.gps = value
+
+    def _system_time(self, value: codec.SystemTime, arrival_s: float) -> None:
+        if self.on_batch is not None:
+            self.on_batch(value.time_boot_s, arrival_s)
+
+    def _thrust(self, value: codec.AutopilotThrust, arrival_s: float) -> None:
+        self.tm.autopilot_thrust = value.thrust_norm
+
+    def _landed(self, value: codec.LandedState, arrival_s: float) -> None:
+        self.tm.landed_state = value.landed_state
+
+    def _ack(self, value: codec.CommandAck, arrival_s: float) -> None:
+        system, component = self.us()
+        # MAVLink 2 acks name the commander: a ground station's ack on a shared link is not ours
+        if value.target_system in (0, system) and value.target_component in (0, component):
+            self.tm.acks[value.command] = value.result
+
+    def _text(self, value: codec.StatusText, arrival_s: float) -> None:
+        self.tm.statustext.append(value.text)
+        del self.tm.statustext[:-20]
+
+    def _param(self, value: codec.ParamValue, arrival_s: float) -> None:
+        self.tm.params[value.name] = value.value
+
+
+_HANDLERS = {
+    codec.Attitude: TelemetryReader._attitude,
+    codec.LocalPosition: TelemetryReader._position,
+    codec.GpsVelocity: TelemetryReader._gps,
+    codec.SystemTime: TelemetryReader._system_time,
+    codec.AutopilotThrust: TelemetryReader._thrust,
+    codec.LandedState: TelemetryReader._landed,
+    codec.CommandAck: TelemetryReader._ack,
+    codec.StatusText: TelemetryReader._text,
+    codec.ParamValue: TelemetryReader._param,
+}
