@@ -46,6 +46,7 @@ def register(app: typer.Typer) -> None:
         signing_key_file: Optional[Path] = typer.Option(None, "--signing-key", help="MAVLink 2 signing: the 32-byte "
                                                         "secret key file (or PX4's mavlink-signing-key.bin); sign ours, "
                                                         "drop unsigned frames"),
+        connect_timeout: float = typer.Option(30.0, help="seconds to wait for the vehicle's HEARTBEAT and estimate"),
         as_json: bool = typer.Option(False, "--json", help="print the flight's summary as JSON on stdout"),
     ) -> None:
         """Fly horizontal velocity with RM-ISMC (or a baseline) in OFFBOARD over MAVLink."""
@@ -62,6 +63,8 @@ def register(app: typer.Typer) -> None:
             fail(f"--clock must be wall, vehicle or lockstep (got {clock!r})")
         if velocity_source not in ("local", "gps"):
             fail(f"--velocity-source must be local or gps (got {velocity_source!r})")
+        if not 0.5 <= connect_timeout <= 3600:
+            fail(f"--connect-timeout must be in [0.5, 3600] s (got {connect_timeout:g})")
         if not 0.05 <= max_tilt <= 1.0:
             fail(f"--max-tilt must be in [0.05, 1.0] rad (got {max_tilt:g})")
         for name, value, lo in (("--system-id", system_id, 1), ("--component-id", component_id, 1),
@@ -99,7 +102,7 @@ def register(app: typer.Typer) -> None:
                           velocity_source=velocity_source, hover_thrust=hover_thrust, live=live,
                           velocity_command=px4_velocity, realtime_priority=realtime, system_id=system_id,
                           component_id=component_id, target_system=target_system, baud=baud, gcs_url=gcs,
-                          signing_key=signing_key)
+                          signing_key=signing_key, connect_timeout_s=connect_timeout)
         try:
             summary = fly(opts, g, m, console=console)
         except LinkError as exc:

@@ -310,6 +310,11 @@ def heartbeat():
                                          MAV.MAV_STATE_ACTIVE, 3)
 
 
+def gcs_heartbeat():
+    """A ground station's HEARTBEAT (what QGroundControl sends)."""
+    return MAV.MAVLink_heartbeat_message(MAV.MAV_TYPE_GCS, MAV.MAV_AUTOPILOT_INVALID, 0, 0, MAV.MAV_STATE_ACTIVE, 3)
+
+
 def message_interval(target_system: int, message_id: int, rate_hz: float):
     """MAV_CMD_SET_MESSAGE_INTERVAL; ``rate_hz <= 0`` stops the stream (interval -1)."""
     return command_long(target_system, MAV.MAV_CMD_SET_MESSAGE_INTERVAL, message_id,

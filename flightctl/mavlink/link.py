@@ -157,7 +157,9 @@ class MavlinkLink:
         self._writer: asyncio.StreamWriter | None = None
         self._server: asyncio.AbstractServer | None = None
         self._serial = None
-        self._remote: tuple | None = None
+        self._remote: tuple | None = None  # udpin: where to send (the vehicle's address once known)
+        self._address_of: dict[int, tuple] = {}  # udpin: system id -> the address it last spoke from
+        self._vehicle: int | None = None
         self._tasks: list[asyncio.Task] = []
         self._closed = False
 
@@ -171,15 +173,20 @@ class MavlinkLink:
         return self.tx.srcComponent
 
     def follow_vehicle(self, vehicle_system_id: int) -> None:
-        """Speak as a component of the vehicle we fly (unless a system id was given)."""
+        """The vehicle we fly: speak as one of its components (unless a system id was given) and,
+        listening on UDP, send to where it speaks from (several vehicles may share the port)."""
+        self._vehicle = vehicle_system_id
         if not self._fixed_system_id:
             self.tx.srcSystem = vehicle_system_id
+        if vehicle_system_id in self._address_of:
+            self._remote = self._address_of[vehicle_system_id]
 
     # -- receiving -------------------------------------------------------------------------
-    def feed(self, data: bytes, datagram: bool = False) -> None:
+    def feed(self, data: bytes, datagram: bool = False, sender: tuple | None = None) -> None:
         """Parse bytes from the wire and dispatch every good message.
 
-        ``datagram``: ``data`` is one whole UDP datagram, so no frame continues past it.
+        ``datagram``: ``data`` is one whole UDP datagram, so no frame continues past it;
+        ``sender``: its address (udpin replies to the vehicle's).
         """
         now = self._clock()
         self.counters.rx_bytes += len(data)
@@ -200,6 +207,11 @@ class MavlinkLink:
                 continue
             self.counters.rx_messages += 1
             self.counters.last_rx_s = now
+            if sender is not None:
+                system = msg.get_srcSystem()
+                self._address_of[system] = sender
+                if self._vehicle is None or system == self._vehicle:
+                    self._remote = sender  # reply to whoever talks to us, as PX4 does, until we know the vehicle
             if self._tlog:
                 self._tlog.write(msg.get_msgbuf())
             try:
@@ -270,9 +282,7 @@ class MavlinkLink:
 
             class _Proto(asyncio.DatagramProtocol):
                 def datagram_received(self, data, addr):
-                    if ep.kind == "udpin":
-                        link._remote = addr  # reply to whoever talks to us, as PX4 does
-                    link.feed(data, datagram=True)
+                    link.feed(data, datagram=True, sender=addr if ep.kind == "udpin" else None)
 
                 def error_received(self, exc):
                     link.counters.tx_errors += 1

@@ -10,7 +10,7 @@ ground station (:mod:`flightctl.mavlink.gcs`) and the tests.
   (estimator not settled) are retried with back-off.
 
 Knows nothing of sockets: it sends through ``send(msg)`` and reads acknowledgements, mode and
-status texts from a :class:`~flightctl.runtime.telemetry.Telemetry`-like object.
+status texts from a :class:`~flightctl.mavlink.telemetry.Telemetry`-like object.
 """
 
 from __future__ import annotations

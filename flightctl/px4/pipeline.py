@@ -26,9 +26,9 @@ from flightctl.px4.sitl import Px4Sitl
 
 
 def wait_disarmed(px4: Px4Sitl, timeout_s: float = 60.0) -> bool:
-    from flightctl.px4.gcs import Gcs
+    from flightctl.mavlink.gcs import GroundStation
 
-    gcs = Gcs(px4.gcs_url, px4.system_id)
+    gcs = GroundStation(px4.gcs_url, px4.system_id, quiet=True)
     try:
         gcs.wait_until(lambda g: not g.armed, timeout_s, "disarm after landing")
     finally:

@@ -1,6 +1,6 @@
 """``flightctl fly``: the 50 Hz offboard runtime, wired from its parts.
 
-    link -> TelemetryReader -> Telemetry          (flightctl/runtime/telemetry.py)
+    link -> TelemetryReader -> Telemetry          (flightctl/mavlink/telemetry.py)
     pacer (wall | vehicle | lockstep) -> ControlLoop.tick -> setpoint, record row
     Supervisor: the flight's state (connect ... hand back); failsafe monitors end it
     Offboard: commands, modes, arming (flightctl/mavlink/offboard.py)
@@ -31,7 +31,7 @@ from flightctl.runtime.pacing import Tick, make_pacer
 from flightctl.runtime.record import FlightRecord
 from flightctl.runtime.supervisor import Supervisor
 from flightctl.runtime.targets import MissionTargets
-from flightctl.runtime.telemetry import Telemetry, TelemetryReader
+from flightctl.mavlink.telemetry import Telemetry, TelemetryReader
 from flightctl.runtime.vehicle_setup import VehicleSetup
 
 __all__ = ["FlightApp", "FlyOptions"]

@@ -15,7 +15,7 @@ import time
 import pytest
 
 from flightctl.px4 import missions
-from flightctl.px4.gcs import Gcs
+from flightctl.mavlink.gcs import GroundStation
 from flightctl.run_metrics import flight_metrics
 from flightctl.runtime.record import COLUMNS
 
@@ -28,7 +28,7 @@ def _mission_rows(rows):
 
 def test_rmismc_steps_then_sigterm_hands_back(px4, fly, tmp_path):
     mission = missions.write(missions.STEPS, tmp_path / "steps.toml")
-    gcs = Gcs(px4.gcs_url, px4.system_id)
+    gcs = GroundStation(px4.gcs_url, px4.system_id, quiet=True)
     try:
         flight = fly(px4, tmp_path / "rec", "--mission", str(mission))
         gcs.wait_until(lambda g: g.mode == "OFFBOARD", 90, "OFFBOARD")
@@ -103,7 +103,7 @@ def test_rmismc_steps_then_sigterm_hands_back(px4, fly, tmp_path):
 def test_px4_offboard_loss_failsafe_when_flightctl_dies(px4, fly, tmp_path):
     """SIGKILL flightctl in OFFBOARD: no hand-back, PX4's own COM_OF_LOSS_T failsafe must hold the vehicle."""
     mission = missions.write(missions.STEPS, tmp_path / "steps.toml")
-    gcs = Gcs(px4.gcs_url, px4.system_id)
+    gcs = GroundStation(px4.gcs_url, px4.system_id, quiet=True)
     try:
         flight = fly(px4, tmp_path / "rec", "--mission", str(mission))
         gcs.wait_until(lambda g: g.mode == "OFFBOARD", 90, "OFFBOARD")

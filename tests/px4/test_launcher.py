@@ -15,7 +15,7 @@ import shutil
 import pytest
 
 from flightctl.px4 import missions
-from flightctl.px4.gcs import Gcs
+from flightctl.mavlink.gcs import GroundStation
 from flightctl.px4.sitl import DEFAULT_START, ENV_VAR, Px4Sitl, Px4Source, locate
 
 from .conftest import _RUNNING, SPEED, _guard, pick_instance
@@ -65,7 +65,7 @@ def test_build_dir_px4_arms_after_refusals(px4_source, fly, tmp_path, monkeypatc
         assert refusals, "PX4 armed at once: the refusal/back-off path was not exercised"
         assert all("COMMAND_ACK MAV_RESULT_" in line and "retrying" in line for line in refusals), refusals
         assert " s" in flight.stderr.split("retrying", 1)[1][:20]  # "retrying in 0.5 s" (the console may wrap)
-        gcs = Gcs(sitl.gcs_url, sitl.system_id)
+        gcs = GroundStation(sitl.gcs_url, sitl.system_id, quiet=True)
         try:
             assert gcs.armed and gcs.mode == "AUTO.LOITER", (gcs.mode, gcs.armed)  # --no-land: PX4 holds
         finally:

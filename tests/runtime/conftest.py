@@ -2,7 +2,7 @@
 
 * ``sitl_factory(**kw)``: SITL subprocesses on free ports (``sitl.runner.SitlProcess``).
 * ``fly(sitl, record_dir, *args)``: start ``flightctl fly`` as a subprocess against it.
-* ``Gcs(port)``: a pymavlink ground station on the SITL's GCS link (watch and command).
+* ``gcs_for(sitl)``: flightctl's ground station on the SITL's GCS link (watch and command).
 * ``read_record(path)``: the flight record as a list of dicts with floats where possible.
 """
 
@@ -91,46 +91,11 @@ def fly():
             f.proc.communicate()
 
 
-class Gcs:
-    """A ground station on the SITL's GCS link (pymavlink, real UDP)."""
+def gcs_for(sitl, **kw):
+    """flightctl's ground station on the SITL's GCS link (real UDP): watch the mode, command it."""
+    from flightctl.mavlink.gcs import GroundStation
 
-    def __init__(self, port: int):
-        os.environ.setdefault("MAVLINK20", "1")
-        from pymavlink import mavutil
-
-        self.mavutil = mavutil
-        self.conn = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=255, dialect="common")
-        self.conn.wait_heartbeat(timeout=10)
-
-    def heartbeat(self, timeout_s: float = 5.0):
-        return self.conn.recv_match(type="HEARTBEAT", blocking=True, timeout=timeout_s)
-
-    def mode(self) -> str:
-        from flightctl.mavlink.codec import px4_mode_name
-
-        hb = self.heartbeat()
-        return px4_mode_name(hb.custom_mode) if hb else ""
-
-    def armed(self) -> bool:
-        hb = self.heartbeat()
-        return bool(hb.base_mode & 128)
-
-    def set_mode(self, mode: str) -> None:
-        from flightctl.mavlink.codec import px4_custom_mode
-
-        c = px4_custom_mode(mode)
-        self.conn.mav.command_long_send(1, 1, 176, 0, 1, (c >> 16) & 0xFF, (c >> 24) & 0xFF, 0, 0, 0, 0)
-
-    def wait_until(self, pred, timeout_s: float, what: str) -> None:
-        t_end = time.monotonic() + timeout_s
-        while time.monotonic() < t_end:
-            hb = self.heartbeat(1.0)
-            if hb is not None and pred(hb):
-                return
-        raise AssertionError(f"GCS: timed out waiting for {what}")
-
-    def close(self) -> None:
-        self.conn.close()
+    return GroundStation(f"udpin://127.0.0.1:{sitl.gcs_client_port}", sitl.system_id, **kw)
 
 
 def read_record(path: Path) -> list[dict]:

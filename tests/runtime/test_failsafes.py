@@ -9,7 +9,7 @@ import pytest
 
 from flightctl.mavlink import codec
 
-from .conftest import Gcs, read_record
+from .conftest import gcs_for, read_record
 from .udp_proxy import UdpProxy
 
 pytestmark = pytest.mark.sitl
@@ -36,14 +36,14 @@ def test_telemetry_cut_levels_then_hands_back_to_hold(sitl_factory, fly, tmp_pat
         f = fly(sitl, tmp_path / "run", "--takeoff", "5", "--velocity", "3,0", "--duration", "30",
                 url=f"udpin:127.0.0.1:{port}")
         f.wait_for_state("mission")
-        gcs = Gcs(sitl.gcs_client_port)
-        gcs.wait_until(lambda hb: codec.px4_mode_name(hb.custom_mode) == "OFFBOARD", 20, "OFFBOARD")
+        gcs = gcs_for(sitl)
+        gcs.wait_until(lambda g: g.mode == "OFFBOARD", 20, "OFFBOARD")
         proxy.cut_downlink = True
         code = f.wait(60)
         assert code == 1, f.stderr[-2000:]
         assert "telemetry stale" in f.summary["exit_reason"]
         # the vehicle holds (our LOITER request or its own offboard-loss failsafe), then lands
-        gcs.wait_until(lambda hb: codec.px4_mode_name(hb.custom_mode) in ("AUTO.LOITER", "AUTO.LAND"), 30,
+        gcs.wait_until(lambda g: g.mode in ("AUTO.LOITER", "AUTO.LAND"), 30,
                        "hold after the link loss")
         gcs.close()
     rows = _record_ok(tmp_path / "run" / "flight.csv")
@@ -59,12 +59,12 @@ def test_gcs_mode_change_stops_commanding_at_once(sitl_factory, fly, tmp_path):
     sitl = sitl_factory()
     f = fly(sitl, tmp_path / "run", "--takeoff", "5", "--velocity", "0,3", "--duration", "30")
     f.wait_for_state("mission")
-    gcs = Gcs(sitl.gcs_client_port)
-    gcs.wait_until(lambda hb: codec.px4_mode_name(hb.custom_mode) == "OFFBOARD", 20, "OFFBOARD")
+    gcs = gcs_for(sitl)
+    gcs.wait_until(lambda g: g.mode == "OFFBOARD", 20, "OFFBOARD")
     gcs.set_mode("AUTO.LOITER")
     assert f.wait(60) == 3, f.stderr[-2000:]
     assert "mode taken away (AUTO.LOITER)" in f.summary["exit_reason"]
-    gcs.wait_until(lambda hb: codec.px4_mode_name(hb.custom_mode) == "AUTO.LOITER", 10, "LOITER stays")
+    gcs.wait_until(lambda g: g.mode == "AUTO.LOITER", 10, "LOITER stays")
     gcs.close()
     rows = _record_ok(tmp_path / "run" / "flight.csv")
     start = next(i for i, r in enumerate(rows) if r["state"] == "mission")
@@ -76,12 +76,12 @@ def test_sigterm_in_flight_holds_lands_and_exits_cleanly(sitl_factory, fly, tmp_
     sitl = sitl_factory()
     f = fly(sitl, tmp_path / "run", "--takeoff", "5", "--velocity", "3,3", "--duration", "60")
     f.wait_for_state("mission")
-    gcs = Gcs(sitl.gcs_client_port)
-    gcs.wait_until(lambda hb: codec.px4_mode_name(hb.custom_mode) == "OFFBOARD", 20, "OFFBOARD")
+    gcs = gcs_for(sitl)
+    gcs.wait_until(lambda g: g.mode == "OFFBOARD", 20, "OFFBOARD")
     f.proc.send_signal(signal.SIGTERM)
     assert f.wait(90) == 0, f.stderr[-2000:]
     assert "signal: hold, then land" in f.summary["exit_reason"]
-    gcs.wait_until(lambda hb: not hb.base_mode & 128, 60, "landed and disarmed")
+    gcs.wait_until(lambda g: not g.armed, 60, "landed and disarmed")
     gcs.close()
     rows = _record_ok(tmp_path / "run" / "flight.csv")
     assert {"handing-back", "landing"} <= {r["state"] for r in rows}

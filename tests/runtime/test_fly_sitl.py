@@ -11,7 +11,7 @@ from flightctl.builtin_missions import builtin_path
 from flightctl.design import design
 from flightctl.gains import load_gains
 
-from .conftest import SITL_GAINS, Gcs, read_record
+from .conftest import SITL_GAINS, read_record
 
 pytestmark = pytest.mark.sitl
 

@@ -1,0 +1,192 @@
+"""Each failsafe rule in-process: the monitor alone on a stepped clock, then the control loop and the
+supervisor around it with a fake link (what is sent is recorded), no SITL and no sockets."""
+
+from __future__ import annotations
+
+import asyncio
+from dataclasses import replace
+
+import pytest
+
+from flightctl.exits import ExitCode, ExitStatus
+from flightctl.mavlink import codec
+from flightctl.mavlink.offboard import Offboard
+from flightctl.mavlink.telemetry import Telemetry
+from flightctl.mission import constant_velocity
+from flightctl.runtime import failsafes
+from flightctl.runtime.control_loop import ControlLoop
+from flightctl.runtime.flight_control import FlightControl
+from flightctl.runtime.options import FlyOptions
+from flightctl.runtime.pacing import Tick
+from flightctl.runtime.record import FlightRecord
+from flightctl.runtime.supervisor import State, Supervisor
+from flightctl.runtime.targets import MissionTargets
+
+FRESH = failsafes.Observation(attitude_age_wall_s=0.01, position_age_wall_s=0.02, data_age_vehicle_s=0.02,
+                              mode="OFFBOARD")
+
+
+def _run(monitor, observations, dt=0.02):
+    """Step the monitor through ``observations``; the (time, exit) of the first exit, else None."""
+    for k, obs in enumerate(observations):
+        ended = monitor.update(k * dt, obs)
+        if ended is not None:
+            return k * dt, ended
+    return None
+
+
+# -- one rule at a time ---------------------------------------------------------------------------
+def test_stale_telemetry_by_arrival_and_by_the_vehicles_clock():
+    wall_only = failsafes.StaleTelemetry(stale_s=0.3, stale_wall_s=0.3, vehicle_clock=False)
+    assert wall_only.update(0.0, FRESH) is None
+    assert wall_only.update(0.0, replace(FRESH, position_age_wall_s=0.29)) is None
+    ended = wall_only.update(0.0, replace(FRESH, position_age_wall_s=0.31))
+    assert ended.status is ExitStatus.STALE_TELEMETRY and ended.code is ExitCode.FAILSAFE
+    # the vehicle's clock: data 0.31 s old by its own timestamps, though it arrived just now
+    assert wall_only.update(0.0, replace(FRESH, data_age_vehicle_s=0.31)) is None
+    vehicle = failsafes.StaleTelemetry(stale_s=0.3, stale_wall_s=1.5, vehicle_clock=True)
+    assert vehicle.update(0.0, replace(FRESH, data_age_vehicle_s=0.31)).status is ExitStatus.STALE_TELEMETRY
+    assert vehicle.update(0.0, replace(FRESH, attitude_age_wall_s=1.0)) is None  # a starved CPU is not a lost link
+
+
+def test_mode_taken_away_ends_at_once_and_names_the_mode():
+    m = failsafes.ModeTaken()
+    assert m.update(0.0, FRESH) is None
+    ended = m.update(0.0, replace(FRESH, mode="AUTO.LOITER"))
+    assert ended.status is ExitStatus.TAKEN_OVER and ended.reason == "mode taken away (AUTO.LOITER): stopped commanding"
+    assert ended.status.action == "release"
+
+
+def test_tilt_saturated_only_when_held_longer_than_the_limit():
+    m = failsafes.TiltSaturated(3.0)
+    sat = replace(FRESH, tilt_limited=True)
+    t, ended = _run(m, [sat] * 200)
+    assert t == pytest.approx(3.02) and ended.status is ExitStatus.TILT_SATURATED
+    assert ended.reason == "tilt saturated for more than 3 s: handed back to the autopilot's hold"
+    # an unsaturated tick restarts the timer
+    m = failsafes.TiltSaturated(3.0)
+    pattern = ([sat] * 100 + [FRESH]) * 3
+    assert _run(m, pattern) is None
+
+
+def test_estimate_diverging_from_the_measurement():
+    m = failsafes.EstimateDiverging(threshold_mps=3.0, limit_s=1.0)
+    close = replace(FRESH, v_fwd_mps=5.0, v_est_fwd_mps=4.0)
+    apart = replace(FRESH, v_right_mps=0.0, v_est_right_mps=3.5)
+    assert _run(m, [close] * 200) is None
+    t, ended = _run(m, [apart] * 200)
+    assert t == pytest.approx(1.02) and ended.status is ExitStatus.DIVERGING and ended.code is ExitCode.FAILSAFE
+
+
+def test_every_monitor_sees_every_tick():
+    """check() returns the first exit but still updates the others' timers."""
+    tilt = failsafes.TiltSaturated(0.05)
+    obs = replace(FRESH, mode="POSCTL", tilt_limited=True)
+    for k in range(5):
+        ended = failsafes.check([failsafes.ModeTaken(), tilt], k * 0.02, obs)
+        assert ended.status is ExitStatus.TAKEN_OVER
+    assert tilt.since_s == 0.0
+
+
+# -- the loop and the supervisor around them, with a fake link and a stepped clock ---------------
+class SteppedClock:
+    def __init__(self):
+        self.t = 100.0
+
+    def __call__(self) -> float:
+        return self.t
+
+
+class Flight:
+    """A supervisor in MISSION, its control loop, a vehicle that is only a Telemetry filled by hand."""
+
+    def __init__(self, paper_design, tmp_path, **opts):
+        self.clock = SteppedClock()
+        self.opt = FlyOptions(url="udpin://127.0.0.1:14540", record_dir=tmp_path, **opts)
+        self.tm = Telemetry(system_id=1, component_id=1)
+        self.sent: list = []
+        self.targets = MissionTargets(constant_velocity(2.0, 0.0, 60.0))
+        self.offboard = Offboard(self.sent.append, self.tm, lambda: 1, self.clock)
+        self.sup = Supervisor(self.opt, self.tm, self.offboard, self.targets, asyncio.Event(), self.clock, self.clock,
+                              lambda text: None, None, lambda: len(self.sent))
+        self.record = FlightRecord(tmp_path / "flight.csv")
+        self.loop = ControlLoop(self.opt, self.tm, self.sup, self.targets, self._send, self.offboard.mode, lambda: 1,
+                                self.record, self.clock, self.clock)
+        self.loop.fc = FlightControl(paper_design)
+        self.mode = "OFFBOARD"
+        self.hear()
+        for state in (State.PRIMING, State.ENTER_OFFBOARD, State.MISSION):
+            self.sup._enter(state)
+        self.targets.start(self.clock(), (0.0, 0.0))
+
+    def _send(self, msg) -> bool:
+        self.sent.append(msg)
+        return True
+
+    def hear(self, attitude=True, position=True) -> None:
+        """The vehicle speaks now (its clock in step with ours)."""
+        t, tm = self.clock(), self.tm
+        tm.vehicle_time_s = t
+        tm.heartbeat = codec.Heartbeat(1, 12, 13, True, self.mode)
+        tm.heartbeat_wall_s = t
+        if attitude:
+            tm.attitude, tm.attitude_wall_s = codec.Attitude(t, 0.0, 0.0, 0.0), t
+        if position:
+            tm.position, tm.position_wall_s = codec.LocalPosition(t, 0.0, 0.0, -5.0, 0.0, 0.0, 0.0), t
+
+    def step(self, **hear) -> None:
+        self.clock.t += 0.02
+        if hear:
+            self.hear(**hear)
+        n = len(self.sent)
+        self.loop.tick(Tick(self.clock(), self.clock(), self.clock()))
+        return self.sent[n:]
+
+
+def test_stale_position_levels_then_the_supervisor_hands_back(paper_design, tmp_path):
+    f = Flight(paper_design, tmp_path)
+    for _ in range(10):
+        (msg,) = f.step(attitude=True, position=True)
+        assert msg.get_type() == "SET_ATTITUDE_TARGET"
+    # the position stream stops; attitude still arrives
+    for k in range(40):
+        out = f.step(attitude=True, position=False)
+        if f.sup.state is State.FAILSAFE_LEVEL:
+            break
+    assert f.sup.state is State.FAILSAFE_LEVEL and k * 0.02 >= 0.28  # after stale_s (0.3 s), not before
+    assert f.sup.exit.status is ExitStatus.STALE_TELEMETRY and f.loop.stats["stale_events"] == 1
+    (msg,) = out
+    assert codec.euler_from_quaternion(msg.q)[:2] == pytest.approx((0.0, 0.0), abs=1e-9)  # wings level
+    f.clock.t += f.opt.failsafe_level_s  # the supervisor's level phase ends on the wall clock
+    asyncio.run(f.sup._fly_targets())
+    assert f.sup.state is State.HANDING_BACK
+    assert f.step(attitude=True, position=True) == []  # nothing sent once handed back
+
+
+def test_mode_change_by_a_pilot_stops_the_very_next_setpoint(paper_design, tmp_path):
+    f = Flight(paper_design, tmp_path)
+    assert len(f.step(attitude=True)) == 1
+    f.mode = "POSCTL"
+    assert f.step(attitude=True) == [] and f.sup.state is State.HANDING_BACK
+    assert f.sup.exit.code is ExitCode.TAKEN_OVER and f.sup.exit.status.action == "release"
+    assert all(f.step(attitude=True) == [] for _ in range(20))
+
+
+def test_unreachable_target_saturates_the_tilt_and_hands_back(paper_design, tmp_path):
+    from flightctl.runtime.flight_control import Limits
+
+    f = Flight(paper_design, tmp_path, limits=Limits(max_tilt_rad=0.05))
+    f.loop.fc = FlightControl(paper_design, limits=Limits(max_tilt_rad=0.05))
+    f.targets = f.loop.targets = MissionTargets(constant_velocity(15.0, 0.0, 60.0))
+    f.targets.start(f.clock(), (0.0, 0.0))
+    n = 0
+    while f.sup.state is State.MISSION and n < 1000:
+        f.step(attitude=True, position=True)
+        n += 1
+    assert f.sup.exit.status is ExitStatus.TILT_SATURATED and 3.0 < n * 0.02 < 3.5
+
+
+def test_allowed_edges_only(paper_design, tmp_path):
+    f = Flight(paper_design, tmp_path)
+    with pytest.raises(RuntimeError, match="mission -> arming is not allowed"):
+        f.sup._enter(State.ARMING)
