@@ -79,7 +79,9 @@ def test_rmismc_steps_then_sigterm_hands_back(px4, fly, tmp_path):
         assert step["t90_s"] < 5.0, step
         assert step["overshoot_mps"] < 0.6, step
         assert step["steady_rms_mps"] < 0.3, step
-    assert m["altitude_max_dev_m"] < 0.5, m["altitude_max_dev_m"]
+    # ten runs at speed factor 5: t90 2.92-3.34 s, overshoot 0.04-0.20 m/s, steady RMS 0.063-0.133 m/s,
+    # altitude deviation 0.22-0.47 m (PX4's EKF altitude through 5 m/s steps): bounds with headroom over those
+    assert m["altitude_max_dev_m"] < 0.7, m["altitude_max_dev_m"]
     assert m["peak_tilt_rad"] < MAX_TILT_RAD + 0.05  # measured attitude: the limit plus a little overshoot
     # PX4 sends LOCAL_POSITION_NED at ~30 Hz unless asked: we ask for 50 Hz, the rest is predicted
     fresh = [int(r["velocity_fresh"]) for r in mrows]
