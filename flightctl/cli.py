@@ -24,6 +24,7 @@ _COMMAND_MODULES = (
     "flightctl.commands.design_cmd",
     "flightctl.commands.fly_cmd",
     "flightctl.commands.mission_cmd",
+    "flightctl.commands.watch_cmd",
     "flightctl.px4.command",
     "flightctl.ident.command",
 )

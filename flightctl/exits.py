@@ -35,13 +35,16 @@ _MEANING = {
 class ExitStatus(enum.Enum):
     """How a flight ended: the exit code, what flightctl did about it, and the reason's wording.
 
-    ``action``: ``land`` (hold, then land if asked), ``level`` (wings level for a moment, then the
+    ``action``: ``land`` (hold, then land if the flight was asked to, ``--land``), ``land-now``
+    (hold, then land whatever ``--land`` says), ``level`` (wings level for a moment, then the
     autopilot's hold), ``hold`` (the autopilot's hold), ``release`` (send nothing more: someone
     else flies the vehicle), ``none`` (flightctl never took control).
     """
 
     MISSION_COMPLETE = (ExitCode.OK, "land", "mission complete")
-    STOPPED_BY_SIGNAL = (ExitCode.OK, "land", "signal: hold, then land")
+    STOPPED_BY_SIGNAL = (ExitCode.OK, "land-now", "signal: hold, then land")
+    LAND_COMMANDED = (ExitCode.OK, "land-now", "land commanded: hold, then land")
+    ABORT_COMMANDED = (ExitCode.OK, "hold", "abort commanded: handed back to the autopilot's hold")
     STALE_TELEMETRY = (ExitCode.FAILSAFE, "level", "telemetry stale: levelled, then handed back to the autopilot's hold")
     TILT_SATURATED = (ExitCode.FAILSAFE, "hold", "tilt saturated: handed back to the autopilot's hold")
     DIVERGING = (ExitCode.FAILSAFE, "hold",

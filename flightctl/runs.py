@@ -85,9 +85,14 @@ def fly_run(spec: RunSpec, console=None) -> dict:
     return summary
 
 
-def fly(options: FlyOptions, gains, targets, console=None) -> dict:
-    """Fly once with the runtime and return its summary (how it ended, the loop's and link's counts)."""
+def fly(options: FlyOptions, gains, targets, console=None, companions=()) -> dict:
+    """Fly once with the runtime and return its summary (how it ended, the loop's and link's counts).
+
+    ``companions``: callables ``(app) -> service`` run beside the flight (the MQTT service); their
+    ``stats`` join the summary under their ``name``.
+    """
     app = FlightApp(design(gains), targets, options, console=console)
+    app.companions = [make(app) for make in companions]
     code = asyncio.run(app.run())
     stats = app.stats
     return {
@@ -104,6 +109,7 @@ def fly(options: FlyOptions, gains, targets, console=None) -> dict:
         "link": vars(app.link.counters),
         "gcs_link": vars(app.gcs.counters) if app.gcs is not None else None,
         "out_of_order": app.tm.out_of_order,
+        **{getattr(c, "name", type(c).__name__): c.stats for c in app.companions},
     }
 
 

@@ -47,6 +47,14 @@ def register(app: typer.Typer) -> None:
                                                         "secret key file (or PX4's mavlink-signing-key.bin); sign ours, "
                                                         "drop unsigned frames"),
         connect_timeout: float = typer.Option(30.0, help="seconds to wait for the vehicle's HEARTBEAT and estimate"),
+        mqtt: Optional[str] = typer.Option(None, help="mqtt://USER:PASS@HOST:PORT (or mqtts://): telemetry, status and "
+                                           "live commands (docs/mqtt.md); without --mission/--velocity, hover and "
+                                           "follow commands"),
+        vehicle_id: Optional[str] = typer.Option(None, help="this vehicle's MQTT id (topics flightctl/ID/...)"),
+        mqtt_tls: Optional[Path] = typer.Option(None, help="CA certificate to trust for mqtts://"),
+        telemetry_hz: float = typer.Option(10.0, help="MQTT telemetry rate (Hz)"),
+        command_key: Optional[Path] = typer.Option(None, help="HMAC-SHA256 key file: only authenticated commands "
+                                                   "are accepted (docs/mqtt.md)"),
         as_json: bool = typer.Option(False, "--json", help="print the flight's summary as JSON on stdout"),
     ) -> None:
         """Fly horizontal velocity with RM-ISMC (or a baseline) in OFFBOARD over MAVLink."""
@@ -78,9 +86,11 @@ def register(app: typer.Typer) -> None:
                 fail("give --mission or --velocity, not both")
             if mission:
                 m = load_mission(mission)
-            else:
+            elif velocity or not mqtt:
                 vn, ve = (float(x) for x in (velocity or "0,0").split(","))
                 m = constant_velocity(vn, ve, duration)
+            else:
+                m = None  # live: hover and follow commands
         except (GainsError, MissionError, LinkError) as exc:
             fail(str(exc))
         except ValueError:
@@ -96,6 +106,9 @@ def register(app: typer.Typer) -> None:
                 parse_url(gcs)
             except LinkError as exc:
                 fail(f"--gcs: {exc}")
+        companions, targets = [], m
+        if mqtt is not None:
+            companions, targets = _live_service(mqtt, vehicle_id, mqtt_tls, telemetry_hz, command_key, g, m, max_tilt)
         record = new_run_dir(out, "fly")
         opts = FlyOptions(url=connect, controller=controller, takeoff_alt_m=takeoff, land_at_end=land, clock=clock,
                           record_dir=record, limits=Limits(max_tilt_rad=max_tilt, max_tilt_rate_rad_s=tilt_rate),
@@ -104,7 +117,7 @@ def register(app: typer.Typer) -> None:
                           component_id=component_id, target_system=target_system, baud=baud, gcs_url=gcs,
                           signing_key=signing_key, connect_timeout_s=connect_timeout)
         try:
-            summary = fly(opts, g, m, console=console)
+            summary = fly(opts, g, targets, console=console, companions=companions)
         except LinkError as exc:
             fail(str(exc))
         except OSError as exc:
@@ -113,3 +126,30 @@ def register(app: typer.Typer) -> None:
             print_json(summary)
         console.print(f"flight ended: {summary['exit_reason']} (exit {summary['exit_code']}); record {record}")
         raise typer.Exit(summary["exit_code"])
+
+
+def _live_service(url: str, vehicle_id, tls_ca, telemetry_hz: float, command_key, gains, mission, max_tilt: float):
+    """(the MQTT companion, the live targets) for ``fly --mqtt``; bad options fail in one line."""
+    from flightctl.runtime.targets import LiveTargets, MissionTargets
+    from flightctl.service.commands import CommandChecker, CommandKeyError, Envelope, load_command_key
+    from flightctl.service.live import LiveService
+    from flightctl.service.mqtt import MqttUrlError, check_vehicle_id, parse_mqtt_url
+
+    if not vehicle_id:
+        fail("--mqtt needs --vehicle-id ID (the topics are flightctl/ID/...)")
+    try:
+        parsed = parse_mqtt_url(url)
+        vid = check_vehicle_id(vehicle_id)
+        key = load_command_key(command_key) if command_key is not None else None
+    except (MqttUrlError, CommandKeyError) as exc:
+        fail(str(exc))
+    if tls_ca is not None and not tls_ca.is_file():
+        fail(f"--mqtt-tls {tls_ca}: no such file")
+    if not 0.2 <= telemetry_hz <= 50:
+        fail(f"--telemetry-hz must be in [0.2, 50] (got {telemetry_hz:g})")
+    checker = CommandChecker(Envelope.from_gains(gains, max_tilt), key=key)
+
+    def make(app):
+        return LiveService(app, parsed, vid, checker, gains.name, telemetry_hz, str(tls_ca) if tls_ca else None)
+
+    return [make], LiveTargets(MissionTargets(mission) if mission is not None else None)

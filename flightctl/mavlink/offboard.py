@@ -122,7 +122,7 @@ class Offboard:
         t_end = self.clock() + timeout_s
         while not cond():
             if stop is not None and stop.is_set():
-                raise CommandRefused("stopped by signal")
+                raise CommandRefused("stopped")
             if self.clock() > t_end:
                 text = what() if callable(what) else what
                 raise CommandRefused(f"timed out after {timeout_s:g} s waiting for {text}")

@@ -69,6 +69,8 @@ class FlightApp:
                                 lambda: self.tm.system_id or 1, self.record, self.now, clock,
                                 lambda: self.pacer.stats.overruns)
         self.supervisor.setup = VehicleSetup(opt, design, self.tm, self.link, self._set_flight_control, clock, self.say)
+        # services beside the flight (MQTT): objects with async run() and async close(), added by the caller
+        self.companions: list = []
 
     # -- plumbing ---------------------------------------------------------------------------
     def now(self) -> float:
@@ -170,7 +172,7 @@ class FlightApp:
         loop = asyncio.get_running_loop()
         for sig in (signal.SIGINT, signal.SIGTERM):
             try:
-                loop.add_signal_handler(sig, self.stop.set)
+                loop.add_signal_handler(sig, self.supervisor.on_signal)
             except (NotImplementedError, RuntimeError):  # not the main thread (tests)
                 pass
         await self.link.open()
@@ -178,10 +180,16 @@ class FlightApp:
             await self.gcs.open()
         tasks = [asyncio.create_task(self._guarded("control", self._control()), name="control"),
                  asyncio.create_task(self._guarded("housekeeping", self._housekeeping()), name="housekeeping")]
+        services = [asyncio.create_task(self._guarded(type(c).__name__, c.run())) for c in self.companions]
         try:
             await self._guarded("supervisor", self.supervisor.fly())
             await self._guarded("hand-back", self.supervisor.finish())  # after a crash of the flight itself
         finally:
+            for c in self.companions:  # a last word (MQTT: the retained "offline"), briefly
+                await c.close()
+            if services:
+                await asyncio.wait(services, timeout=2.0)
+            tasks += services
             self.pacer.stop()
             now = self.clock()
             self.loop.tick(Tick(now, now, now))  # the record ends with the final state, whatever the pacing
@@ -195,4 +203,4 @@ class FlightApp:
         return self.exit_code
 
     def request_stop(self) -> None:
-        self.stop.set()
+        self.supervisor.on_signal()

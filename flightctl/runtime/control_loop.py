@@ -47,6 +47,8 @@ class ControlLoop:
             failsafes.EstimateDiverging(opt.divergence_mps, opt.divergence_s)]
         self.stats = {"sent": 0, "dropped_stale_setpoints": 0, "stale_events": 0}
         self.last_output: TickOutput | None = None
+        self.last_input: TickInput | None = None
+        self.requested_controller: str | None = None  # a switch of control law, taken at the next mission tick
         self._last_pos_used_s = -math.inf
         self._held_attitude: tuple[float, float] | None = None
         self._last_tick_wall: float | None = None
@@ -87,7 +89,7 @@ class ControlLoop:
             out = self._compute(inp, t.wall_s)
             if out is not None and self.sup.streaming:
                 sent, latency = self._send(inp, out, t)
-        self.last_output = out
+        self.last_output, self.last_input = out, inp
         if inp is not None:  # nothing to record before the first attitude and position
             period = t.wall_s - self._last_tick_wall if self._last_tick_wall is not None else None
             self._last_tick_wall = t.wall_s
@@ -103,6 +105,9 @@ class ControlLoop:
                 sup.end(ended)
         state = sup.state
         if state is State.MISSION:
+            if self.requested_controller is not None:
+                fc = self.fc = fc.switched(self.requested_controller, inp)
+                self.requested_controller = None
             out = fc.tick(inp)
             ended = failsafes.check(self.after, now, self._observation(wall_now, out))
             if ended is not None:

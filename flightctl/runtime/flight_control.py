@@ -152,6 +152,7 @@ class FlightControl:
     def __init__(self, design, kind: str = "rmismc", limits: Limits = Limits(),
                  vertical: VerticalGains = VerticalGains(), hover_thrust: float = 0.5):
         self.design = design
+        self.kind = kind
         self.dt_s = design.dt_s
         self.limits = limits
         self.vertical = vertical
@@ -189,6 +190,14 @@ class FlightControl:
         self.z_hold_m = inp.z_m
         self._vz_integral = 0.0
         self._last_roll_sp, self._last_pitch_sp = inp.roll_rad, inp.pitch_rad
+
+    def switched(self, kind: str, inp: TickInput) -> "FlightControl":
+        """The same vehicle loop with another control law, taking over from ``inp`` bumplessly
+        (same yaw and altitude hold, same hover thrust, the new law's integral preloaded)."""
+        fc = FlightControl(self.design, kind, self.limits, self.vertical, self.hover_thrust)
+        fc.engage(inp)
+        fc.yaw_hold_rad, fc.z_hold_m = self.yaw_hold_rad, self.z_hold_m
+        return fc
 
     def hold_attitude(self, inp: TickInput, roll_rad: float, pitch_rad: float) -> TickOutput:
         """Before we take over: ask for the attitude the vehicle already has, so that whenever

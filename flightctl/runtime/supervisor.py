@@ -69,6 +69,7 @@ class Supervisor:
         self.setpoints_sent = setpoints_sent
         self.state = S.CONNECTING
         self.exit: Exit | None = None
+        self.halt = asyncio.Event()  # set by a signal or an early end: every wait of the flight gives up
         self.transitions: list[tuple[float, State, State]] = []
         self._failsafe_since_wall_s: float | None = None
 
@@ -82,10 +83,22 @@ class Supervisor:
         self.transitions.append((self.now(), self.state, state))
         self.state = state
 
+    def _advance(self, state: State) -> None:
+        """The flight's next step, unless it already ended (a command or a task ended it meanwhile)."""
+        if self.exit is not None:
+            raise CommandRefused(self.exit.reason)
+        self._enter(state)
+
+    def on_signal(self) -> None:
+        """SIGINT/SIGTERM: hold, then land, from wherever the flight is."""
+        self.stop.set()
+        self.halt.set()
+
     def end(self, exit_: Exit) -> None:
-        """A monitor, the control loop or a task ended the flight: the first reason wins."""
+        """A monitor, the control loop, a command or a task ended the flight: the first reason wins."""
         if self.exit is None:
             self.exit = exit_
+        self.halt.set()
         if self.state in (S.HANDING_BACK, S.LANDING, S.DONE):
             return
         if exit_.status.action == "level" and self.state is S.MISSION:
@@ -106,23 +119,23 @@ class Supervisor:
                 await self._arm_and_take_off()
             await self._enter_offboard()
             await self._fly_targets()
-        except CommandRefused as exc:
-            self.end(Exit(ExitStatus.STOPPED_BY_SIGNAL if self.stop.is_set() else ExitStatus.NOT_FLOWN, str(exc)))
+        except CommandRefused as exc:  # (when the flight already ended, the first reason stays)
+            self.end(Exit(ExitStatus.STOPPED_BY_SIGNAL) if self.stop.is_set() else Exit(ExitStatus.NOT_FLOWN, str(exc)))
         await self.finish()
 
     async def _connect(self) -> None:
         await self.offboard.wait_for(lambda: self.tm.heartbeat is not None, self.opt.connect_timeout_s,
-                                     self.setup.no_vehicle_text, self.stop)
+                                     self.setup.no_vehicle_text, self.halt)
         hb = self.tm.heartbeat
         self.say(f"vehicle {hb.system_id}: autopilot {hb.autopilot}, type {hb.vehicle_type}, mode {hb.mode}")
-        await self.setup.connected(self.offboard, self.stop)
+        await self.setup.connected(self.offboard, self.halt)
 
     async def _arm_and_take_off(self) -> None:
-        self._enter(S.ARMING)
+        self._advance(S.ARMING)
         alt = self.opt.takeoff_alt_m
         self.offboard.send(codec.param_set(self.offboard.target(), "MIS_TAKEOFF_ALT", alt))
         await self.offboard.arm(self.opt.arm_timeout_s)
-        self._enter(S.TAKEOFF)
+        self._advance(S.TAKEOFF)
         await self.offboard.take_off()
         # PX4's take-off altitude is over home; right after boot the estimator's z origin can sit
         # off the ground (seen: 0.8 m), so accept the height over where we armed as well
@@ -134,39 +147,38 @@ class Supervisor:
 
         await self.offboard.wait_for(lambda: climbed() and self.offboard.mode() == "AUTO.LOITER", 60.0,
                                      lambda: f"takeoff to {alt:g} m (at {-self.tm.position.z_m:.1f} m, "
-                                             f"mode {self.offboard.mode()})", self.stop)
+                                             f"mode {self.offboard.mode()})", self.halt)
 
     async def _enter_offboard(self) -> None:
-        self._enter(S.PRIMING)
+        self._advance(S.PRIMING)
         # PX4 refuses OFFBOARD unless setpoints already stream; stream for prime_s first
         t0 = self.now()
         await self.offboard.wait_for(lambda: self.setpoints_sent() > 0 and self.now() - t0 >= self.opt.prime_s, 30.0,
-                                     "setpoints to stream", self.stop)
+                                     "setpoints to stream", self.halt)
         # like a pilot, take over a settled hover: the autopilot's hold may still be braking
         # after take-off (or fighting a gust); give it up to settle_timeout_s
         settled_since, t_end = None, self.now() + self.opt.settle_timeout_s
-        while self.now() < t_end and not self.stop.is_set():
+        while self.now() < t_end and not self.halt.is_set():
             p = self.tm.position
             calm = p is not None and math.hypot(p.vn_mps, p.ve_mps) < self.opt.settle_speed_mps
             settled_since = (settled_since if settled_since is not None else self.now()) if calm else None
             if settled_since is not None and self.now() - settled_since >= 1.0:
                 break
             await asyncio.sleep(0.01)
-        self._enter(S.ENTER_OFFBOARD)
+        self._advance(S.ENTER_OFFBOARD)
         if not await self.offboard.set_mode("OFFBOARD", self.opt.offboard_timeout_s, trust_ack=True):
             reason = self.tm.statustext[-1] if self.tm.statustext else "no reason given"
             raise CommandRefused(f"the vehicle did not enter OFFBOARD ({reason})")
         p = self.tm.position
         self.targets.start(self.now(), (p.x_m, p.y_m))
-        self._enter(S.MISSION)
+        self._advance(S.MISSION)
         self.say(f"OFFBOARD: flying {self.targets.describe()}")
 
     async def _fly_targets(self) -> None:
         while self.state is S.MISSION:
-            if self.stop.is_set():
-                self.end(Exit(ExitStatus.STOPPED_BY_SIGNAL))
-            elif self.targets.finished(self.now()):
-                self.end(Exit(ExitStatus.MISSION_COMPLETE))
+            ended = Exit(ExitStatus.STOPPED_BY_SIGNAL) if self.stop.is_set() else self.targets.finished(self.now())
+            if ended is not None:
+                self.end(ended)
             await asyncio.sleep(0.005)
         while self.state is S.FAILSAFE_LEVEL:
             if self.wall() - self._failsafe_since_wall_s >= self.opt.failsafe_level_s:
@@ -185,7 +197,7 @@ class Supervisor:
         if action != "release" and armed:
             if self.offboard.mode() in ("OFFBOARD", ""):
                 await self.offboard.set_mode("AUTO.LOITER", 3.0)
-            if (action == "land" and self.opt.land_at_end) or self.stop.is_set():
+            if action == "land-now" or (action == "land" and self.opt.land_at_end) or self.stop.is_set():
                 self._enter(S.LANDING)
                 if await self.offboard.set_mode("AUTO.LAND", 3.0):
                     await self._wait_landed()

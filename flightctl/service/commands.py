@@ -84,10 +84,10 @@ class Envelope:
 
     @classmethod
     def from_gains(cls, gains: Any, max_tilt_rad: float) -> "Envelope":
-        """The envelope of a gains file; the steady tilt at the heaviest mass of
-        ``[envelope] mass_range_kg``, as docs/mqtt.md specifies."""
-        heaviest_kg = max(gains.envelope.mass_range_kg)
-        tilt = partial(_steady_tilt_rad, gains.model, heaviest_kg, gains.model.k_att)
+        """The envelope of a gains file; the steady tilt at the lightest mass of
+        ``[envelope] mass_range_kg`` (drag tilts a light vehicle most: the worst case, docs/mqtt.md)."""
+        lightest_kg = min(gains.envelope.mass_range_kg)
+        tilt = partial(_steady_tilt_rad, gains.model, lightest_kg, gains.model.k_att)
         return cls(float(gains.envelope.max_speed_mps), float(max_tilt_rad), tilt)
 
     def speed_problem(self, speed_mps: float, what: str) -> str | None:

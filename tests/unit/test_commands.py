@@ -267,9 +267,9 @@ def test_envelope_from_the_sitl_gains_file():
     gains = load_gains("sitl_hexa960")
     env = Envelope.from_gains(gains, max_tilt_rad=0.5)
     assert env.max_speed_mps == 6.25 and env.max_tilt_rad == 0.5
-    heaviest_kg = max(gains.envelope.mass_range_kg)
+    lightest_kg = min(gains.envelope.mass_range_kg)  # drag tilts the light vehicle most: the worst case
     m = gains.model
-    assert env.steady_tilt_rad(6.25) == pytest.approx(2 * m.c_v * 6.25 / (heaviest_kg * m.gravity_mps2))
+    assert env.steady_tilt_rad(6.25) == pytest.approx(2 * m.c_v * 6.25 / (lightest_kg * m.gravity_mps2))
     assert env.steady_tilt_rad(0.0) == 0.0
     c = CommandChecker(env)
     flying = FlightView("mission", True, "rmismc")

@@ -1,0 +1,188 @@
+"""A real mosquitto broker per test (Debian's package; `.ci/run` installs it) on a free port, with a
+password file and an ACL, and a paho-mqtt probe that records what arrives and sends commands.
+
+Users (password = name + "-pw"): ``veh1``, ``veh2`` (each vehicle may write only its own status,
+telemetry and ack and read only its own cmd: the ACL's ``pattern`` lines with ``%u``), ``ops``
+(reads and commands everything), ``watcher`` (reads everything), ``intruder`` (reads telemetry,
+may publish nothing: its commands are dropped by the broker).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import threading
+import time
+from pathlib import Path
+
+import pytest
+
+pytestmark = pytest.mark.sitl
+
+USERS = ("veh1", "veh2", "ops", "watcher", "intruder")
+ACL = """\
+pattern write flightctl/%u/status
+pattern write flightctl/%u/telemetry
+pattern write flightctl/%u/ack
+pattern read flightctl/%u/cmd
+
+user ops
+topic readwrite flightctl/#
+
+user watcher
+topic read flightctl/#
+
+user intruder
+topic read flightctl/+/telemetry
+"""
+
+
+def pytest_collection_modifyitems(config, items):
+    here = Path(__file__).parent
+    if shutil.which("mosquitto") is None:
+        for item in items:
+            if Path(str(item.fspath)).is_relative_to(here):
+                item.add_marker(pytest.mark.skip(reason="no mosquitto broker installed (apt-get install mosquitto; "
+                                                        ".ci/run does)"))
+
+
+def _free_tcp_port() -> int:
+    s = socket.socket()
+    s.bind(("127.0.0.1", 0))
+    port = s.getsockname()[1]
+    s.close()
+    return port
+
+
+class Broker:
+    """mosquitto on 127.0.0.1:port; ``kill()`` and ``start()`` again on the same port."""
+
+    def __init__(self, folder: Path):
+        self.folder = folder
+        self.port = _free_tcp_port()
+        passwords = folder / "passwd"
+        passwords.write_text("")
+        for user in USERS:
+            subprocess.run(["mosquitto_passwd", "-b", str(passwords), user, f"{user}-pw"], check=True,
+                           capture_output=True)
+        (folder / "acl").write_text(ACL)
+        (folder / "mosquitto.conf").write_text(
+            f"listener {self.port} 127.0.0.1\nallow_anonymous false\npassword_file {passwords}\n"
+            f"acl_file {folder / 'acl'}\npersistence false\nlog_dest file {folder / 'mosquitto.log'}\n"
+            "log_type error\nlog_type warning\nlog_type notice\n")
+        self.proc: subprocess.Popen | None = None
+
+    def url(self, user: str) -> str:
+        return f"mqtt://{user}:{user}-pw@127.0.0.1:{self.port}"
+
+    def start(self) -> None:
+        self.proc = subprocess.Popen(["mosquitto", "-c", str(self.folder / "mosquitto.conf")],
+                                     stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+        t_end = time.monotonic() + 10
+        while time.monotonic() < t_end:
+            try:
+                socket.create_connection(("127.0.0.1", self.port), timeout=0.2).close()
+                return
+            except OSError:
+                if self.proc.poll() is not None:
+                    raise RuntimeError(f"mosquitto exited: {self.proc.stderr.read().decode()[-500:]}")
+                time.sleep(0.05)
+        raise RuntimeError("mosquitto did not listen within 10 s")
+
+    def kill(self) -> None:
+        if self.proc is not None and self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGKILL)
+            self.proc.wait(5)
+
+    def stop(self) -> None:
+        if self.proc is not None and self.proc.poll() is None:
+            self.proc.terminate()
+            try:
+                self.proc.wait(5)
+            except subprocess.TimeoutExpired:
+                self.kill()
+
+
+@pytest.fixture
+def broker(tmp_path):
+    b = Broker(tmp_path)
+    b.start()
+    yield b
+    b.stop()
+
+
+class Probe:
+    """A paho-mqtt client (its own thread) that records every message on ``subscribe`` topics."""
+
+    def __init__(self, broker: Broker, user: str, subscribe=("flightctl/#",)):
+        import paho.mqtt.client as paho
+
+        self.messages: list[tuple[float, str, bytes]] = []  # (monotonic arrival, topic, payload)
+        self._lock = threading.Lock()
+        self.connected = threading.Event()
+        self.refused = None
+        self.client = paho.Client(paho.CallbackAPIVersion.VERSION2, client_id=f"probe-{user}-{os.getpid()}-{id(self)}")
+        self.client.username_pw_set(user, f"{user}-pw")
+        self._topics = subscribe
+
+        def on_connect(client, userdata, flags, reason, properties):
+            if reason.is_failure:
+                self.refused = str(reason)
+                return
+            for t in self._topics:
+                client.subscribe(t)
+            self.connected.set()
+
+        def on_message(client, userdata, msg):
+            with self._lock:
+                self.messages.append((time.monotonic(), msg.topic, msg.payload))
+
+        self.client.on_connect, self.client.on_message = on_connect, on_message
+        self.client.reconnect_delay_set(0.2, 1.0)
+        self.client.connect_async("127.0.0.1", broker.port, keepalive=10)
+        self.client.loop_start()
+
+    def wait_connected(self, timeout_s: float = 10.0) -> None:
+        if not self.connected.wait(timeout_s):
+            raise AssertionError(f"probe did not connect: {self.refused}")
+
+    def publish(self, topic: str, payload) -> None:
+        data = payload if isinstance(payload, bytes) else json.dumps(payload).encode()
+        self.client.publish(topic, data, qos=0)
+
+    def on(self, topic: str, since_s: float = 0.0) -> list[tuple[float, dict]]:
+        with self._lock:
+            msgs = [(t, p) for t, top, p in self.messages if top == topic and t >= since_s]
+        return [(t, json.loads(p)) for t, p in msgs]
+
+    def wait_for(self, topic: str, pred, timeout_s: float, what: str, since_s: float = 0.0):
+        t_end = time.monotonic() + timeout_s
+        while time.monotonic() < t_end:
+            for t, doc in self.on(topic, since_s):
+                if pred(doc):
+                    return doc
+            time.sleep(0.02)
+        last = self.on(topic, since_s)[-3:]
+        raise AssertionError(f"no {what} on {topic} within {timeout_s:g} s (last: {last})")
+
+    def close(self) -> None:
+        self.client.loop_stop()
+        self.client.disconnect()
+
+
+@pytest.fixture
+def probe_factory(broker):
+    probes: list[Probe] = []
+
+    def make(user: str = "ops", subscribe=("flightctl/#",)) -> Probe:
+        p = Probe(broker, user, subscribe)
+        probes.append(p)
+        return p
+
+    yield make
+    for p in probes:
+        p.close()
