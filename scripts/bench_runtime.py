@@ -10,11 +10,15 @@ caused by one telemetry batch (batch terminator in -> setpoint out).
 
 from __future__ import annotations
 
+import contextlib
 import csv
+import getpass
 import json
 import multiprocessing
 import os
 import resource
+import shutil
+import socket
 import subprocess
 import sys
 import tempfile
@@ -33,7 +37,32 @@ def _spin(stop):
         pass
 
 
-def _fly(clock: str, speed: str, lockstep: bool, duration_s: float, busy: bool, realtime: int = 0) -> dict:
+@contextlib.contextmanager
+def _mosquitto():
+    """A throwaway broker on a free port (anonymous, loopback): the URL to publish to."""
+    with tempfile.TemporaryDirectory() as tmp:
+        s = socket.socket()
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+        s.close()
+        conf = Path(tmp) / "mosquitto.conf"
+        conf.write_text(f"user {getpass.getuser()}\nlistener {port} 127.0.0.1\nallow_anonymous true\npersistence false\n")
+        proc = subprocess.Popen(["mosquitto", "-c", str(conf)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        try:
+            for _ in range(100):
+                try:
+                    socket.create_connection(("127.0.0.1", port), timeout=0.2).close()
+                    break
+                except OSError:
+                    time.sleep(0.05)
+            yield f"mqtt://127.0.0.1:{port}"
+        finally:
+            proc.terminate()
+            proc.wait(5)
+
+
+def _fly(clock: str, speed: str, lockstep: bool, duration_s: float, busy: bool, realtime: int = 0,
+         mqtt: str | None = None) -> dict:
     from sitl.runner import SitlProcess
 
     stop = multiprocessing.Event()
@@ -49,7 +78,8 @@ def _fly(clock: str, speed: str, lockstep: bool, duration_s: float, busy: bool, 
                 [sys.executable, "-m", "flightctl", "fly", "--connect", f"udpin:127.0.0.1:{sitl.client_port}",
                  "--gains", str(REPO / "gains" / "sitl_hexa960.toml"), "--clock", clock, "--takeoff", "5",
                  "--velocity", "2,0", "--duration", str(duration_s), "--out", tmp, "--no-live",
-                 "--realtime", str(realtime)],
+                 "--realtime", str(realtime),
+                 *(["--mqtt", mqtt, "--vehicle-id", "bench", "--telemetry-hz", "10"] if mqtt else [])],
                 capture_output=True, text=True, cwd=REPO, timeout=duration_s * 3 + 120)
             wall = time.monotonic() - t0
             after = resource.getrusage(resource.RUSAGE_CHILDREN)
@@ -87,9 +117,14 @@ def _fly(clock: str, speed: str, lockstep: bool, duration_s: float, busy: bool, 
 
 
 def run() -> dict:
+    mqtt = {}
+    if shutil.which("mosquitto"):
+        with _mosquitto() as url:  # the same idle flight, publishing MQTT telemetry at 10 Hz to a local broker
+            mqtt = {"realtime_idle_mqtt_telemetry": _fly("wall", "1", False, DURATION_S, busy=False, mqtt=url)}
     return {
         "what": f"flightctl fly --clock wall at 50 Hz vs the SITL at 1x, {DURATION_S:g} s mission",
         "realtime_idle": _fly("wall", "1", False, DURATION_S, busy=False),
+        **mqtt,
         "realtime_busy_neighbour": _fly("wall", "1", False, DURATION_S, busy=True),
         "realtime_busy_neighbour_sched_fifo": _fly("wall", "1", False, DURATION_S, busy=True, realtime=50),
         "lockstep_latency": _fly("lockstep", "max", True, 20.0, busy=False),

@@ -145,6 +145,7 @@ class VehicleClockPacer:
                 self._last_tick_vehicle_s = t
             self.stats.ticks += 1
             now = self.clock()
+            self.stats.lateness_s.append(now - self._trigger_wall_s)  # from the telemetry that caused it
             yield Tick(now, self._trigger_wall_s, self._trigger_wall_s)
 
 

@@ -9,6 +9,7 @@ may publish nothing: its commands are dropped by the broker).
 
 from __future__ import annotations
 
+import getpass
 import json
 import os
 import shutil
@@ -58,12 +59,29 @@ def _free_tcp_port() -> int:
     return port
 
 
-class Broker:
-    """mosquitto on 127.0.0.1:port; ``kill()`` and ``start()`` again on the same port."""
+def make_certificates(folder: Path, name: str = "ca") -> tuple[Path, Path, Path]:
+    """A throwaway CA and a server certificate for 127.0.0.1 (openssl): (ca.pem, server.pem, server.key)."""
+    ca_key, ca, key, csr, cert = (folder / f"{name}.key", folder / f"{name}.pem", folder / f"{name}-server.key",
+                                  folder / f"{name}-server.csr", folder / f"{name}-server.pem")
+    san = folder / f"{name}-san.cnf"
+    san.write_text("subjectAltName=IP:127.0.0.1\n")
+    for cmd in (["req", "-x509", "-newkey", "rsa:2048", "-nodes", "-keyout", ca_key, "-out", ca, "-days", "2",
+                 "-subj", f"/CN=flightctl test {name}"],
+                ["req", "-newkey", "rsa:2048", "-nodes", "-keyout", key, "-out", csr, "-subj", "/CN=127.0.0.1"],
+                ["x509", "-req", "-in", csr, "-CA", ca, "-CAkey", ca_key, "-CAcreateserial", "-out", cert, "-days", "2",
+                 "-extfile", san]):
+        subprocess.run(["openssl", *map(str, cmd)], check=True, capture_output=True)
+    return ca, cert, key
 
-    def __init__(self, folder: Path):
+
+class Broker:
+    """mosquitto on 127.0.0.1:port (and, with ``tls``, an MQTT-over-TLS listener on ``tls_port``
+    with a throwaway CA, ``ca``); ``kill()`` and ``start()`` again on the same ports."""
+
+    def __init__(self, folder: Path, tls: bool = False):
         self.folder = folder
         self.port = _free_tcp_port()
+        self.tls_port = self.ca = None
         passwords = folder / "passwd"
         passwords.write_text("")
         for user in USERS:
@@ -71,12 +89,21 @@ class Broker:
                            capture_output=True)
         (folder / "acl").write_text(ACL)
         (folder / "mosquitto.conf").write_text(
+            # run as us: as root, mosquitto would switch to its own user, which cannot read our temp dir
+            f"user {getpass.getuser()}\n"
             f"listener {self.port} 127.0.0.1\nallow_anonymous false\npassword_file {passwords}\n"
             f"acl_file {folder / 'acl'}\npersistence false\nlog_dest file {folder / 'mosquitto.log'}\n"
             "log_type error\nlog_type warning\nlog_type notice\n")
+        if tls:
+            self.tls_port = _free_tcp_port()
+            self.ca, cert, key = make_certificates(folder)
+            with open(folder / "mosquitto.conf", "a") as conf:
+                conf.write(f"listener {self.tls_port} 127.0.0.1\ncafile {self.ca}\ncertfile {cert}\nkeyfile {key}\n")
         self.proc: subprocess.Popen | None = None
 
-    def url(self, user: str) -> str:
+    def url(self, user: str, tls: bool = False) -> str:
+        if tls:
+            return f"mqtts://{user}:{user}-pw@127.0.0.1:{self.tls_port}"
         return f"mqtt://{user}:{user}-pw@127.0.0.1:{self.port}"
 
     def start(self) -> None:
@@ -110,6 +137,16 @@ class Broker:
 @pytest.fixture
 def broker(tmp_path):
     b = Broker(tmp_path)
+    b.start()
+    yield b
+    b.stop()
+
+
+@pytest.fixture
+def tls_broker(tmp_path):
+    if shutil.which("openssl") is None:
+        pytest.skip("no openssl to make a test CA")
+    b = Broker(tmp_path, tls=True)
     b.start()
     yield b
     b.stop()
@@ -175,7 +212,8 @@ class Probe:
 
 
 @pytest.fixture
-def probe_factory(broker):
+def probe_factory(request):
+    broker = request.getfixturevalue("tls_broker" if "tls_broker" in request.fixturenames else "broker")
     probes: list[Probe] = []
 
     def make(user: str = "ops", subscribe=("flightctl/#",)) -> Probe:

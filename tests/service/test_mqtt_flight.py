@@ -204,8 +204,10 @@ def test_authenticated_commands(sitl_factory, fly, tmp_path, broker, probe_facto
     probe.wait_connected()
     sitl, f = _start(sitl_factory, fly, tmp_path, broker, "veh1", "--command-key", str(tmp_path / "cmd.key"))
     _mission_reached(probe, "veh1")
-    unsigned = _command(probe, "veh1", {"id": 1, "command": "hold"})
-    assert not unsigned["ok"] and unsigned["reason"], unsigned
+    t0 = time.monotonic()
+    probe.publish("flightctl/veh1/cmd", {"id": 1, "command": "hold"})  # unsigned: its id is not trusted either
+    unsigned = probe.wait_for("flightctl/veh1/ack", lambda a: True, 5, "the unsigned command's ack", t0)
+    assert unsigned["id"] is None and not unsigned["ok"] and "not authenticated" in unsigned["reason"], unsigned
     signed = sign_command({"id": 2, "command": "hold"}, key, time.time())
     t0 = time.monotonic()
     probe.publish("flightctl/veh1/cmd", signed)
@@ -250,3 +252,40 @@ def test_two_vehicles_on_one_broker_and_watch_lists_both(sitl_factory, fly, tmp_
     for vid, (_, f) in zip(("veh1", "veh2"), flights):
         assert _command(probe, vid, {"id": "end", "command": "abort"})["ok"]
         assert f.wait(60) == 0
+
+
+def test_mqtt_over_tls_with_our_ca(sitl_factory, fly, tmp_path, tls_broker, probe_factory):
+    """mqtts:// with --mqtt-tls CA: the flight's status and telemetry arrive through the TLS listener."""
+    probe = probe_factory("ops")  # on the plain listener: the same broker
+    probe.wait_connected()
+    sitl = sitl_factory(speed=1)
+    f = fly(sitl, tmp_path / "run", "--takeoff", "3", "--mqtt", tls_broker.url("veh1", tls=True), "--vehicle-id", "veh1",
+            "--mqtt-tls", str(tls_broker.ca))
+    probe.wait_for("flightctl/veh1/status", lambda d: d.get("online"), 30, "online status over TLS")
+    _mission_reached(probe, "veh1")
+    assert _command(probe, "veh1", {"id": "end", "command": "abort"})["ok"]
+    assert f.wait(60) == 0, f.stderr[-2000:]
+    assert f.summary["mqtt"]["reconnects"] == 0
+
+
+def test_a_broker_we_do_not_trust_is_not_used(tmp_path, tls_broker):
+    """A CA that did not sign the broker's certificate: no connection, a reason, retries."""
+    import asyncio
+
+    from flightctl.service.mqtt import MqttService, parse_mqtt_url
+
+    from .conftest import make_certificates
+
+    other_ca, _, _ = make_certificates(tmp_path, "other")
+    service = MqttService(parse_mqtt_url(tls_broker.url("veh1", tls=True)), "veh1", {"vehicle_id": "veh1"},
+                          lambda: {}, lambda payload: {}, tls_ca=str(other_ca))
+
+    async def attempt():
+        task = asyncio.create_task(service.run())
+        await asyncio.sleep(2.0)
+        await service.close()
+        await asyncio.wait_for(task, 10)
+
+    asyncio.run(attempt())
+    assert not service.stats["connected"] and service.stats["reconnects"] >= 1
+    assert "certificate" in service.stats["last_error"].lower(), service.stats["last_error"]
