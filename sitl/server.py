@@ -13,24 +13,23 @@ resume.
 
 from __future__ import annotations
 
-import heapq
-import itertools
 import math
 import sys
 import threading
 import time
 from collections import Counter
-from dataclasses import dataclass, field
 
 from . import codec
 from .codec import MAV
-from .commander import Autopilot, custom_mode_of, mode_of_main_sub
-from .config import load_vehicle
+from .commander import Autopilot, mode_of_main_sub
+from .commands import CommandHandler
 from .link import UdpLink, wait_readable
-from .params import ParamStore
-from .sensors import ned_to_geodetic
+from .options import SitlOptions, build_autopilot
 from .signing import SigningConfig
-from .vehicle import Vehicle
+from .telemetry import (GCS_RATES_HZ, MSG_IDS, NAMES_BY_ID, ONBOARD_RATES_HZ,  # noqa: F401
+                        SENSOR_BITS, StreamScheduler, TelemetryEncoder)
+
+__all__ = ["SitlOptions", "SitlServer", "build_autopilot"]
 
 COMPONENT_ID = 1
 # signing link ids (the signature's stream id): one per link, so a receiver sees the vehicle's
@@ -39,34 +38,6 @@ OFFBOARD_LINK_ID = 0
 GCS_LINK_ID = 1
 FREE_RUN_CHUNK_S = 0.01
 LOCKSTEP_RESEND_S = 0.05         # wall: repeat the batch terminator while waiting for a reply
-
-# MAV_SYS_STATUS_SENSOR bits reported present + enabled + healthy (what MAVSDK checks)
-SENSOR_BITS = (
-    MAV.MAV_SYS_STATUS_SENSOR_3D_GYRO | MAV.MAV_SYS_STATUS_SENSOR_3D_ACCEL
-    | MAV.MAV_SYS_STATUS_SENSOR_3D_MAG | MAV.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE
-    | MAV.MAV_SYS_STATUS_SENSOR_GPS | MAV.MAV_SYS_STATUS_SENSOR_ANGULAR_RATE_CONTROL
-    | MAV.MAV_SYS_STATUS_SENSOR_ATTITUDE_STABILIZATION | MAV.MAV_SYS_STATUS_SENSOR_YAW_POSITION
-    | MAV.MAV_SYS_STATUS_SENSOR_Z_ALTITUDE_CONTROL | MAV.MAV_SYS_STATUS_SENSOR_XY_POSITION_CONTROL
-    | MAV.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS | MAV.MAV_SYS_STATUS_AHRS
-    | MAV.MAV_SYS_STATUS_SENSOR_BATTERY
-)
-
-# PX4 mavlink_main.cpp, "onboard" mode rates (Hz) for the API link; "normal" for the GCS link
-ONBOARD_RATES_HZ = {
-    "HEARTBEAT": 1.0, "SYS_STATUS": 5.0, "EXTENDED_SYS_STATE": 5.0, "ATTITUDE": 100.0,
-    "ATTITUDE_QUATERNION": 50.0, "LOCAL_POSITION_NED": 30.0, "GLOBAL_POSITION_INT": 50.0,
-    "GPS_RAW_INT": 10.0, "HOME_POSITION": 0.5, "ALTITUDE": 10.0, "SYSTEM_TIME": 1.0,
-    "ATTITUDE_TARGET": 10.0, "HIGHRES_IMU": 0.0,     # HIGHRES_IMU: on request only
-}
-GCS_RATES_HZ = {
-    "HEARTBEAT": 1.0, "SYS_STATUS": 1.0, "EXTENDED_SYS_STATE": 1.0, "ATTITUDE": 15.0,
-    "ATTITUDE_QUATERNION": 5.0, "LOCAL_POSITION_NED": 5.0, "GLOBAL_POSITION_INT": 5.0,
-    "GPS_RAW_INT": 1.0, "HOME_POSITION": 0.5, "ALTITUDE": 1.0, "SYSTEM_TIME": 1.0,
-    "ATTITUDE_TARGET": 0.0, "HIGHRES_IMU": 0.0,
-}
-MSG_IDS = {name: getattr(MAV, f"MAVLINK_MSG_ID_{name}") for name in ONBOARD_RATES_HZ}
-MSG_IDS["AUTOPILOT_VERSION"] = MAV.MAVLINK_MSG_ID_AUTOPILOT_VERSION
-NAMES_BY_ID = {v: k for k, v in MSG_IDS.items()}
 
 DROP_COUNTERS = ("rx_bad_crc", "rx_garbage", "rx_oversize", "rx_nan", "rx_wrong_target",
                  "rx_bad_setpoint", "rx_unsupported", "rx_handler_error", "rx_unsigned",
@@ -78,90 +49,14 @@ DROP_LABELS = {"rx_bad_crc": "crc", "rx_garbage": "junk", "rx_oversize": "big", 
                "rx_handler_error": "err", "rx_unsigned": "unsig", "rx_bad_signature": "badsig"}
 
 
-@dataclass
-class SitlOptions:
-    """Everything the CLI can set. Ports default to PX4's for ``instance``."""
-
-    vehicle: str | None = None
-    seed: int = 0
-    instance: int = 0
-    speed: float = 1.0                      # x real time; math.inf: as fast as possible
-    lockstep: bool = False
-    lockstep_period_s: float = 0.02
-    lockstep_timeout_s: float = 0.2
-    lockstep_start_timeout_s: float = 1.0   # wall: how long t = 0 waits for a first setpoint
-    bind_host: str = "0.0.0.0"
-    remote_host: str = "127.0.0.1"
-    offboard_local_port: int | None = None  # default 14580 + N
-    offboard_remote_port: int | None = None  # default 14540 + N
-    gcs_local_port: int | None = None       # default 18570 + N
-    gcs_remote_port: int | None = 14550     # None: no GCS link
-    duration_s: float | None = None         # stop after this much simulated time
-    payload_at_s: float | None = None       # attach the payload at this sim time (0: start)
-    mass_kg: float | None = None
-    cg_offset_m: tuple | None = None
-    wind_ned_mps: tuple | None = None
-    gust_sigma_mps: float | None = None
-    payload_mass_kg: float | None = None    # payload mass; inertia scales with it
-    params: dict = field(default_factory=dict)
-    signing_key_file: str | None = None     # 32/40-byte key file: sign and require signing
-    quiet: bool = False
-    announce: bool = True                   # print the "SITL ready" line
-
-    def ports(self) -> dict[str, int]:
-        n = self.instance
-        def pick(value: int | None, default: int) -> int:
-            return default if value is None else value      # 0 is valid: the OS picks
-        return {
-            "offboard_local": pick(self.offboard_local_port, 14580 + n),
-            "offboard_remote": pick(self.offboard_remote_port, 14540 + n),
-            "gcs_local": pick(self.gcs_local_port, 18570 + n),
-            "gcs_remote": self.gcs_remote_port,
-        }
-
-
-def build_autopilot(opts: SitlOptions) -> Autopilot:
-    """Vehicle file + CLI overrides -> Autopilot (validated like the file)."""
-    cfg = load_vehicle(opts.vehicle)
-    changes: dict = {}
-    if opts.mass_kg is not None:
-        changes.setdefault("body", {})["mass_kg"] = opts.mass_kg
-    if opts.cg_offset_m is not None:
-        changes.setdefault("body", {})["cg_offset_m"] = list(opts.cg_offset_m)
-    if opts.payload_at_s is not None:
-        changes.setdefault("payload", {})["attach_time_s"] = opts.payload_at_s
-    if opts.payload_mass_kg is not None:
-        # same shape and mounting as the file's payload: inertia in proportion to the mass
-        p = cfg.payload
-        k = opts.payload_mass_kg / p.mass_kg if p.mass_kg > 0 else 0.0
-        changes.setdefault("payload", {}).update(
-            mass_kg=opts.payload_mass_kg, inertia_kg_m2=[k * i for i in p.inertia_kg_m2])
-    if opts.wind_ned_mps is not None:
-        changes.setdefault("wind", {})["steady_ned_mps"] = list(opts.wind_ned_mps)
-    if opts.gust_sigma_mps is not None:
-        changes.setdefault("wind", {})["gust_sigma_mps"] = opts.gust_sigma_mps
-    if changes:
-        cfg = cfg.with_changes(**changes)
-    params = ParamStore()
-    ap = Autopilot(Vehicle(cfg, seed=opts.seed), params)
-    for k, v in opts.params.items():
-        if not ap.set_param(k, float(v)):
-            raise ValueError(f"parameter {k}={v}: unknown, read-only or out of range")
-    return ap
-
-
-class _Stream:
-    __slots__ = ("name", "interval_s", "default_interval_s", "next_s", "version")
-
-    def __init__(self, name: str, rate_hz: float):
-        self.name = name
-        self.interval_s = 1.0 / rate_hz if rate_hz > 0 else math.inf
-        self.default_interval_s = self.interval_s
-        self.next_s = 0.0
-        self.version = 0          # bumped when the interval changes: stale heap entries skip
-
-
 class SitlServer:
+    """The loop around one :class:`~sitl.commander.Autopilot`: links, pacing, lockstep.
+
+    Telemetry scheduling and encoding live in :mod:`sitl.telemetry`, commands and parameters
+    in :mod:`sitl.commands`; this class reads the links, dispatches, advances simulated time
+    and paces it (free run at ``speed`` or lockstep).
+    """
+
     def __init__(self, opts: SitlOptions, autopilot: Autopilot | None = None):
         self.opts = opts
         # the key first: a bad key file must fail before any port is bound
@@ -172,29 +67,26 @@ class SitlServer:
         self.system_id = opts.instance + 1
         ports = opts.ports()
         self.links: list[UdpLink] = []
+        self.scheduler = StreamScheduler()
         self.offboard = UdpLink("offboard", opts.bind_host, ports["offboard_local"],
                                 (opts.remote_host, ports["offboard_remote"]), self.system_id,
                                 signing=self.signing, link_id=OFFBOARD_LINK_ID)
         self.links.append(self.offboard)
-        self.streams: dict[UdpLink, dict[str, _Stream]] = {
-            self.offboard: {n: _Stream(n, r) for n, r in ONBOARD_RATES_HZ.items()}}
+        self.scheduler.add_link(self.offboard, ONBOARD_RATES_HZ)
         self.gcs: UdpLink | None = None
         if ports["gcs_remote"] is not None:
             self.gcs = UdpLink("gcs", opts.bind_host, ports["gcs_local"],
                                (opts.remote_host, ports["gcs_remote"]), self.system_id,
                                signing=self.signing, link_id=GCS_LINK_ID)
             self.links.append(self.gcs)
-            self.streams[self.gcs] = {n: _Stream(n, r) for n, r in GCS_RATES_HZ.items()}
+            self.scheduler.add_link(self.gcs, GCS_RATES_HZ)
+        self.streams = self.scheduler.streams       # link -> {name: Stream}
+        self.telemetry = TelemetryEncoder(self.ap, self.system_id)
         self.counters: Counter = Counter()
+        self.commands = CommandHandler(self.ap, self.telemetry, self.scheduler, self.counters,
+                                       self._statustext)
         self.stop_event = threading.Event()
         self.ready_event = threading.Event()
-        self._next_due_s = 0.0
-        # min-heap of (due time, tie-break, link, stream, version): only due streams are touched
-        self._heap: list = []
-        self._tie = itertools.count()
-        for link, streams in self.streams.items():
-            for st in streams.values():
-                self._schedule(link, st)
         self._msg_cursor = 0
         self._drops_reported = 0
         self._drops_report_t = -1e9
@@ -226,6 +118,10 @@ class SitlServer:
     @property
     def t_s(self) -> float:
         return self.v.t_s
+
+    def encode(self, mav, name: str) -> bytes | None:
+        """Encode one telemetry message from the current simulated state (advances seq)."""
+        return self.telemetry.encode(mav, name)
 
     # ------------------------------------------------------------------ main loop
     def run(self) -> None:
@@ -316,7 +212,7 @@ class SitlServer:
         n = int(round(duration_s / self.v.dt_s))
         for _ in range(n):
             ap.step()
-            if self.v.t_s + 1e-9 >= self._next_due_s:
+            if self.v.t_s + 1e-9 >= self.scheduler.next_due_s:
                 self._emit_due()
         self._flush_statustext()
         self._report_drops()
@@ -342,143 +238,21 @@ class SitlServer:
 
     # ------------------------------------------------------------------ telemetry
     def _boot_ms(self) -> int:
-        return int(self.t_s * 1000.0 + 1e-6)
-
-    def _schedule(self, link: UdpLink, st: _Stream) -> None:
-        if math.isfinite(st.next_s):
-            heapq.heappush(self._heap, (st.next_s, next(self._tie), link, st, st.version))
+        return self.telemetry.boot_ms()
 
     def _emit_due(self) -> None:
-        """Send every stream whose sim-time deadline has passed, reschedule it."""
-        t = self.t_s + 1e-9
-        h = self._heap
-        while h and h[0][0] <= t:
-            _, _, link, st, version = heapq.heappop(h)
-            if version != st.version:
-                continue
-            self._send_stream(link, st.name)
-            st.next_s += st.interval_s
-            if st.next_s < t:                 # fell behind (e.g. interval shortened)
-                st.next_s = t + st.interval_s
-            self._schedule(link, st)
-        self._next_due_s = h[0][0] if h else math.inf
+        """Send every stream whose sim-time deadline has passed (they share a datagram)."""
+        for link, name in self.scheduler.pop_due(self.t_s):
+            self._send_stream(link, name)
         for link in self.links:
             link.flush()
 
     def _send_stream(self, link: UdpLink, name: str) -> None:
         if name == "SYSTEM_TIME" and self.lockstep_engaged:
             return          # in lockstep the batch terminator is the only SYSTEM_TIME
-        data = self.encode(link.mav, name)
+        data = self.telemetry.encode(link.mav, name)
         if data is not None:
             link.queue(data)
-
-    def encode(self, mav, name: str) -> bytes | None:
-        """Encode one telemetry message from the current simulated state (advances seq)."""
-        m = self._message(mav, name)
-        if m is None or isinstance(m, bytes):
-            return m
-        return codec.pack(mav, m)
-
-    def _message(self, mav, name: str):
-        """A pymavlink message (or, for the high-rate streams, ready frame bytes)."""
-        v, ap = self.v, self.ap
-        ms = self._boot_ms()
-        if name == "ATTITUDE":
-            r, p, y = v.euler_est_rad
-            g = v.imu.gyro_radps
-            return codec.FAST_ATTITUDE.pack(mav, ms, r, p, y, g[0], g[1], g[2])
-        if name == "ATTITUDE_QUATERNION":
-            q = v.q_est
-            g = v.imu.gyro_radps
-            return codec.FAST_ATTITUDE_QUATERNION.pack(mav, ms, q[0], q[1], q[2], q[3],
-                                                       g[0], g[1], g[2], _ZERO_Q)
-        if name == "LOCAL_POSITION_NED":
-            p, vel = v.rtk.pos_ned_m, v.rtk.vel_ned_mps
-            return codec.FAST_LOCAL_POSITION_NED.pack(mav, ms, p[0], p[1], p[2],
-                                                      vel[0], vel[1], vel[2])
-        if name == "GLOBAL_POSITION_INT":
-            p, vel = v.rtk.pos_ned_m, v.rtk.vel_ned_mps
-            s = v.cfg.sensors
-            lat, lon, alt = ned_to_geodetic(p, s.home_lat_deg, s.home_lon_deg, s.home_alt_m)
-            hdg = math.degrees(v.euler_est_rad[2]) % 360.0
-            return codec.FAST_GLOBAL_POSITION_INT.pack(
-                mav, ms, int(lat * 1e7), int(lon * 1e7), int(alt * 1000), int(-p[2] * 1000),
-                _i16(vel[0] * 100), _i16(vel[1] * 100), _i16(vel[2] * 100),
-                int(hdg * 100) % 36000)
-        if name == "GPS_RAW_INT":
-            p, vel = v.rtk.pos_ned_m, v.rtk.vel_ned_mps
-            s = v.cfg.sensors
-            lat, lon, alt = ned_to_geodetic(p, s.home_lat_deg, s.home_lon_deg, s.home_alt_m)
-            gs = math.hypot(vel[0], vel[1])
-            cog = (math.degrees(math.atan2(vel[1], vel[0])) % 360.0) if gs > 0.2 else 0.0
-            eph = max(1, int(s.rtk_pos_noise_m * 100))
-            return mav.gps_raw_int_encode(
-                int(v.rtk.sample_time_s * 1e6), s.gps_fix_type, int(lat * 1e7), int(lon * 1e7),
-                int(alt * 1000), eph, eph, int(gs * 100), int(cog * 100) % 36000,
-                s.gps_satellites, int(alt * 1000), int(s.rtk_pos_noise_m * 1000),
-                int(s.rtk_pos_noise_m * 1000), int(s.rtk_vel_noise_mps * 1000), 0)
-        if name == "HEARTBEAT":
-            base = MAV.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | MAV.MAV_MODE_FLAG_STABILIZE_ENABLED
-            if ap.armed:
-                base |= MAV.MAV_MODE_FLAG_SAFETY_ARMED
-            if ap.mode.startswith("AUTO") or ap.mode == "OFFBOARD":
-                base |= MAV.MAV_MODE_FLAG_GUIDED_ENABLED
-            if ap.mode.startswith("AUTO"):
-                base |= MAV.MAV_MODE_FLAG_AUTO_ENABLED
-            state = MAV.MAV_STATE_ACTIVE if ap.armed else MAV.MAV_STATE_STANDBY
-            if ap.failsafe_hold_since_s is not None:
-                state = MAV.MAV_STATE_CRITICAL
-            return mav.heartbeat_encode(MAV.MAV_TYPE_HEXAROTOR, MAV.MAV_AUTOPILOT_PX4, base,
-                                        custom_mode_of(ap.mode), state)
-        if name == "SYS_STATUS":
-            health = SENSOR_BITS
-            if self.t_s >= ap.settle_time_s and v.landed and not ap.armed:
-                health |= MAV.MAV_SYS_STATUS_PREARM_CHECK
-            elif ap.armed:
-                health |= MAV.MAV_SYS_STATUS_PREARM_CHECK
-            present = SENSOR_BITS | MAV.MAV_SYS_STATUS_PREARM_CHECK
-            load = 200
-            return mav.sys_status_encode(present, present, health, load, 24000, -1, 90,
-                                         0, 0, 0, 0, 0, 0)
-        if name == "EXTENDED_SYS_STATE":
-            return mav.extended_sys_state_encode(MAV.MAV_VTOL_STATE_UNDEFINED,
-                                                 ap.landed_state)
-        if name == "HOME_POSITION":
-            s = v.cfg.sensors
-            return mav.home_position_encode(int(s.home_lat_deg * 1e7), int(s.home_lon_deg * 1e7),
-                                            int(s.home_alt_m * 1000), 0.0, 0.0, 0.0,
-                                            (1.0, 0.0, 0.0, 0.0), 0.0, 0.0, 0.0,
-                                            int(self.t_s * 1e6))
-        if name == "ALTITUDE":
-            z = v.rtk.pos_ned_m[2]
-            amsl = v.cfg.sensors.home_alt_m - z
-            return mav.altitude_encode(int(self.t_s * 1e6), amsl, amsl, -z, -z, math.nan,
-                                       -z)
-        if name == "SYSTEM_TIME":
-            return mav.system_time_encode(0, ms)
-        if name == "ATTITUDE_TARGET":
-            # what the onboard attitude loop is tracking: in Hold this thrust is PX4's hover
-            # thrust (an offboard client can learn it from here, as from PX4)
-            r = v.att_ctrl.rate_sp_radps
-            return mav.attitude_target_encode(ms, 0, v.q_sp, r[0], r[1], r[2],
-                                              v.thrust_sp_norm)
-        if name == "HIGHRES_IMU":
-            a, g = v.imu.accel_mps2, v.imu.gyro_radps
-            alt = v.cfg.sensors.home_alt_m - v.state.pos_ned_m[2]
-            press_hpa = 1013.25 * (1.0 - 2.25577e-5 * alt) ** 5.25588
-            return mav.highres_imu_encode(int(self.t_s * 1e6), a[0], a[1], a[2], g[0], g[1], g[2],
-                                          0.21, 0.0, 0.42, press_hpa, 0.0, alt, 25.0,
-                                          0x1FFF)
-        if name == "AUTOPILOT_VERSION":
-            caps = (MAV.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | MAV.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
-                    | MAV.MAV_PROTOCOL_CAPABILITY_SET_ATTITUDE_TARGET
-                    | MAV.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED
-                    | MAV.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT)
-            # flight_sw_version 1.15.0 release (major << 24 | minor << 16 | patch << 8 | type)
-            return mav.autopilot_version_encode(caps, (1 << 24) | (15 << 16) | 0xFF, 0, 0, 0,
-                                                [0] * 8, [0] * 8, [0] * 8, 0, 0,
-                                                0x5349544C00000000 + self.system_id)
-        return None
 
     def _flush_statustext(self) -> None:
         msgs = self.ap.messages
@@ -527,14 +301,13 @@ class SitlServer:
             self._on_setpoint(msg, lambda: codec.decode_position_target(
                 msg, self.v.euler_est_rad[2]))
         elif t in ("COMMAND_LONG", "COMMAND_INT"):
-            self._on_command(link, msg, addr)
+            self.commands.on_command(link, msg, addr)
         elif t == "PARAM_REQUEST_LIST":
-            for i, name in enumerate(self.ap.params.names):
-                self._send_param(link, addr, name, i)
+            self.commands.on_param_request_list(link, msg, addr)
         elif t == "PARAM_REQUEST_READ":
-            self._on_param_read(link, msg, addr)
+            self.commands.on_param_read(link, msg, addr)
         elif t == "PARAM_SET":
-            self._on_param_set(link, msg, addr)
+            self.commands.on_param_set(link, msg, addr)
         elif t == "SET_MODE":
             mode = mode_of_main_sub((msg.custom_mode >> 16) & 0xFF, (msg.custom_mode >> 24) & 0xFF)
             if mode is not None:
@@ -570,129 +343,3 @@ class SitlServer:
         # an older batch is at least one period back; half a period of slack absorbs clients
         # that truncate (int(4.18 * 1000) == 4179)
         return self._batch_ms - 3.0 * period_ms <= stamp_ms <= self._batch_ms - 0.5 * period_ms
-
-    # ------------------------------------------------------------------ commands
-    def _ack(self, link: UdpLink, addr: tuple, msg, command: int, result: int) -> None:
-        link.send_msg_to(link.mav.command_ack_encode(command, result, 0, 0, msg.get_srcSystem(),
-                                                 msg.get_srcComponent()), addr)
-
-    def _on_command(self, link: UdpLink, msg, addr: tuple) -> None:
-        cmd = msg.command
-        if msg.get_type() == "COMMAND_INT":
-            p = (msg.param1, msg.param2, msg.param3, msg.param4, msg.x, msg.y, msg.z)
-        else:
-            p = (msg.param1, msg.param2, msg.param3, msg.param4, msg.param5, msg.param6,
-                 msg.param7)
-        ok, denied, temp, unsup = (MAV.MAV_RESULT_ACCEPTED, MAV.MAV_RESULT_DENIED,
-                                   MAV.MAV_RESULT_TEMPORARILY_REJECTED, MAV.MAV_RESULT_UNSUPPORTED)
-        ap = self.ap
-        int_params = _INT_PARAMS.get(cmd, 0)
-        if int_params and not all(math.isfinite(v) and abs(v) < 2**31 for v in p[:int_params]):
-            self.counters["rx_nan"] += 1                 # NaN/inf where an integer is needed
-            self._ack(link, addr, msg, cmd, denied)
-            return
-        if cmd == MAV.MAV_CMD_COMPONENT_ARM_DISARM:
-            force = abs(p[1] - 21196) < 0.5
-            if p[0] >= 0.5:
-                accepted, reason = ap.arm(force)
-                res = ok if accepted else (temp if "settled" in reason else denied)
-            else:
-                accepted, _ = ap.disarm(force)
-                res = ok if accepted else denied
-        elif cmd == MAV.MAV_CMD_DO_SET_MODE:
-            sub = p[2] if math.isfinite(p[2]) and abs(p[2]) < 256 else 0
-            mode = mode_of_main_sub(p[1], sub) if int(p[0]) & 1 else None
-            if mode is None:
-                res = unsup
-            else:
-                res = ok if ap.set_mode(mode)[0] else denied
-        elif cmd == MAV.MAV_CMD_NAV_TAKEOFF:
-            res = ok if ap.takeoff(p[6] if math.isfinite(p[6]) else None)[0] else denied
-        elif cmd == MAV.MAV_CMD_NAV_LAND:
-            res = ok if ap.land()[0] else denied
-        elif cmd == MAV.MAV_CMD_NAV_RETURN_TO_LAUNCH:
-            res = ok if ap.rtl()[0] else denied
-        elif cmd == MAV.MAV_CMD_SET_MESSAGE_INTERVAL:
-            res = self._set_interval(link, int(p[0]), p[1])
-        elif cmd == MAV.MAV_CMD_REQUEST_MESSAGE:
-            res = self._request_message(link, addr, int(p[0]))
-        elif cmd == MAV.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES:
-            self._ack(link, addr, msg, cmd, ok)
-            link.send_to(self.encode(link.mav, "AUTOPILOT_VERSION"), addr)
-            return
-        elif cmd == MAV.MAV_CMD_GET_HOME_POSITION:
-            res = self._request_message(link, addr, MSG_IDS["HOME_POSITION"])
-        else:
-            res = unsup
-        self._ack(link, addr, msg, cmd, res)
-        if cmd == MAV.MAV_CMD_REQUEST_MESSAGE and res == ok:
-            link.send_to(self.encode(link.mav, NAMES_BY_ID[int(p[0])]), addr)
-
-    def _set_interval(self, link: UdpLink, msg_id: int, interval_us: float) -> int:
-        name = NAMES_BY_ID.get(msg_id)
-        streams = self.streams[link]
-        if name is None or name not in streams or not math.isfinite(interval_us):
-            return MAV.MAV_RESULT_UNSUPPORTED
-        s = streams[name]
-        if interval_us < 0:
-            s.interval_s = math.inf
-        elif interval_us == 0:
-            s.interval_s = s.default_interval_s
-        else:
-            s.interval_s = max(interval_us * 1e-6, self.v.dt_s)
-        s.next_s = self.t_s + s.interval_s            # inf when disabled
-        s.version += 1
-        self._schedule(link, s)
-        self._next_due_s = self._heap[0][0] if self._heap else math.inf
-        return MAV.MAV_RESULT_ACCEPTED
-
-    def _request_message(self, link: UdpLink, addr: tuple, msg_id: int) -> int:
-        if msg_id not in NAMES_BY_ID:
-            return MAV.MAV_RESULT_UNSUPPORTED
-        return MAV.MAV_RESULT_ACCEPTED      # sent right after the ACK by _on_command
-
-    # ------------------------------------------------------------------ parameters
-    def _send_param(self, link: UdpLink, addr: tuple, name: str, index: int) -> None:
-        self.ap.refresh_readonly_params()
-        params = self.ap.params
-        link.send_msg_to(link.mav.param_value_encode(name.encode(), params[name],
-                                                 MAV.MAV_PARAM_TYPE_REAL32, len(params.names),
-                                                 index), addr)
-
-    def _on_param_read(self, link: UdpLink, msg, addr: tuple) -> None:
-        params = self.ap.params
-        name = _param_name(msg.param_id)
-        if msg.param_index >= 0:
-            if msg.param_index < len(params.names):
-                name = params.names[msg.param_index]
-            else:
-                return
-        if name in params:
-            self._send_param(link, addr, name, params.index(name))
-
-    def _on_param_set(self, link: UdpLink, msg, addr: tuple) -> None:
-        name = _param_name(msg.param_id)
-        if name not in self.ap.params:
-            self.counters["rx_unknown_param"] += 1
-            return
-        if not self.ap.set_param(name, float(msg.param_value)):
-            self._statustext(MAV.MAV_SEVERITY_WARNING, f"param {name}: rejected")
-        # PX4 answers with the (possibly unchanged) current value
-        self._send_param(link, addr, name, self.ap.params.index(name))
-
-
-def _param_name(pid) -> str:
-    if isinstance(pid, bytes):
-        pid = pid.decode(errors="replace")
-    return pid.split("\x00", 1)[0].strip()
-
-
-_ZERO_Q = (0.0, 0.0, 0.0, 0.0)
-# commands whose first n parameters must be finite integers
-# (MAVSDK sends NaN in unused parameters, e.g. ARM_DISARM param2: those stay allowed)
-_INT_PARAMS = {MAV.MAV_CMD_DO_SET_MODE: 2, MAV.MAV_CMD_SET_MESSAGE_INTERVAL: 1,
-               MAV.MAV_CMD_REQUEST_MESSAGE: 1, MAV.MAV_CMD_COMPONENT_ARM_DISARM: 1}
-
-
-def _i16(v: float) -> int:
-    return max(-32768, min(32767, int(v)))
