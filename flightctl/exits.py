@@ -46,7 +46,10 @@ class ExitStatus(enum.Enum):
     LAND_COMMANDED = (ExitCode.OK, "land-now", "land commanded: hold, then land")
     ABORT_COMMANDED = (ExitCode.OK, "hold", "abort commanded: handed back to the autopilot's hold")
     STALE_TELEMETRY = (ExitCode.FAILSAFE, "level", "telemetry stale: levelled, then handed back to the autopilot's hold")
+    POSITION_LOST = (ExitCode.FAILSAFE, "level", "position lost: levelled, then handed back to the autopilot's hold")
     TILT_SATURATED = (ExitCode.FAILSAFE, "hold", "tilt saturated: handed back to the autopilot's hold")
+    VEHICLE_SATURATED = (ExitCode.FAILSAFE, "hold",
+                         "the vehicle cannot follow (saturated): handed back to the autopilot's hold")
     DIVERGING = (ExitCode.FAILSAFE, "hold",
                  "velocity estimate diverging from the measurement: handed back to the autopilot's hold")
     TAKEN_OVER = (ExitCode.TAKEN_OVER, "release", "mode taken away: stopped commanding")

@@ -41,7 +41,6 @@ class GroundStation:
                  signing_key: bytes | None = None):
         self.tm = Telemetry()
         self.modes_seen: list[str] = []
-        self.heartbeats = 0  # from the vehicle followed
         self.heard: set[tuple[int, int, str]] = set()  # (system, component, message type) of everything received
         self._reader = TelemetryReader(self.tm, lambda: (GCS_SYSTEM_ID, GCS_COMPONENT_ID), system_id)
         self._loop = asyncio.new_event_loop()
@@ -85,10 +84,9 @@ class GroundStation:
 
     def _on_message(self, msg, arrival_s: float) -> None:
         self.heard.add((msg.get_srcSystem(), msg.get_srcComponent(), msg.get_type()))
-        before = self.tm.heartbeat_wall_s
+        before = self.tm.heartbeats
         self._reader.on_message(msg, arrival_s)
-        if self.tm.heartbeat_wall_s != before:
-            self.heartbeats += 1
+        if self.tm.heartbeats != before:
             if not self.modes_seen or self.modes_seen[-1] != self.tm.heartbeat.mode:
                 self.modes_seen.append(self.tm.heartbeat.mode)
 

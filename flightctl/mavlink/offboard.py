@@ -47,13 +47,22 @@ class Offboard:
         self.target = target
         self.clock = clock
         self.say = say
-        self._mode_accepted: tuple[str, float] | None = None  # (mode, clock time) of the last accepted change
+        # the last accepted change: (mode, clock time, the mode before it, heartbeats heard by then)
+        self._mode_accepted: tuple[str, float, str, int] | None = None
 
     def mode(self) -> str:
-        """The vehicle's mode: its last heartbeat, unless an accepted mode change is newer."""
-        if self._mode_accepted is not None and self.tm.heartbeat_wall_s <= self._mode_accepted[1]:
-            return self._mode_accepted[0]
-        return self.tm.heartbeat.mode if self.tm.heartbeat else ""
+        """The vehicle's mode: its last heartbeat, unless an accepted mode change is newer.
+
+        The first heartbeat after the acceptance may still show the mode before it: PX4 built it
+        before the switch (its heartbeat is 1 Hz) and it arrived after the ACK. It does not undo
+        the change; the next one does (a pilot switching straight back is seen a period later).
+        """
+        hb, accepted = self.tm.heartbeat, self._mode_accepted
+        if accepted is not None:
+            mode, t, before, n = accepted
+            if self.tm.heartbeat_wall_s <= t or (hb.mode == before and self.tm.heartbeats == n + 1):
+                return mode
+        return hb.mode if hb else ""
 
     async def command(self, command: int, *params: float, timeout_s: float = 1.0, retries: int = 3) -> int | None:
         """COMMAND_LONG with retries; the MAV_RESULT, or None when no ACK came."""
@@ -77,7 +86,8 @@ class Offboard:
             result = await self.command(MAV.MAV_CMD_DO_SET_MODE, MAV.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
                                         (custom >> 16) & 0xFF, (custom >> 24) & 0xFF, timeout_s=0.5, retries=1)
             if trust_ack and result == MAV.MAV_RESULT_ACCEPTED:
-                self._mode_accepted = (mode, self.clock())
+                before = self.tm.heartbeat.mode if self.tm.heartbeat else ""
+                self._mode_accepted = (mode, self.clock(), before, self.tm.heartbeats)
                 return True
             for _ in range(50):  # the heartbeat, not the ack, is the truth about the mode
                 if self.mode() == mode:

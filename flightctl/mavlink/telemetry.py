@@ -26,11 +26,13 @@ class Telemetry:
     component_id: int | None = None
     heartbeat: codec.Heartbeat | None = None
     heartbeat_wall_s: float = -math.inf
+    heartbeats: int = 0  # from the vehicle's autopilot
     attitude: codec.Attitude | None = None
     attitude_wall_s: float = -math.inf
     position: codec.LocalPosition | None = None
     position_wall_s: float = -math.inf
     gps: codec.GpsVelocity | None = None
+    gps_wall_s: float = -math.inf
     landed_state: int = MAV.MAV_LANDED_STATE_UNDEFINED
     autopilot_thrust: float | None = None  # the autopilot's own collective (its hover thrust while it holds)
     vehicle_time_s: float = 0.0
@@ -73,6 +75,7 @@ class TelemetryReader:
                     self.on_vehicle(value.system_id)
             if source == (tm.system_id, tm.component_id):
                 tm.heartbeat, tm.heartbeat_wall_s = value, arrival_s
+                tm.heartbeats += 1
             return
         if tm.system_id is None or source != (tm.system_id, tm.component_id):
             return  # before the vehicle, another vehicle, or another component of ours (a camera)
@@ -101,7 +104,7 @@ class TelemetryReader:
         tm.position, tm.position_wall_s = value, arrival_s
 
     def _gps(self, value: codec.GpsVelocity, arrival_s: float) -> None:
-        self.tm.gps = value
+        self.tm.gps, self.tm.gps_wall_s = value, arrival_s
 
     def _system_time(self, value: codec.SystemTime, arrival_s: float) -> None:
         if self.on_batch is not None:

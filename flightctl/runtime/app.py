@@ -67,7 +67,7 @@ class FlightApp:
         self.reader.on_batch = getattr(self.pacer, "on_batch", None)
         self.loop = ControlLoop(opt, self.tm, self.supervisor, self.targets, self.link.send, self.offboard.mode,
                                 lambda: self.tm.system_id or 1, self.record, self.now, clock,
-                                lambda: self.pacer.stats.overruns)
+                                lambda: self.pacer.stats.overruns, self.say)
         self.supervisor.setup = VehicleSetup(opt, design, self.tm, self.link, self._set_flight_control, clock, self.say)
         # services beside the flight (MQTT): objects with async run() and async close(), added by the caller
         self.companions: list = []

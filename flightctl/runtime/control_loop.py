@@ -22,12 +22,14 @@ from flightctl.runtime.flight_control import FlightControl, TickInput, TickOutpu
 from flightctl.runtime.pacing import Tick
 from flightctl.runtime.record import FlightRecord, tick_row
 from flightctl.runtime.supervisor import State
+from flightctl.runtime.velocity import VelocitySelector
 
 
 class ControlLoop:
     def __init__(self, opt, tm, supervisor, targets, send: Callable[[object], bool], mode: Callable[[], str],
                  target_system: Callable[[], int], record: FlightRecord, now: Callable[[], float],
-                 wall: Callable[[], float], overruns: Callable[[], int] = lambda: 0):
+                 wall: Callable[[], float], overruns: Callable[[], int] = lambda: 0,
+                 say: Callable[[str], None] = lambda text: None):
         self.opt = opt
         self.tm = tm
         self.sup = supervisor
@@ -40,50 +42,57 @@ class ControlLoop:
         self.wall = wall
         self.overruns = overruns
         self.fc: FlightControl | None = None  # once the vehicle is known (the supervisor's setup)
-        self.before = [failsafes.StaleTelemetry(opt.stale_s, opt.stale_wall, opt.clock != "wall"), failsafes.ModeTaken()]
+        self.before = [failsafes.StaleTelemetry(opt.stale_s, opt.stale_wall, opt.clock != "wall"), failsafes.ModeTaken(),
+                       failsafes.PositionLost(opt.rtk_loss_limit_s, opt.velocity_loss_limit_s)]
+        self.selector = VelocitySelector(opt.velocity_source, opt.rtk_bridge_s, say=say)
+        self.velocity = None
         # with PX4's own velocity loop flying, our attitude output and tilt limit say nothing about the vehicle
         self.after = [] if opt.velocity_command else [
             failsafes.TiltSaturated(opt.tilt_saturated_s),
-            failsafes.EstimateDiverging(opt.divergence_mps, opt.divergence_s)]
+            failsafes.EstimateDiverging(opt.divergence_mps, opt.divergence_s),
+            failsafes.VehicleSaturated()]
         self.stats = {"sent": 0, "dropped_stale_setpoints": 0, "stale_events": 0}
         self.last_output: TickOutput | None = None
         self.last_input: TickInput | None = None
         self.requested_controller: str | None = None  # a switch of control law, taken at the next mission tick
-        self._last_pos_used_s = -math.inf
         self._held_attitude: tuple[float, float] | None = None
         self._last_tick_wall: float | None = None
 
     # -- inputs -----------------------------------------------------------------------------
-    def _tick_input(self, state: State) -> TickInput | None:
+    def _tick_input(self, state: State, wall_now: float) -> TickInput | None:
         tm = self.tm
         if tm.attitude is None or tm.position is None:
             return None
-        if self.opt.velocity_source == "gps":
-            if tm.gps is None:
-                return None
-            vn, ve, fresh_t = tm.gps.vn_mps, tm.gps.ve_mps, tm.gps.time_boot_s
-        else:
-            vn, ve, fresh_t = tm.position.vn_mps, tm.position.ve_mps, tm.position.time_boot_s
-        fresh = fresh_t > self._last_pos_used_s
-        self._last_pos_used_s = fresh_t
+        v = self.velocity = self.selector.select(tm, self.now(), wall_now, self.opt.clock != "wall")
         a, p = tm.attitude, tm.position
         tvn = tve = 0.0
         if state is State.MISSION:
             tvn, tve = self.targets.target(self.now(), (p.x_m, p.y_m))
-        return TickInput(a.roll_rad, a.pitch_rad, a.yaw_rad, vn, ve, p.vd_mps, p.z_m, fresh, tvn, tve)
+        return TickInput(a.roll_rad, a.pitch_rad, a.yaw_rad, v.vn_mps, v.ve_mps, p.vd_mps, p.z_m, v.fresh, tvn, tve,
+                         v.vertical_valid)
 
     def _observation(self, wall_now: float, out: TickOutput | None = None) -> failsafes.Observation:
-        tm = self.tm
+        tm, v = self.tm, self.velocity
         return failsafes.Observation(
-            attitude_age_wall_s=wall_now - tm.attitude_wall_s, position_age_wall_s=wall_now - tm.position_wall_s,
-            data_age_vehicle_s=tm.vehicle_time_s - min(tm.attitude.time_boot_s, tm.position.time_boot_s),
+            attitude_age_wall_s=wall_now - tm.attitude_wall_s,
+            attitude_age_vehicle_s=tm.vehicle_time_s - tm.attitude.time_boot_s,
+            rtk_age_s=v.rtk_age_s, velocity_age_s=v.velocity_age_s,
             mode=self.mode(), tilt_limited=bool(out and out.tilt_limited),
+            attitude_error_rad=self._attitude_error(),
+            thrust_saturated=bool(out and out.thrust_norm >= self.opt.limits.thrust_max - 1e-9),
             v_fwd_mps=out.v_fwd_mps if out else 0.0, v_right_mps=out.v_right_mps if out else 0.0,
             v_est_fwd_mps=out.est_fwd[2] if out else 0.0, v_est_right_mps=out.est_right[2] if out else 0.0)
 
+    def _attitude_error(self) -> float:
+        """How far the vehicle's tilt is from the one we asked for on the previous tick (rad)."""
+        sp, a = self.last_output, self.tm.attitude
+        if sp is None or a is None or self.sup.state is not State.MISSION:
+            return 0.0
+        return math.hypot(a.roll_rad - sp.roll_sp_rad, a.pitch_rad - sp.pitch_sp_rad)
+
     # -- the tick -----------------------------------------------------------------------------
     def tick(self, t: Tick) -> None:
-        inp = self._tick_input(self.sup.state)
+        inp = self._tick_input(self.sup.state, t.wall_s)
         out, sent, latency = None, False, None
         if inp is not None and self.fc is not None:
             out = self._compute(inp, t.wall_s)
@@ -94,14 +103,15 @@ class ControlLoop:
             period = t.wall_s - self._last_tick_wall if self._last_tick_wall is not None else None
             self._last_tick_wall = t.wall_s
             self.record.write(tick_row(self.now(), t.wall_s, t.deadline_s, self.tm, self.mode(), self.sup.state.value,
-                                       sent, self.overruns(), inp, out, latency, period), t.wall_s)
+                                       sent, self.overruns(), inp, out, latency, period, self.velocity.source),
+                              t.wall_s)
 
     def _compute(self, inp: TickInput, wall_now: float) -> TickOutput | None:
         fc, sup, now = self.fc, self.sup, self.now()
         if sup.state is State.MISSION:
             ended = failsafes.check(self.before, now, self._observation(wall_now))
             if ended is not None:
-                self.stats["stale_events"] += int(ended.status.action == "level")
+                self.stats["stale_events"] += int(ended.status.action == "level")  # stale or lost: both level
                 sup.end(ended)
         state = sup.state
         if state is State.MISSION:

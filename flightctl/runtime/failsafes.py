@@ -18,19 +18,23 @@ class Observation:
     """One tick as the monitors see it (times in s; ``*_age_wall_s`` since arrival, monotonic)."""
 
     attitude_age_wall_s: float
-    position_age_wall_s: float
-    data_age_vehicle_s: float  # vehicle time since the older of the newest attitude and position
+    attitude_age_vehicle_s: float  # vehicle time since the newest attitude
     mode: str
+    rtk_age_s: float = 0.0  # since the newest RTK (LOCAL_POSITION_NED) sample, mission time
+    velocity_age_s: float = 0.0  # since the newest velocity sample of any source used
     tilt_limited: bool = False
     v_fwd_mps: float = 0.0  # measured, heading frame
     v_right_mps: float = 0.0
     v_est_fwd_mps: float = 0.0  # the filter's estimate
     v_est_right_mps: float = 0.0
+    attitude_error_rad: float = 0.0  # |measured tilt - the tilt we asked for a tick ago| (vector)
+    thrust_saturated: bool = False  # the altitude loop asks for its maximum collective
 
 
 class StaleTelemetry:
-    """Attitude or position too old: since it arrived (a silent link stops the vehicle's clock too),
-    and, when we pace on the vehicle's clock, by its own timestamps."""
+    """The attitude stream too old: since it arrived (a silent link stops the vehicle's clock too),
+    and, when we pace on the vehicle's clock, by its own timestamps. A fast failsafe: without the
+    attitude nothing can be controlled (a lost position is :class:`PositionLost`'s, and slower)."""
 
     def __init__(self, stale_s: float, stale_wall_s: float, vehicle_clock: bool):
         self.stale_s = stale_s
@@ -38,9 +42,27 @@ class StaleTelemetry:
         self.vehicle_clock = vehicle_clock
 
     def update(self, now_s: float, obs: Observation) -> Exit | None:
-        silent = max(obs.attitude_age_wall_s, obs.position_age_wall_s) > self.stale_wall_s
-        old = self.vehicle_clock and obs.data_age_vehicle_s > self.stale_s
+        silent = obs.attitude_age_wall_s > self.stale_wall_s
+        old = self.vehicle_clock and obs.attitude_age_vehicle_s > self.stale_s
         return Exit(ExitStatus.STALE_TELEMETRY) if silent or old else None
+
+
+class PositionLost:
+    """RTK lost for longer than ``rtk_limit_s`` (bridged on GPS and prediction until then), or no
+    velocity from any source for longer than ``velocity_limit_s``."""
+
+    def __init__(self, rtk_limit_s: float, velocity_limit_s: float):
+        self.rtk_limit_s = rtk_limit_s
+        self.velocity_limit_s = velocity_limit_s
+
+    def update(self, now_s: float, obs: Observation) -> Exit | None:
+        if obs.rtk_age_s > self.rtk_limit_s:
+            return Exit(ExitStatus.POSITION_LOST, f"RTK position lost for more than {self.rtk_limit_s:g} s: "
+                                                  "levelled, then handed back to the autopilot's hold")
+        if obs.velocity_age_s > self.velocity_limit_s:
+            return Exit(ExitStatus.POSITION_LOST, f"no velocity (RTK or GPS) for more than {self.velocity_limit_s:g} s: "
+                                                  "levelled, then handed back to the autopilot's hold")
+        return None
 
 
 class ModeTaken:
@@ -89,6 +111,28 @@ class EstimateDiverging(_Persistent):
         apart = max(abs(obs.v_est_fwd_mps - obs.v_fwd_mps), abs(obs.v_est_right_mps - obs.v_right_mps))
         if self.held_too_long(now_s, apart > self.threshold_mps):
             return Exit(ExitStatus.DIVERGING)
+        return None
+
+
+class VehicleSaturated:
+    """The vehicle cannot do what it is asked: its attitude stays away from the setpoint (a motor
+    out, an arm broken, a payload it cannot lift), or the collective sits at its maximum. Hand back
+    before it tilts further: the autopilot's own hold has its own failure handling."""
+
+    def __init__(self, attitude_error_rad: float = 0.3, attitude_s: float = 1.0, thrust_s: float = 1.5):
+        self.attitude_error_rad = attitude_error_rad
+        self.attitude = _Persistent(attitude_s)
+        self.thrust = _Persistent(thrust_s)
+
+    def update(self, now_s: float, obs: Observation) -> Exit | None:
+        off = self.attitude.held_too_long(now_s, obs.attitude_error_rad > self.attitude_error_rad)
+        full = self.thrust.held_too_long(now_s, obs.thrust_saturated)
+        if off:
+            return Exit(ExitStatus.VEHICLE_SATURATED, f"attitude more than {self.attitude_error_rad:g} rad off its "
+                                                      f"setpoint for more than {self.attitude.limit_s:g} s")
+        if full:
+            return Exit(ExitStatus.VEHICLE_SATURATED, f"collective thrust at its maximum for more than "
+                                                      f"{self.thrust.limit_s:g} s")
         return None
 
 

@@ -100,6 +100,11 @@ class AxisLoop:
         self.sigma, self.v_ref_mps, self.estimate = cmd.sigma, cmd.v_ref_mps, tuple(x)
         return cmd.u_rad
 
+    def innovation(self, v_meas_mps: float) -> float:
+        """The measured velocity minus the filter's prediction of it (before this tick's update)."""
+        prior = self._fast.x if self._fast else self._kf.x
+        return v_meas_mps - float(prior[3])
+
     def predict(self, u_sent_rad: float) -> None:
         if self._fast:
             self._fast.predict(u_sent_rad)
@@ -119,6 +124,7 @@ class TickInput:
     velocity_fresh: bool  # a new velocity sample arrived since the last tick
     target_vn_mps: float
     target_ve_mps: float
+    vertical_valid: bool = True  # z and vd are current (not during an RTK dropout: hold the collective)
 
 
 @dataclass
@@ -144,6 +150,16 @@ class TickOutput:
     sigma_fwd: float = 0.0  # sliding variable
     sigma_right: float = 0.0
     hover_thrust: float = 0.0  # the altitude loop's hover-thrust estimate
+    velocity_gated: bool = False  # a velocity sample arrived but the innovation gate refused it (a jump)
+
+
+def velocity_gate_mps(design, sigmas: float = 6.0, floor_mps: float = 1.0) -> float:
+    """How far a velocity sample may fall from the filter's prediction before it counts as a jump:
+    ``sigmas`` standard deviations of the steady-state innovation of v_d (``H P H^T + R``), and
+    never below ``floor_mps`` (a model that misses drag or wind leaves innovations of a few 0.1 m/s)."""
+    d, p = design.discrete, design.kalman_p
+    s = d.h @ p @ d.h.T + np.diag(design.gains.kalman.r)
+    return max(floor_mps, sigmas * math.sqrt(float(s[1, 1])))
 
 
 class FlightControl:
@@ -164,6 +180,8 @@ class FlightControl:
         self._vz_integral = 0.0
         self._last_roll_sp = 0.0
         self._last_pitch_sp = 0.0
+        self.gate_mps = velocity_gate_mps(design)
+        self.gated_samples = 0
 
     @property
     def hover_thrust(self) -> float:
@@ -217,19 +235,26 @@ class FlightControl:
         v_right = -s * inp.vn_mps + c * inp.ve_mps
         r_fwd = c * inp.target_vn_mps + s * inp.target_ve_mps
         r_right = -s * inp.target_vn_mps + c * inp.target_ve_mps
-        u_fwd = self.forward.tick(-inp.pitch_rad, v_fwd, inp.velocity_fresh, r_fwd)
-        u_right = self.right.tick(inp.roll_rad, v_right, inp.velocity_fresh, r_right)
+        fresh, gated = inp.velocity_fresh, False
+        if fresh and math.hypot(self.forward.innovation(v_fwd), self.right.innovation(v_right)) > self.gate_mps:
+            # an RTK jump, not a velocity the vehicle can have reached in one period: predict across it
+            fresh, gated = False, True
+            self.gated_samples += 1
+        u_fwd = self.forward.tick(-inp.pitch_rad, v_fwd, fresh, r_fwd)
+        u_right = self.right.tick(inp.roll_rad, v_right, fresh, r_right)
         roll_sp, pitch_sp, limited = self._limit_attitude(u_right, -u_fwd)
         # the filters must see the input the vehicle was actually given
         self.forward.predict(-pitch_sp)
         self.right.predict(roll_sp)
         thrust = self._thrust(inp, roll_sp, pitch_sp)
-        return self._output(roll_sp, pitch_sp, thrust, v_fwd, v_right, r_fwd, r_right, u_fwd, u_right, limited)
+        return self._output(roll_sp, pitch_sp, thrust, v_fwd, v_right, r_fwd, r_right, u_fwd, u_right, limited, gated)
 
-    def _output(self, roll_sp, pitch_sp, thrust, v_fwd, v_right, r_fwd, r_right, u_fwd, u_right, limited) -> TickOutput:
+    def _output(self, roll_sp, pitch_sp, thrust, v_fwd, v_right, r_fwd, r_right, u_fwd, u_right, limited,
+                gated=False) -> TickOutput:
         f, r = self.forward, self.right
         return TickOutput(roll_sp, pitch_sp, self.yaw_hold_rad, thrust, v_fwd, v_right, r_fwd, r_right, u_fwd, u_right,
-                          limited, f.estimate, r.estimate, f.v_ref_mps, r.v_ref_mps, f.sigma, r.sigma, self.hover_thrust)
+                          limited, f.estimate, r.estimate, f.v_ref_mps, r.v_ref_mps, f.sigma, r.sigma, self.hover_thrust,
+                          gated)
 
     def _limit_attitude(self, roll: float, pitch: float) -> tuple[float, float, bool]:
         lim = self.limits
@@ -249,8 +274,11 @@ class FlightControl:
 
     def _thrust(self, inp: TickInput, roll_sp: float, pitch_sp: float) -> float:
         lim, vg, dt = self.limits, self.vertical, self.dt_s
-        vz_sp = min(max(vg.kp_z * (self.z_hold_m - inp.z_m), -lim.max_climb_mps), lim.max_climb_mps)
-        vz_err = vz_sp - inp.vd_mps
+        if inp.vertical_valid:
+            vz_sp = min(max(vg.kp_z * (self.z_hold_m - inp.z_m), -lim.max_climb_mps), lim.max_climb_mps)
+            vz_err = vz_sp - inp.vd_mps
+        else:
+            vz_err = 0.0  # no altitude while RTK is out: hold the learnt collective (the integral), tilt-compensated
         accel_down_sp = vg.kp_vz * vz_err + vg.ki_vz * self._vz_integral
         # collective for the wanted vertical acceleration, tilted by the setpoint attitude
         sp_cos = max(0.5, math.cos(roll_sp) * math.cos(pitch_sp))

@@ -30,7 +30,10 @@ class FlyOptions:
     divergence_mps: float = 3.0
     divergence_s: float = 1.0
     hover_thrust: float | None = None
-    velocity_source: str = "local"  # local: LOCAL_POSITION_NED, gps: GPS_RAW_INT
+    velocity_source: str = "local"  # local: LOCAL_POSITION_NED (RTK), bridged on GPS_RAW_INT; gps: GPS_RAW_INT only
+    rtk_bridge_s: float = 0.3  # RTK this old: predict, then take GPS_RAW_INT's velocity (runtime/velocity.py)
+    rtk_loss_limit_s: float = 5.0  # RTK lost this long: level, then hand back to hold (PX4's COM_POS_FS_DELAY is 1 s)
+    velocity_loss_limit_s: float = 1.0  # no velocity from any source this long: the same
     limits: Limits = field(default_factory=Limits)
     connect_timeout_s: float = 30.0
     arm_timeout_s: float = 60.0

@@ -22,8 +22,8 @@ from flightctl.runtime.record import FlightRecord
 from flightctl.runtime.supervisor import State, Supervisor
 from flightctl.runtime.targets import MissionTargets
 
-FRESH = failsafes.Observation(attitude_age_wall_s=0.01, position_age_wall_s=0.02, data_age_vehicle_s=0.02,
-                              mode="OFFBOARD")
+FRESH = failsafes.Observation(attitude_age_wall_s=0.01, attitude_age_vehicle_s=0.02, mode="OFFBOARD",
+                              rtk_age_s=0.02, velocity_age_s=0.02)
 
 
 def _run(monitor, observations, dt=0.02):
@@ -36,17 +36,29 @@ def _run(monitor, observations, dt=0.02):
 
 
 # -- one rule at a time ---------------------------------------------------------------------------
-def test_stale_telemetry_by_arrival_and_by_the_vehicles_clock():
+def test_stale_attitude_by_arrival_and_by_the_vehicles_clock():
     wall_only = failsafes.StaleTelemetry(stale_s=0.3, stale_wall_s=0.3, vehicle_clock=False)
     assert wall_only.update(0.0, FRESH) is None
-    assert wall_only.update(0.0, replace(FRESH, position_age_wall_s=0.29)) is None
-    ended = wall_only.update(0.0, replace(FRESH, position_age_wall_s=0.31))
+    assert wall_only.update(0.0, replace(FRESH, attitude_age_wall_s=0.29)) is None
+    ended = wall_only.update(0.0, replace(FRESH, attitude_age_wall_s=0.31))
     assert ended.status is ExitStatus.STALE_TELEMETRY and ended.code is ExitCode.FAILSAFE
-    # the vehicle's clock: data 0.31 s old by its own timestamps, though it arrived just now
-    assert wall_only.update(0.0, replace(FRESH, data_age_vehicle_s=0.31)) is None
+    # the vehicle's clock: attitude 0.31 s old by its own timestamps, though it arrived just now
+    assert wall_only.update(0.0, replace(FRESH, attitude_age_vehicle_s=0.31)) is None
     vehicle = failsafes.StaleTelemetry(stale_s=0.3, stale_wall_s=1.5, vehicle_clock=True)
-    assert vehicle.update(0.0, replace(FRESH, data_age_vehicle_s=0.31)).status is ExitStatus.STALE_TELEMETRY
+    assert vehicle.update(0.0, replace(FRESH, attitude_age_vehicle_s=0.31)).status is ExitStatus.STALE_TELEMETRY
     assert vehicle.update(0.0, replace(FRESH, attitude_age_wall_s=1.0)) is None  # a starved CPU is not a lost link
+    # a lost position is not this rule's: the attitude stream still flows under a bridge
+    assert wall_only.update(0.0, replace(FRESH, rtk_age_s=3.0, velocity_age_s=3.0)) is None
+
+
+def test_position_lost_only_past_its_limits():
+    m = failsafes.PositionLost(rtk_limit_s=5.0, velocity_limit_s=1.0)
+    assert m.update(0.0, replace(FRESH, rtk_age_s=4.9, velocity_age_s=0.02)) is None  # bridged on GPS
+    ended = m.update(0.0, replace(FRESH, rtk_age_s=5.1, velocity_age_s=0.02))
+    assert ended.status is ExitStatus.POSITION_LOST and "RTK position lost for more than 5 s" in ended.reason
+    ended = m.update(0.0, replace(FRESH, rtk_age_s=1.2, velocity_age_s=1.1))  # no GPS either
+    assert ended.status is ExitStatus.POSITION_LOST and "no velocity" in ended.reason
+    assert ended.status.action == "level" and ended.code is ExitCode.FAILSAFE
 
 
 def test_mode_taken_away_ends_at_once_and_names_the_mode():
@@ -76,6 +88,17 @@ def test_estimate_diverging_from_the_measurement():
     assert _run(m, [close] * 200) is None
     t, ended = _run(m, [apart] * 200)
     assert t == pytest.approx(1.02) and ended.status is ExitStatus.DIVERGING and ended.code is ExitCode.FAILSAFE
+
+
+def test_vehicle_saturated_by_attitude_error_or_full_collective():
+    m = failsafes.VehicleSaturated(attitude_error_rad=0.3, attitude_s=1.0, thrust_s=1.5)
+    assert _run(m, [replace(FRESH, attitude_error_rad=0.25)] * 200) is None  # lag in a manoeuvre is not a fault
+    t, ended = _run(m, [replace(FRESH, attitude_error_rad=0.5)] * 200)
+    assert t == pytest.approx(1.02) and ended.status is ExitStatus.VEHICLE_SATURATED and "0.3 rad off" in ended.reason
+    m = failsafes.VehicleSaturated(attitude_error_rad=0.3, attitude_s=1.0, thrust_s=1.5)
+    t, ended = _run(m, [replace(FRESH, thrust_saturated=True)] * 200)
+    assert t == pytest.approx(1.52) and "collective thrust at its maximum" in ended.reason
+    assert ended.status.action == "hold" and ended.code is ExitCode.FAILSAFE
 
 
 def test_every_monitor_sees_every_tick():
@@ -143,24 +166,42 @@ class Flight:
         return self.sent[n:]
 
 
-def test_stale_position_levels_then_the_supervisor_hands_back(paper_design, tmp_path):
+def test_lost_position_without_gps_levels_then_the_supervisor_hands_back(paper_design, tmp_path):
     f = Flight(paper_design, tmp_path)
     for _ in range(10):
         (msg,) = f.step(attitude=True, position=True)
         assert msg.get_type() == "SET_ATTITUDE_TARGET"
-    # the position stream stops; attitude still arrives
-    for k in range(40):
+    # the position stream stops; attitude still arrives; no GPS to bridge on
+    for k in range(100):
         out = f.step(attitude=True, position=False)
         if f.sup.state is State.FAILSAFE_LEVEL:
             break
-    assert f.sup.state is State.FAILSAFE_LEVEL and k * 0.02 >= 0.28  # after stale_s (0.3 s), not before
-    assert f.sup.exit.status is ExitStatus.STALE_TELEMETRY and f.loop.stats["stale_events"] == 1
+    assert f.sup.state is State.FAILSAFE_LEVEL and 0.98 <= k * 0.02 <= 1.1  # the 1 s velocity-loss limit
+    assert f.sup.exit.status is ExitStatus.POSITION_LOST and f.loop.stats["stale_events"] == 1
+    assert f.loop.velocity.source == "none"
     (msg,) = out
     assert codec.euler_from_quaternion(msg.q)[:2] == pytest.approx((0.0, 0.0), abs=1e-9)  # wings level
     f.clock.t += f.opt.failsafe_level_s  # the supervisor's level phase ends on the wall clock
     asyncio.run(f.sup._fly_targets())
     assert f.sup.state is State.HANDING_BACK
     assert f.step(attitude=True, position=True) == []  # nothing sent once handed back
+
+
+def test_an_rtk_dropout_is_bridged_on_gps_until_the_rtk_limit(paper_design, tmp_path):
+    f = Flight(paper_design, tmp_path)
+    for _ in range(10):
+        f.step(attitude=True, position=True)
+    sources = []
+    for k in range(400):  # 8 s without RTK; GPS_RAW_INT keeps coming
+        f.tm.gps = codec.GpsVelocity(f.clock.t, 0.0, 0.0, 3)
+        f.tm.gps_wall_s = f.clock.t
+        f.step(attitude=True, position=False)
+        sources.append(f.loop.velocity.source)
+        if f.sup.state is not State.MISSION:
+            break
+    assert sources[:15] == ["rtk"] * 15 and sources[20] == "gps"  # 0.3 s of prediction on RTK's last, then GPS
+    assert f.sup.exit.status is ExitStatus.POSITION_LOST and "RTK position lost for more than 5 s" in f.sup.exit.reason
+    assert 5.0 <= k * 0.02 <= 5.1
 
 
 def test_mode_change_by_a_pilot_stops_the_very_next_setpoint(paper_design, tmp_path):
@@ -190,3 +231,29 @@ def test_allowed_edges_only(paper_design, tmp_path):
     f = Flight(paper_design, tmp_path)
     with pytest.raises(RuntimeError, match="mission -> arming is not allowed"):
         f.sup._enter(State.ARMING)
+
+
+def test_a_heartbeat_built_before_the_switch_does_not_undo_it():
+    """PX4's 1 Hz heartbeat can be built just before it switches to OFFBOARD and arrive after the
+    ACK: that one does not count as the pilot taking the vehicle back; the next one would."""
+    clock = SteppedClock()
+    tm = Telemetry(system_id=1, component_id=1)
+    tm.heartbeat, tm.heartbeat_wall_s, tm.heartbeats = codec.Heartbeat(1, 12, 13, True, "AUTO.LOITER"), clock.t, 5
+    off = Offboard(lambda msg: None, tm, lambda: 1, clock)
+
+    def heartbeat(mode):
+        clock.t += 0.5
+        tm.heartbeat, tm.heartbeat_wall_s = codec.Heartbeat(1, 12, 13, True, mode), clock.t
+        tm.heartbeats += 1
+
+    off._mode_accepted = ("OFFBOARD", clock.t, "AUTO.LOITER", tm.heartbeats)  # what set_mode(trust_ack) records
+    assert off.mode() == "OFFBOARD"
+    heartbeat("AUTO.LOITER")  # built before the switch
+    assert off.mode() == "OFFBOARD"
+    heartbeat("AUTO.LOITER")  # a pilot switched back: now it counts
+    assert off.mode() == "AUTO.LOITER"
+    heartbeat("OFFBOARD")
+    assert off.mode() == "OFFBOARD"
+    off._mode_accepted = ("OFFBOARD", clock.t, "OFFBOARD", tm.heartbeats)
+    heartbeat("POSCTL")  # a different mode is never stale
+    assert off.mode() == "POSCTL"

@@ -242,3 +242,25 @@ def test_record_columns_and_flush(tmp_path):
     assert len(list(csv.DictReader(open(tmp_path / "f.csv")))) == 2
     assert COLUMNS[:10] == ("t_s", "roll_rad", "pitch_rad", "yaw_rad", "roll_sp_rad", "pitch_sp_rad", "vn_mps",
                             "ve_mps", "vd_mps", "airborne")
+
+
+def test_an_rtk_jump_is_refused_by_the_innovation_gate():
+    """A velocity the vehicle cannot have reached in one period is a jump of the fix, not motion:
+    the filter predicts across it; ordinary innovations (model mismatch, noise) pass. (The SITL's
+    gains trust RTK: R_v = 0.02; the paper's R_v = 10 trusts the model, and its gate is ~19 m/s.)"""
+    from flightctl.design import design
+    from flightctl.gains import load_gains
+    from flightctl.runtime.flight_control import velocity_gate_mps
+
+    d = design(load_gains("sitl_hexa960"))
+    fc = FlightControl(d)
+    fc.engage(_inp())
+    gate = velocity_gate_mps(d)
+    assert gate == 1.0  # 6 sigma of the innovation is below the 1 m/s floor
+    for _ in range(20):
+        assert not fc.tick(_inp(vn_mps=0.3)).velocity_gated  # a biased fix is not a jump
+    before = fc.forward.estimate[2]
+    jumped = fc.tick(_inp(vn_mps=0.3 + 2.5 * gate))
+    assert jumped.velocity_gated and fc.gated_samples == 1
+    assert abs(fc.forward.estimate[2] - before) < 0.05  # the estimate did not follow the jump
+    assert not fc.tick(_inp(vn_mps=0.3)).velocity_gated
