@@ -1,7 +1,9 @@
-"""Multi-flight campaigns: the payload comparison (Table 4) and its Monte Carlo sweep.
+"""Multi-flight campaigns: the payload comparison (Table 4) and Monte Carlo sweeps.
 
-Each flight is :func:`flightctl.runs.fly_run` on a fresh SITL; the sweep runs flights in
-parallel processes (each SITL on its own free ports).
+Each flight is :func:`flightctl.runs.fly_run` on a fresh SITL (its own free ports). Flights run
+in this process, in a local process pool, or on a dask.distributed cluster (``--dask
+tcp://HOST:8786``: every worker starts its own SITLs). Sweeps vary the payload, the wind, the CG
+offset or the model the controller was designed on, over seeds.
 """
 
 from __future__ import annotations
@@ -32,9 +34,13 @@ def payload_specs(mission: Mission, gains: Path, out_dir: Path, base: SitlSpec, 
     return specs
 
 
-def run_specs(specs: list[RunSpec], jobs: int = 1, on_done: Callable[[dict], None] | None = None) -> list[dict]:
-    """Fly every spec, ``jobs`` at a time (separate processes when > 1); results in spec order."""
+def run_specs(specs: list[RunSpec], jobs: int = 1, on_done: Callable[[dict], None] | None = None,
+              dask_address: str | None = None) -> list[dict]:
+    """Fly every spec, ``jobs`` at a time (separate processes when > 1), or on the dask.distributed
+    scheduler at ``dask_address`` (as many at a time as it has worker threads); results in spec order."""
     results: list[dict | None] = [None] * len(specs)
+    if dask_address is not None:
+        return _run_on_dask(specs, dask_address, on_done)
     if jobs <= 1:
         for i, spec in enumerate(specs):
             results[i] = fly_run(spec)
@@ -47,6 +53,21 @@ def run_specs(specs: list[RunSpec], jobs: int = 1, on_done: Callable[[dict], Non
             results[futures[fut]] = fut.result()
             if on_done:
                 on_done(results[futures[fut]])
+    return results  # type: ignore[return-value]
+
+
+def _run_on_dask(specs: list[RunSpec], address: str, on_done) -> list[dict]:
+    from dask.distributed import Client, as_completed as dask_completed
+
+    results: list[dict | None] = [None] * len(specs)
+    with Client(address, timeout="20s") as client:
+        # pure=False: two flights of the same spec are two flights, never one cached result
+        futures = client.map(fly_run, specs, pure=False, key=[f"flight-{i}-{s.label}" for i, s in enumerate(specs)])
+        index = {f.key: i for i, f in enumerate(futures)}
+        for fut in dask_completed(futures):
+            results[index[fut.key]] = fut.result()
+            if on_done:
+                on_done(results[index[fut.key]])
     return results  # type: ignore[return-value]
 
 
@@ -64,32 +85,75 @@ def parse_range(text: str) -> list[float]:
         raise ValueError(f"bad range {text!r}: use LO:HI:STEP or a comma list") from None
 
 
-def sweep_specs(mission: Mission, gains: Path, out_dir: Path, payloads: list[float], seeds: int, base: SitlSpec,
-                controllers=CONTROLLERS) -> list[RunSpec]:
+# what a sweep varies: (the value's unit, the nominal value every other is compared with)
+SWEEPS = {"payload": ("kg", 0.0), "wind": ("m/s", 0.0), "cg": ("m", 0.0), "model": ("x k_att", 1.0)}
+
+
+def _varied(kind: str, value: float, base: SitlSpec, gains: Path, out_dir: Path) -> tuple[SitlSpec, Path]:
+    """The SITL and the gains file of one sweep point."""
+    if kind == "payload":
+        return dataclasses.replace(base, payload_kg=value), gains
+    if kind == "wind":
+        return dataclasses.replace(base, wind_mps=value), gains
+    if kind == "cg":  # a lateral CG offset (the paper's attitude bias): y in m, FRD
+        return dataclasses.replace(base, cg_offset_m=(0.0, value, 0.0) if value else None), gains
+    if kind == "model":  # the controller designed on a model whose attitude gain is off by this factor
+        from flightctl.gains import dump_gains, load_gains
+
+        g = load_gains(gains)
+        path = out_dir / f"gains_k_att_x{value:g}.toml"
+        if not path.exists():
+            out_dir.mkdir(parents=True, exist_ok=True)
+            dump_gains(g.with_model(k_att=g.model.k_att * value), path,
+                       header=f"{g.name} with k_att x {value:g} (model-error sweep point)")
+        return base, path
+    raise ValueError(f"unknown sweep {kind!r} (choose from {', '.join(SWEEPS)})")
+
+
+def sweep_specs(mission: Mission, gains: Path, out_dir: Path, values: list[float], seeds: int, base: SitlSpec,
+                controllers=CONTROLLERS, kind: str = "payload") -> list[RunSpec]:
+    """Every (seed, value, controller) flight of a sweep; ``sweep_value`` in each spec's label."""
+    unit, _ = SWEEPS[kind]
     specs = []
     for seed in range(seeds):
-        for kg in payloads:
+        for value in values:
+            sitl, gains_path = _varied(kind, value, dataclasses.replace(base, seed=seed), gains, out_dir)
             for ctl in controllers:
-                sitl = dataclasses.replace(base, payload_kg=kg, seed=seed)
-                specs.append(RunSpec(mission, gains, out_dir / f"{ctl}_{kg:g}kg_seed{seed}", controller=ctl,
-                                     sitl=sitl, label=f"{ctl} {kg:g} kg seed {seed}"))
+                specs.append(RunSpec(mission, gains_path, out_dir / f"{ctl}_{kind}{value:g}_seed{seed}", controller=ctl,
+                                     sitl=sitl, label=f"{ctl} {kind} {value:g} {unit} seed {seed}"))
     return specs
 
 
-def sweep_summary(results: list[dict]) -> dict:
-    """Per controller and payload: mean abs tracking error over seeds, and % change vs 0 kg."""
+def sweep_value(result: dict, kind: str) -> float:
+    """The swept value of one flight, read back from what it flew."""
+    sitl = result.get("sitl") or {}
+    if kind == "payload":
+        return sitl.get("payload_kg", 0.0)
+    if kind == "wind":
+        return sitl.get("wind_mps", 0.0)
+    if kind == "cg":
+        return (sitl.get("cg_offset_m") or (0.0, 0.0, 0.0))[1]
+    return float(Path(result["gains"]).stem.rsplit("x", 1)[1]) if "k_att_x" in result["gains"] else 1.0
+
+
+def sweep_summary(results: list[dict], kind: str = "payload") -> dict:
+    """Per controller and value: mean abs tracking error over seeds, and % change vs the nominal value."""
+    unit, nominal = SWEEPS[kind]
     out: dict = {}
     for ctl in sorted({r["controller"] for r in results}):
         rows = [r for r in results if r["controller"] == ctl and "abs_error_mean_mps" in r["metrics"]]
-        by_kg: dict[float, list[float]] = {}
+        by_value: dict[float, list[float]] = {}
         for r in rows:
-            by_kg.setdefault(r["sitl"]["payload_kg"], []).append(r["metrics"]["abs_error_mean_mps"])
-        kgs = sorted(by_kg)
-        means = [float(np.mean(by_kg[k])) for k in kgs]
-        base = means[0] if kgs and kgs[0] == 0.0 else None
-        out[ctl] = {"payload_kg": kgs, "abs_error_mean_mps": means,
-                    "std": [float(np.std(by_kg[k])) for k in kgs],
+            by_value.setdefault(sweep_value(r, kind), []).append(r["metrics"]["abs_error_mean_mps"])
+        values = sorted(by_value)
+        means = [float(np.mean(by_value[v])) for v in values]
+        base = means[values.index(nominal)] if nominal in values else None
+        out[ctl] = {"sweep": kind, "unit": unit, "values": values, "abs_error_mean_mps": means,
+                    "std": [float(np.std(by_value[v])) for v in values],
+                    "exit_codes": sorted({r["exit_code"] for r in results if r["controller"] == ctl}),
                     "pct_change": [100.0 * (m - base) / base if base else None for m in means]}
+        if kind == "payload":
+            out[ctl]["payload_kg"] = values  # the name the payload sweep always had
     return out
 
 
@@ -100,13 +164,15 @@ def plot_sweep(summary: dict, path: Path) -> None:
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(7, 4.5))
+    kind, unit = "payload", "kg"
     for ctl, s in summary.items():
+        kind, unit = s.get("sweep", "payload"), s.get("unit", "kg")
         pct = [p if p is not None else np.nan for p in s["pct_change"]]
-        ax.plot(s["payload_kg"], pct, "o-", label=f"{'A (PID)' if ctl == 'pid' else 'C (RM-ISMC)' if ctl == 'rmismc' else ctl}")
+        ax.plot(s["values"], pct, "o-", label=f"{'A (PID)' if ctl == 'pid' else 'C (RM-ISMC)' if ctl == 'rmismc' else ctl}")
     ax.axhline(0, color="k", lw=0.5)
-    ax.set_xlabel("payload (kg)")
-    ax.set_ylabel("change in mean |r - v| vs no payload (%)")
-    ax.set_title("Tracking-error change vs payload (SITL Monte Carlo)")
+    ax.set_xlabel(f"{kind} ({unit})")
+    ax.set_ylabel(f"change in mean |r - v| vs nominal {kind} (%)")
+    ax.set_title(f"Tracking-error change vs {kind} (SITL Monte Carlo)")
     ax.legend()
     fig.tight_layout()
     fig.savefig(path, dpi=100)

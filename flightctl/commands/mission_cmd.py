@@ -155,33 +155,48 @@ def mission_run(
         raise typer.Exit(int(summary["exit_code"]))
 
 
+# allowed ranges of each sweep's values (a typo must not fly a 200 kg payload)
+_SWEEP_RANGES = {"payload": (0.0, 20.0), "wind": (0.0, 15.0), "cg": (-0.1, 0.1), "model": (0.5, 1.5)}
+
+
 @mission_app.command("sweep")
 def mission_sweep(
-    mission: str = typer.Argument("payload", help="payload (the tracking mission over a payload range)"),
-    payload: str = typer.Option("0:6:0.5", help="payloads LO:HI:STEP or a list (kg)"),
-    seeds: int = typer.Option(2, help="seeds (gusts/noise) per payload"),
-    jobs: int = typer.Option(2, help="parallel SITL flights"),
+    kind: str = typer.Argument("payload", help="what varies: payload (kg), wind (mean, m/s), cg (lateral CG offset, "
+                               "m) or model (the controller designed on k_att times this)"),
+    values: Optional[str] = typer.Option(None, "--values", help="LO:HI:STEP or a comma list (default per kind)"),
+    payload: Optional[str] = typer.Option(None, help="the payload sweep's values (as --values)"),
+    seeds: int = typer.Option(2, help="seeds (gusts/noise) per value"),
+    jobs: int = typer.Option(2, help="parallel SITL flights (local process pool)"),
+    dask: Optional[str] = typer.Option(None, help="fly on a dask.distributed cluster instead, e.g. tcp://HOST:8786 "
+                                       "(each worker starts its own SITLs)"),
     gains: Optional[Path] = typer.Option(None, help="gains file or shipped name (default sitl_hexa960)"),
-    wind: Optional[str] = typer.Option("2,0.5", help="wind MEAN[,GUST] for every flight"),
+    wind: Optional[str] = typer.Option("2,0.5", help="wind MEAN[,GUST] for every flight (the wind sweep varies MEAN)"),
     out: Optional[Path] = typer.Option(None, help="output folder, new or empty (default runs/<time>-sweep)"),
     short: bool = typer.Option(False, "--short", help="a short tracking mission (for quick checks)"),
     as_json: bool = typer.Option(False, "--json", help="print the sweep's summary as JSON on stdout"),
 ) -> None:
-    """Monte Carlo: many SITL flights over payloads and seeds; plots the error change for A and C."""
-    from flightctl.campaigns import parse_range, plot_sweep, run_specs, sweep_specs, sweep_summary
+    """Monte Carlo: many SITL flights over a payload, wind, CG offset or model-error range and seeds."""
+    from flightctl.campaigns import SWEEPS, parse_range, plot_sweep, run_specs, sweep_specs, sweep_summary
 
-    if mission != "payload":
-        fail("only the payload sweep exists: flightctl mission sweep payload")
+    if kind not in SWEEPS:
+        fail(f"unknown sweep {kind!r} (choose from {', '.join(SWEEPS)})")
+    if payload is not None and values is not None:
+        fail("give --values or --payload, not both")
+    default = {"payload": "0:6:0.5", "wind": "0:6:2", "cg": "0:0.04:0.02", "model": "0.8:1.2:0.1"}[kind]
     try:
-        payloads = parse_range(payload)
+        points = parse_range(values or payload or default)
     except ValueError as exc:
         fail(str(exc))
     if not 1 <= seeds <= 100 or not 1 <= jobs <= 16:
         fail("--seeds must be in [1, 100] and --jobs in [1, 16]")
-    if any(not 0 <= p <= 20 for p in payloads):
-        fail("payloads must be in [0, 20] kg")
-    if 0.0 not in payloads:
-        payloads = [0.0, *payloads]
+    lo, hi = _SWEEP_RANGES[kind]
+    unit, nominal = SWEEPS[kind]
+    if any(not lo <= v <= hi for v in points):
+        fail(f"{kind} values must be in [{lo:g}, {hi:g}] {unit}")
+    if nominal not in points:
+        points = [nominal, *points]  # every change is measured against the nominal flight
+    if dask is not None and not dask.startswith(("tcp://", "tls://", "inproc://", "ucx://")):
+        fail(f"bad --dask {dask!r}: a scheduler address like tcp://HOST:8786")
     m = _load_mission("tracking")
     if short:
         from flightctl.mission import Mission
@@ -190,19 +205,23 @@ def mission_sweep(
     gains_path = _gains_path(gains, True)
     base = _sitl_spec(None, None, wind, None, 0)
     out = new_run_dir(out, "sweep")
-    specs = sweep_specs(m, gains_path, out, payloads, seeds, base)
+    specs = sweep_specs(m, gains_path, out, points, seeds, base, kind=kind)
+    where = f"on the Dask cluster at {dask}" if dask else f"{jobs} at a time"
     with _progress() as prog:
-        task = prog.add_task(f"{len(specs)} SITL flights, {jobs} at a time", total=len(specs))
-        results = run_specs(specs, jobs=jobs, on_done=lambda r: prog.advance(task))
-    summary = sweep_summary(results)
+        task = prog.add_task(f"{len(specs)} SITL flights, {where}", total=len(specs))
+        try:
+            results = run_specs(specs, jobs=jobs, on_done=lambda r: prog.advance(task), dask_address=dask)
+        except OSError as exc:  # no scheduler there
+            fail(f"--dask {dask}: {exc}")
+    summary = sweep_summary(results, kind)
     (out / "sweep.json").write_text(dumps(summary), encoding="utf-8")
     plot_sweep(summary, out / "sweep.png")
     for ctl, s in summary.items():
-        changes = ", ".join(f"{kg:g} kg {p:+.1f} %" for kg, p in zip(s["payload_kg"], s["pct_change"]) if p is not None)
+        changes = ", ".join(f"{v:g} {unit} {p:+.1f} %" for v, p in zip(s["values"], s["pct_change"]) if p is not None)
         console.print(f"{ctl}: {changes}")
     console.print(f"sweep: {out / 'sweep.json'}, plot {out / 'sweep.png'}")
     if as_json:
-        print_json({"out": str(out), "flights": len(results), "summary": summary})
+        print_json({"out": str(out), "flights": len(results), "sweep": kind, "summary": summary})
 
 
 def register(app: typer.Typer) -> None:
