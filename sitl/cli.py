@@ -7,6 +7,7 @@ Examples::
     sitl --instance 1 --payload-at 0       # second vehicle (sysid 2, ports +1), 10.82 kg
     sitl --wind 4 --wind-from 270 --gust 1 # the paper's 3-5 m/s gusts
     sitl --signing-key key.bin             # MAVLink 2 signing required (32- or 40-byte key)
+    sitl --lockstep --faults faults/bad-day.toml --fault-log faults.jsonl   # replay a bad day
 """
 
 from __future__ import annotations
@@ -82,6 +83,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--signing-key", metavar="FILE",
                    help="MAVLink 2 signing key (32 bytes, or PX4's 40-byte "
                         "mavlink-signing-key.bin): sign every frame, drop unsigned input")
+    p.add_argument("--faults", metavar="FILE",
+                   help="fault scenario (faults/*.toml): link, sensor and vehicle faults timed "
+                        "from the first switch to OFFBOARD; a bad file exits 2")
+    p.add_argument("--fault-log", metavar="FILE",
+                   help="write each fault's start and end as JSON lines (flushed at once)")
     p.add_argument("--quiet", action="store_true",
                    help="no exit summary (the 'SITL ready' start-up line is always printed)")
     return p
@@ -102,7 +108,7 @@ def options_from_args(args: argparse.Namespace) -> SitlOptions:
         wind_ned_mps=wind_from_speed_direction(args.wind, args.wind_from)
         if args.wind is not None else None,
         gust_sigma_mps=args.gust, params=dict(args.param), signing_key_file=args.signing_key,
-        quiet=args.quiet)
+        faults_file=args.faults, fault_log_file=args.fault_log, quiet=args.quiet)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -125,7 +131,9 @@ def main(argv: list[str] | None = None) -> int:
     d = server.drop_counters()
     if not args.quiet:
         try:
-            print(f"SITL stopped at t={server.t_s:.2f} s; counters {d}", flush=True)
+            faults = server.fault_counters()
+            print(f"SITL stopped at t={server.t_s:.2f} s; counters {d}"
+                  + (f"; link faults {faults}" if faults else ""), flush=True)
         except BrokenPipeError:       # stdout closed by the parent (e.g. `| head`)
             pass
     return 0

@@ -109,6 +109,8 @@ class CommandHandler:
     def _request_message(self, msg_id: int) -> int:
         if msg_id not in NAMES_BY_ID:
             return MAV.MAV_RESULT_UNSUPPORTED
+        if NAMES_BY_ID[msg_id] in self.telemetry.withheld:
+            return MAV.MAV_RESULT_TEMPORARILY_REJECTED       # a sensor fault: no valid data
         return MAV.MAV_RESULT_ACCEPTED      # sent right after the ACK by on_command
 
     # ------------------------------------------------------------------ parameters

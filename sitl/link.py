@@ -6,6 +6,8 @@ peer's address (PX4 SITL behaviour, so ``udpout`` clients work as well as ``udpi
 Each link has its own encoder (its own sequence numbers) and a parser per peer address.
 With a :class:`~sitl.signing.SigningConfig` the encoder signs every frame with the link's own
 link id and every parser (peers' and the throwaway one for unknown senders) requires the key.
+With a :class:`~sitl.link_faults.LinkFaults` in ``faults`` every datagram sent goes through
+the fault pipeline first (unless ``bypass_faults``: the lockstep clock, fault announcements).
 """
 
 from __future__ import annotations
@@ -43,6 +45,7 @@ class UdpLink:
         self.counters: Counter = Counter()
         self.last_rx_addr: tuple | None = None
         self._out = bytearray()
+        self.faults = None            # sitl.link_faults.LinkFaults (fault injection) or None
 
     def fileno(self) -> int:
         return self.sock.fileno()
@@ -54,7 +57,15 @@ class UdpLink:
                 dests.append(p)
         return dests
 
-    def send(self, data: bytes) -> None:
+    def send(self, data: bytes, bypass_faults: bool = False) -> None:
+        """Send one datagram to every destination (through the link faults, if any)."""
+        if self.faults is not None and not bypass_faults:
+            self.faults.down(data, None)
+            return
+        self.send_now(data)
+
+    def send_now(self, data: bytes) -> None:
+        """Send one datagram to every destination, past any link fault."""
         for addr in self.destinations():
             try:
                 self.sock.sendto(data, addr)
@@ -79,14 +90,21 @@ class UdpLink:
             self.send(bytes(self._out))
             self._out.clear()
 
-    def send_msg(self, msg) -> None:
+    def send_msg(self, msg, bypass_faults: bool = False) -> None:
         """Frame a pymavlink message with this link's sequence number and send it."""
-        self.send(codec.pack(self.mav, msg))
+        self.send(codec.pack(self.mav, msg), bypass_faults)
 
     def send_msg_to(self, msg, addr: tuple) -> None:
         self.send_to(codec.pack(self.mav, msg), addr)
 
     def send_to(self, data: bytes, addr: tuple) -> None:
+        """A reply to one address (through the link faults, if any)."""
+        if self.faults is not None:
+            self.faults.down(data, addr)
+            return
+        self.send_to_now(data, addr)
+
+    def send_to_now(self, data: bytes, addr: tuple) -> None:
         try:
             self.sock.sendto(data, addr)
         except OSError:
@@ -94,6 +112,10 @@ class UdpLink:
 
     def poll(self, max_datagrams: int = 256) -> list[tuple]:
         """Read what is waiting (non-blocking): list of (message, peer address)."""
+        return [(m, addr) for msgs, addr in self.poll_datagrams(max_datagrams) for m in msgs]
+
+    def poll_datagrams(self, max_datagrams: int = 256) -> list[tuple]:
+        """Read what is waiting (non-blocking): (messages, peer address) per datagram."""
         out = []
         for _ in range(max_datagrams):
             try:
@@ -103,20 +125,25 @@ class UdpLink:
             except OSError:          # e.g. ICMP port unreachable reported on Linux
                 self.counters["rx_errors"] += 1
                 continue
-            self.counters["rx_datagrams"] += 1
-            if len(data) > codec.MAX_DATAGRAM_BYTES:
-                self.counters["rx_oversize"] += 1
-                continue
-            parser = self._parser_for(addr)
-            msgs, rejects = codec.parse_datagram_counts(parser, data)
-            self.counters.update(rejects)
+            msgs = self.parse(data, addr)
             if msgs:
-                self.last_rx_addr = addr
-                self._learn(addr)
-            for m in msgs:
-                self.counters["rx_messages"] += 1
-                out.append((m, addr))
+                out.append((msgs, addr))
         return out
+
+    def parse(self, data: bytes, addr: tuple) -> list:
+        """One received datagram -> its valid messages (rejects counted, peer learned)."""
+        self.counters["rx_datagrams"] += 1
+        if len(data) > codec.MAX_DATAGRAM_BYTES:
+            self.counters["rx_oversize"] += 1
+            return []
+        parser = self._parser_for(addr)
+        msgs, rejects = codec.parse_datagram_counts(parser, data)
+        self.counters.update(rejects)
+        if msgs:
+            self.last_rx_addr = addr
+            self._learn(addr)
+        self.counters["rx_messages"] += len(msgs)
+        return msgs
 
     def _parser_for(self, addr: tuple):
         p = self.peers.get(addr)

@@ -132,6 +132,17 @@ class MotorBank:
         self.alpha = 1.0 - math.exp(-dt_s / tau_s)
         self.speed_radps = [0.0] * 6
         self.thrust_n = [0.0] * 6
+        # per-rotor thrust multipliers (a failed or damaged motor); None: all healthy
+        self.thrust_scale: tuple | None = None
+
+    def set_thrust_scale(self, scale: tuple | None) -> None:
+        """Rotor i gives only scale[i] of its thrust (and drag torque); None: all healthy.
+
+        The mixer is not told (PX4 without motor-failure detection): the attitude and
+        position loops see the lost thrust only through the vehicle's motion."""
+        if scale is not None and all(k == 1.0 for k in scale):
+            scale = None
+        self.thrust_scale = None if scale is None else tuple(float(k) for k in scale)
 
     def reset(self) -> None:
         self.speed_radps = [0.0] * 6
@@ -166,6 +177,9 @@ class MotorBank:
         sp[:] = (w0, w1, w2, w3, w4, w5)
         t0, t1, t2, t3, t4, t5 = (k * w0 * w0, k * w1 * w1, k * w2 * w2, k * w3 * w3,
                                   k * w4 * w4, k * w5 * w5)
+        if self.thrust_scale is not None:
+            s0, s1, s2, s3, s4, s5 = self.thrust_scale
+            t0, t1, t2, t3, t4, t5 = s0 * t0, s1 * t1, s2 * t2, s3 * t3, s4 * t4, s5 * t5
         th[:] = (t0, t1, t2, t3, t4, t5)
         (x0, y0, z0), (x1, y1, z1), (x2, y2, z2), (x3, y3, z3), (x4, y4, z4), (x5, y5, z5) = \
             self._arms
@@ -184,7 +198,7 @@ class MotorBank:
             w_cmd = wmax * math.sqrt(u) if u > 0.0 else 0.0
             w = sp[i] + a * (w_cmd - sp[i])
             sp[i] = w
-            th[i] = k * w * w
+            th[i] = k * w * w * (1.0 if self.thrust_scale is None else self.thrust_scale[i])
         return list(th)
 
     def mean_speed_fraction(self) -> float:

@@ -41,6 +41,8 @@ class SitlOptions:
     payload_mass_kg: float | None = None    # payload mass; inertia scales with it
     params: dict = field(default_factory=dict)
     signing_key_file: str | None = None     # 32/40-byte key file: sign and require signing
+    faults_file: str | None = None          # fault scenario (faults/*.toml; sitl/scenario.py)
+    fault_log_file: str | None = None       # JSON lines: each fault's start and end
     quiet: bool = False
     announce: bool = True                   # print the "SITL ready" line
 

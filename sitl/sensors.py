@@ -88,6 +88,24 @@ class AttitudeEstimate:
         self.q_err = quat.IDENTITY
         self._t_next = 0.0
         self.q = quat.IDENTITY
+        # fault injection (sitl/faults.py): a fixed roll/pitch bias and extra white noise
+        self.fault_bias_rad = (0.0, 0.0)
+        self.fault_noise_rad = 0.0
+        self.fault_noise: NoiseSource | None = None
+        self._fault_active = False
+        self._q_bias = quat.IDENTITY
+
+    def set_fault(self, bias_rad: tuple = (0.0, 0.0), noise_rad: float = 0.0,
+                  noise: NoiseSource | None = None) -> None:
+        """Estimate error on top of the Gauss-Markov one: roll/pitch ``bias_rad`` and white
+        noise of std ``noise_rad`` per axis (roll, pitch), drawn from ``noise`` every update."""
+        self.fault_bias_rad = (float(bias_rad[0]), float(bias_rad[1]))
+        self.fault_noise_rad = float(noise_rad)
+        if noise is not None:
+            self.fault_noise = noise
+        self._q_bias = quat.from_euler(self.fault_bias_rad[0], self.fault_bias_rad[1], 0.0)
+        self._fault_active = (self.fault_bias_rad != (0.0, 0.0)
+                              or (self.fault_noise_rad > 0.0 and self.fault_noise is not None))
 
     def update(self, t_s: float, q_true: tuple) -> tuple:
         if self.sigma > 0.0 and t_s >= self._t_next:
@@ -98,7 +116,17 @@ class AttitudeEstimate:
                 e[i] = self.a * e[i] + self.b * n()
             self.q_err = quat.from_euler(e[0], e[1], e[2])
         self.q = quat.mul(q_true, self.q_err) if self.sigma > 0.0 else q_true
+        if self._fault_active:
+            self.q = quat.mul(self.q, self._fault_q())
         return self.q
+
+    def _fault_q(self) -> tuple:
+        a = self.fault_noise_rad
+        if a > 0.0 and self.fault_noise is not None:
+            n0, n1 = self.fault_noise.normals(2)
+            return quat.from_euler(self.fault_bias_rad[0] + a * n0,
+                                   self.fault_bias_rad[1] + a * n1, 0.0)
+        return self._q_bias
 
 
 class Rtk:
@@ -119,6 +147,26 @@ class Rtk:
         self._true_pos_then = zero
         self._true_vel_then = zero
         self.new_sample = False
+        # fault injection: offsets added to the delivered solution (an RTK jump)
+        self.offset_pos_m = zero
+        self.offset_vel_mps = zero
+        self._raw_pos = zero
+        self._raw_vel = zero
+
+    def set_offset(self, pos_m: tuple, vel_mps: tuple) -> None:
+        """Add these offsets to the delivered solution from now on (the current one included):
+        the MAVLink position messages and the onboard delay-compensated estimate both move."""
+        self.offset_pos_m = tuple(float(x) for x in pos_m)
+        self.offset_vel_mps = tuple(float(x) for x in vel_mps)
+        self._apply_offset()
+
+    def _apply_offset(self) -> None:
+        op, ov, p, v = self.offset_pos_m, self.offset_vel_mps, self._raw_pos, self._raw_vel
+        if op == (0.0, 0.0, 0.0) and ov == (0.0, 0.0, 0.0):
+            self.pos_ned_m, self.vel_ned_mps = p, v       # no fault: the solution untouched
+            return
+        self.pos_ned_m = (p[0] + op[0], p[1] + op[1], p[2] + op[2])
+        self.vel_ned_mps = (v[0] + ov[0], v[1] + ov[1], v[2] + ov[2])
 
     def update(self, t_s: float, pos_true: list, vel_true: list) -> None:
         """Take a sample when due; deliver the newest sample older than the latency."""
@@ -136,9 +184,11 @@ class Rtk:
             self._queue.append((t_s, meas_p, meas_v, tp, tv))
         q = self._queue
         while q and q[0][0] <= t_s - self.latency_s + 1e-9:
-            (self.sample_time_s, self.pos_ned_m, self.vel_ned_mps,
+            (self.sample_time_s, self._raw_pos, self._raw_vel,
              self._true_pos_then, self._true_vel_then) = q.popleft()
             self.new_sample = True
+        if self.new_sample:
+            self._apply_offset()
 
     def compensated(self, pos_true: list, vel_true: list) -> tuple[tuple, tuple]:
         """Delay-compensated position (m) and velocity (m/s) estimate in NED."""

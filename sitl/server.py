@@ -23,8 +23,11 @@ from . import codec
 from .codec import MAV
 from .commander import Autopilot, mode_of_main_sub
 from .commands import CommandHandler
+from .faults import FaultInjector
 from .link import UdpLink, wait_readable
+from .link_faults import LinkFaults
 from .options import SitlOptions, build_autopilot
+from .scenario import FaultFileError, Scenario, load_scenario
 from .signing import SigningConfig
 from .telemetry import (GCS_RATES_HZ, MSG_IDS, NAMES_BY_ID, ONBOARD_RATES_HZ,  # noqa: F401
                         SENSOR_BITS, StreamScheduler, TelemetryEncoder)
@@ -59,10 +62,18 @@ class SitlServer:
 
     def __init__(self, opts: SitlOptions, autopilot: Autopilot | None = None):
         self.opts = opts
-        # the key first: a bad key file must fail before any port is bound
+        # the key and the fault file first: a bad file must fail before any port is bound
         self.signing = (SigningConfig.from_file(opts.signing_key_file)
                         if opts.signing_key_file else None)
+        self.scenario = load_scenario(opts.faults_file) if opts.faults_file else None
         self.ap = autopilot or build_autopilot(opts)
+        fault_log = None
+        if opts.fault_log_file:
+            try:
+                fault_log = open(opts.fault_log_file, "w", encoding="utf-8")
+            except OSError as e:
+                raise FaultFileError(f"{opts.fault_log_file}: cannot write the fault log: "
+                                     f"{e.strerror}") from None
         self.v = self.ap.vehicle
         self.system_id = opts.instance + 1
         ports = opts.ports()
@@ -85,6 +96,10 @@ class SitlServer:
         self.counters: Counter = Counter()
         self.commands = CommandHandler(self.ap, self.telemetry, self.scheduler, self.counters,
                                        self._statustext)
+        self.faults: FaultInjector | None = None
+        self.link_faults: LinkFaults | None = None
+        if self.scenario is not None or fault_log is not None:
+            self._setup_faults(fault_log)
         self.stop_event = threading.Event()
         self.ready_event = threading.Event()
         self._msg_cursor = 0
@@ -114,6 +129,45 @@ class SitlServer:
     def close(self) -> None:
         for link in self.links:
             link.close()
+        if self.faults is not None:
+            self.faults.close()
+
+    def fault_counters(self) -> dict[str, int]:
+        """What the link faults did, e.g. down_loss_dropped, up_latency_delayed."""
+        return dict(self.link_faults.counters) if self.link_faults is not None else {}
+
+    def _faults_banner(self) -> str:
+        sc = self.scenario
+        return f", faults {sc.name!r} ({len(sc.faults)})" if sc is not None else ""
+
+    def _setup_faults(self, fault_log) -> None:
+        """Fault injection (sitl/faults.py); link faults only on the offboard link."""
+        scenario = self.scenario
+        if scenario is not None and any(f.is_link for f in scenario.faults):
+            off = self.offboard
+
+            def send_down(data: bytes, addr: tuple | None) -> None:
+                if addr is None:
+                    off.send_now(data)
+                else:
+                    off.send_to_now(data, addr)
+
+            def deliver_up(msgs: list, addr: tuple) -> None:
+                for m in msgs:
+                    self._dispatch(off, m, addr, paced=False)
+
+            def inject_up(data: bytes) -> None:      # garbage toward the vehicle
+                addr = off.last_rx_addr or ("0.0.0.0", 0)
+                deliver_up(off.parse(data, addr), addr)
+
+            self.link_faults = LinkFaults(self.opts.seed, lambda: self.v.t_s, send_down,
+                                          deliver_up, inject_up)
+            off.faults = self.link_faults
+        if scenario is None:                      # a fault log alone: it stays empty
+            scenario = Scenario("none", "", ())
+        self.faults = FaultInjector(scenario, self.ap, self.telemetry, self.opts.seed,
+                                    lambda sev, text: self._statustext(sev, text, True),
+                                    self._boot_ms, self.link_faults, fault_log)
 
     @property
     def t_s(self) -> float:
@@ -145,7 +199,8 @@ class SitlServer:
                   f"{self.gcs.local_port if self.gcs else '-'} -> {p['gcs_remote']}, "
                   f"speed {'max' if math.isinf(speed) else speed}, "
                   f"lockstep {'on' if o.lockstep else 'off'}"
-                  f"{', signing required' if self.signing else ''}", flush=True)
+                  f"{', signing required' if self.signing else ''}"
+                  f"{self._faults_banner()}", flush=True)
         wait_started = time.monotonic()
         starting = False
         if o.lockstep:
@@ -209,9 +264,12 @@ class SitlServer:
     def _advance(self, duration_s: float) -> None:
         """Step the autopilot for duration_s of simulated time, emitting streams on time."""
         ap = self.ap
+        faults = self.faults
         n = int(round(duration_s / self.v.dt_s))
         for _ in range(n):
             ap.step()
+            if faults is not None:
+                faults.tick(self.v.t_s)
             if self.v.t_s + 1e-9 >= self.scheduler.next_due_s:
                 self._emit_due()
         self._flush_statustext()
@@ -221,20 +279,33 @@ class SitlServer:
         """Lockstep batch terminator: SYSTEM_TIME with time_boot_ms = the step's end."""
         self._batch_ms = self._boot_ms()
         for link in self.links:
+            # the lockstep clock, never delayed or dropped by a link fault (sitl/link_faults.py)
             if with_heartbeat:         # waiting at t = 0: let a late client discover us
-                link.send(self.encode(link.mav, "HEARTBEAT"))
-            link.send_msg(link.mav.system_time_encode(0, self._boot_ms()))
+                link.send(self.encode(link.mav, "HEARTBEAT"), bypass_faults=True)
+            link.send_msg(link.mav.system_time_encode(0, self._boot_ms()), bypass_faults=True)
 
     def _service(self) -> None:
         for link in self.links:
-            for msg, addr in link.poll():
-                try:
-                    self._handle(link, msg, addr)
-                except Exception as e:          # never let input crash the simulation
-                    self.counters["rx_handler_error"] += 1
-                    self.last_handler_error = f"{msg.get_type()}: {e!r}"
-                    if not self.opts.quiet:
-                        print(f"SITL: handler error on {msg.get_type()}: {e!r}", file=sys.stderr)
+            if link.faults is None:
+                for msg, addr in link.poll():
+                    self._dispatch(link, msg, addr)
+                continue
+            for msgs, addr in link.poll_datagrams():
+                # lockstep pacing on arrival, then the datagram's contents through the faults
+                for m in msgs:
+                    self._pace_on_arrival(m)
+                link.faults.up(msgs, addr)
+        if self.faults is not None:
+            self.faults.tick(self.v.t_s)        # a switch to OFFBOARD starts the clock
+
+    def _dispatch(self, link: UdpLink, msg, addr: tuple, paced: bool = True) -> None:
+        try:
+            self._handle(link, msg, addr, paced)
+        except Exception as e:          # never let input crash the simulation
+            self.counters["rx_handler_error"] += 1
+            self.last_handler_error = f"{msg.get_type()}: {e!r}"
+            if not self.opts.quiet:
+                print(f"SITL: handler error on {msg.get_type()}: {e!r}", file=sys.stderr)
 
     # ------------------------------------------------------------------ telemetry
     def _boot_ms(self) -> int:
@@ -264,9 +335,10 @@ class SitlServer:
             del msgs[:self._msg_cursor]
             self._msg_cursor = 0
 
-    def _statustext(self, severity: int, text: str) -> None:
+    def _statustext(self, severity: int, text: str, bypass_faults: bool = False) -> None:
         for link in self.links:
-            link.send_msg(link.mav.statustext_encode(severity, text.encode()[:50]))
+            link.send_msg(link.mav.statustext_encode(severity, text.encode()[:50]),
+                          bypass_faults)
 
     def _report_drops(self) -> None:
         """STATUSTEXT with the drop counters when they change (at most once per sim second)."""
@@ -281,7 +353,7 @@ class SitlServer:
             self._statustext(MAV.MAV_SEVERITY_WARNING, f"rx drop {short}"[:50])
 
     # ------------------------------------------------------------------ input
-    def _handle(self, link: UdpLink, msg, addr: tuple) -> None:
+    def _handle(self, link: UdpLink, msg, addr: tuple, paced: bool = True) -> None:
         t = msg.get_type()
         if t == "HEARTBEAT":
             # a GCS or a companion (on a vehicle, the companion shares our system id: component 191)
@@ -296,10 +368,10 @@ class SitlServer:
                 return
         if t == "SET_ATTITUDE_TARGET":
             self._on_setpoint(msg, lambda: codec.decode_attitude_target(
-                msg, self.v.q_sp, self.v.thrust_sp_norm))
+                msg, self.v.q_sp, self.v.thrust_sp_norm), paced)
         elif t == "SET_POSITION_TARGET_LOCAL_NED":
             self._on_setpoint(msg, lambda: codec.decode_position_target(
-                msg, self.v.euler_est_rad[2]))
+                msg, self.v.euler_est_rad[2]), paced)
         elif t in ("COMMAND_LONG", "COMMAND_INT"):
             self.commands.on_command(link, msg, addr)
         elif t == "PARAM_REQUEST_LIST":
@@ -318,17 +390,38 @@ class SitlServer:
         else:
             self.counters["rx_ignored"] += 1
 
-    def _on_setpoint(self, msg, decode) -> None:
+    def _on_setpoint(self, msg, decode, paced: bool = True) -> None:
         try:
             sp = decode()
         except codec.SetpointError as e:
             self.counters[e.counter] += 1
             return
         self.ap.offboard_setpoint(sp)
+        if paced:
+            self._release_step(msg)
+
+    def _release_step(self, msg) -> None:
         if self._is_stale_reply(msg.time_boot_ms):
             self.counters["lockstep_stale"] += 1     # a 2nd reply to an earlier batch
         else:
             self._sp_since_step = True
+
+    def _pace_on_arrival(self, msg) -> None:
+        """With link faults: a valid setpoint releases its lockstep step when it arrives,
+        whatever the faults then do with it (sitl/link_faults.py)."""
+        t = msg.get_type()
+        if t not in ("SET_ATTITUDE_TARGET", "SET_POSITION_TARGET_LOCAL_NED"):
+            return
+        if not codec.target_matches(msg, self.system_id, COMPONENT_ID):
+            return
+        try:
+            if t == "SET_ATTITUDE_TARGET":
+                codec.decode_attitude_target(msg, self.v.q_sp, self.v.thrust_sp_norm)
+            else:
+                codec.decode_position_target(msg, self.v.euler_est_rad[2])
+        except (codec.SetpointError, TypeError, ValueError):
+            return
+        self._release_step(msg)
 
     def _is_stale_reply(self, stamp_ms: int) -> bool:
         """Lockstep: a setpoint stamped with an earlier batch's time does not release a step.

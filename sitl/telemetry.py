@@ -51,6 +51,7 @@ MSG_IDS["AUTOPILOT_VERSION"] = MAV.MAVLINK_MSG_ID_AUTOPILOT_VERSION
 NAMES_BY_ID = {v: k for k, v in MSG_IDS.items()}
 
 _ZERO_Q = (0.0, 0.0, 0.0, 0.0)
+_UINT16_UNKNOWN = 65535
 
 
 class Stream:
@@ -126,18 +127,30 @@ def _i16(v: float) -> int:
 
 
 class TelemetryEncoder:
-    """Telemetry messages from the autopilot's current state."""
+    """Telemetry messages from the autopilot's current state.
+
+    ``withheld``: names that are not sent at all, on any link, also not on request (a sensor
+    fault: the estimate is invalid). ``gps_frozen``: while set, GPS_RAW_INT reports this
+    (sample time, position, fix type) with no satellites and unknown accuracy instead of the
+    live RTK solution (an RTK dropout: the receiver has no new fix).
+    """
 
     def __init__(self, ap: Autopilot, system_id: int):
         self.ap = ap
         self.v = ap.vehicle
         self.system_id = system_id
+        self.withheld: frozenset[str] = frozenset()
+        self.gps_frozen: tuple | None = None
 
     def boot_ms(self) -> int:
         return int(self.v.t_s * 1000.0 + 1e-6)
 
     def encode(self, mav, name: str) -> bytes | None:
-        """Encode one telemetry message from the current simulated state (advances seq)."""
+        """Encode one telemetry message from the current simulated state (advances seq).
+
+        None for a message that is withheld or that the SITL does not produce."""
+        if name in self.withheld:
+            return None
         m = self.message(mav, name)
         if m is None or isinstance(m, bytes):
             return m
@@ -238,6 +251,15 @@ class TelemetryEncoder:
     def _gps_raw_int(self, mav):
         v = self.v
         s = v.cfg.sensors
+        if self.gps_frozen is not None:
+            # no new fix: the last solution's time and position, fix type as the fault says,
+            # accuracy and velocity unknown (UINT16_MAX), no satellites
+            sample_s, p, fix_type = self.gps_frozen
+            lat, lon, alt = ned_to_geodetic(p, s.home_lat_deg, s.home_lon_deg, s.home_alt_m)
+            return mav.gps_raw_int_encode(
+                int(sample_s * 1e6), fix_type, int(lat * 1e7), int(lon * 1e7), int(alt * 1000),
+                _UINT16_UNKNOWN, _UINT16_UNKNOWN, _UINT16_UNKNOWN, _UINT16_UNKNOWN, 0,
+                int(alt * 1000), 0, 0, 0, 0)
         p, vel = v.rtk.pos_ned_m, v.rtk.vel_ned_mps
         lat, lon, alt = ned_to_geodetic(p, s.home_lat_deg, s.home_lon_deg, s.home_alt_m)
         gs = math.hypot(vel[0], vel[1])

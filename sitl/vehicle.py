@@ -87,6 +87,8 @@ class Vehicle:
         self.step_count = 0
         self.t_s = 0.0
         self.payload_attached = False
+        self.extra_mass_kg = 0.0                  # picked up in flight (fault injection)
+        self.extra_inertia_kg_m2 = (0.0, 0.0, 0.0)
         self._payload_time_s = cfg.payload.attach_time_s if cfg.payload.mass_kg > 0 else -1.0
         if self._payload_time_s == 0.0:
             self.attach_payload()
@@ -125,10 +127,31 @@ class Vehicle:
         """Add the configured payload mass and inertia (a step change, as in the paper)."""
         if self.payload_attached:
             return
-        p, b = self.cfg.payload, self.cfg.body
-        inertia = tuple(i + di for i, di in zip(b.inertia_kg_m2, p.inertia_kg_m2))
-        self.body.set_mass_properties(b.mass_kg + p.mass_kg, inertia)
         self.payload_attached = True
+        self._update_mass_properties()
+
+    def detach_payload(self) -> None:
+        """The payload falls off: back to the empty vehicle (plus anything picked up)."""
+        if not self.payload_attached:
+            return
+        self.payload_attached = False
+        self._payload_time_s = -1.0              # a scheduled attach does not bring it back
+        self._update_mass_properties()
+
+    def set_extra_mass(self, mass_kg: float, inertia_kg_m2: tuple) -> None:
+        """Mass and inertia (about the CG) carried besides the body and the file's payload."""
+        self.extra_mass_kg = float(mass_kg)
+        self.extra_inertia_kg_m2 = tuple(float(i) for i in inertia_kg_m2)
+        self._update_mass_properties()
+
+    def _update_mass_properties(self) -> None:
+        p, b = self.cfg.payload, self.cfg.body
+        mass = b.mass_kg + self.extra_mass_kg
+        inertia = [i + di for i, di in zip(b.inertia_kg_m2, self.extra_inertia_kg_m2)]
+        if self.payload_attached:
+            mass += p.mass_kg
+            inertia = [i + di for i, di in zip(inertia, p.inertia_kg_m2)]
+        self.body.set_mass_properties(mass, tuple(inertia))
 
     # ------------------------------------------------------------------ commands
     def arm(self) -> None:

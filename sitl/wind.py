@@ -23,11 +23,9 @@ class WindModel:
     def __init__(self, cfg: WindCfg, noise: NoiseSource, update_hz: float = 50.0):
         self.steady = tuple(cfg.steady_ned_mps)
         self.sigma = (cfg.gust_sigma_mps, cfg.gust_sigma_mps, 0.5 * cfg.gust_sigma_mps)
-        v_mean = max(math.sqrt(sum(c * c for c in self.steady)), 1.0)
-        lengths = (cfg.gust_length_m, cfg.gust_length_m, 0.5 * cfg.gust_length_m)
+        self.lengths = (cfg.gust_length_m, cfg.gust_length_m, 0.5 * cfg.gust_length_m)
         self.dt = 1.0 / update_hz
-        self.a = tuple(math.exp(-self.dt * v_mean / L) for L in lengths)
-        self.b = tuple(s * math.sqrt(1.0 - a * a) for s, a in zip(self.sigma, self.a))
+        self._set_time_constants()
         self.noise = noise
         self.gust = [0.0, 0.0, 0.0]
         self._t_next = 0.0
@@ -36,6 +34,18 @@ class WindModel:
         if self.enabled_gusts:       # start from the stationary distribution, not from calm
             self.gust = [s * noise.normal() for s in self.sigma]
             self._compose()
+
+    def _set_time_constants(self) -> None:
+        v_mean = max(math.sqrt(sum(c * c for c in self.steady)), 1.0)
+        self.a = tuple(math.exp(-self.dt * v_mean / L) for L in self.lengths)
+        self.b = tuple(s * math.sqrt(1.0 - a * a) for s, a in zip(self.sigma, self.a))
+
+    def set_steady(self, steady_ned_mps: tuple) -> None:
+        """Step the steady wind (a gust front); the gusts go on, with tau = L / V of the new
+        mean speed."""
+        self.steady = tuple(float(c) for c in steady_ned_mps)
+        self._set_time_constants()
+        self._compose()
 
     def _compose(self) -> None:
         s, g = self.steady, self.gust
