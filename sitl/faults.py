@@ -18,8 +18,10 @@ amplitudes add in quadrature, motor fractions multiply):
 
 * link kinds: :mod:`sitl.link_faults` on the offboard link;
 * ``rtk_dropout``: LOCAL_POSITION_NED and GLOBAL_POSITION_INT withheld (also on request);
-  GPS_RAW_INT still sent but with no new fix: ``fix_type`` from the fault (default 1, NO_FIX),
-  0 satellites, accuracies and velocity unknown (UINT16_MAX), time and position frozen at the
+  GPS_RAW_INT (normally the delayed RTK solution) still sent: with ``gps_fix_type`` >= 2
+  (default 3) a standalone fix, current but noisier (``gps_pos_noise_m``,
+  ``gps_vel_noise_mps``, 9 satellites, accuracies to match); with 0 or 1 no fix: 0
+  satellites, accuracies and velocity unknown (UINT16_MAX), time and position frozen at the
   last solution before the dropout. ATTITUDE and everything else continue. The onboard
   estimate keeps dead-reckoning (ideal IMU propagation), so the SITL's own position hold does
   not degrade; ALTITUDE (a barometer stand-in) continues;
@@ -48,7 +50,7 @@ from .sensors import NoiseSource
 from .telemetry import TelemetryEncoder
 from .wind import wind_from_speed_direction
 
-SENSOR_RNG_TAG = 0x5E45       # vibration noise: [seed, SENSOR_RNG_TAG, 0]
+SENSOR_RNG_TAG = 0x5E45       # vibration noise [seed, tag, 0], standalone GPS noise [.., 1]
 RTK_MESSAGES = frozenset({"LOCAL_POSITION_NED", "GLOBAL_POSITION_INT"})
 
 
@@ -72,6 +74,7 @@ class FaultInjector:
         self._queue: list[tuple] = []
         self._next_s = math.inf
         self._vib_noise = NoiseSource(fault_rng(seed, 0, SENSOR_RNG_TAG))
+        self._gps_noise = NoiseSource(fault_rng(seed, 1, SENSOR_RNG_TAG))
         self._undo: dict[int, object] = {}       # per fault: what its end restores
 
     # ------------------------------------------------------------------ timing
@@ -130,14 +133,18 @@ class FaultInjector:
             if self.link is not None:
                 (self.link.start if starting else self.link.end)(fault)
         elif kind == "rtk_dropout":
+            tm = self.telemetry
             drops = self._active("rtk_dropout")
-            if drops and self.telemetry.gps_frozen is None:
-                r = v.rtk
-                self.telemetry.gps_frozen = (r.sample_time_s, r.pos_ned_m,
-                                             drops[0]["gps_fix_type"])
-            elif not drops:
-                self.telemetry.gps_frozen = None
-            self.telemetry.withheld = RTK_MESSAGES if drops else frozenset()
+            tm.withheld = RTK_MESSAGES if drops else frozenset()
+            if not drops:
+                tm.gps_frozen = tm.gps_standalone = None
+            elif starting and fault is drops[0]:       # the first of overlapping dropouts rules
+                if fault["gps_fix_type"] >= 2:          # a standalone fix survives
+                    tm.gps_standalone = (fault["gps_fix_type"], fault["gps_pos_noise_m"],
+                                         fault["gps_vel_noise_mps"], self._gps_noise)
+                else:                                   # no fix at all: the last one, frozen
+                    r = v.rtk
+                    tm.gps_frozen = (r.sample_time_s, r.pos_ned_m, fault["gps_fix_type"])
         elif kind == "rtk_jump":
             jumps = self._active("rtk_jump")
             v.rtk.set_offset(

@@ -68,7 +68,11 @@ FIELDS: dict[str, dict[str, _Spec]] = {
     "garbage": {"rate_hz": _Spec(float, 0.0, 1000.0, lo_open=True),
                 "max_bytes": _Spec(int, 1, 2048),
                 "direction": _Spec(str, default="down", choices=DIRECTIONS)},
-    "rtk_dropout": {"gps_fix_type": _Spec(int, 0, 8, default=1)},     # 1: GPS_FIX_TYPE_NO_FIX
+    # GPS_RAW_INT meanwhile: fix_type >= 2 a standalone fix (default 3, 3D) with this noise,
+    # 0 / 1 no fix at all (frozen)
+    "rtk_dropout": {"gps_fix_type": _Spec(int, 0, 8, default=3),
+                    "gps_pos_noise_m": _Spec(float, 0.0, 50.0, default=1.0),
+                    "gps_vel_noise_mps": _Spec(float, 0.0, 5.0, default=0.1)},
     "rtk_jump": {"north_m": _Spec(float, -1000.0, 1000.0, default=0.0),
                  "east_m": _Spec(float, -1000.0, 1000.0, default=0.0),
                  "down_m": _Spec(float, -1000.0, 1000.0, default=0.0),

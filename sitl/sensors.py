@@ -153,6 +153,15 @@ class Rtk:
         self._raw_pos = zero
         self._raw_vel = zero
 
+    @property
+    def true_pos_then_m(self) -> tuple:
+        """The true position at the delivered sample's time (what a perfect receiver saw)."""
+        return self._true_pos_then
+
+    @property
+    def true_vel_then_mps(self) -> tuple:
+        return self._true_vel_then
+
     def set_offset(self, pos_m: tuple, vel_mps: tuple) -> None:
         """Add these offsets to the delivered solution from now on (the current one included):
         the MAVLink position messages and the onboard delay-compensated estimate both move."""

@@ -132,7 +132,10 @@ class TelemetryEncoder:
     ``withheld``: names that are not sent at all, on any link, also not on request (a sensor
     fault: the estimate is invalid). ``gps_frozen``: while set, GPS_RAW_INT reports this
     (sample time, position, fix type) with no satellites and unknown accuracy instead of the
-    live RTK solution (an RTK dropout: the receiver has no new fix).
+    live RTK solution (an RTK dropout with no fix at all). ``gps_standalone``: while set,
+    (fix type, position noise m, velocity noise m/s, NoiseSource): GPS_RAW_INT reports a
+    standalone fix instead of the RTK one: the truth at each RTK sample's time plus white
+    noise (one draw per sample, so every link sees the same fix).
     """
 
     def __init__(self, ap: Autopilot, system_id: int):
@@ -141,6 +144,8 @@ class TelemetryEncoder:
         self.system_id = system_id
         self.withheld: frozenset[str] = frozenset()
         self.gps_frozen: tuple | None = None
+        self.gps_standalone: tuple | None = None
+        self._standalone_sample: tuple = (None, None)
 
     def boot_ms(self) -> int:
         return int(self.v.t_s * 1000.0 + 1e-6)
@@ -260,6 +265,8 @@ class TelemetryEncoder:
                 int(sample_s * 1e6), fix_type, int(lat * 1e7), int(lon * 1e7), int(alt * 1000),
                 _UINT16_UNKNOWN, _UINT16_UNKNOWN, _UINT16_UNKNOWN, _UINT16_UNKNOWN, 0,
                 int(alt * 1000), 0, 0, 0, 0)
+        if self.gps_standalone is not None:
+            return self._gps_standalone(mav)
         p, vel = v.rtk.pos_ned_m, v.rtk.vel_ned_mps
         lat, lon, alt = ned_to_geodetic(p, s.home_lat_deg, s.home_lon_deg, s.home_alt_m)
         gs = math.hypot(vel[0], vel[1])
@@ -270,3 +277,27 @@ class TelemetryEncoder:
             int(alt * 1000), eph, eph, int(gs * 100), int(cog * 100) % 36000,
             s.gps_satellites, int(alt * 1000), int(s.rtk_pos_noise_m * 1000),
             int(s.rtk_pos_noise_m * 1000), int(s.rtk_vel_noise_mps * 1000), 0)
+
+    def _gps_standalone(self, mav):
+        """A standalone (non-RTK) fix: current, with metre-level position noise."""
+        v = self.v
+        s = v.cfg.sensors
+        fix_type, sp, sv, noise = self.gps_standalone
+        r = v.rtk
+        t_sample, fix = self._standalone_sample
+        if t_sample != r.sample_time_s:
+            tp, tv = r.true_pos_then_m, r.true_vel_then_mps
+            n = noise.normals(6)
+            fix = ((tp[0] + sp * n[0], tp[1] + sp * n[1], tp[2] + 1.5 * sp * n[2]),
+                   (tv[0] + sv * n[3], tv[1] + sv * n[4], tv[2] + sv * n[5]))
+            self._standalone_sample = (r.sample_time_s, fix)
+        p, vel = fix
+        lat, lon, alt = ned_to_geodetic(p, s.home_lat_deg, s.home_lon_deg, s.home_alt_m)
+        gs = math.hypot(vel[0], vel[1])
+        cog = (math.degrees(math.atan2(vel[1], vel[0])) % 360.0) if gs > 0.2 else 0.0
+        eph = max(1, min(65534, int(sp * 100)))
+        return mav.gps_raw_int_encode(
+            int(r.sample_time_s * 1e6), fix_type, int(lat * 1e7), int(lon * 1e7),
+            int(alt * 1000), eph, min(65534, int(1.5 * eph)), int(gs * 100),
+            int(cog * 100) % 36000, 9, int(alt * 1000), int(sp * 1000), int(1.5 * sp * 1000),
+            int(sv * 1000), 0)

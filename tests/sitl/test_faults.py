@@ -389,9 +389,15 @@ def test_cut_silences_both_ways_and_the_clock_keeps_going(faulty):
 
 
 # ------------------------------------------------------------------------------ sensor faults
-def test_rtk_dropout_withholds_position_for_exactly_the_duration(faulty):
+@pytest.mark.parametrize("gps_fix_type", [3, 1])
+def test_rtk_dropout_withholds_position_for_exactly_the_duration(faulty, gps_fix_type):
+    """2 s without LOCAL_POSITION_NED / GLOBAL_POSITION_INT (also on request) while ATTITUDE
+    goes on. GPS_RAW_INT goes on too: by default (fix type 3) with a standalone fix, current
+    but noisier (what flightctl's ride-through takes its velocity from); with fix type 1
+    with no fix: frozen, velocity unknown."""
     start, dur = 1.0, 2.0
-    sitl, c, _ = faulty([{"kind": "rtk_dropout", "start_s": start, "duration_s": dur}])
+    sitl, c, _ = faulty([{"kind": "rtk_dropout", "start_s": start, "duration_s": dur,
+                          **({} if gps_fix_type == 3 else {"gps_fix_type": gps_fix_type})}])
     ref = takeoff_to_offboard(c, ("velocity", (1.0, 0.0, 0.0), 0.0))
     lo, hi = ref + start * 1000, ref + (start + dur) * 1000
     c.run_until_ms(int(lo) + 500)
@@ -415,14 +421,29 @@ def test_rtk_dropout_withholds_position_for_exactly_the_duration(faulty):
         assert lo - last_before <= period + 1
     assert len(stamps(c.received("ATTITUDE"), lo, hi)) == dur * 100      # continues
     assert len(att) == len(set(att))
-    gps = c.received("GPS_RAW_INT")
-    during = [g for g in gps if g.fix_type != 6]
-    assert len(during) >= 19                          # 10 Hz for 2 s, still sent
-    assert all(g.fix_type == 1 and g.satellites_visible == 0 and g.eph == 65535
-               and g.vel == 65535 for g in during)
-    assert len({(g.lat, g.lon, g.time_usec) for g in during}) == 1         # no new fix
-    after = [g for g in gps if g.fix_type == 6 and g.time_usec > during[-1].time_usec]
-    assert after and after[-1].lat > during[0].lat    # flying north: the fix moves on
+    # GPS_RAW_INT is stamped with its (0.2 s delayed) sample time: pick it by batch instead
+    gps = [(end, m) for end, dgrams in c.batch_log() for _, ms in dgrams for m in ms
+           if m.get_type() == "GPS_RAW_INT"]
+    during = [m for end, m in gps if lo < end <= hi]
+    normal = [m for end, m in gps if end <= lo or end > hi]
+    assert len(during) == dur * 10                    # 10 Hz, still sent
+    assert all(m.fix_type == 6 for m in normal)       # RTK fixed before and after
+    if gps_fix_type == 3:
+        speeds = [m.vel / 100.0 for m in during]
+        print(f"standalone fix: eph {during[0].eph} cm, {during[0].satellites_visible} sats, "
+              f"ground speed {statistics.mean(speeds):.2f} m/s (+-{statistics.pstdev(speeds):.2f})"
+              f" flying 1 m/s north")
+        assert all(m.fix_type == 3 and m.satellites_visible == 9 and m.eph == 100
+                   and m.h_acc == 1000 for m in during)
+        assert len({m.time_usec for m in during}) == len(during)         # a new fix each time
+        assert statistics.mean(speeds) == pytest.approx(1.0, abs=0.1)    # 4 sigma of 20: 0.09
+        assert during[-1].lat > during[0].lat          # flying north: the fix moves
+    else:
+        assert all(m.fix_type == 1 and m.satellites_visible == 0 and m.eph == 65535
+                   and m.vel == 65535 for m in during)
+        assert len({(m.lat, m.lon, m.time_usec) for m in during}) == 1     # no new fix
+        after = [m for end, m in gps if end > hi]
+        assert after[-1].lat > during[0].lat
 
 
 def test_rtk_jump_offsets_position_and_velocity(faulty):
