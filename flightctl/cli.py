@@ -25,6 +25,7 @@ _COMMAND_MODULES = (
     "flightctl.commands.fly_cmd",
     "flightctl.commands.mission_cmd",
     "flightctl.commands.watch_cmd",
+    "flightctl.commands.faults_cmd",
     "flightctl.px4.command",
     "flightctl.ident.command",
 )

@@ -208,6 +208,11 @@ def write_report(run_dirs: list[Path], out_dir: Path, title: str = "flightctl fl
     return out_dir / "report.md"
 
 
+def markdown_to_html(md: str, title: str) -> str:
+    """The small subset of markdown the reports write (headings, tables, images, paragraphs) as HTML."""
+    return _html(title, md)
+
+
 def _html(title: str, md: str) -> str:
     """A small self-contained HTML rendering of the markdown (tables, headings, images)."""
     body, in_table = [], False

@@ -19,7 +19,10 @@ from flightctl.gains import load_gains
 from flightctl.mission import Mission
 from flightctl.run_metrics import flight_metrics
 from flightctl.runtime.app import FlightApp, FlyOptions
+from flightctl.mavlink.codec import MAV
 from flightctl.runtime.flight_control import Limits
+
+MAV_LANDED_ON_GROUND = MAV.MAV_LANDED_STATE_ON_GROUND
 
 
 @dataclass(frozen=True)
@@ -33,6 +36,7 @@ class SitlSpec:
     gust_mps: float = 0.0
     cg_offset_m: tuple[float, float, float] | None = None
     seed: int = 0
+    faults: str | None = None  # a fault scenario file (faults/*.toml) the SITL applies
 
     def args(self) -> list[str]:
         a: list[str] = ["--seed", str(self.seed)]
@@ -50,6 +54,8 @@ class SitlSpec:
             a += ["--gust", f"{self.gust_mps:g}"]
         if self.cg_offset_m:
             a += ["--cg-offset", ",".join(f"{v:g}" for v in self.cg_offset_m)]
+        if self.faults:
+            a += ["--faults", self.faults]
         return a
 
 
@@ -66,6 +72,7 @@ class RunSpec:
     velocity_command: bool = False  # PX4's own velocity controller flies the mission
     label: str = ""
     max_tilt_rad: float | None = None  # the runtime's tilt limit (default: Limits'); PX4 flights use u_max_rad
+    observe_s: float = 0.0  # SITL: after flightctl let go, watch the vehicle this long (s of its time) on its GCS link
 
 
 def fly_run(spec: RunSpec, console=None) -> dict:
@@ -75,13 +82,26 @@ def fly_run(spec: RunSpec, console=None) -> dict:
     if spec.connect is None and spec.sitl is not None:
         from sitl.runner import SitlProcess
 
-        with SitlProcess(speed="max", lockstep=True, gcs=False, extra_args=spec.sitl.args(),
+        extra = spec.sitl.args()
+        if spec.sitl.faults:  # when each fault started and ended, in the vehicle's time
+            extra += ["--fault-log", str(spec.out_dir / "faults.jsonl")]
+        with SitlProcess(speed="max", lockstep=True, gcs=spec.observe_s > 0, extra_args=extra,
                          lockstep_timeout_s=3.0, seed=spec.sitl.seed) as sitl:
-            summary = _fly(spec, gains, sitl.pymavlink_url, spec.clock or "lockstep", console)
+            gcs = _ground_station(sitl) if spec.observe_s > 0 else None
+            try:
+                summary = _fly(spec, gains, sitl.pymavlink_url, spec.clock or "lockstep", console)
+                if gcs is not None:
+                    summary["after"] = watch_after(gcs, spec.observe_s)
+            finally:
+                if gcs is not None:
+                    gcs.close()
+        if spec.sitl.faults:
+            summary["faults"] = fault_log(spec.out_dir / "faults.jsonl")
     elif spec.connect is not None:
         summary = _fly(spec, gains, spec.connect, spec.clock or "wall", console)
     else:
         raise ValueError("a run needs --connect URL or a SITL")
+    (spec.out_dir / "run.json").write_text(dumps(summary), encoding="utf-8")
     return summary
 
 
@@ -129,5 +149,47 @@ def _fly(spec: RunSpec, gains, url: str, clock: str, console) -> dict:
         **{k: flown[k] for k in ("exit_code", "exit_status", "exit_reason", "ticks", "link")},
         "metrics": flight_metrics(spec.out_dir / "flight.csv"),
     }
-    (spec.out_dir / "run.json").write_text(dumps(summary), encoding="utf-8")
     return summary
+
+
+def _ground_station(sitl):
+    from flightctl.mavlink.gcs import GroundStation
+
+    return GroundStation(f"udpin://127.0.0.1:{sitl.gcs_client_port}", sitl.system_id)
+
+
+def watch_after(gcs, seconds: float) -> dict:
+    """What the vehicle did on its own after flightctl let go: ``seconds`` of its time watched on
+    the GCS link (a lockstep SITL free-runs once nobody steps it). Safe means airborne in a hold,
+    land or return mode, upright; or landed and disarmed; never a crash or a flyaway."""
+    import math
+    import time
+
+    tm = gcs.tm
+    t_start = tm.vehicle_time_s
+    max_tilt = 0.0
+    min_alt = max_alt = None
+    wall_end = time.monotonic() + max(10.0, seconds)  # a free-running SITL is faster than real time
+    while tm.vehicle_time_s - t_start < seconds and time.monotonic() < wall_end:
+        if tm.attitude is not None:
+            max_tilt = max(max_tilt, math.hypot(tm.attitude.roll_rad, tm.attitude.pitch_rad))
+        if tm.position is not None:
+            alt = -tm.position.z_m
+            min_alt = alt if min_alt is None else min(min_alt, alt)
+            max_alt = alt if max_alt is None else max(max_alt, alt)
+        time.sleep(0.01)
+    landed = tm.landed_state == MAV_LANDED_ON_GROUND
+    airborne_hold = gcs.armed and not landed and gcs.mode in ("AUTO.LOITER", "AUTO.LAND", "AUTO.RTL", "POSCTL")
+    upright = max_tilt < 1.0
+    safe = upright and ((landed and not gcs.armed) or airborne_hold)
+    return {"watched_s": tm.vehicle_time_s - t_start, "mode": gcs.mode, "armed": gcs.armed, "landed": landed,
+            "max_tilt_rad": max_tilt, "min_alt_m": min_alt, "max_alt_m": max_alt, "safe": safe}
+
+
+def fault_log(path: Path) -> list[dict]:
+    """The SITL's fault log (JSON lines: kind, index, event start|end, t_s in the vehicle's time)."""
+    import json
+
+    if not path.exists():
+        return []
+    return [json.loads(line) for line in path.read_text(encoding="utf-8").splitlines() if line.strip()]

@@ -218,11 +218,30 @@ def _fault_from_table(table: Any, index: int, source: str) -> Fault:
     return Fault(index, kind, start, d, MappingProxyType(params))
 
 
+# [flight]: how a client flies the scenario (flightctl faults run); the SITL only checks it
+_FLIGHT_KEYS = {"mission": str, "payload_kg": (int, float)}
+
+
+def _check_flight(table, source: str) -> None:
+    if not isinstance(table, dict):
+        raise FaultFileError(f"{source}: flight: must be a table ([flight])")
+    for key, value in table.items():
+        kind = _FLIGHT_KEYS.get(key)
+        if kind is None:
+            raise FaultFileError(f"{source}: flight.{key}: unknown key (mission, payload_kg)")
+        if isinstance(value, bool) or not isinstance(value, kind):
+            raise FaultFileError(f"{source}: flight.{key}: wrong type, got {_show(value)}")
+    kg = table.get("payload_kg", 0.0)
+    if not 0.0 <= kg <= 20.0:
+        raise FaultFileError(f"{source}: flight.payload_kg: must be in [0, 20] kg, got {_show(kg)}")
+
+
 def scenario_from_dict(data: dict, source: str = "<memory>", default_name: str = "") -> Scenario:
     """Validate a parsed TOML document into a :class:`Scenario`."""
     for key in data:
-        if key not in ("name", "description", "fault"):
-            raise FaultFileError(f"{source}: {key}: unknown key (name, description, [[fault]])")
+        if key not in ("name", "description", "fault", "flight"):
+            raise FaultFileError(f"{source}: {key}: unknown key (name, description, [flight], [[fault]])")
+    _check_flight(data.get("flight", {}), source)
     name = data.get("name", default_name or "faults")
     if not isinstance(name, str) or not name.strip():
         raise FaultFileError(f"{source}: name: must be a non-empty string, got {_show(name)}")

@@ -1,0 +1,88 @@
+"""``flightctl faults run|list``: fly the fault scenarios on the SITL and report what the vehicle did."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+from flightctl.commands.common import console, fail, new_run_dir, print_json
+from flightctl.control.base import CONTROLLERS
+
+faults_app = typer.Typer(help="Fault scenarios (faults/*.toml): a bad day, replayed on the SITL.", no_args_is_help=True,
+                         rich_markup_mode=None)
+
+
+@faults_app.command("list")
+def faults_list(as_json: bool = typer.Option(False, "--json", help="as JSON on stdout")) -> None:
+    """The shipped scenarios and what each does."""
+    from flightctl.fault_campaign import FaultScenarioError, load, scenario_paths
+
+    rows = []
+    for path in scenario_paths([], True):
+        try:
+            scenario, flight = load(path)
+        except FaultScenarioError as exc:
+            fail(str(exc))
+        rows.append({"name": scenario.name, "file": str(path), "description": scenario.description,
+                     "kinds": sorted({f.kind for f in scenario.faults}), "flight": flight})
+    if as_json:
+        print_json(rows)
+        return
+    for r in rows:
+        console.print(f"{r['name']:<22} {', '.join(r['kinds']):<40} {r['description']}")
+
+
+@faults_app.command("run")
+def faults_run(
+    scenarios: list[str] = typer.Argument(None, help="scenario files or shipped names (see `flightctl faults list`)"),
+    all_: bool = typer.Option(False, "--all", help="every shipped scenario"),
+    controller: str = typer.Option("rmismc,pid", help="comma list of controllers to fly each scenario with"),
+    gains: Optional[Path] = typer.Option(None, help="gains file or shipped name (default sitl_hexa960)"),
+    jobs: int = typer.Option(2, help="parallel SITL flights"),
+    dask: Optional[str] = typer.Option(None, help="fly on a dask.distributed cluster (tcp://HOST:8786)"),
+    seed: int = typer.Option(0, help="SITL seed (noise, gusts, the faults' random streams)"),
+    out: Optional[Path] = typer.Option(None, help="report folder, new or empty (default runs/<time>-faults)"),
+    as_json: bool = typer.Option(False, "--json", help="print every flight's outcome as JSON on stdout"),
+) -> None:
+    """Fly each scenario in lockstep; write faults.md/.html/.png: exit, errors, altitude loss, safe end."""
+    from flightctl.campaigns import run_specs
+    from flightctl.commands.mission_cmd import _gains_path, _progress
+    from flightctl.fault_campaign import (FaultScenarioError, fault_specs, outcome, scenario_paths, with_growth,
+                                          write_report)
+
+    if bool(scenarios) == all_:
+        fail("give scenario files or names, or --all")
+    ctls = tuple(c.strip() for c in controller.split(",") if c.strip())
+    bad = [c for c in ctls if c not in CONTROLLERS]
+    if bad or not ctls:
+        fail(f"--controller: unknown {bad[0] if bad else '(empty)'} (choose from {', '.join(CONTROLLERS)})")
+    if not 1 <= jobs <= 16:
+        fail("--jobs must be in [1, 16]")
+    gains_path = _gains_path(gains, True)
+    try:
+        paths = scenario_paths(scenarios or [], all_)
+        folder = new_run_dir(out, "faults")
+        specs = fault_specs(paths, ctls, gains_path, folder, seed)
+    except FaultScenarioError as exc:
+        fail(str(exc))
+    with _progress() as prog:
+        task = prog.add_task(f"{len(specs)} faulted SITL flights", total=len(specs))
+        results = run_specs(specs, jobs=jobs, on_done=lambda r: prog.advance(task), dask_address=dask)
+    outcomes = with_growth([outcome(r, s) for r, s in zip(results, specs)])
+    report = write_report(outcomes, folder)
+    unsafe = [f"{o['scenario']}/{o['controller']}" for o in outcomes if not (o["safe"] and o["record_complete"])]
+    for o in outcomes:
+        console.print(f"{o['scenario']:<22} {o['controller']:<9} exit {o['exit_code']} {o['exit_reason'][:60]:<60} "
+                      f"safe {'yes' if o['safe'] else 'NO'}")
+    console.print(f"report: {report}")
+    if as_json:
+        print_json({"out": str(folder), "report": str(report), "flights": outcomes, "unsafe": unsafe})
+    if unsafe:
+        console.print(f"not safe or record incomplete: {', '.join(unsafe)}")
+        raise typer.Exit(1)
+
+
+def register(app: typer.Typer) -> None:
+    app.add_typer(faults_app, name="faults")
