@@ -184,6 +184,14 @@ def write_report(run_dirs: list[Path], out_dir: Path, title: str = "flightctl fl
             md.append(f"| {r['label']} | {s['max_m']:.3f} | {s['max_after_10s_m']:.3f} | {s['mean_m']:.3f} | "
                       f"{s['p95_m']:.3f} |")
         md.append("")
+    faulted = [r for r in runs if r.get("faults")]
+    if faulted:
+        md += ["## Faults applied by the SITL", "", "| run | fault | started (s, vehicle time) | ended (s) |", "|---|---|---|---|"]
+        for r in faulted:
+            for e in (e for e in r["faults"] if e["event"] == "start"):
+                end = next((x["t_s"] for x in r["faults"] if x["event"] == "end" and x["index"] == e["index"]), None)
+                md.append(f"| {r['label']} | {e['kind']} | {e['t_s']:.2f} | {'-' if end is None else format(end, '.2f')} |")
+        md.append("")
     md += ["## Steps", "", "| run | target (N, E) | t90 (s) | overshoot (m/s) | steady RMS (m/s) |", "|---|---|---|---|---|"]
     for run in runs:
         for s in run["metrics"].get("steps", []):

@@ -112,6 +112,8 @@ def mission_run(
     seed: int = typer.Option(0, help="SITL seed"),
     takeoff: float = typer.Option(5.0, help="take-off altitude (m)"),
     jobs: int = typer.Option(1, help="parallel flights for the payload mission"),
+    faults: Optional[str] = typer.Option(None, help="SITL: a fault scenario file or shipped name (faults/*.toml); "
+                                         "the run notes when each fault started and ended"),
     as_json: bool = typer.Option(False, "--json", help="print the run's summary as JSON on stdout"),
 ) -> None:
     """Fly a mission and leave a run folder (flight record, tlog, report)."""
@@ -125,6 +127,19 @@ def mission_run(
         fail("give exactly one of --sitl or --connect URL")
     gains_path = _gains_path(gains, sitl)
     base = _sitl_spec(vehicle, None if mission == "payload" else payload, wind, cg_offset, seed)
+    if faults is not None:
+        import dataclasses
+
+        from flightctl.fault_campaign import FaultScenarioError, load, scenario_paths
+
+        if not sitl:
+            fail("--faults are applied by the SITL: use --sitl")
+        try:
+            (fault_file,) = scenario_paths([faults], False)
+            load(fault_file)
+        except FaultScenarioError as exc:
+            fail(str(exc))
+        base = dataclasses.replace(base, faults=str(fault_file))
     if mission == "payload":
         if not sitl:
             fail("the payload mission adds mass in the SITL: use --sitl")
