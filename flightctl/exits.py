@@ -16,6 +16,7 @@ class ExitCode(enum.IntEnum):
     TAKEN_OVER = 3  # the pilot or a ground station changed the mode: flightctl stopped commanding at once
     NOT_FLOWN = 4  # no vehicle, or it refused to arm, take off or enter OFFBOARD: flightctl never took control
     INTERNAL_ERROR = 5  # a crash inside flightctl: the flight was handed back to hold, the record kept
+    CHECK_FAILED = 6  # flights flew, but a check over them failed (soak invariants, a fault run not ending safe)
 
     @property
     def meaning(self) -> str:
@@ -29,6 +30,7 @@ _MEANING = {
     ExitCode.TAKEN_OVER: "the pilot or a ground station took the vehicle; flightctl stopped commanding",
     ExitCode.NOT_FLOWN: "no vehicle, or it refused to arm, take off or enter OFFBOARD",
     ExitCode.INTERNAL_ERROR: "a crash inside flightctl; the flight was handed back to hold and the record kept",
+    ExitCode.CHECK_FAILED: "flights flew, but a check over them failed (soak invariants, a fault run not ending safe)",
 }
 
 

@@ -125,10 +125,12 @@ def fly(options: FlyOptions, gains, targets, console=None, companions=()) -> dic
         "system_id": app.link.system_id,
         "component_id": app.link.component_id,
         "vehicle_system_id": app.tm.system_id,
-        **{k: stats[k] for k in ("ticks", "sent", "overruns", "recovered_ticks", "dropped_stale_setpoints")},
+        **{k: stats[k] for k in ("ticks", "sent", "overruns", "recovered_ticks", "skipped_periods",
+                                 "dropped_stale_setpoints")},
         "link": vars(app.link.counters),
         "gcs_link": vars(app.gcs.counters) if app.gcs is not None else None,
         "out_of_order": app.tm.out_of_order,
+        "transitions": [[t, a.value, b.value] for t, a, b in app.supervisor.transitions],
         **{getattr(c, "name", type(c).__name__): c.stats for c in app.companions},
     }
 

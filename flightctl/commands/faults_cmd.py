@@ -9,6 +9,7 @@ import typer
 
 from flightctl.commands.common import console, fail, new_run_dir, print_json
 from flightctl.control.base import CONTROLLERS
+from flightctl.exits import ExitCode
 
 faults_app = typer.Typer(help="Fault scenarios (faults/*.toml): a bad day, replayed on the SITL.", no_args_is_help=True,
                          rich_markup_mode=None)
@@ -81,8 +82,33 @@ def faults_run(
         print_json({"out": str(folder), "report": str(report), "flights": outcomes, "unsafe": unsafe})
     if unsafe:
         console.print(f"not safe or record incomplete: {', '.join(unsafe)}")
-        raise typer.Exit(1)
+        raise typer.Exit(int(ExitCode.CHECK_FAILED))
 
 
 def register(app: typer.Typer) -> None:
     app.add_typer(faults_app, name="faults")
+
+    @app.command("soak")
+    def soak_command(
+        minutes: float = typer.Option(5.0, help="simulated minutes of mission to fly"),
+        seed: int = typer.Option(0, help="seed of the commands, the faults and the SITL"),
+        controller: str = typer.Option("rmismc", help=f"one of {', '.join(CONTROLLERS)}"),
+        out: Optional[Path] = typer.Option(None, help="folder for every flight, new or empty (default runs/<time>-soak)"),
+        as_json: bool = typer.Option(False, "--json", help="print the soak's summary as JSON on stdout"),
+    ) -> None:
+        """Random targets and random survivable faults for a long lockstep flight; invariants on every tick."""
+        from flightctl.soak import soak
+
+        if not 0.1 <= minutes <= 600:
+            fail(f"--minutes must be in [0.1, 600] (got {minutes:g})")
+        if controller not in CONTROLLERS:
+            fail(f"unknown controller {controller!r} (choose from {', '.join(CONTROLLERS)})")
+        folder = new_run_dir(out, "soak")
+        result = soak(minutes, seed, folder, controller=controller, say=console.print)
+        (folder / "soak.json").write_text(__import__("flightctl.jsonio").jsonio.dumps(result), encoding="utf-8")
+        console.print(f"soak: {result['mission_s']:.0f} s of mission in {len(result['flights'])} flights, "
+                      f"{result['ticks']} ticks, {result['violations']} invariant violations; {folder / 'soak.json'}")
+        if as_json:
+            print_json({"out": str(folder)} | result)
+        if result["violations"]:
+            raise typer.Exit(int(ExitCode.CHECK_FAILED))

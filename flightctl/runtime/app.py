@@ -67,7 +67,7 @@ class FlightApp:
         self.reader.on_batch = getattr(self.pacer, "on_batch", None)
         self.loop = ControlLoop(opt, self.tm, self.supervisor, self.targets, self.link.send, self.offboard.mode,
                                 lambda: self.tm.system_id or 1, self.record, self.now, clock,
-                                lambda: self.pacer.stats.overruns, self.say)
+                                lambda: self.pacer.stats.overruns, lambda: self.pacer.stats.skipped_periods, self.say)
         self.supervisor.setup = VehicleSetup(opt, design, self.tm, self.link, self._set_flight_control, clock, self.say)
         # services beside the flight (MQTT): objects with async run() and async close(), added by the caller
         self.companions: list = []
@@ -114,6 +114,7 @@ class FlightApp:
     def stats(self) -> dict:
         p = self.pacer.stats
         return {"ticks": p.ticks, "overruns": p.overruns, "recovered_ticks": p.recovered_ticks,
+                "skipped_periods": p.skipped_periods,
                 "lateness_s": p.lateness_s, **self.loop.stats}
 
     # -- tasks ------------------------------------------------------------------------------

@@ -29,6 +29,7 @@ class ControlLoop:
     def __init__(self, opt, tm, supervisor, targets, send: Callable[[object], bool], mode: Callable[[], str],
                  target_system: Callable[[], int], record: FlightRecord, now: Callable[[], float],
                  wall: Callable[[], float], overruns: Callable[[], int] = lambda: 0,
+                 skipped: Callable[[], int] = lambda: 0,
                  say: Callable[[str], None] = lambda text: None):
         self.opt = opt
         self.tm = tm
@@ -41,6 +42,7 @@ class ControlLoop:
         self.now = now
         self.wall = wall
         self.overruns = overruns
+        self.skipped = skipped
         self.fc: FlightControl | None = None  # once the vehicle is known (the supervisor's setup)
         self.before = [failsafes.StaleTelemetry(opt.stale_s, opt.stale_wall, opt.clock != "wall"), failsafes.ModeTaken(),
                        failsafes.PositionLost(opt.rtk_loss_limit_s, opt.velocity_loss_limit_s)]
@@ -103,7 +105,8 @@ class ControlLoop:
             period = t.wall_s - self._last_tick_wall if self._last_tick_wall is not None else None
             self._last_tick_wall = t.wall_s
             self.record.write(tick_row(self.now(), t.wall_s, t.deadline_s, self.tm, self.mode(), self.sup.state.value,
-                                       sent, self.overruns(), inp, out, latency, period, self.velocity.source),
+                                       sent, self.overruns(), inp, out, latency, period, self.velocity.source,
+                                       self.skipped()),
                               t.wall_s)
 
     def _compute(self, inp: TickInput, wall_now: float) -> TickOutput | None:

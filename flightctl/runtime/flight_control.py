@@ -66,12 +66,14 @@ class AxisLoop:
         self.v_ref_mps = 0.0
         self.estimate = (0.0, 0.0, 0.0, 0.0)
 
-    def reset(self, theta_rad: float = 0.0, v_mps: float = 0.0, k_att: float = 1.0) -> None:
-        """Start at the current state: the estimate, the reference model at the vehicle's
-        velocity, and the integral so that the first command keeps the attitude the
-        autopilot was holding (bumpless transfer: no jolt when taking over in wind)."""
-        x0 = [theta_rad, 0.0, v_mps, v_mps]
-        u_now = theta_rad / k_att
+    def reset(self, theta_rad: float = 0.0, v_mps: float = 0.0, k_att: float = 1.0, x0=None,
+              u_now: float | None = None) -> None:
+        """Start at the current state: the estimate (``x0``, else the measured attitude and
+        velocity), the reference model at the vehicle's velocity, and the integral so that the
+        first command is ``u_now`` (else the one that keeps the attitude the autopilot was
+        holding): bumpless transfer, no jolt when taking over in wind or changing the law."""
+        x0 = [float(v) for v in x0] if x0 is not None else [theta_rad, 0.0, v_mps, v_mps]
+        u_now = theta_rad / k_att if u_now is None else u_now
         if self._fast:
             self._fast.reset()
             self._fast.x = list(x0)
@@ -100,10 +102,13 @@ class AxisLoop:
         self.sigma, self.v_ref_mps, self.estimate = cmd.sigma, cmd.v_ref_mps, tuple(x)
         return cmd.u_rad
 
+    def prior(self) -> list[float]:
+        """The filter's prediction for the next tick, [theta, a, v, v_d]."""
+        return [float(v) for v in (self._fast.x if self._fast else self._kf.x)]
+
     def innovation(self, v_meas_mps: float) -> float:
         """The measured velocity minus the filter's prediction of it (before this tick's update)."""
-        prior = self._fast.x if self._fast else self._kf.x
-        return v_meas_mps - float(prior[3])
+        return v_meas_mps - self.prior()[3]
 
     def predict(self, u_sent_rad: float) -> None:
         if self._fast:
@@ -210,11 +215,17 @@ class FlightControl:
         self._last_roll_sp, self._last_pitch_sp = inp.roll_rad, inp.pitch_rad
 
     def switched(self, kind: str, inp: TickInput) -> "FlightControl":
-        """The same vehicle loop with another control law, taking over from ``inp`` bumplessly
-        (same yaw and altitude hold, same hover thrust, the new law's integral preloaded)."""
+        """The same vehicle loop with another control law, taking over bumplessly: the same yaw and
+        altitude hold and hover thrust, the filter's estimate carried over, the new law's integral
+        preloaded to continue the command last sent, and the tilt-rate limit from that command."""
         fc = FlightControl(self.design, kind, self.limits, self.vertical, self.hover_thrust)
-        fc.engage(inp)
+        c, s = math.cos(self.yaw_hold_rad), math.sin(self.yaw_hold_rad)
+        v_fwd, v_right = c * inp.vn_mps + s * inp.ve_mps, -s * inp.vn_mps + c * inp.ve_mps
+        k_att = self.design.gains.model.k_att
+        fc.forward.reset(-inp.pitch_rad, v_fwd, k_att, x0=self.forward.prior(), u_now=-self._last_pitch_sp)
+        fc.right.reset(inp.roll_rad, v_right, k_att, x0=self.right.prior(), u_now=self._last_roll_sp)
         fc.yaw_hold_rad, fc.z_hold_m = self.yaw_hold_rad, self.z_hold_m
+        fc._last_roll_sp, fc._last_pitch_sp = self._last_roll_sp, self._last_pitch_sp
         return fc
 
     def hold_attitude(self, inp: TickInput, roll_rad: float, pitch_rad: float) -> TickOutput:
@@ -225,9 +236,11 @@ class FlightControl:
         return self._output(roll_rad, pitch_rad, thrust, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, False)
 
     def level_hold(self, inp: TickInput) -> TickOutput:
-        """Failsafe setpoint: wings level, held yaw, hover thrust with the altitude loop."""
-        thrust = self._thrust(inp, 0.0, 0.0)
-        return self._output(0.0, 0.0, thrust, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, False)
+        """Failsafe setpoint: wings level (reached within the tilt-rate limit, like any command), held
+        yaw, hover thrust with the altitude loop."""
+        roll, pitch, limited = self._limit_attitude(0.0, 0.0)
+        thrust = self._thrust(inp, roll, pitch)
+        return self._output(roll, pitch, thrust, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, limited)
 
     def tick(self, inp: TickInput) -> TickOutput:
         c, s = math.cos(self.yaw_hold_rad), math.sin(self.yaw_hold_rad)

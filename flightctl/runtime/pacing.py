@@ -35,6 +35,7 @@ class PacerStats:
     ticks: int = 0
     overruns: int = 0  # whole periods missed (wall pacing)
     recovered_ticks: int = 0  # ticks run without their trigger (vehicle clocks)
+    skipped_periods: int = 0  # vehicle clocks: periods of the vehicle's time that passed without a tick
     lateness_s: collections.deque = field(default_factory=lambda: collections.deque(maxlen=3000))
 
 
@@ -95,6 +96,7 @@ class VehicleClockPacer:
         self._trigger_wall_s = 0.0
         self._next_tick_vehicle_s = 0.0  # vehicle mode: the sample that starts the next period
         self._last_tick_vehicle_s = float("-inf")  # vehicle time of the last tick (or batch)
+        self._last_yield_vehicle_s: float | None = None
         self._stopped = False
 
     def stop(self) -> None:
@@ -129,7 +131,7 @@ class VehicleClockPacer:
                 if not self._stopped and (newer or (silent and self.silent_ticks())):
                     self._last_tick_vehicle_s = max(self._last_tick_vehicle_s, self.vehicle_time())
                     self.stats.recovered_ticks += int(newer)
-                    self.stats.ticks += 1
+                    self._count_skips()
                     yield Tick(now, now, now)
                 continue
             self._event.clear()
@@ -143,10 +145,19 @@ class VehicleClockPacer:
                 t = self.vehicle_time()
                 self._next_tick_vehicle_s = (round(t / self.period_s) + 0.5) * self.period_s
                 self._last_tick_vehicle_s = t
-            self.stats.ticks += 1
+            self._count_skips()
             now = self.clock()
             self.stats.lateness_s.append(now - self._trigger_wall_s)  # from the telemetry that caused it
             yield Tick(now, self._trigger_wall_s, self._trigger_wall_s)
+
+    def _count_skips(self) -> None:
+        """Count this tick, and the periods of vehicle time since the last one that had none (a lost
+        batch, a lockstep time-out): no period goes missing unseen."""
+        self.stats.ticks += 1
+        t = self.vehicle_time()
+        if self._last_yield_vehicle_s is not None:
+            self.stats.skipped_periods += max(0, round((t - self._last_yield_vehicle_s) / self.period_s) - 1)
+        self._last_yield_vehicle_s = t
 
 
 def make_pacer(clock_mode: str, period_s: float, tm, silent_ticks: Callable[[], bool], stale_wall_s: float,

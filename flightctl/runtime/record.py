@@ -27,6 +27,7 @@ COLUMNS = (
     "ref_fwd_v_mps", "ref_right_v_mps", "sigma_fwd", "sigma_right", "u_fwd_rad", "u_right_rad",
     "yaw_sp_rad", "thrust_norm", "hover_thrust", "tilt_limited", "sent",
     "tick_lateness_s", "tick_period_s", "overruns", "latency_s", "cpu_s", "velocity_source", "velocity_gated",
+    "skipped_periods",
 )
 
 
@@ -77,12 +78,12 @@ _EST = ("theta_rad", "a_mps2", "v_mps", "vd_mps")
 
 def tick_row(t_s: float, wall_s: float, deadline_s: float, tm, mode: str, state: str, sent: bool, overruns: int,
              inp=None, out=None, latency_s: float | None = None, period_s: float | None = None,
-             velocity_source: str = "") -> dict:
+             velocity_source: str = "", skipped_periods: int = 0) -> dict:
     """One record row: the tick's timing, what the vehicle said (``tm``, ``inp``) and what the
     control loop did (``out``, a :class:`~flightctl.runtime.flight_control.TickOutput`)."""
     row = {"t_s": f"{t_s:.4f}", "wall_s": f"{wall_s:.6f}", "vehicle_time_s": f"{tm.vehicle_time_s:.3f}",
            "mode": mode, "state": state, "sent": int(sent), "tick_lateness_s": f"{wall_s - deadline_s:.6f}",
-           "overruns": overruns, "cpu_s": f"{time.process_time():.4f}",  # this process's CPU: the loop's cost
+           "overruns": overruns, "skipped_periods": skipped_periods, "cpu_s": f"{time.process_time():.4f}",  # this process's CPU: the loop's cost
            "airborne": int(tm.airborne)}
     if latency_s is not None:
         row["latency_s"] = f"{latency_s:.6f}"

@@ -25,6 +25,10 @@ class CommandHandler:
     def __init__(self, app, checker: CommandChecker):
         self.app = app
         self.checker = checker
+        # a `controller` command builds the new law inside a tick: import the baselines (filterpy,
+        # scipy.stats: over a second) now, before the flight, not then (it would stall the loop)
+        import flightctl.control.kalman  # noqa: F401
+        from flightctl.control.base import make_controller  # noqa: F401
 
     def view(self) -> FlightView:
         app = self.app

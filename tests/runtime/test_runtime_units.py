@@ -264,3 +264,18 @@ def test_an_rtk_jump_is_refused_by_the_innovation_gate():
     assert jumped.velocity_gated and fc.gated_samples == 1
     assert abs(fc.forward.estimate[2] - before) < 0.05  # the estimate did not follow the jump
     assert not fc.tick(_inp(vn_mps=0.3)).velocity_gated
+
+
+@pytest.mark.parametrize("to", ["pid", "lqr-ismc", "rmismc"])
+def test_changing_the_law_in_flight_is_bumpless(paper_design, to):
+    """A `controller` command: the next setpoint continues the last one (within the tilt-rate
+    limit), whatever law flew before."""
+    fc = FlightControl(paper_design)
+    fc.engage(_inp())
+    for _ in range(60):
+        out = fc.tick(_inp(pitch_rad=-0.05, roll_rad=0.03, target_vn_mps=2.0, vn_mps=0.5))
+    new = fc.switched(to, _inp(pitch_rad=-0.05, roll_rad=0.03, vn_mps=0.5))
+    nxt = new.tick(_inp(pitch_rad=-0.05, roll_rad=0.03, target_vn_mps=2.0, vn_mps=0.5))
+    step = math.hypot(nxt.roll_sp_rad - out.roll_sp_rad, nxt.pitch_sp_rad - out.pitch_sp_rad)
+    assert new.kind == to and step <= 4.0 * 0.02 + 1e-9, step
+    assert new.hover_thrust == pytest.approx(fc.hover_thrust) and new.z_hold_m == fc.z_hold_m
