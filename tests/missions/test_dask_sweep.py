@@ -40,10 +40,11 @@ def test_a_sweep_on_dask_flies_the_same_as_the_local_pool(cluster, tmp_path):
     assert [r["label"] for r in dask] == [r["label"] for r in pool] == [s.label for s in specs["dask"]]
     assert all(r["exit_code"] == 0 for r in pool + dask), [(r["label"], r["exit_reason"]) for r in pool + dask]
     for a, b in zip(pool, dask):
-        # lockstep flights are not bit-reproducible (the take-over moment depends on the wall clock),
-        # so "the same" is within what repeated runs of one spec spread over (a few per cent)
+        # lockstep flights are not bit-reproducible (the SITL free-runs until the first setpoint, and the
+        # supervisor's steps fall on the wall clock), so "the same" is within what repeated runs of one spec
+        # spread over: five repeats on the local pool spread the mean |r - v| by 5.1-8.4 % (machine loaded)
         ma, mb = a["metrics"]["abs_error_mean_mps"], b["metrics"]["abs_error_mean_mps"]
-        assert abs(ma - mb) <= 0.08 * max(ma, mb), (a["label"], ma, mb)
+        assert abs(ma - mb) <= 0.15 * max(ma, mb), (a["label"], ma, mb)
         assert a["sitl"] == b["sitl"] and a["gains"].endswith("sitl_hexa960.toml") == b["gains"].endswith(".toml")
     sp, sd = sweep_summary(pool), sweep_summary(dask)
     assert sp.keys() == sd.keys() == {"pid", "rmismc"}

@@ -130,3 +130,29 @@ def test_tilt_saturated_too_long_hands_back_to_hold(sitl_factory, fly, tmp_path)
     mission = [r for r in rows if r["state"] == "mission" and r["sent"] == 1.0]
     assert mission and max(abs(r["pitch_sp_rad"]) for r in mission) <= 0.15 + 1e-9
     assert mission[-1]["t_s"] - mission[0]["t_s"] < 10.0  # handed back long before the 30 s mission ended
+
+
+def test_kill_9_mid_flight_the_vehicle_fails_safe_and_the_record_reads_to_its_last_flush(sitl_factory, fly, tmp_path):
+    """No hand-back at all: the SITL's own offboard-loss failsafe (COM_OF_LOSS_T) must hold the vehicle,
+    and the record must read whole up to the last flush (rows reach the file whole, twice a second)."""
+    import csv
+
+    sitl = sitl_factory()
+    f = fly(sitl, tmp_path / "run", "--takeoff", "5", "--velocity", "3,0", "--duration", "60")
+    f.wait_for_state("mission")
+    gcs = gcs_for(sitl)
+    try:
+        gcs.wait_until(lambda g: g.mode == "OFFBOARD", 20, "OFFBOARD")
+        f.proc.send_signal(signal.SIGKILL)
+        f.proc.wait(10)
+        gcs.wait_until(lambda g: g.mode != "OFFBOARD", 15, "the vehicle's offboard-loss failsafe")
+        assert gcs.armed and gcs.mode in ("AUTO.LOITER", "AUTO.LAND", "POSCTL"), gcs.modes_seen
+    finally:
+        gcs.close()
+    with open(tmp_path / "run" / "flight.csv", newline="") as fh:
+        reader = csv.reader(fh)
+        header = next(reader)
+        rows = list(reader)
+    assert rows and all(len(r) == len(header) for r in rows), "a torn row"
+    states = [r[header.index("state")] for r in rows]
+    assert "mission" in states and states[-1] != "done"  # it died in flight: no final row, nothing torn either
