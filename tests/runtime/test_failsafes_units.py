@@ -4,6 +4,7 @@ supervisor around it with a fake link (what is sent is recorded), no SITL and no
 from __future__ import annotations
 
 import asyncio
+import math
 from dataclasses import replace
 
 import pytest
@@ -173,6 +174,7 @@ def test_lost_position_without_gps_levels_then_the_supervisor_hands_back(paper_d
         assert msg.get_type() == "SET_ATTITUDE_TARGET"
     # the position stream stops; attitude still arrives; no GPS to bridge on
     for k in range(100):
+        before = f.loop.last_output
         out = f.step(attitude=True, position=False)
         if f.sup.state is State.FAILSAFE_LEVEL:
             break
@@ -180,7 +182,12 @@ def test_lost_position_without_gps_levels_then_the_supervisor_hands_back(paper_d
     assert f.sup.exit.status is ExitStatus.POSITION_LOST and f.loop.stats["stale_events"] == 1
     assert f.loop.velocity.source == "none"
     (msg,) = out
-    assert codec.euler_from_quaternion(msg.q)[:2] == pytest.approx((0.0, 0.0), abs=1e-9)  # wings level
+    roll, pitch = codec.euler_from_quaternion(msg.q)[:2]
+    # wings level, reached within the tilt-rate limit (4 rad/s: 0.08 rad a tick), like any command
+    assert math.hypot(roll - before.roll_sp_rad, pitch - before.pitch_sp_rad) <= 0.08 + 1e-6
+    for _ in range(5):
+        (msg,) = f.step(attitude=True, position=False)
+    assert codec.euler_from_quaternion(msg.q)[:2] == pytest.approx((0.0, 0.0), abs=1e-6)
     f.clock.t += f.opt.failsafe_level_s  # the supervisor's level phase ends on the wall clock
     asyncio.run(f.sup._fly_targets())
     assert f.sup.state is State.HANDING_BACK
