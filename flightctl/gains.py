@@ -38,13 +38,35 @@ class ModelParams:
     t_att_s: float
     c_v: float
     t_d_s: float
+    t_delay_s: float = 0.0  # pure attitude dead time (not in eq. 5; 0: the paper's model)
 
 
 @dataclass(frozen=True)
 class ReferenceModelParams:
-    """``A_m = [[k0, 0, 0], [k1, k2, k3], [0, 1, 0]]`` of eq. (11); all k negative."""
+    """``A_m = [[k0, 0, 0], [k1, k2, k3], [0, 1, 0]]`` of eq. (11); all k negative.
+
+    Beyond the paper (all off by default, docs/design.md "Beyond the paper: the reference from
+    the vehicle's limits"):
+
+    - ``tune``: scale the shape ``k_m`` in time (``[l k0, l k1, l k2, l^2 k3]``) to the fastest
+      ``l`` whose response to a ``tune_step_mps`` step (0: the envelope's top speed) needs no
+      more than ``(1 - tune_margin) u_max_rad`` of attitude target, at the mass ``tune_mass_kg``
+      (0: the lightest of the envelope, the most drag per kg), given K_att, T_att and the drag;
+    - ``feedforward``: the sliding law follows the reference's physically consistent state
+      (``theta = (a_m + d v_m) / g``) and feeds forward the attitude target that makes the model
+      fly it (``u_ff``, from the reference's acceleration and its rate);
+    - ``hedge``: what the limits take off the command is taken off the reference's input too
+      (pseudo-control hedging), so a step beyond the vehicle's authority neither winds the law
+      up nor overshoots.
+    """
 
     k_m: tuple[float, float, float, float]
+    tune: bool = False
+    tune_margin: float = 0.1
+    tune_step_mps: float = 0.0
+    tune_mass_kg: float = 0.0
+    feedforward: bool = False
+    hedge: bool = False
 
 
 @dataclass(frozen=True)
@@ -127,9 +149,11 @@ class Gains:
         return dataclasses.replace(self, model=dataclasses.replace(self.model, **changes))
 
 
-# Field rules: (name, kind, check) with kind "float", "bool", "str" or "floatN" for a list
-# of N floats, and check one of "pos" (> 0), "nonneg" (>= 0), "neg" (< 0), "any".
-_SCHEMA: dict[str, tuple[type, list[tuple[str, str, str]]]] = {
+# Field rules: (name, kind, check[, default]) with kind "float", "bool", "str" or "floatN" for a
+# list of N floats, and check one of "pos" (> 0), "nonneg" (>= 0), "neg" (< 0), "any". A field
+# with a default may be left out of a file (the options added after the paper: the default is
+# the paper's behaviour); every other field is required.
+_SCHEMA: dict[str, tuple[type, list[tuple]]] = {
     "meta": (
         dict,
         [("name", "str", "any"), ("description", "str", "any"), ("loop_rate_hz", "float", "pos")],
@@ -143,9 +167,21 @@ _SCHEMA: dict[str, tuple[type, list[tuple[str, str, str]]]] = {
             ("t_att_s", "float", "pos"),
             ("c_v", "float", "nonneg"),
             ("t_d_s", "float", "pos"),
+            ("t_delay_s", "float", "nonneg", 0.0),
         ],
     ),
-    "reference_model": (ReferenceModelParams, [("k_m", "float4", "neg")]),
+    "reference_model": (
+        ReferenceModelParams,
+        [
+            ("k_m", "float4", "neg"),
+            ("tune", "bool", "any", False),
+            ("tune_margin", "float", "nonneg", 0.1),
+            ("tune_step_mps", "float", "nonneg", 0.0),
+            ("tune_mass_kg", "float", "nonneg", 0.0),
+            ("feedforward", "bool", "any", False),
+            ("hedge", "bool", "any", False),
+        ],
+    ),
     "ismc": (
         IsmcParams,
         [
@@ -184,6 +220,10 @@ _RANGES: dict[tuple[str, str], tuple[float, float]] = {
     ("model", "k_att"): (0.1, 10.0),
     ("model", "t_att_s"): (0.005, 5.0),
     ("model", "t_d_s"): (0.001, 2.0),
+    ("model", "t_delay_s"): (0.0, 1.0),
+    ("reference_model", "tune_margin"): (0.0, 0.9),
+    ("reference_model", "tune_step_mps"): (0.0, 50.0),
+    ("reference_model", "tune_mass_kg"): (0.0, 500.0),
     ("ismc", "u_max_rad"): (0.01, 1.2),
     ("envelope", "max_speed_mps"): (0.1, 50.0),
 }
@@ -247,13 +287,16 @@ def gains_from_dict(doc: dict[str, Any], src: str = "<gains>") -> Gains:
         table = doc.get(section)
         if not isinstance(table, dict):
             raise GainsError(f"{src}: missing section [{section}]")
-        names = {f for f, _, _ in fields}
+        names = {rule[0] for rule in fields}
         extra = sorted(set(table) - names)
         if extra:
             raise _fail(src, section, extra[0], "is not a known field")
         values = {}
-        for field, kind, check in fields:
+        for field, kind, check, *default in fields:
             if field not in table:
+                if default:
+                    values[field] = default[0]
+                    continue
                 raise _fail(src, section, field, "is missing")
             values[field] = _field(src, section, field, kind, check, table[field])
         parts[section] = values if cls is dict else cls(**values)
