@@ -235,30 +235,43 @@ def _fail(src: str, section: str, field: str, why: str) -> GainsError:
     return GainsError(f"{src}: [{section}] {field} {why}")
 
 
+def _show(value: Any) -> str:
+    """``repr`` for a message: Python refuses to print an integer of more than 4300 digits
+    (a TOML hex literal can be one)."""
+    try:
+        return repr(value)
+    except ValueError:
+        return "an integer too long to print"
+
+
 def _number(src: str, section: str, field: str, value: Any) -> float:
     # bool is an int in Python; a gain of `true` is a typo, not 1.0
     if isinstance(value, bool) or not isinstance(value, (int, float)):
-        raise _fail(src, section, field, f"must be a number (got {value!r})")
-    if not math.isfinite(value):
+        raise _fail(src, section, field, f"must be a number (got {_show(value)})")
+    try:
+        number = float(value)
+    except OverflowError:  # an integer beyond any double
+        raise _fail(src, section, field, "must be finite (got an integer too large for a float)") from None
+    if not math.isfinite(number):
         raise _fail(src, section, field, f"must be finite (got {value!r})")
-    return float(value)
+    return number
 
 
 def _field(src: str, section: str, field: str, kind: str, check: str, value: Any) -> Any:
     if kind == "str":
         if not isinstance(value, str):
-            raise _fail(src, section, field, f"must be a string (got {value!r})")
+            raise _fail(src, section, field, f"must be a string (got {_show(value)})")
         return value
     if kind == "bool":
         if not isinstance(value, bool):
-            raise _fail(src, section, field, f"must be true or false (got {value!r})")
+            raise _fail(src, section, field, f"must be true or false (got {_show(value)})")
         return value
     if kind == "float":
         values = [_number(src, section, field, value)]
     else:
         n = int(kind[len("float"):])
         if not isinstance(value, list) or len(value) != n:
-            raise _fail(src, section, field, f"must be a list of {n} numbers (got {value!r})")
+            raise _fail(src, section, field, f"must be a list of {n} numbers (got {_show(value)})")
         values = [_number(src, section, f"{field}[{i}]", v) for i, v in enumerate(value)]
     ok = {"pos": lambda x: x > 0, "nonneg": lambda x: x >= 0, "neg": lambda x: x < 0}
     if check in ok:
@@ -358,8 +371,10 @@ def load_gains(path: str | Path) -> Gains:
         raise GainsError(f"{src}: cannot read ({exc.__class__.__name__})") from None
     try:
         doc = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
+    except ValueError as exc:  # TOMLDecodeError, and an integer past Python's 4300-digit limit
         raise GainsError(f"{src}: not valid TOML ({exc})") from None
+    except RecursionError:  # arrays or inline tables nested hundreds deep
+        raise GainsError(f"{src}: not valid TOML (nested too deeply)") from None
     return gains_from_dict(doc, src)
 
 

@@ -112,9 +112,25 @@ def constant_velocity(vn_mps: float, ve_mps: float, duration_s: float) -> Missio
         {"kind": "velocity", "duration_s": duration_s, "velocity_ned_mps": [vn_mps, ve_mps]}]}, "--velocity")
 
 
+def _show(value) -> str:
+    """``repr`` for a message: Python refuses to print an integer of more than 4300 digits
+    (a TOML hex literal can be one)."""
+    try:
+        return repr(value)
+    except ValueError:
+        return "an integer too long to print"
+
+
+def _finite(value: int | float) -> bool:
+    try:
+        return math.isfinite(value)
+    except OverflowError:  # an integer beyond any double
+        return False
+
+
 def _num(src: str, where: str, value, lo: float, hi: float) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-        raise MissionError(f"{src}: {where} must be a finite number (got {value!r})")
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not _finite(value):
+        raise MissionError(f"{src}: {where} must be a finite number (got {_show(value)})")
     if not lo <= value <= hi:
         raise MissionError(f"{src}: {where} must be in [{lo:g}, {hi:g}] (got {value:g})")
     return float(value)
@@ -134,13 +150,13 @@ def mission_from_dict(doc: dict, src: str = "<mission>") -> Mission:
             raise MissionError(f"{src}: {where} must be a table")
         kind = seg.get("kind")
         if kind not in KINDS:
-            raise MissionError(f"{src}: {where} kind must be one of {', '.join(KINDS)} (got {kind!r})")
+            raise MissionError(f"{src}: {where} kind must be one of {', '.join(KINDS)} (got {_show(kind)})")
         allowed = {"kind", "duration_s"} | {"velocity": {"velocity_ned_mps"}, "sine": {"axis", "amplitude_mps", "period_s"},
                                             "hold": set(),
                                             "position": {"position_ned_m", "kp_per_s", "max_speed_mps"}}[kind]
         extra = sorted(set(seg) - allowed)
         if extra:
-            raise MissionError(f"{src}: {where} field {extra[0]} is not used by kind {kind!r}")
+            raise MissionError(f"{src}: {where} field {extra[0]} is not used by kind {_show(kind)}")
         if "duration_s" not in seg:
             raise MissionError(f"{src}: {where} duration_s is missing")
         duration = _num(src, f"{where} duration_s", seg["duration_s"], 0.02, 24 * 3600.0)
@@ -153,7 +169,7 @@ def mission_from_dict(doc: dict, src: str = "<mission>") -> Mission:
         elif kind == "sine":
             axis = seg.get("axis", "north")
             if axis not in AXES:
-                raise MissionError(f"{src}: {where} axis must be north or east (got {axis!r})")
+                raise MissionError(f"{src}: {where} axis must be north or east (got {_show(axis)})")
             amp = _num(src, f"{where} amplitude_mps", seg.get("amplitude_mps"), 0.0, MAX_SPEED_MPS)
             period = _num(src, f"{where} period_s", seg.get("period_s"), 0.5, 3600.0)
             out.append(Segment("sine", duration, axis=axis, amplitude_mps=amp, period_s=period))
@@ -178,6 +194,8 @@ def load_mission(path: str | Path) -> Mission:
         raise MissionError(f"{path}: no such file") from None
     except (OSError, UnicodeDecodeError) as exc:
         raise MissionError(f"{path}: cannot read ({exc.__class__.__name__})") from None
-    except tomllib.TOMLDecodeError as exc:
+    except ValueError as exc:  # TOMLDecodeError, and an integer past Python's 4300-digit limit
         raise MissionError(f"{path}: not valid TOML ({exc})") from None
+    except RecursionError:  # arrays or inline tables nested hundreds deep
+        raise MissionError(f"{path}: not valid TOML (nested too deeply)") from None
     return mission_from_dict(doc, str(path))

@@ -183,16 +183,25 @@ class VehicleConfig:
         return 1.0 / self.sim.physics_rate_hz
 
 
+def _show(value: Any) -> str:
+    """``repr`` for a message: Python refuses to print an integer of more than 4300 digits
+    (a TOML hex literal can be one)."""
+    try:
+        return repr(value)
+    except ValueError:
+        return "an integer too long to print"
+
+
 def _check_value(value: Any, meta: dict, where: str) -> Any:
     kind = meta.get("kind", float)
     n = meta.get("n")
     if kind is str:
         if not isinstance(value, str):
-            raise VehicleFileError(f"{where}: must be a string, got {value!r}")
+            raise VehicleFileError(f"{where}: must be a string, got {_show(value)}")
         return value
     if n is not None:
         if not isinstance(value, (list, tuple)) or len(value) != n:
-            raise VehicleFileError(f"{where}: must be a list of {n} numbers, got {value!r}")
+            raise VehicleFileError(f"{where}: must be a list of {n} numbers, got {_show(value)}")
         return tuple(_check_scalar(v, meta, f"{where}[{i}]") for i, v in enumerate(value))
     return _check_scalar(value, meta, where)
 
@@ -200,11 +209,15 @@ def _check_value(value: Any, meta: dict, where: str) -> Any:
 def _check_scalar(value: Any, meta: dict, where: str) -> float | int:
     kind = meta.get("kind", float)
     if isinstance(value, bool) or not isinstance(value, (int, float)):
-        raise VehicleFileError(f"{where}: must be a number, got {value!r}")
+        raise VehicleFileError(f"{where}: must be a number, got {_show(value)}")
     if kind is int and not isinstance(value, int):
-        raise VehicleFileError(f"{where}: must be an integer, got {value!r}")
-    if not math.isfinite(value):
-        raise VehicleFileError(f"{where}: must be finite, got {value!r}")
+        raise VehicleFileError(f"{where}: must be an integer, got {_show(value)}")
+    try:
+        finite = math.isfinite(value)
+    except OverflowError:  # an integer beyond any double
+        finite = False
+    if not finite:
+        raise VehicleFileError(f"{where}: must be finite, got {_show(value)}")
     lo, hi = meta.get("lo"), meta.get("hi")
     if lo is not None:
         if meta.get("lo_open") and not value > lo:
@@ -281,8 +294,12 @@ def load_vehicle(path: str | Path | None = None) -> VehicleConfig:
         text = p.read_text()
     except OSError as e:
         raise VehicleFileError(f"{p}: cannot read: {e.strerror}") from None
+    except UnicodeDecodeError as e:
+        raise VehicleFileError(f"{p}: cannot read: not UTF-8 text (byte {e.start})") from None
     try:
         data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as e:
+    except ValueError as e:  # TOMLDecodeError, and an integer past Python's 4300-digit limit
         raise VehicleFileError(f"{p.name}: invalid TOML: {e}") from None
+    except RecursionError:  # arrays or inline tables nested hundreds deep
+        raise VehicleFileError(f"{p.name}: invalid TOML: nested too deeply") from None
     return config_from_dict(data, source=p.name)

@@ -22,6 +22,8 @@ from __future__ import annotations
 import contextlib
 import csv
 import io
+import mmap
+import struct
 from pathlib import Path
 from typing import Any
 
@@ -40,6 +42,8 @@ from flightctl.ident.signals import (
 ULOG_MAGIC = b"ULog\x01\x12\x35"
 CONTROL_RATE_HZ = RECORD_RATE_HZ
 MAX_GAP_S = 0.5  # a topic silent for longer than this is a dropout, not something to interpolate
+MAX_RECORD_SPAN_S = 24 * 3600.0  # a flight record's t_s range: longer is a clock jump, not a flight
+MAX_RECORD_VALUE = 1e6  # |cell| above this (rad, m/s) is not a measurement: invalid, like an empty cell
 ARMING_STATE_ARMED = 2  # vehicle_status.arming_state (same value in old and new PX4)
 VELOCITY_SOURCES = ("local", "gps")
 
@@ -82,10 +86,43 @@ def read_flight(path: str | Path, rate_hz: float = CONTROL_RATE_HZ, velocity: st
 # ULog
 
 
+_DEFINITION_TYPES = b"BFIMPQ"  # the definitions-section messages pyulog parses
+_DATA_SECTION_TYPES = b"ALC"  # the first of these ends the definitions section
+
+
+def _check_definitions(path: Path) -> None:
+    """Refuse a definitions section that would make pyulog read it for ever.
+
+    pyulog (1.3.0) steps past a message of unknown type with size 0, over 10000 or type 0 by
+    reading it and seeking back to one byte after its start; when that message claims more bytes
+    than the file has left, the seek lands at or before where it started, and a walk that comes
+    back to a position repeats for ever. Walk the section exactly as pyulog does (its data
+    section stops at a short read instead) and refuse a file whose walk would come back to
+    where such a seek landed before (every loop passes through one).
+    """
+    with path.open("rb") as fh, mmap.mmap(fh.fileno(), 0, access=mmap.ACCESS_READ) as buf:
+        end, pos, landings = len(buf), 16, set()
+        while 0 <= pos and pos + 3 <= end:
+            msg_size, msg_type = struct.unpack_from("<HB", buf, pos)
+            if msg_type in _DATA_SECTION_TYPES:
+                return
+            if msg_type not in _DEFINITION_TYPES and (msg_type == 0 or msg_size == 0 or msg_size > 10000):
+                short = msg_size - min(msg_size, end - pos - 3)  # bytes the file lacks
+                pos += 1 - short  # pyulog's seek back
+                if short:
+                    if pos in landings:
+                        raise LogError(f"{path}: not a readable ULog file (corrupt definitions section:"
+                                       f" reading it would loop at byte {pos})")
+                    landings.add(pos)
+            else:
+                pos += 3 + msg_size
+
+
 def _load_ulog(path: Path) -> tuple[Any, list[str]]:
     """Parse with pyulog; its corruption warnings (printed to stdout) become notes."""
     from pyulog import ULog  # imported here: only the ULog path needs it
 
+    _check_definitions(path)
     captured = io.StringIO()
     try:
         with contextlib.redirect_stdout(captured):
@@ -101,7 +138,7 @@ def _load_ulog(path: Path) -> tuple[Any, list[str]]:
 def _topic(ulog: Any, name: str) -> dict[str, np.ndarray] | None:
     """First instance of a topic with data, or None."""
     for d in sorted(ulog.data_list, key=lambda d: d.multi_id):
-        if d.name == name and len(d.data["timestamp"]) > 0:
+        if d.name == name and len(d.data.get("timestamp", ())) > 0:  # a corrupt format may lack it
             return d.data
     return None
 
@@ -263,6 +300,8 @@ def read_record_csv(path: str | Path, rate_hz: float = CONTROL_RATE_HZ) -> Fligh
             rows = list(csv.reader(fh))
     except (OSError, UnicodeDecodeError) as exc:
         raise LogError(f"{path}: cannot read flight record ({exc.__class__.__name__})") from None
+    except csv.Error as exc:  # e.g. a cell past the csv module's field size limit
+        raise LogError(f"{path}: not a readable flight record ({exc})") from None
     if not rows:
         raise LogError(f"{path}: empty flight record")
     header = [h.strip() for h in rows[0]]
@@ -284,12 +323,16 @@ def read_record_csv(path: str | Path, rate_hz: float = CONTROL_RATE_HZ) -> Fligh
                 out[i] = float(cell) if cell else np.nan
             except ValueError:
                 raise LogError(f"{path}: row {i + 2} column {name}: not a number ({cell!r})") from None
+        if name not in ("t_s", "airborne"):
+            out[np.abs(out) > MAX_RECORD_VALUE] = np.nan  # 1e200 m/s would overflow the fits
         return out
 
     t = column("t_s")
     if not np.all(np.isfinite(t)) or np.any(np.diff(t) <= 0):
         raise LogError(f"{path}: column t_s must be finite and strictly increasing")
     t = t - t[0]
+    if not t[-1] <= MAX_RECORD_SPAN_S:  # the grid below would not fit in memory (or overflow)
+        raise LogError(f"{path}: column t_s spans {t[-1]:.3g} s, more than {MAX_RECORD_SPAN_S:.0f} s (a clock jump?)")
     grid_s = uniform_grid_s(0.0, t[-1], rate_hz)
     # a record is already at the tick rate: allow just over a tick between rows
     gap_s = max(MAX_GAP_S, 1.5 / rate_hz)
