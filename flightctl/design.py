@@ -11,13 +11,15 @@ matrices collected in :class:`Design`.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 
 import numpy as np
 import scipy.linalg
 
 from flightctl.gains import Gains, ModelParams
-from flightctl.model import DiscreteModel, LinearModel, discretise, input_invariant, velocity_model, zoh
+from flightctl.model import (DelayedInput, DiscreteModel, LinearModel, delayed_input, discretise, input_invariant,
+                             velocity_model, zoh)
 
 # Table 2's printed F for Method B, kept to show next to ours (it cannot be reproduced from
 # the printed weights: see lqr_ismc_gain).
@@ -108,6 +110,15 @@ class Design:
     lqr: LqrIsmcDesign
     authority: AuthorityCheck
     warnings: tuple[str, ...] = field(default=())
+    law: "TrackingLaw | None" = None
+    delay: DelayedInput | None = None
+    tuning: "ReferenceTuning | None" = None
+
+    def __post_init__(self):
+        if self.law is None:  # a Design built by hand (tests): the paper's law
+            object.__setattr__(self, "law", paper_law(self.reference))
+        if self.delay is None:
+            object.__setattr__(self, "delay", delayed_input(self.model, self.discrete.dt_s, 0.0))
 
     @property
     def dt_s(self) -> float:
@@ -166,27 +177,211 @@ def sliding_system(a_m: np.ndarray, c_m: np.ndarray, b3: np.ndarray) -> tuple[np
     return a_s, b_s
 
 
-def sliding_poles(a_s: np.ndarray, b_s: np.ndarray, s: np.ndarray) -> np.ndarray:
+def sliding_poles(a_s: np.ndarray, b_s: np.ndarray, s: np.ndarray, invariant: np.ndarray | None = None) -> np.ndarray:
     """Poles of the motion on ``sigma = 0`` under the equivalent control.
 
     ``e_s' = (I - B_s (S B_s)^-1 S) A_s e_s``; one eigenvalue is the sigma direction itself
     (exactly 0, since sigma' = 0 under u_eq), the other three are the sliding dynamics.
+
+    ``invariant`` (a row ``w`` with ``w A_s = 0``, ``w B_s = 0``): the error system of the
+    feed-forward law is the plant's, which keeps eq. (5)'s invariant ``z = g theta - a - d v``
+    (docs/design.md); no feedback moves it, so the poles are taken on ``{e_s : w e_s = 0}``
+    (an invariant subspace of the sliding motion) and there are two.
     """
     sb = float(s @ b_s[:, 0])
     a_eq = a_s - b_s @ (s[None, :] @ a_s) / sb
+    if invariant is not None:
+        basis = scipy.linalg.null_space(invariant[None, :])
+        a_eq = np.linalg.pinv(basis) @ a_eq @ basis
     poles = np.linalg.eigvals(a_eq)
     # drop the structural zero (the sigma direction)
     order = np.argsort(np.abs(poles))
     return np.sort_complex(poles[order[1:]])
 
 
-def build_surface(reference: ReferenceModel, model: LinearModel, s, c: float, delta: float) -> SlidingSurface:
+def build_surface(reference: ReferenceModel, model: LinearModel, s, c: float, delta: float,
+                  feedforward: bool = False) -> SlidingSurface:
+    """The paper's error system uses the reference model's ``A_m``; the feed-forward law's is the
+    plant's own ``A3`` (its reference is a trajectory of the plant: see :func:`feedforward_law`)."""
     s_vec = np.asarray(s, dtype=float)
-    a_s, b_s = sliding_system(reference.a_m, reference.c_m, model.b3)
+    a_err = model.a3 if feedforward else reference.a_m
+    a_s, b_s = sliding_system(a_err, reference.c_m, model.b3)
     sb = float(s_vec @ b_s[:, 0])
     if abs(sb) < 1e-9:
         raise ValueError("S B_s is zero: the sliding surface does not see the input")
-    return SlidingSurface(s_vec, a_s, b_s, sb, s_vec @ a_s, c, delta, sliding_poles(a_s, b_s, s_vec))
+    invariant = None
+    if feedforward:
+        z, _ = input_invariant(model)
+        invariant = np.append(z[:3], 0.0)
+    return SlidingSurface(s_vec, a_s, b_s, sb, s_vec @ a_s, c, delta, sliding_poles(a_s, b_s, s_vec, invariant))
+
+
+@dataclass(frozen=True)
+class TrackingLaw:
+    """What the sliding law tracks and adds, as linear maps (the 50 Hz code only multiplies them out).
+
+    Target state ``X_t = target_x X_m`` (the paper: ``X_m`` itself), error ``e = X3 - X_t``, and
+
+        u_eq = -(S_{1:3} A_err e + s3 e_v) / (S B_s) + state_gain X3 + ff_x X_m + ff_r r
+
+    The paper: ``state_gain = K2``, ``ff_x = 0``, ``ff_r = K1``. The feed-forward law
+    (:func:`feedforward_law`): ``state_gain = 0`` and ``ff_x X_m + ff_r r = u_ff``.
+    ``hedge``: the reference's input is ``r - (u - u_sent) / K1`` (pseudo-control hedging).
+    """
+
+    feedforward: bool
+    target_x: np.ndarray  # 3x3
+    state_gain: np.ndarray  # (3,)
+    ff_x: np.ndarray  # (3,)
+    ff_r: float
+    hedge: bool = False
+
+
+def paper_law(reference: ReferenceModel, hedge: bool = False) -> TrackingLaw:
+    """Eq. (20) as printed (corrected): ``u_eq = -(S B_s)^-1 S A_s e_s + K2 X3 + K1 r``."""
+    return TrackingLaw(False, np.eye(3), reference.k2.copy(), np.zeros(3), reference.k1, hedge)
+
+
+def feedforward_law(reference: ReferenceModel, p: ModelParams, hedge: bool = False) -> TrackingLaw:
+    """Track the reference's physically consistent state and feed forward the input that flies it.
+
+    The reference model gives ``v_m``, ``a_m = v_m'`` and ``a_m' = A_m[1] X_m + B_m[1] r``. On eq.
+    (5)'s manifold the attitude that produces ``a_m`` at ``v_m`` is ``theta_t = (a_m + d v_m) / g``
+    (``d = 2 C_v / m``), and the attitude loop ``theta' = (K u - theta) / T`` flies it with
+
+        u_ff = (T theta_t' + theta_t) / K,   theta_t' = (a_m' + d a_m) / g.
+
+    ``X_t = [theta_t, a_m, v_m]`` is then an exact trajectory of the plant ``(A3, B3)`` under
+    ``u_ff``, so the error ``e = X3 - X_t`` obeys ``e' = A3 e + B3 (u - u_ff)``: no mismatch term
+    (eq. 12 need not be solved) and nothing to wait for: the vehicle follows the shaped target
+    from the first tick. ``ff_r`` comes out as K1, as in the paper.
+    """
+    g, k, t = p.gravity_mps2, p.k_att, p.t_att_s
+    d = 2.0 * p.c_v / p.mass_kg
+    target_x = np.array([[0.0, 1.0 / g, d / g], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]])
+    row = reference.a_m[1] + np.array([0.0, d, 0.0])  # a_m' + d a_m, without the r part
+    ff_x = t / (g * k) * row + np.array([0.0, 1.0, d]) / (g * k)
+    ff_r = t / (g * k) * float(reference.b_m[1, 0])
+    return TrackingLaw(True, target_x, np.zeros(3), ff_x, ff_r, hedge)
+
+
+def law_output(law: TrackingLaw, surface: SlidingSurface, x3, x_m, r_mps: float, e_i: float) -> tuple[float, float, float]:
+    """``(u, u_eq, sigma)`` of the law (eq. 18-23 in the general form above), before the limit."""
+    x3, x_m = np.asarray(x3, float), np.asarray(x_m, float)
+    e = x3 - law.target_x @ x_m
+    sigma = float(surface.s[:3] @ e) + float(surface.s[3]) * e_i
+    u_eq = (-float(surface.s_as[:3] @ e) / surface.sb + float(law.state_gain @ x3) + float(law.ff_x @ x_m)
+            + law.ff_r * r_mps)
+    u = u_eq - surface.c / surface.sb * sigma / (abs(sigma) + surface.delta)
+    return u, u_eq, sigma
+
+
+@dataclass(frozen=True)
+class ReferenceTuning:
+    """``[reference_model] tune``: the time scale picked for the shape ``k_m`` and what it needs."""
+
+    scale: float
+    k_m: tuple[float, float, float, float]
+    step_mps: float
+    mass_kg: float
+    limit_rad: float  # (1 - margin) u_max: what the shaped step may ask
+    peak_u_rad: float  # what it asks (the feed-forward attitude target over the step)
+    t90_s: float  # the reference's own time to 90 % of the step
+    steady_u_rad: float  # what holding the step's speed needs (drag)
+
+
+def scaled_k_m(k_m, scale: float) -> tuple[float, float, float, float]:
+    """The shape ``k_m`` run ``scale`` times faster: ``v_m(t) -> v_m(scale t)``. Poles and the
+    zero of ``v_m / r`` scale with it: ``[l k0, l k1, l k2, l^2 k3]``."""
+    k0, k1, k2, k3 = k_m
+    return (scale * k0, scale * k1, scale * k2, scale * scale * k3)
+
+
+def _step_response(phi: np.ndarray, gamma: np.ndarray, n: int, block: int = 256) -> np.ndarray:
+    """States ``x[0..n-1]`` of ``x[k+1] = phi x[k] + gamma`` from ``x[0] = 0``, a block of periods at a
+    time: ``x[k0 + j] = phi^j x[k0] + (sum_{i<j} phi^i) gamma`` (numpy, not a Python loop per period)."""
+    m = len(gamma)
+    powers = np.empty((block, m, m))
+    sums = np.zeros((block, m))
+    powers[0] = np.eye(m)
+    for j in range(1, block):
+        powers[j] = phi @ powers[j - 1]
+        sums[j] = sums[j - 1] + powers[j - 1] @ gamma
+    out = np.empty((n, m))
+    x0 = np.zeros(m)
+    for k0 in range(0, n, block):
+        chunk = np.einsum("jab,b->ja", powers, x0) + sums
+        take = min(block, n - k0)
+        out[k0:k0 + take] = chunk[:take]
+        x0 = phi @ chunk[-1] + gamma
+    return out
+
+
+def reference_demand(p: ModelParams, k_m, dt_s: float, step_mps: float) -> tuple[float, float]:
+    """(peak |u_ff| over the reference's response to a ``step_mps`` step, its t90): what a vehicle
+    with the model ``p`` (K, T, drag at its mass) needs of attitude target to fly that reference."""
+    model = velocity_model(p)
+    ref = build_reference_model(model, k_m, dt_s)
+    law = feedforward_law(ref, p)
+    slowest = float(np.min(np.abs(np.linalg.eigvals(ref.a_m).real)))
+    n = int(min(100_000, np.ceil(12.0 / max(slowest, 1e-9) / dt_s))) + 2
+    xs = _step_response(ref.phi_m, ref.gamma_m[:, 0] * step_mps, n)
+    if not np.all(np.isfinite(xs)):
+        return np.inf, np.inf
+    u = xs @ law.ff_x + law.ff_r * step_mps
+    reached = np.flatnonzero(xs[:, 2] >= 0.9 * step_mps)
+    return float(np.max(np.abs(u))), (float(reached[0] * dt_s) if reached.size else np.inf)
+
+
+def tune_reference(gains: Gains) -> ReferenceTuning:
+    """The fastest time scale of the shape ``k_m`` whose largest step fits the attitude limit.
+
+    The demand is the feed-forward attitude target along the reference (:func:`feedforward_law`):
+    what the attitude loop (K_att, T_att) needs to fly the shaped step against the drag at
+    ``tune_mass_kg`` (default: the lightest mass of the envelope, the most drag per kg). Doubling
+    (or halving) the scale from 1 brackets the first one over ``(1 - tune_margin) u_max``;
+    bisection then pins the boundary (to 1e-12 relative, so the result does not depend on rounding).
+    """
+    rm, env = gains.reference_model, gains.envelope
+    step = rm.tune_step_mps or env.max_speed_mps
+    mass = rm.tune_mass_kg or min(env.mass_range_kg)
+    p = gains.model if mass == gains.model.mass_kg else dataclasses.replace(gains.model, mass_kg=mass)
+    limit = (1.0 - rm.tune_margin) * gains.ismc.u_max_rad
+    steady = steady_attitude_target_rad(p, step, mass)
+    if not steady < limit:
+        raise DesignError(f"{gains.name}: [reference_model] tune: holding {step:g} m/s at {mass:g} kg needs "
+                          f"{steady:.3f} rad of attitude target, not below the {limit:.3f} rad the margin leaves")
+
+    def demand(scale):
+        return reference_demand(p, scaled_k_m(rm.k_m, scale), gains.dt_s, step)[0]
+
+    # bracket the boundary by doubling from the shape as written, then bisect it
+    lo, hi = 1.0, 1.0
+    if demand(1.0) <= limit:
+        while demand(hi * 2.0) <= limit:
+            hi *= 2.0
+            if hi > 1e4:
+                raise DesignError(f"{gains.name}: [reference_model] tune: the attitude limit never binds "
+                                  f"(k_m scaled 10^4 times still fits)")
+        lo, hi = hi, hi * 2.0
+    else:
+        while demand(lo) > limit:
+            lo /= 2.0
+            if lo < 1e-3:
+                raise DesignError(f"{gains.name}: [reference_model] tune: even a 1000x slower reference needs "
+                                  f"more than {limit:.3f} rad for a {step:g} m/s step")
+        hi = lo * 2.0
+    while hi / lo > 1.0 + 1e-12:  # to rounding: a 1e-12 nudge of the inputs moves the scale as little
+        mid = np.sqrt(lo * hi)
+        if not lo < mid < hi:
+            break
+        if demand(mid) <= limit:
+            lo = mid
+        else:
+            hi = mid
+    k_m = scaled_k_m(rm.k_m, lo)
+    peak, t90 = reference_demand(p, k_m, gains.dt_s, step)
+    return ReferenceTuning(float(lo), tuple(float(k) for k in k_m), step, mass, limit, peak, t90, steady)
 
 
 @dataclass(frozen=True)
@@ -310,14 +505,15 @@ def steady_attitude_target_rad(p: ModelParams, speed_mps: float, mass_kg: float)
     return theta / p.k_att
 
 
-def equivalent_control_at_rest(reference: ReferenceModel, surface: SlidingSurface, x3: np.ndarray, r_mps: float) -> float:
+def equivalent_control_at_rest(reference: ReferenceModel, surface: SlidingSurface, x3: np.ndarray, r_mps: float,
+                               law: TrackingLaw | None = None) -> float:
     """u_eq of eq. (20) (corrected) with the reference model settled at ``r`` and e_v = 0."""
-    e = x3 - reference.steady_state(r_mps)
-    s_as_e = float(surface.s_as[:3] @ e)  # S A_s e_s: the e_i column of A_s is zero
-    return -s_as_e / surface.sb + float(reference.k2 @ x3) + reference.k1 * r_mps
+    law = law or paper_law(reference)
+    return law_output(law, surface, x3, reference.steady_state(r_mps), r_mps, 0.0)[1]
 
 
-def authority_check(gains: Gains, reference: ReferenceModel, surface: SlidingSurface) -> AuthorityCheck:
+def authority_check(gains: Gains, reference: ReferenceModel, surface: SlidingSurface,
+                    law: TrackingLaw | None = None) -> AuthorityCheck:
     """Is ``c / |S B_s|`` large enough to hold the top speed over the payload range?
 
     At a steady speed v = v_m = r the plant needs theta_r = theta_ss / K (drag), the sliding
@@ -334,7 +530,7 @@ def authority_check(gains: Gains, reference: ReferenceModel, surface: SlidingSur
         theta_ss = u_req * p.k_att
         x3 = np.array([theta_ss, 0.0, v])
         demands.append(u_req)
-        misses.append(u_req - equivalent_control_at_rest(reference, surface, x3, v))
+        misses.append(u_req - equivalent_control_at_rest(reference, surface, x3, v, law))
     worst = max(abs(m) for m in misses)
     # 25 % margin keeps the smooth switch off its flat top, where the gain from sigma vanishes
     suggested_c = 1.25 * worst * abs(surface.sb)
@@ -350,17 +546,37 @@ def design(gains: Gains) -> Design:
 
     Refuses (:class:`DesignError`) a surface whose sliding dynamics are unstable, a Kalman
     filter whose error dynamics are unstable or unsolvable, and an LQR with no solution.
+    Beyond the paper (each off unless the gains file asks): the reference tuned from the limits
+    (``[reference_model] tune``), the feed-forward law and hedging, the attitude dead time
+    (``[model] t_delay_s``: the filter predicts with the delayed input, the law acts on the
+    state predicted over the delay).
     """
+    try:
+        return _design(gains)
+    except (np.linalg.LinAlgError, ValueError, ZeroDivisionError, OverflowError, FloatingPointError) as exc:
+        if isinstance(exc, DesignError):
+            raise
+        text = str(exc).splitlines()[0] if str(exc) else exc.__class__.__name__
+        raise DesignError(f"{gains.name}: no design ({text})") from None
+
+
+def _design(gains: Gains) -> Design:
     model = velocity_model(gains.model)
     dm = discretise(model, gains.dt_s)
-    reference = build_reference_model(model, gains.reference_model.k_m, gains.dt_s)
+    rm = gains.reference_model
+    tuning = tune_reference(gains) if rm.tune else None
+    k_m = tuning.k_m if tuning else rm.k_m
+    reference = build_reference_model(model, k_m, gains.dt_s)
+    if not (np.isfinite(reference.k1) and np.all(np.isfinite(reference.phi_m))):
+        raise DesignError(f"{gains.name}: [reference_model] k_m gives no usable reference model (K1 {reference.k1:g})")
     try:
-        surface = build_surface(reference, model, gains.ismc.s, gains.ismc.c, gains.ismc.delta)
+        surface = build_surface(reference, model, gains.ismc.s, gains.ismc.c, gains.ismc.delta, rm.feedforward)
     except ValueError as exc:
         raise DesignError(f"{gains.name}: {exc}") from None
-    if np.max(surface.poles.real) >= 0.0:
+    if not np.max(surface.poles.real) < 0.0:
         poles = ", ".join(f"{z.real:.3g}{z.imag:+.3g}j" for z in surface.poles)
         raise DesignError(f"{gains.name}: [ismc] s gives unstable sliding dynamics (poles {poles})")
+    law = feedforward_law(reference, gains.model, rm.hedge) if rm.feedforward else paper_law(reference, rm.hedge)
     # the paper's input-only noise cannot excite z = g theta - a - d v: design on the rest
     basis = None if gains.kalman.disturbance_q > 0 else input_invariant(model)[1]
     try:
@@ -370,13 +586,15 @@ def design(gains: Gains) -> Design:
     if not kalman.radius < 1.0:
         raise DesignError(f"{gains.name}: the steady-state Kalman filter does not converge "
                           f"(error dynamics |lambda| = {kalman.radius:.6f})")
+    # known past commands are a buffer, not states: the delay-free gain is the augmented filter's
+    delay = delayed_input(model, gains.dt_s, gains.model.t_delay_s)
     try:
         f, f_reduced = lqr_ismc_gain(gains.model, gains.lqr_ismc.q_l, gains.lqr_ismc.r_l)
     except (np.linalg.LinAlgError, ValueError) as exc:
         raise DesignError(f"{gains.name}: no LQR gain for Method B ({exc})") from None
     g = np.linalg.pinv(model.b3)[0]
     lqr = LqrIsmcDesign(f, f_reduced, g, gains.lqr_ismc.rho)
-    check = authority_check(gains, reference, surface)
+    check = authority_check(gains, reference, surface, law)
 
     warnings = []
     if not check.ok:
@@ -393,7 +611,7 @@ def design(gains: Gains) -> Design:
             f"holding {check.max_speed_mps:g} m/s needs {peak:.3f} rad of attitude target, "
             f"beyond the {gains.ismc.u_max_rad:g} rad limit"
         )
-    return Design(gains, model, dm, reference, surface, kalman, lqr, check, tuple(warnings))
+    return Design(gains, model, dm, reference, surface, kalman, lqr, check, tuple(warnings), law, delay, tuning)
 
 
 def _poles(p: np.ndarray) -> list[list[float]]:
@@ -430,5 +648,13 @@ def design_summary(d: Design) -> dict:
                             "masses_kg": list(chk.masses_kg), "demand_rad": list(chk.demand_rad),
                             "u_eq_miss_rad": list(chk.miss_rad), "ok": chk.ok,
                             "suggested_c": chk.suggested_c},
+        "law": {"feedforward": d.law.feedforward, "hedge": d.law.hedge, "target_x": d.law.target_x.tolist(),
+                "state_gain": d.law.state_gain.tolist(), "ff_x": d.law.ff_x.tolist(), "ff_r": d.law.ff_r},
+        "delay": {"t_delay_s": d.delay.delay_s, "periods": d.delay.ticks, "fraction": d.delay.fraction,
+                  "Gamma_0": d.delay.gamma0.tolist(), "Gamma_1": d.delay.gamma1.tolist()},
+        "reference_tuning": None if d.tuning is None else {
+            "scale": d.tuning.scale, "k_m": list(d.tuning.k_m), "step_mps": d.tuning.step_mps,
+            "mass_kg": d.tuning.mass_kg, "limit_rad": d.tuning.limit_rad, "peak_u_rad": d.tuning.peak_u_rad,
+            "t90_s": d.tuning.t90_s, "steady_u_rad": d.tuning.steady_u_rad},
         "warnings": list(d.warnings),
     }

@@ -114,3 +114,72 @@ def discretise(model: LinearModel, dt_s: float) -> DiscreteModel:
     """Eq. (7)'s ``Phi, Gamma, H`` at the controller period ``dt_s`` (ZOH on the input)."""
     phi, gamma = zoh(model.a, model.b, dt_s)
     return DiscreteModel(phi, gamma, model.c.copy(), dt_s)
+
+
+@dataclass(frozen=True)
+class DelayedInput:
+    """The attitude loop's dead time on the input of eq. (5), discretised exactly (not in the paper).
+
+    With ``tau = (n + f) dt`` (integer ``n``, ``0 <= f < 1``) the input the plant sees over period
+    ``k`` is ``u[k-n-1]`` for its first ``f dt`` and ``u[k-n]`` for the rest, so
+
+        X[k+1] = Phi X[k] + Gamma_0 u[k-n] + Gamma_1 u[k-n-1],
+        Gamma_0 = Gamma((1 - f) dt),  Gamma_1 = Phi((1 - f) dt) Gamma(f dt)    (Gamma_0 + Gamma_1 = Gamma).
+
+    The past commands are known, so they are a buffer, not states to estimate: the Kalman gain of
+    the delay-free model is the gain of the augmented one (its covariance has no input part).
+
+    Predictor: the state at ``t + tau``, when the command computed now starts to act, depends only on
+    the estimate now and the commands already sent, ``X(t + tau) = pred_x X[k] + pred_u ub`` with
+    ``ub = [u[k-1], ..., u[k-n-1]]`` (``n + 1`` entries, newest first). The control law acts on it,
+    so its loop does not contain the dead time (docs/design.md, "Attitude dead time").
+    """
+
+    delay_s: float
+    ticks: int  # n
+    fraction: float  # f
+    phi: np.ndarray  # 4x4, the delay-free Phi
+    gamma0: np.ndarray  # (4,)
+    gamma1: np.ndarray  # (4,)
+    pred_x: np.ndarray  # 4x4
+    pred_u: np.ndarray  # 4 x (n + 1)
+
+    @property
+    def buffer_len(self) -> int:
+        return self.ticks + 1
+
+
+def split_delay(delay_s: float, dt_s: float) -> tuple[int, float]:
+    """``delay = (n + f) dt``; ``f`` within 1e-9 of an integer is snapped to it, so that a delay of
+    exactly n periods does not depend on how ``delay / dt`` rounds."""
+    ratio = delay_s / dt_s
+    n = int(np.floor(ratio + 1e-9))
+    f = ratio - n
+    if f < 1e-9:
+        f = 0.0
+    return n, f
+
+
+def delayed_input(model: LinearModel, dt_s: float, delay_s: float) -> DelayedInput:
+    """Exact ZOH discretisation of eq. (5) with an input dead time, and the predictor over it."""
+    a, b = model.a, model.b
+    n, f = split_delay(delay_s, dt_s)
+    phi, gamma = zoh(a, b, dt_s)
+    gamma = gamma[:, 0]
+    if f > 0.0:
+        phi_rest, gamma_rest = zoh(a, b, (1.0 - f) * dt_s)
+        phi_f, gamma_f = zoh(a, b, f * dt_s)
+        gamma0, gamma1 = gamma_rest[:, 0], phi_rest @ gamma_f[:, 0]
+    else:
+        phi_f, gamma_f = np.eye(len(a)), np.zeros((len(a), 1))
+        gamma0, gamma1 = gamma, np.zeros(len(a))
+    # X((k + n + f) dt) from X[k] and ub[i] = u[k-1-i]: n whole periods, then the fraction f
+    cx = np.eye(len(a))
+    cu = np.zeros((len(a), n + 1))
+    for m in range(n):  # period k + m sees u[k+m-n] (index n-1-m) and u[k+m-n-1] (index n-m)
+        cx, cu = phi @ cx, phi @ cu
+        cu[:, n - 1 - m] += gamma0
+        cu[:, n - m] += gamma1
+    cx, cu = phi_f @ cx, phi_f @ cu
+    cu[:, 0] += gamma_f[:, 0]  # the first f dt of period k + n still sees u[k-1]
+    return DelayedInput(float(delay_s), n, f, phi, gamma0, gamma1, cx, cu)

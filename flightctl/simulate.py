@@ -11,6 +11,10 @@ The controller sees the vehicle only through measurements [theta, v_measured] an
 steady-state Kalman filter (or, with ``estimator="truth"``, the true state, as the paper
 assumes in its design). ``v_measured`` is the lagged ``v_d`` of eq. (5), or ``v`` delayed by
 ``sensor_delay_s`` when that is set, plus optional white noise.
+
+Both plants take the attitude loop's dead time ``t_delay_s`` of their model (0 in the paper):
+the attitude loop sees the command that late. RM-ISMC acts on the state predicted over the
+design's dead time (:meth:`SteadyStateKalman.control_estimate`); the baselines on the estimate.
 """
 
 from __future__ import annotations
@@ -23,7 +27,7 @@ import numpy as np
 from flightctl.control import SteadyStateKalman, make_controller
 from flightctl.design import Design
 from flightctl.gains import ModelParams
-from flightctl.model import discretise, velocity_model
+from flightctl.model import delayed_input, discretise, velocity_model
 
 PLANTS = ("linear", "quadratic")
 
@@ -99,18 +103,26 @@ class SimResult:
 
 
 class _LinearPlant:
-    """Eq. (5) stepped exactly with ZOH at the loop period."""
+    """Eq. (5) stepped exactly with ZOH at the loop period (and its dead time, exactly)."""
 
     def __init__(self, p: ModelParams, dt_s: float):
-        dm = discretise(velocity_model(p), dt_s)
+        model = velocity_model(p)
+        dm = discretise(model, dt_s)
         self.phi, self.gamma = dm.phi, dm.gamma[:, 0]
         self.x = np.zeros(4)
+        self.delay = delayed_input(model, dt_s, p.t_delay_s) if p.t_delay_s > 0 else None
+        self.sent = [0.0] * ((self.delay.ticks + 2) if self.delay else 1)  # u[k], u[k-1], ...
 
     def state(self) -> tuple[float, float, float, float]:
         return tuple(float(v) for v in self.x)
 
     def step(self, u: float) -> None:
-        self.x = self.phi @ self.x + self.gamma * u
+        if self.delay is None:
+            self.x = self.phi @ self.x + self.gamma * u
+            return
+        self.sent = [u] + self.sent[:-1]
+        n = self.delay.ticks
+        self.x = self.phi @ self.x + self.delay.gamma0 * self.sent[n] + self.delay.gamma1 * self.sent[n + 1]
 
 
 class _QuadraticDragPlant:
@@ -118,16 +130,26 @@ class _QuadraticDragPlant:
 
     SUBSTEPS = 10
 
-    def __init__(self, p: ModelParams, dt_s: float, linear_drag_per_s: float = 0.0):
+    def __init__(self, p: ModelParams, dt_s: float, linear_drag_per_s: float = 0.0, tan_tilt: bool = False,
+                 attitude_rate_max_rad_s: float = 0.0):
         self.p, self.h = p, dt_s / self.SUBSTEPS
         self.lin = linear_drag_per_s
+        self.tan_tilt, self.rate_max = tan_tilt, attitude_rate_max_rad_s
         self.x = np.zeros(3)  # theta, v, v_d
+        # dead time: the command u[k] reaches the attitude loop t_delay_s later (sub-step resolution)
+        self.lag = int(round(p.t_delay_s / self.h))
+        self.queue = [0.0] * self.lag
 
     def _f(self, x: np.ndarray, u: float) -> np.ndarray:
         p = self.p
         theta, v, v_d = x
-        accel = p.gravity_mps2 * theta - p.c_v * v * abs(v) / p.mass_kg - self.lin * v
-        return np.array([(p.k_att * u - theta) / p.t_att_s, accel, (v - v_d) / p.t_d_s])
+        # thrust tilted by theta at constant altitude: g tan(theta) (eq. 5 linearises it to g theta)
+        push = math.tan(theta) if self.tan_tilt else theta
+        accel = p.gravity_mps2 * push - p.c_v * v * abs(v) / p.mass_kg - self.lin * v
+        rate = (p.k_att * u - theta) / p.t_att_s
+        if self.rate_max:  # the attitude controller's rate limit (PX4: MC_ROLLRATE_MAX)
+            rate = min(max(rate, -self.rate_max), self.rate_max)
+        return np.array([rate, accel, (v - v_d) / p.t_d_s])
 
     def state(self) -> tuple[float, float, float, float]:
         theta, v, v_d = (float(s) for s in self.x)
@@ -136,12 +158,16 @@ class _QuadraticDragPlant:
 
     def step(self, u: float) -> None:
         x, h = self.x, self.h
+        self.queue.extend([u] * self.SUBSTEPS)
         for _ in range(self.SUBSTEPS):
-            k1 = self._f(x, u)
-            k2 = self._f(x + 0.5 * h * k1, u)
-            k3 = self._f(x + 0.5 * h * k2, u)
-            k4 = self._f(x + h * k3, u)
+            seen = self.queue.pop(0) if self.lag else u
+            k1 = self._f(x, seen)
+            k2 = self._f(x + 0.5 * h * k1, seen)
+            k3 = self._f(x + 0.5 * h * k2, seen)
+            k4 = self._f(x + h * k3, seen)
             x = x + h / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
+        if not self.lag:
+            self.queue = self.queue[-(self.SUBSTEPS):]
         self.x = x
 
 
@@ -157,11 +183,17 @@ def simulate(
     noise_std: tuple[float, float] = (0.0, 0.0),
     linear_drag_per_s: float = 0.0,
     seed: int = 0,
+    tan_tilt: bool = False,
+    attitude_rate_max_rad_s: float = 0.0,
+    command_rate_max_rad_s: float = 0.0,
 ) -> SimResult:
     """Fly ``controller`` designed in ``design`` on ``plant`` (built from ``plant_model``).
 
     ``plant_model`` defaults to the design's own model; pass another (e.g. a different mass)
-    to test robustness: the controller keeps its design.
+    to test robustness: the controller keeps its design. Closer to a real vehicle (quadratic
+    plant): ``tan_tilt`` (acceleration ``g tan(theta)``), ``attitude_rate_max_rad_s`` (the
+    attitude loop's rate limit) and ``command_rate_max_rad_s`` (the runtime's tilt-rate limit on
+    the command; the filter and a hedged reference see what was sent).
     """
     if plant not in PLANTS:
         raise ValueError(f"unknown plant {plant!r} (choose from {', '.join(PLANTS)})")
@@ -171,12 +203,16 @@ def simulate(
     p = plant_model or design.gains.model
     if plant == "linear" and linear_drag_per_s:
         raise ValueError("linear_drag_per_s applies to the quadratic plant only")
-    sim = _LinearPlant(p, dt) if plant == "linear" else _QuadraticDragPlant(p, dt, linear_drag_per_s)
+    if plant == "linear" and (tan_tilt or attitude_rate_max_rad_s):
+        raise ValueError("tan_tilt and attitude_rate_max_rad_s apply to the quadratic plant only")
+    sim = (_LinearPlant(p, dt) if plant == "linear"
+           else _QuadraticDragPlant(p, dt, linear_drag_per_s, tan_tilt, attitude_rate_max_rad_s))
     ctl = make_controller(controller, design)
     kf = SteadyStateKalman.from_design(design)
     kf.reset()
     rng = np.random.default_rng(seed)
     delay_ticks = int(round(sensor_delay_s / dt))
+    u_last = 0.0
     v_history = [0.0] * (delay_ticks + 1)
 
     n = int(round(duration_s / dt)) + 1
@@ -193,10 +229,20 @@ def simulate(
             estimate = kf.update(z)
         else:
             estimate = np.array([theta, a, v, v_d])
-        cmd = ctl.step(estimate, r, float(z[1]))
-        kf.predict(cmd.u_rad)
-        sim.step(cmd.u_rad)
-        for key, val in (("t", t), ("r", r), ("vref", cmd.v_ref_mps), ("v", v), ("u", cmd.u_rad),
+        if controller == "rmismc":
+            cmd = ctl.step(kf.control_estimate(estimate), r, float(z[1]), defer_reference=True)
+        else:
+            cmd = ctl.step(estimate, r, float(z[1]))
+        u_sent = cmd.u_rad
+        if command_rate_max_rad_s:
+            step_max = command_rate_max_rad_s * dt
+            u_sent = min(max(u_sent, u_last - step_max), u_last + step_max)
+        u_last = u_sent
+        if controller == "rmismc":
+            ctl.advance_reference(u_sent)
+        kf.predict(u_sent)
+        sim.step(u_sent)
+        for key, val in (("t", t), ("r", r), ("vref", cmd.v_ref_mps), ("v", v), ("u", u_sent),
                          ("theta", theta), ("a", a), ("sigma", cmd.sigma), ("vest", estimate[2]),
                          ("aest", estimate[1])):
             out[key][k] = val
@@ -205,3 +251,53 @@ def simulate(
             "noise_std": list(noise_std), "seed": seed}
     return SimResult(out["t"], out["r"], out["vref"], out["v"], out["u"], out["theta"], out["a"],
                      out["sigma"], out["vest"], out["aest"], meta)
+
+
+def linearised_closed_loop(design: Design, plant_model: ModelParams | None = None, eps: float = 1e-7) -> np.ndarray:
+    """Eigenvalues of RM-ISMC's closed loop at 50 Hz, linearised about hover, on the linear plant
+    ``plant_model`` (eq. 5 with its dead time ``t_delay_s``; default: the design's own model).
+
+    The stacked state is the plant's ``X`` and its commands in flight, the filter's prior and its
+    command buffer, the reference model and the integral; one period is one tick of the hot path
+    (:class:`~flightctl.control.fast.RmIsmcAxisTick`) followed by the plant's step. The switch
+    ``sigma / (|sigma| + delta)`` is linearised (slope ``1/delta``) by taking central differences
+    of ``eps``; the output limit is not reached there. A spectral radius below 1 means the
+    loop holds hover; a pair on or outside the unit circle at an angle ``w dt`` is a limit cycle
+    at ``w / 2 pi`` Hz (the hover oscillation a design without the dead time has on PX4).
+    """
+    from flightctl.control.fast import RmIsmcAxisTick
+    from flightctl.model import input_invariant
+
+    p = plant_model or design.gains.model
+    plant = _LinearPlant(p, design.dt_s)
+    fast = RmIsmcAxisTick(design)
+    # eq. (5)'s invariant z = g theta - a - d v is an uncontrollable integrator of the plant (z = 0 on
+    # a vehicle) and, when the filter holds it, of the filter: both are taken on their manifolds
+    plant_basis = input_invariant(velocity_model(p))[1]
+    filter_basis = input_invariant(design.model)[1] if design.kalman.holds_invariant else np.eye(4)
+    n_plant_buf = len(plant.sent)
+    n_ub = len(fast.ub)
+    sizes = (3, n_plant_buf, filter_basis.shape[1], n_ub, 3, 1)
+    dim = sum(sizes)
+    plant_left, filter_left = np.linalg.pinv(plant_basis), np.linalg.pinv(filter_basis)
+
+    def step(state: np.ndarray) -> np.ndarray:
+        parts = np.split(state, np.cumsum(sizes)[:-1])
+        plant.x = plant_basis @ parts[0]
+        plant.sent = parts[1].tolist()
+        fast.x = (filter_basis @ parts[2]).tolist()
+        fast.ub, fast.x_m, fast.e_i = parts[3].tolist(), parts[4].tolist(), float(parts[5][0])
+        theta, _, _, v_d = plant.state()
+        u = fast.tick(theta, v_d, 0.0)
+        if plant.delay is None:
+            plant.sent = [u]
+        plant.step(u)
+        return np.concatenate([plant_left @ plant.x, plant.sent, filter_left @ np.array(fast.x), fast.ub, fast.x_m,
+                               [fast.e_i]])
+
+    jac = np.zeros((dim, dim))
+    for i in range(dim):
+        dx = np.zeros(dim)
+        dx[i] = eps
+        jac[:, i] = (step(dx) - step(-dx)) / (2.0 * eps)
+    return np.linalg.eigvals(jac)

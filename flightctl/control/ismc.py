@@ -12,6 +12,10 @@ The integral is frozen while the output is saturated and integrating would deepe
 With ``integrate_innovation`` the integrand gains the filter's velocity innovation
 ``v_meas - v_d_hat``: in steady state that integrates the measured error, so a biased
 estimate (model mismatch) cannot leave a steady velocity error.
+
+Beyond the paper (:class:`flightctl.design.TrackingLaw`): with ``feedforward`` the error is
+taken against the reference's physically consistent state ``X_t`` and ``u_ff`` replaces
+``K2 X3 + K1 r``; with ``hedge`` the reference model is driven by ``r - (u - u_sent) / K1``.
 """
 
 from __future__ import annotations
@@ -23,7 +27,7 @@ from flightctl.control.reference_model import ReferenceModelState
 
 
 def integral_for_output(u_rad: float, x3, x_m, r_mps: float, s, s_as, sb: float, k1: float, k2, c: float,
-                        delta: float) -> float:
+                        delta: float, target_x=None, ff_x=None) -> float:
     """The error integral e_i that makes eq. (23) output ``u_rad`` now (bumpless transfer).
 
     Taking over a vehicle that already holds an attitude (e.g. against wind), the integral
@@ -32,8 +36,10 @@ def integral_for_output(u_rad: float, x3, x_m, r_mps: float, s, s_as, sb: float,
     (limited to |f| <= 0.95), then ``e_i = (sigma - S_{1:3} e) / s_3``.
     """
     x3, x_m, s, s_as, k2 = (np.asarray(v, dtype=float) for v in (x3, x_m, s, s_as, k2))
-    e = x3 - x_m
+    e = x3 - (x_m if target_x is None else np.asarray(target_x, float) @ x_m)
     u_eq = -float(s_as[:3] @ e) / sb + float(k2 @ x3) + k1 * r_mps
+    if ff_x is not None:
+        u_eq += float(np.asarray(ff_x, float) @ x_m)
     f = min(max((u_eq - u_rad) * sb / c, -0.95), 0.95)
     sigma = delta * f / (1.0 - abs(f))
     return (sigma - float(s[:3] @ e)) / float(s[3])
@@ -56,9 +62,20 @@ class RmIsmc:
         u_max_rad: float,
         dt_s: float,
         integrate_innovation: bool = False,
+        target_x: np.ndarray | None = None,
+        ff_x: np.ndarray | None = None,
+        hedge: bool = False,
     ):
+        """``k1`` multiplies ``r`` and ``k2`` the state in ``u_eq`` (the paper's K1 and K2; for the
+        feed-forward law K1 and 0), ``target_x`` maps the reference state to the tracked one and
+        ``ff_x`` adds ``ff_x X_m`` (both absent: the paper)."""
         self.reference = ReferenceModelState(phi_m, gamma_m)
         self.k1, self.k2 = float(k1), np.asarray(k2, float)
+        self.target_x = np.eye(3) if target_x is None else np.asarray(target_x, float)
+        self.ff_x = np.zeros(3) if ff_x is None else np.asarray(ff_x, float)
+        self.hedge, self.hedge_k1 = bool(hedge), float(k1)
+        self.limited = False  # the last command sent was limited (hedging: the reference follows the vehicle)
+        self._pending = None
         self.s, self.s_as, self.sb = np.asarray(s, float), np.asarray(s_as, float), float(sb)
         self.c, self.delta, self.u_max_rad, self.dt_s = float(c), float(delta), float(u_max_rad), float(dt_s)
         self.integrate_innovation = integrate_innovation
@@ -66,31 +83,43 @@ class RmIsmc:
 
     @classmethod
     def from_design(cls, design) -> "RmIsmc":
-        ref, srf, g = design.reference, design.surface, design.gains
-        return cls(ref.phi_m, ref.gamma_m, ref.k1, ref.k2, srf.s, srf.s_as, srf.sb, srf.c, srf.delta,
-                   g.ismc.u_max_rad, design.dt_s, g.ismc.integrate_innovation)
+        ref, srf, g, law = design.reference, design.surface, design.gains, design.law
+        return cls(ref.phi_m, ref.gamma_m, law.ff_r, law.state_gain, srf.s, srf.s_as, srf.sb, srf.c, srf.delta,
+                   g.ismc.u_max_rad, design.dt_s, g.ismc.integrate_innovation, law.target_x, law.ff_x, law.hedge)
 
     def reset(self, x_m0: np.ndarray | None = None) -> None:
         self.reference.reset(x_m0)
         self.e_i = 0.0
+        self.limited = False
+        self._pending = None
 
     def hold_output(self, u_rad: float, estimate: np.ndarray) -> None:
         """Preload the integral so that the next command continues ``u_rad`` (bumpless)."""
         self.e_i = integral_for_output(u_rad, estimate[:3], self.reference.x, float(self.reference.x[2]), self.s,
-                                       self.s_as, self.sb, self.k1, self.k2, self.c, self.delta)
+                                       self.s_as, self.sb, self.k1, self.k2, self.c, self.delta, self.target_x,
+                                       self.ff_x)
 
-    def step(self, estimate: np.ndarray, target_mps: float, v_meas_mps: float | None = None) -> AxisCommand:
-        """``estimate`` = [theta, a, v, v_d]; ``v_meas_mps`` the measured (delayed) velocity
-        this tick, used only with ``integrate_innovation`` (None: no new sample)."""
+    def step(self, estimate: np.ndarray, target_mps: float, v_meas_mps: float | None = None,
+             defer_reference: bool = False) -> AxisCommand:
+        """``estimate`` = [theta, a, v, v_d] (with a dead time, [theta, a, v] predicted over it, see
+        :meth:`SteadyStateKalman.control_estimate`); ``v_meas_mps`` the measured (delayed) velocity
+        this tick, used only with ``integrate_innovation`` (None: no new sample).
+        ``defer_reference``: with hedging, leave the reference where it is until
+        :meth:`advance_reference` says what the vehicle was actually sent (a further limit)."""
         x3 = np.asarray(estimate[:3], dtype=float)
         if not (np.all(np.isfinite(x3)) and np.isfinite(target_mps)):
             raise ValueError("non-finite estimate or target")
+        if self.hedge and self.limited:
+            # the vehicle was held at its limit: the reference is where the vehicle is (its velocity
+            # and acceleration), so no error builds up against a reference the vehicle could not fly
+            self.reference.x[1:] = x3[1:]
         x_m = self.reference.x.copy()
         e_s = np.empty(4)
-        e_s[:3] = x3 - x_m
+        e_s[:3] = x3 - self.target_x @ x_m
         e_s[3] = self.e_i
         sigma = float(self.s @ e_s)
-        u_eq = -float(self.s_as @ e_s) / self.sb + float(self.k2 @ x3) + self.k1 * target_mps
+        u_eq = (-float(self.s_as @ e_s) / self.sb + float(self.k2 @ x3) + float(self.ff_x @ x_m)
+                + self.k1 * target_mps)
         u_sw = -self.c / self.sb * sigma / (abs(sigma) + self.delta)
         u = u_eq + u_sw
         u_lim = clip(u, self.u_max_rad)
@@ -100,5 +129,18 @@ class RmIsmc:
         if self.integrate_innovation and v_meas_mps is not None:
             integrand += v_meas_mps - float(estimate[3])
         self.e_i = integrate_unless_winding(self.e_i, self.dt_s * integrand, du_de_i, u, u_lim)
-        self.reference.advance(target_mps)
+        self._pending = (target_mps, u)
+        if not (self.hedge and defer_reference):
+            self.advance_reference(u_lim)
         return AxisCommand(u_lim, u, float(x_m[2]), x_m, sigma)
+
+    def advance_reference(self, u_sent_rad: float) -> None:
+        """The reference's step for this tick (once per :meth:`step`; a second call does nothing):
+        on the target, or with hedging on ``r - (u - u_sent) / K1`` (the reference is denied what
+        the vehicle is denied)."""
+        if self._pending is None:
+            return
+        target_mps, u = self._pending
+        self._pending = None
+        self.limited = self.hedge and abs(u - u_sent_rad) > 1e-9
+        self.reference.advance(target_mps - (u - u_sent_rad) / self.hedge_k1 if self.hedge else target_mps)

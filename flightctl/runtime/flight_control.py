@@ -75,12 +75,9 @@ class AxisLoop:
         x0 = [float(v) for v in x0] if x0 is not None else [theta_rad, 0.0, v_mps, v_mps]
         u_now = theta_rad / k_att if u_now is None else u_now
         if self._fast:
-            self._fast.reset()
-            self._fast.x = list(x0)
-            self._fast.x_m = [0.0, 0.0, v_mps]  # the reference starts where the vehicle is
-            self._fast.hold_output(u_now)
+            self._fast.start(x0, v_mps, u_now)  # the reference starts where the vehicle is
         else:
-            self._kf.reset(np.array(x0))
+            self._kf.reset(np.array(x0), u_now)  # with a dead time: the commands in flight held u_now
             self._ctl.reset()
             if hasattr(self._ctl, "reference"):
                 self._ctl.reference.reset(np.array([0.0, 0.0, v_mps]))
