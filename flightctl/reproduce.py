@@ -7,6 +7,7 @@ deviated models s1/s2 flown on the nominal model). Each number sits beside the p
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from dataclasses import dataclass
 from pathlib import Path
@@ -36,6 +37,12 @@ PAPER = {
         "C": {"ori": (0.4923, 1.2146), "a": (-0.0007, 0.0006), "b": (0.0004, -0.0003)},
     },
 }
+
+# Table 3 again through a filter with the force state (docs/design.md, "The filter's force state"):
+# [kalman] disturbance_q, the random walk of the acceleration eq. (5) does not explain, in (m/s^2)^2
+# per period. The paper's R = [0.1, 10] trusts the model so much that the state must be allowed to
+# move (0.01 gives 11x, 0.1 21x); with disturbance_q = 0 it is the paper's filter (1.7x).
+ROBUST_DISTURBANCE_Q = 0.1
 
 DEVIATED_MODELS = {"s1": {"k_att": 0.8, "t_att_s": 0.3, "mass_kg": 5.0},
                    "s2": {"k_att": 1.0, "t_att_s": 0.2, "mass_kg": 4.0}}
@@ -84,6 +91,11 @@ def run(gains: Gains, out_dir: Path, plots: bool = True) -> Reproduction:
     table3_kalman = _table3(d, "kalman")
     ratio = _mass_sensitivity(table3, "A") / max(_mass_sensitivity(table3, "C"), 1e-12)
     ratio_kalman = _mass_sensitivity(table3_kalman, "A") / max(_mass_sensitivity(table3_kalman, "C"), 1e-12)
+    # beyond the paper: the same through a filter that keeps a force state (both controllers use it)
+    robust_q = gains.kalman.disturbance_q or ROBUST_DISTURBANCE_Q
+    robust = dataclasses.replace(gains, kalman=dataclasses.replace(gains.kalman, disturbance_q=robust_q))
+    table3_robust = _table3(design(robust), "kalman")
+    ratio_robust = _mass_sensitivity(table3_robust, "A") / max(_mass_sensitivity(table3_robust, "C"), 1e-12)
 
     fig13 = {}
     fig13_runs = {"nominal": runs["rmismc"]}
@@ -105,6 +117,9 @@ def run(gains: Gains, out_dir: Path, plots: bool = True) -> Reproduction:
         "table3_kalman": table3_kalman,
         "table3_mass_sensitivity_ratio_A_over_C": ratio,
         "table3_kalman_mass_sensitivity_ratio_A_over_C": ratio_kalman,
+        "table3_kalman_force_state": table3_robust,
+        "table3_kalman_force_state_disturbance_q": robust_q,
+        "table3_kalman_force_state_mass_sensitivity_ratio_A_over_C": ratio_robust,
         "fig13": fig13,
         "paper": PAPER,
     }
@@ -176,8 +191,13 @@ def _markdown(res: dict) -> str:
         f"| Fig. 9 | PID within 2 % | - | {res['fig9_pid_step']['settle_2pct_s']:.2f} s |",
         "",
     ]
+    ratio_keys = {"table3": "table3_mass_sensitivity_ratio_A_over_C",
+                  "table3_kalman": "table3_kalman_mass_sensitivity_ratio_A_over_C",
+                  "table3_kalman_force_state": "table3_kalman_force_state_mass_sensitivity_ratio_A_over_C"}
     for key, title in (("table3", "X_hat = X, as in the paper's design"),
-                       ("table3_kalman", "through the steady-state Kalman filter")):
+                       ("table3_kalman", "through the steady-state Kalman filter"),
+                       ("table3_kalman_force_state", "through the Kalman filter with the force state (beyond the "
+                        f"paper: [kalman] disturbance_q = {res['table3_kalman_force_state_disturbance_q']:g})")):
         t = res[key]
         lines += [
             f"## Table 3: mass -2 kg ('a') / +2 kg ('b'), {title}",
@@ -191,7 +211,7 @@ def _markdown(res: dict) -> str:
             for case in ("a", "b"):
                 cells += [f"{_fmt(pp[case][0])} / {_fmt(oo[case][0])}", f"{_fmt(pp[case][1])} / {_fmt(oo[case][1])}"]
             lines.append(f"| {label} | " + " | ".join(cells) + " |")
-        ratio_key = "table3_mass_sensitivity_ratio_A_over_C" if key == "table3" else "table3_kalman_mass_sensitivity_ratio_A_over_C"
+        ratio_key = ratio_keys[key]
         lines += ["", f"PID's largest change in mean error is {res[ratio_key]:.1f}x RM-ISMC's "
                       f"(paper: {0.0494 / 0.0007:.0f}x).", ""]
     lines += ["## Fig. 13: designs on deviated models, flown on the nominal model", "",
