@@ -77,12 +77,75 @@ def sine_rms(record: Path) -> float:
     d = load_mission_rows(record)
     r = np.column_stack([d["target_vn_mps"], d["target_ve_mps"]])
     v = np.column_stack([d["vn_mps"], d["ve_mps"]])
-    moving = np.zeros(len(r), dtype=bool)
-    moving[1:] = np.any(np.abs(np.diff(r, axis=0)) > 1e-9, axis=1)
+    changed = np.zeros(len(r), dtype=bool)
+    changed[1:] = np.any(np.abs(np.diff(r, axis=0)) > 1e-9, axis=1)
+    # moving: the target changed on this tick and on the one before (a sine piece); a step's edge
+    # changes on one tick only (counting it added a 5 m/s error per step to the sine's RMS)
+    moving = changed.copy()
+    moving[1:] &= changed[:-1]
+    moving[0] = False
     if moving.sum() < 10:
         return math.nan
     e = r[moving] - v[moving]
     return float(np.sqrt(np.mean(np.sum(e ** 2, axis=1))))
+
+
+def oscillation_amplitude(x: np.ndarray) -> float:
+    """Amplitude of the oscillation in ``x``: ``sqrt(2)`` times its RMS about its linear trend (a
+    sinusoid of amplitude A gives A; a lean held against wind or a slow drift gives 0)."""
+    x = np.asarray(x, dtype=float)
+    if x.size < 3:
+        return math.nan
+    k = np.arange(x.size)
+    trend = np.polyval(np.polyfit(k, x, 1), k)
+    return float(math.sqrt(2.0) * np.sqrt(np.mean((x - trend) ** 2)))
+
+
+def dominant_frequency_hz(x: np.ndarray, dt_s: float) -> float:
+    """The frequency of the largest spectral line of ``x`` (mean and trend removed), 0 if flat."""
+    x = np.asarray(x, dtype=float)
+    if x.size < 8:
+        return math.nan
+    k = np.arange(x.size)
+    x = x - np.polyval(np.polyfit(k, x, 1), k)
+    spectrum = np.abs(np.fft.rfft(x * np.hanning(x.size)))
+    if spectrum[1:].max() <= 0.0:
+        return 0.0
+    return float(np.fft.rfftfreq(x.size, dt_s)[1 + int(np.argmax(spectrum[1:]))])
+
+
+def hover_oscillation(record: Path, settle_s: float = 2.0, min_s: float = 3.0) -> dict:
+    """The attitude oscillation while hovering: every piece of the mission with a zero target, from
+    ``settle_s`` after it starts (the stop is over) to its end, if that leaves ``min_s``.
+
+    ``amplitude_rad``: the largest of roll's and pitch's :func:`oscillation_amplitude` over the
+    pieces (the time-weighted RMS over pieces of each, then the larger axis); ``freq_hz`` the
+    dominant frequency of that axis in the longest piece; ``seconds`` the hover time measured.
+    """
+    from flightctl.run_metrics import load_mission_rows
+
+    d = load_mission_rows(record)
+    t = d["t_s"]
+    hover = np.hypot(d["target_vn_mps"], d["target_ve_mps"]) < 1e-9
+    edges = np.flatnonzero(np.diff(np.concatenate(([0], hover.astype(int), [0]))))
+    pieces = []
+    for a, b in zip(edges[::2], edges[1::2]):
+        keep = np.arange(a, b)[t[a:b] >= t[a] + settle_s]
+        if keep.size and t[keep[-1]] - t[keep[0]] >= min_s:
+            pieces.append(keep)
+    if not pieces:
+        return {"amplitude_rad": math.nan, "freq_hz": math.nan, "seconds": 0.0}
+    out = {}
+    for axis in ("roll_rad", "pitch_rad"):
+        w = np.array([p.size for p in pieces], dtype=float)
+        amps = np.array([oscillation_amplitude(d[axis][p]) for p in pieces])
+        out[axis] = float(np.sqrt(np.sum(w * amps ** 2) / np.sum(w)))
+    worst = max(out, key=out.get)
+    longest = max(pieces, key=len)
+    dt = float(np.median(np.diff(t[longest])))
+    return {"amplitude_rad": out[worst], "roll_amplitude_rad": out["roll_rad"], "pitch_amplitude_rad": out["pitch_rad"],
+            "freq_hz": dominant_frequency_hz(d[worst][longest], dt),
+            "seconds": float(sum(t[p[-1]] - t[p[0]] for p in pieces))}
 
 
 def skipped_periods(record: Path, dt_s: float = 0.02) -> float:
@@ -104,6 +167,7 @@ def summarize(summary: dict, record: Path) -> dict:
     moves = [s for s in steps if np.linalg.norm(s["target_ned_mps"]) > 0.5]  # the 5 m/s steps
     stops = [s for s in steps if np.linalg.norm(s["target_ned_mps"]) <= 0.5 and s["step_mps"] > 0.5]  # back to hover
     both = moves + stops
+    hover = hover_oscillation(record)
 
     def mean(key, items):
         vals = [s[key] for s in items]
@@ -125,14 +189,17 @@ def summarize(summary: dict, record: Path) -> dict:
         "peak_tilt_deg": math.degrees(m.get("peak_tilt_rad", math.nan)),
         "altitude_max_dev_m": m.get("altitude_max_dev_m", math.nan),
         "skipped_periods": skipped_periods(record),
+        "hover_osc_rad": hover["amplitude_rad"],
+        "hover_osc_freq_hz": hover["freq_hz"],
         "steps": steps,
     }
 
 
 FIGURES = (("t90_s", "t90 (s)", "time to 90 % of a 5 m/s step"), ("overshoot_mps", "overshoot (m/s)", "largest overshoot"),
            ("steady_rms_mps", "steady RMS (m/s)", "steady RMS error, last 2 s of each step and hover"),
-           ("sine_rms_mps", "sine RMS (m/s)", "RMS error on the 3 m/s sine"),
-           ("peak_tilt_deg", "peak tilt (deg)", "peak tilt"), ("altitude_max_dev_m", "alt. dev (m)", "largest altitude deviation"))
+           ("sine_rms_mps", "sine RMS (m/s)", "RMS error on the 2 m/s sine"),
+           ("peak_tilt_deg", "peak tilt (deg)", "peak tilt"), ("altitude_max_dev_m", "alt. dev (m)", "largest altitude deviation"),
+           ("hover_osc_rad", "hover osc. (rad)", "attitude oscillation in hover (amplitude)"))
 
 
 def run_comparison(spec: CompareSpec, console=None, progress=None) -> dict:
@@ -160,19 +227,51 @@ def run_comparison(spec: CompareSpec, console=None, progress=None) -> dict:
     return results
 
 
+WITHIN = 0.10  # "best or within 10 % of the best" (the issue's targets)
+MAX_OVERSHOOT_FRACTION = 0.10  # of the step
+
+
+def _standing(me: float, others: dict[str, float]) -> tuple[bool, str]:
+    """(holds, text): is ``me`` the lowest, or within :data:`WITHIN` of the lowest finite other?"""
+    finite = {c: v for c, v in others.items() if math.isfinite(v)}
+    if not math.isfinite(me):
+        return False, "not reached"
+    if not finite:
+        return True, "best (no other reached it)"
+    best_c = min(finite, key=finite.get)
+    best = finite[best_c]
+    if me <= best:
+        return True, f"best ({LABELS[best_c]} {best:.3f})"
+    ratio = me / best - 1.0 if best > 0 else math.inf
+    return ratio <= WITHIN, f"{100 * ratio:.0f} % above the best ({LABELS[best_c]} {best:.3f})"
+
+
 def verdict(results: dict, spec: CompareSpec) -> list[str]:
-    """Plain statements of where RM-ISMC is (or is not) better, on the issue's two targets."""
+    """Plain statements of where RM-ISMC stands on the issue's targets: at each mass best or within
+    10 % of the best of the others on step t90 (its overshoot at most 10 % of the 5 m/s step),
+    steady RMS and sine RMS; under payload the smallest change; then everything it is not best at."""
     out = []
     ctls = [c for c in spec.controllers if c != "rmismc"]
     if "rmismc" not in spec.controllers or not ctls:
         return out
-    base = mass_key(spec.masses_kg[0])
-    runs = results["runs"][base]
-    me = runs["rmismc"]["steady_rms_mps"]
-    for c in ctls:
-        other = runs[c]["steady_rms_mps"]
-        out.append(f"steady RMS at {spec.masses_kg[0]:g} kg: RM-ISMC {me:.3f} vs {LABELS[c]} {other:.3f} m/s: "
-                   + ("lower" if me < other else "NOT lower"))
+    for mass in spec.masses_kg:
+        runs_m = results["runs"][mass_key(mass)]
+        me = runs_m["rmismc"]
+        for key, label in (("t90_s", "t90"), ("steady_rms_mps", "steady RMS"), ("sine_rms_mps", "sine RMS")):
+            holds, text = _standing(me[key], {c: runs_m[c][key] for c in ctls})
+            extra = ""
+            if key == "t90_s":
+                os_ok = me["overshoot_mps"] <= MAX_OVERSHOOT_FRACTION * 5.0
+                holds = holds and os_ok
+                extra = f", overshoot {me['overshoot_mps']:.3f} m/s ({'within' if os_ok else 'beyond'} 10 % of 5 m/s)"
+            out.append(f"{mass:g} kg, {label}: RM-ISMC {me[key]:.3f}: {text}{extra}: {'holds' if holds else 'DOES NOT hold'}")
+    if "payload_change" in results:
+        ch = results["payload_change"]
+        for key, label in (("steady_rms_mps", "steady RMS"), ("sine_rms_mps", "sine RMS"), ("t90_s", "t90")):
+            mine = abs(ch["rmismc"][key])
+            others = {c: abs(ch[c][key]) for c in ctls}
+            holds, text = _standing(mine, others)
+            out.append(f"|change| under payload, {label}: RM-ISMC {mine:.3f}: {text}: {'holds' if holds else 'DOES NOT hold'}")
     for mass in spec.masses_kg:
         runs_m = results["runs"][mass_key(mass)]
         for key, label, _ in FIGURES + (("rms_error_mps", "RMS error over the whole mission (m/s)", ""),):
@@ -186,13 +285,6 @@ def verdict(results: dict, spec: CompareSpec) -> list[str]:
             if sk > 0.05:
                 out.append(f"caution: {LABELS[c]} at {mass:g} kg skipped {100 * sk:.0f} % of its 50 Hz periods "
                            "(machine too loaded for the speed factor: fly again, or lower --speed)")
-    if "payload_change" in results:
-        ch = results["payload_change"]
-        d_me = abs(ch["rmismc"]["steady_rms_mps"])
-        for c in ctls:
-            d_o = abs(ch[c]["steady_rms_mps"])
-            out.append(f"|change| of steady RMS under payload: RM-ISMC {d_me:.3f} vs {LABELS[c]} {d_o:.3f} m/s: "
-                       + ("lower" if d_me < d_o else "NOT lower"))
     return out
 
 
@@ -253,8 +345,10 @@ def markdown(results: dict, spec: CompareSpec) -> str:
           "by PX4, then OFFBOARD. PX4's velocity controller flies with its default parameters. Velocity is PX4's own "
           "estimate (LOCAL_POSITION_NED). t90 is the mean over the 5 m/s steps; overshoot the largest over steps and "
           "returns to hover (inf: some step never reached 90 % within its 8 s); steady RMS the mean over the last 2 s "
-          "of every constant piece (steps and hovers). Errors are against the raw target, so RM-ISMC's reference model "
-          "(poles -1, -2, -15: a 5 m/s step shaped over ~3 s) counts against it on the sine.", "",
+          "of every constant piece (steps and hovers); sine RMS over the sine's ticks (2-D). Errors are against the raw "
+          "target, so RM-ISMC's reference model (its shaping lag) counts against it on the sine. Hover oscillation: "
+          "the amplitude (sqrt 2 x RMS about the trend) of roll or pitch, whichever is larger, over every hover piece "
+          "from 2 s after it starts.", "",
           "## Results", "", _md_table(["mass", "controller", *HEADERS], table_rows(results, spec)), ""]
     if "payload_change" in results:
         md += [f"## Change with payload (SIH_MASS {spec.masses_kg[0]:g} -> {spec.masses_kg[-1]:g} kg)", "",
@@ -313,9 +407,11 @@ def plot_all(results: dict, spec: CompareSpec) -> None:
         fig.tight_layout()
         fig.savefig(spec.out_dir / f"velocity_{mass_key(mass)}.png", dpi=110)
         plt.close(fig)
-    fig, axes = plt.subplots(2, 3, figsize=(12, 6.5))
+    fig, axes = plt.subplots(2, 4, figsize=(15, 6.5))
     width = 0.8 / max(1, len(spec.masses_kg))
     x = np.arange(len(spec.controllers))
+    for ax in axes.ravel()[len(FIGURES):]:
+        ax.axis("off")
     for ax, (key, label, title) in zip(axes.ravel(), FIGURES):
         for i, mass in enumerate(spec.masses_kg):
             vals = [results["runs"][mass_key(mass)][c][key] for c in spec.controllers]
