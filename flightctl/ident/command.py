@@ -114,6 +114,8 @@ def _write_gains(base: Any, base_path: Path, out: Path, model: dict[str, float],
         f"Identified by `flightctl identify` from {source}.",
         f"Model [model] fitted (axes {axes}, inverse-variance weighted mean); every other section copied from {base_path}:",
         "those tunables were designed for the base model, so re-run the design for this one.",
+        ("K_att, T_att and t_delay_s from the dead-time fit (the design models the delay)." if model.get("t_delay_s")
+         else "K_att, T_att from the first-order fit (the dead time lumped into T_att; --delay writes the dead-time fit)."),
     ]
     for r in results:
         a, ad, v = r.attitude, r.attitude_delayed, r.velocity
@@ -143,16 +145,20 @@ def identify_command(
     as_json: bool = typer.Option(False, "--json", help="print the results as JSON instead of a table"),
     velocity: str = typer.Option("local", "--velocity", help="ULog velocity: local (vehicle_local_position) or gps"),
     attitude_only: bool = typer.Option(False, "--attitude-only", help="fit K_att, T_att only; keep C_v, t_d of the base file"),
+    delay: Optional[bool] = typer.Option(None, "--delay/--no-delay", help="write the attitude loop's dead-time fit "
+                                         "(K_att, T_att and t_delay_s) instead of the first-order one "
+                                         "(default: when the base file models a dead time)"),
 ) -> None:
     """Fit the velocity model (K_att, T_att, C_v, t_d) from a flight log and write a gains file."""
     try:
-        _run(log, axis, t_from_s, t_to_s, gains, mass_kg, out, plot, as_json, velocity, attitude_only)
+        _run(log, axis, t_from_s, t_to_s, gains, mass_kg, out, plot, as_json, velocity, attitude_only, delay)
     except _Refused as exc:
         fail(str(exc))
 
 
 def _run(log: Path, axis: str, t_from_s: float | None, t_to_s: float | None, gains: Path | None, mass_kg: float | None,
-         out: Path | None, plot: Path | None, as_json: bool, velocity: str, attitude_only: bool) -> None:
+         out: Path | None, plot: Path | None, as_json: bool, velocity: str, attitude_only: bool,
+         delay: bool | None = None) -> None:
     from flightctl.gains import GainsError, load_gains, resolve_gains
     from flightctl.ident.identify import IdentError, combined_model, identify_axis
     from flightctl.ident.logs import VELOCITY_SOURCES, LogError, read_flight
@@ -173,6 +179,7 @@ def _run(log: Path, axis: str, t_from_s: float | None, t_to_s: float | None, gai
     except GainsError as exc:
         raise _Refused(str(exc)) from None
     mass = mass_kg if mass_kg is not None else base.model.mass_kg
+    with_delay = base.model.t_delay_s > 0 if delay is None else delay
     g = base.model.gravity_mps2
     try:
         data = read_flight(log, base.loop_rate_hz, velocity)
@@ -188,7 +195,7 @@ def _run(log: Path, axis: str, t_from_s: float | None, t_to_s: float | None, gai
     refused = [r.velocity_error for r in results if r.velocity_error]
     if as_json:
         doc = {"log": str(log), "mass_kg": mass, "gravity_mps2": g, "axes": [_result_dict(r) for r in results],
-               "model": combined_model(results) if not refused else None, "notes": notes,
+               "model": combined_model(results, with_delay) if not refused else None, "notes": notes,
                "error": (refused[0] + "; use --attitude-only to fit the attitude loop alone") if refused else None}
         print_json(doc)
     else:
@@ -208,7 +215,10 @@ def _run(log: Path, axis: str, t_from_s: float | None, t_to_s: float | None, gai
         if not as_json:
             print(f"figure written to {plot}")
     if out is not None:
-        _write_gains(base, base_path, out, combined_model(results), mass, results, str(log), notes)
+        model = combined_model(results, with_delay)
+        if not with_delay:
+            model["t_delay_s"] = 0.0  # the first-order fit lumps the dead time into T_att
+        _write_gains(base, base_path, out, model, mass, results, str(log), notes)
         if not as_json:
             print(f"gains written to {out}")
 

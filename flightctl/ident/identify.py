@@ -286,7 +286,7 @@ def weighted_mean(values: list[float], ci95: list[float]) -> float:
     return float(np.sum(w * x) / np.sum(w))
 
 
-def combined_model(results: list[AxisResult]) -> dict[str, float]:
+def combined_model(results: list[AxisResult], with_delay: bool = False) -> dict[str, float]:
     """One model for the gains file from the fitted axes.
 
     The paper designs one controller for both axes from one model, so with ``--axis both`` the
@@ -294,12 +294,16 @@ def combined_model(results: list[AxisResult]) -> dict[str, float]:
     flight barely excited does not drag the model away from a well-determined one. The
     per-axis values go into the gains file's header comment.
     Keys: ``k_att, t_att_s`` and, when every axis has a velocity fit, ``c_v, t_d_s``.
+    ``with_delay``: the attitude loop from the dead-time fit (``K e^(-tau s) / (T s + 1)``): its
+    ``k_att, t_att_s`` and ``t_delay_s`` (beyond eq. 5: the design then models the dead time).
     """
-    atts = [r.attitude for r in results]
+    atts = [r.attitude_delayed if with_delay else r.attitude for r in results]
     out = {
         "k_att": weighted_mean([a.k_att for a in atts], [a.k_att_ci95 for a in atts]),
         "t_att_s": weighted_mean([a.t_att_s for a in atts], [a.t_att_ci95_s for a in atts]),
     }
+    if with_delay:
+        out["t_delay_s"] = weighted_mean([a.delay_s for a in atts], [a.delay_ci95_s for a in atts])
     vels = [r.velocity for r in results]
     if vels and all(v is not None for v in vels):
         out["c_v"] = weighted_mean([v.c_v for v in vels], [v.c_v_ci95 for v in vels])  # type: ignore[union-attr]
