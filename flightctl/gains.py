@@ -20,6 +20,8 @@ from typing import Any
 import numpy as np
 import tomli_w
 
+from flightctl.messages import show_key, show_value
+
 
 class GainsError(ValueError):
     """A gains file is missing, malformed or describes an unusable design (one line)."""
@@ -150,13 +152,14 @@ class Gains:
 
 
 # Field rules: (name, kind, check[, default]) with kind "float", "bool", "str" or "floatN" for a
-# list of N floats, and check one of "pos" (> 0), "nonneg" (>= 0), "neg" (< 0), "any". A field
-# with a default may be left out of a file (the options added after the paper: the default is
-# the paper's behaviour); every other field is required.
+# list of N floats, and check one of "pos" (> 0), "nonneg" (>= 0), "neg" (< 0), "line" (a string
+# without line breaks), "any". A field with a default may be left out of a file (the options
+# added after the paper: the default is the paper's behaviour); every other field is required.
 _SCHEMA: dict[str, tuple[type, list[tuple]]] = {
     "meta": (
         dict,
-        [("name", "str", "any"), ("description", "str", "any"), ("loop_rate_hz", "float", "pos")],
+        # the name heads one-line messages (DesignError's, the CLI's): one line
+        [("name", "str", "line"), ("description", "str", "any"), ("loop_rate_hz", "float", "pos")],
     ),
     "model": (
         ModelParams,
@@ -235,19 +238,12 @@ def _fail(src: str, section: str, field: str, why: str) -> GainsError:
     return GainsError(f"{src}: [{section}] {field} {why}")
 
 
-def _show(value: Any) -> str:
-    """``repr`` for a message: Python refuses to print an integer of more than 4300 digits
-    (a TOML hex literal can be one)."""
-    try:
-        return repr(value)
-    except ValueError:
-        return "an integer too long to print"
 
 
 def _number(src: str, section: str, field: str, value: Any) -> float:
     # bool is an int in Python; a gain of `true` is a typo, not 1.0
     if isinstance(value, bool) or not isinstance(value, (int, float)):
-        raise _fail(src, section, field, f"must be a number (got {_show(value)})")
+        raise _fail(src, section, field, f"must be a number (got {show_value(value)})")
     try:
         number = float(value)
     except OverflowError:  # an integer beyond any double
@@ -260,18 +256,20 @@ def _number(src: str, section: str, field: str, value: Any) -> float:
 def _field(src: str, section: str, field: str, kind: str, check: str, value: Any) -> Any:
     if kind == "str":
         if not isinstance(value, str):
-            raise _fail(src, section, field, f"must be a string (got {_show(value)})")
+            raise _fail(src, section, field, f"must be a string (got {show_value(value)})")
+        if check == "line" and "".join(value.splitlines()) != value:  # no line break of any kind
+            raise _fail(src, section, field, f"must be one line (got {show_value(value)})")
         return value
     if kind == "bool":
         if not isinstance(value, bool):
-            raise _fail(src, section, field, f"must be true or false (got {_show(value)})")
+            raise _fail(src, section, field, f"must be true or false (got {show_value(value)})")
         return value
     if kind == "float":
         values = [_number(src, section, field, value)]
     else:
         n = int(kind[len("float"):])
         if not isinstance(value, list) or len(value) != n:
-            raise _fail(src, section, field, f"must be a list of {n} numbers (got {_show(value)})")
+            raise _fail(src, section, field, f"must be a list of {n} numbers (got {show_value(value)})")
         values = [_number(src, section, f"{field}[{i}]", v) for i, v in enumerate(value)]
     ok = {"pos": lambda x: x > 0, "nonneg": lambda x: x >= 0, "neg": lambda x: x < 0}
     if check in ok:
@@ -294,7 +292,7 @@ def gains_from_dict(doc: dict[str, Any], src: str = "<gains>") -> Gains:
         raise GainsError(f"{src}: not a TOML table")
     unknown = sorted(set(doc) - set(_SCHEMA))
     if unknown:
-        raise GainsError(f"{src}: unknown section [{unknown[0]}]")
+        raise GainsError(f"{src}: unknown section [{show_key(unknown[0])}]")
     parts: dict[str, Any] = {}
     for section, (cls, fields) in _SCHEMA.items():
         table = doc.get(section)
@@ -303,7 +301,7 @@ def gains_from_dict(doc: dict[str, Any], src: str = "<gains>") -> Gains:
         names = {rule[0] for rule in fields}
         extra = sorted(set(table) - names)
         if extra:
-            raise _fail(src, section, extra[0], "is not a known field")
+            raise _fail(src, section, show_key(extra[0]), "is not a known field")
         values = {}
         for field, kind, check, *default in fields:
             if field not in table:

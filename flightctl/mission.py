@@ -30,6 +30,8 @@ from bisect import bisect_right
 from dataclasses import dataclass
 from pathlib import Path
 
+from flightctl.messages import show_key, show_value
+
 
 class MissionError(ValueError):
     """A mission file that cannot be flown (one line, names the segment and field)."""
@@ -112,13 +114,6 @@ def constant_velocity(vn_mps: float, ve_mps: float, duration_s: float) -> Missio
         {"kind": "velocity", "duration_s": duration_s, "velocity_ned_mps": [vn_mps, ve_mps]}]}, "--velocity")
 
 
-def _show(value) -> str:
-    """``repr`` for a message: Python refuses to print an integer of more than 4300 digits
-    (a TOML hex literal can be one)."""
-    try:
-        return repr(value)
-    except ValueError:
-        return "an integer too long to print"
 
 
 def _finite(value: int | float) -> bool:
@@ -130,7 +125,7 @@ def _finite(value: int | float) -> bool:
 
 def _num(src: str, where: str, value, lo: float, hi: float) -> float:
     if isinstance(value, bool) or not isinstance(value, (int, float)) or not _finite(value):
-        raise MissionError(f"{src}: {where} must be a finite number (got {_show(value)})")
+        raise MissionError(f"{src}: {where} must be a finite number (got {show_value(value)})")
     if not lo <= value <= hi:
         raise MissionError(f"{src}: {where} must be in [{lo:g}, {hi:g}] (got {value:g})")
     return float(value)
@@ -150,13 +145,13 @@ def mission_from_dict(doc: dict, src: str = "<mission>") -> Mission:
             raise MissionError(f"{src}: {where} must be a table")
         kind = seg.get("kind")
         if kind not in KINDS:
-            raise MissionError(f"{src}: {where} kind must be one of {', '.join(KINDS)} (got {_show(kind)})")
+            raise MissionError(f"{src}: {where} kind must be one of {', '.join(KINDS)} (got {show_value(kind)})")
         allowed = {"kind", "duration_s"} | {"velocity": {"velocity_ned_mps"}, "sine": {"axis", "amplitude_mps", "period_s"},
                                             "hold": set(),
                                             "position": {"position_ned_m", "kp_per_s", "max_speed_mps"}}[kind]
         extra = sorted(set(seg) - allowed)
         if extra:
-            raise MissionError(f"{src}: {where} field {extra[0]} is not used by kind {_show(kind)}")
+            raise MissionError(f"{src}: {where} field {show_key(extra[0])} is not used by kind {show_value(kind)}")
         if "duration_s" not in seg:
             raise MissionError(f"{src}: {where} duration_s is missing")
         duration = _num(src, f"{where} duration_s", seg["duration_s"], 0.02, 24 * 3600.0)
@@ -169,7 +164,7 @@ def mission_from_dict(doc: dict, src: str = "<mission>") -> Mission:
         elif kind == "sine":
             axis = seg.get("axis", "north")
             if axis not in AXES:
-                raise MissionError(f"{src}: {where} axis must be north or east (got {_show(axis)})")
+                raise MissionError(f"{src}: {where} axis must be north or east (got {show_value(axis)})")
             amp = _num(src, f"{where} amplitude_mps", seg.get("amplitude_mps"), 0.0, MAX_SPEED_MPS)
             period = _num(src, f"{where} period_s", seg.get("period_s"), 0.5, 3600.0)
             out.append(Segment("sine", duration, axis=axis, amplitude_mps=amp, period_s=period))

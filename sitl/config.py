@@ -183,6 +183,11 @@ class VehicleConfig:
         return 1.0 / self.sim.physics_rate_hz
 
 
+def _name(key: str) -> str:
+    """A key of the file as a one-line message can show it (TOML keys may hold line breaks)."""
+    return key if key.isprintable() else repr(key)
+
+
 def _show(value: Any) -> str:
     """``repr`` for a message: Python refuses to print an integer of more than 4300 digits
     (a TOML hex literal can be one)."""
@@ -240,7 +245,7 @@ def _build_section(cls: type, table: Any, name: str, source: str) -> Any:
     known = {f.name for f in fields(cls)}
     for key in table:
         if key not in known:
-            raise VehicleFileError(f"{source}: {name}.{key}: unknown field")
+            raise VehicleFileError(f"{source}: {name}.{_name(key)}: unknown field")
     kwargs = {}
     for f in fields(cls):
         where = f"{source}: {name}.{f.name}"
@@ -265,7 +270,7 @@ def config_from_dict(data: dict, source: str = "<memory>") -> VehicleConfig:
     """Validate a parsed TOML document into a :class:`VehicleConfig`."""
     for key in data:
         if key not in _SECTION_CLASSES:
-            raise VehicleFileError(f"{source}: [{key}]: unknown section")
+            raise VehicleFileError(f"{source}: [{_name(key)}]: unknown section")
     sections = {}
     for name, cls in _SECTION_CLASSES.items():
         if name not in data:

@@ -135,10 +135,11 @@ def _load_ulog(path: Path) -> tuple[Any, list[str]]:
     return ulog, notes
 
 
-def _topic(ulog: Any, name: str) -> dict[str, np.ndarray] | None:
-    """First instance of a topic with data, or None."""
+def _topic(ulog: Any, name: str, fields: tuple[str, ...] = ()) -> dict[str, np.ndarray] | None:
+    """First instance of a topic with data and the ``fields`` the caller reads, or None (a
+    corrupt format can lack any field, ``timestamp`` included)."""
     for d in sorted(ulog.data_list, key=lambda d: d.multi_id):
-        if d.name == name and len(d.data.get("timestamp", ())) > 0:  # a corrupt format may lack it
+        if d.name == name and len(d.data.get("timestamp", ())) > 0 and all(f in d.data for f in fields):
             return d.data
     return None
 
@@ -161,9 +162,9 @@ def _quat(data: dict[str, np.ndarray], prefix: str, keep: np.ndarray) -> np.ndar
 
 def _airborne_ulog(ulog: Any, path: Path, t0_us: int, grid_s: np.ndarray) -> np.ndarray:
     """Armed and not landed, on the grid; raises if the log has no flight."""
-    armed_src = _topic(ulog, "actuator_armed")
-    status = _topic(ulog, "vehicle_status")
-    land = _topic(ulog, "vehicle_land_detected")
+    armed_src = _topic(ulog, "actuator_armed", ("armed",))
+    status = _topic(ulog, "vehicle_status", ("arming_state",))
+    land = _topic(ulog, "vehicle_land_detected", ("landed",))
     if armed_src is None and status is None and land is None:
         raise LogError(f"{path}: no vehicle_land_detected, actuator_armed or vehicle_status topic (cannot tell when it flew)")
     armed = np.ones(grid_s.shape, dtype=bool)
@@ -194,7 +195,7 @@ def _velocity_ulog(ulog: Any, path: Path, t0_us: int, grid_s: np.ndarray, veloci
     """(vn, ve) on the grid, NaN where invalid, and a name of the source for messages."""
     nan = np.full(grid_s.shape, np.nan)
     if velocity == "local":
-        lp = _topic(ulog, "vehicle_local_position")
+        lp = _topic(ulog, "vehicle_local_position", ("vx", "vy"))
         if lp is None:
             return nan, nan, "vehicle_local_position (topic missing)"
         keep, t = _times_s(lp, t0_us, True)
@@ -204,7 +205,8 @@ def _velocity_ulog(ulog: Any, path: Path, t0_us: int, grid_s: np.ndarray, veloci
     elif velocity == "gps":
         # the logger often keeps sensor_gps at 1 Hz and vehicle_gps_position at the receiver
         # rate (or the reverse): take whichever has more samples
-        found = [(t, _topic(ulog, t)) for t in ("sensor_gps", "vehicle_gps_position")]
+        needs = ("vel_e_m_s", "vel_ned_valid", "fix_type")  # and vel_n_m_s, below
+        found = [(t, _topic(ulog, t, needs)) for t in ("sensor_gps", "vehicle_gps_position")]
         found = [(t, d) for t, d in found if d is not None and "vel_n_m_s" in d]
         if not found:
             return nan, nan, "sensor_gps / vehicle_gps_position (topics missing)"
@@ -234,11 +236,11 @@ def read_ulog(path: str | Path, rate_hz: float = CONTROL_RATE_HZ, velocity: str 
     ulog, notes = _load_ulog(path)
     att = _topic(ulog, "vehicle_attitude")
     sp = _topic(ulog, "vehicle_attitude_setpoint")
-    for name, data, field in (("vehicle_attitude", att, "q[0]"), ("vehicle_attitude_setpoint", sp, "q_d[0]")):
+    for name, data, field in (("vehicle_attitude", att, "q"), ("vehicle_attitude_setpoint", sp, "q_d")):
         if data is None:
             raise LogError(f"{path}: missing topic {name} (needed for the attitude fit)")
-        if field not in data:
-            raise LogError(f"{path}: topic {name} has no {field.split('[')[0]} field")
+        if any(f"{field}[{i}]" not in data for i in range(4)):
+            raise LogError(f"{path}: topic {name} has no {field} field")
     # time zero: the first data sample (the header's start time can be 0 or stale)
     t0_us = int(min(att["timestamp"][att["timestamp"] > 0].min(), sp["timestamp"][sp["timestamp"] > 0].min()))
     keep_a, t_a = _times_s(att, t0_us, True)
@@ -330,7 +332,8 @@ def read_record_csv(path: str | Path, rate_hz: float = CONTROL_RATE_HZ) -> Fligh
     t = column("t_s")
     if not np.all(np.isfinite(t)) or np.any(np.diff(t) <= 0):
         raise LogError(f"{path}: column t_s must be finite and strictly increasing")
-    t = t - t[0]
+    with np.errstate(over="ignore"):  # a span past 1e308 s overflows to inf, refused below
+        t = t - t[0]
     if not t[-1] <= MAX_RECORD_SPAN_S:  # the grid below would not fit in memory (or overflow)
         raise LogError(f"{path}: column t_s spans {t[-1]:.3g} s, more than {MAX_RECORD_SPAN_S:.0f} s (a clock jump?)")
     grid_s = uniform_grid_s(0.0, t[-1], rate_hz)

@@ -90,28 +90,39 @@ def sine_rms(record: Path) -> float:
     return float(np.sqrt(np.mean(np.sum(e ** 2, axis=1))))
 
 
-def oscillation_amplitude(x: np.ndarray) -> float:
-    """Amplitude of the oscillation in ``x``: ``sqrt(2)`` times its RMS about its linear trend (a
-    sinusoid of amplitude A gives A; a lean held against wind or a slow drift gives 0)."""
+def oscillation_amplitude(x: np.ndarray, dt_s: float = 0.02, cutoff_hz: float = 0.3, edge_s: float = 0.5) -> float:
+    """Amplitude of the oscillation in ``x``: ``sqrt(2)`` times its RMS after a zero-phase
+    high-pass (second-order Butterworth at ``cutoff_hz``, run forwards and back: gain
+    ``1 / (1 + (f_c / f)^4)``), which passes 0.7 Hz and above within 4 % and takes out a lean
+    held against wind, a drift and a slow wander (0.08 Hz: gain 0.005). A sinusoid of amplitude
+    A at 1 Hz or above gives A within 1 %. ``edge_s`` at each end (the filter's start) is left out.
+    """
+    from scipy.signal import butter, sosfiltfilt
+
     x = np.asarray(x, dtype=float)
-    if x.size < 3:
+    edge = int(round(edge_s / dt_s))
+    if x.size < 2 * edge + 8:
         return math.nan
     k = np.arange(x.size)
-    trend = np.polyval(np.polyfit(k, x, 1), k)
-    return float(math.sqrt(2.0) * np.sqrt(np.mean((x - trend) ** 2)))
+    x = x - np.polyval(np.polyfit(k, x, 1), k)  # the filter's padding then starts from a level signal
+    sos = butter(2, cutoff_hz, btype="highpass", fs=1.0 / dt_s, output="sos")
+    fast = sosfiltfilt(sos, x)[edge:x.size - edge]
+    return float(math.sqrt(2.0) * np.sqrt(np.mean(fast ** 2)))
 
 
 def dominant_frequency_hz(x: np.ndarray, dt_s: float) -> float:
-    """The frequency of the largest spectral line of ``x`` (mean and trend removed), 0 if flat."""
+    """The frequency of the largest spectral line of ``x`` above 0.5 Hz (mean and trend removed), 0 if flat."""
     x = np.asarray(x, dtype=float)
     if x.size < 8:
         return math.nan
     k = np.arange(x.size)
     x = x - np.polyval(np.polyfit(k, x, 1), k)
     spectrum = np.abs(np.fft.rfft(x * np.hanning(x.size)))
-    if spectrum[1:].max() <= 0.0:
+    freq = np.fft.rfftfreq(x.size, dt_s)
+    band = freq > 0.5
+    if not band.any() or spectrum[band].max() <= 0.0:
         return 0.0
-    return float(np.fft.rfftfreq(x.size, dt_s)[1 + int(np.argmax(spectrum[1:]))])
+    return float(freq[band][int(np.argmax(spectrum[band]))])
 
 
 def hover_oscillation(record: Path, settle_s: float = 2.0, min_s: float = 3.0) -> dict:
@@ -135,14 +146,14 @@ def hover_oscillation(record: Path, settle_s: float = 2.0, min_s: float = 3.0) -
             pieces.append(keep)
     if not pieces:
         return {"amplitude_rad": math.nan, "freq_hz": math.nan, "seconds": 0.0}
+    longest = max(pieces, key=len)
+    dt = float(np.median(np.diff(t[longest])))
     out = {}
     for axis in ("roll_rad", "pitch_rad"):
         w = np.array([p.size for p in pieces], dtype=float)
-        amps = np.array([oscillation_amplitude(d[axis][p]) for p in pieces])
+        amps = np.array([oscillation_amplitude(d[axis][p], dt) for p in pieces])
         out[axis] = float(np.sqrt(np.sum(w * amps ** 2) / np.sum(w)))
     worst = max(out, key=out.get)
-    longest = max(pieces, key=len)
-    dt = float(np.median(np.diff(t[longest])))
     return {"amplitude_rad": out[worst], "roll_amplitude_rad": out["roll_rad"], "pitch_amplitude_rad": out["pitch_rad"],
             "freq_hz": dominant_frequency_hz(d[worst][longest], dt),
             "seconds": float(sum(t[p[-1]] - t[p[0]] for p in pieces))}

@@ -198,7 +198,7 @@ def one_line_error(exc: BaseException, kind: type) -> str:
     assert isinstance(exc, kind), f"{type(exc).__name__} escaped, not {kind.__name__}: {exc!r}"
     text = str(exc)
     assert text.strip(), f"{kind.__name__} with an empty message"
-    assert "\n" not in text and "\r" not in text, f"{kind.__name__} message is not one line: {text!r}"
+    assert len(text.splitlines()) == 1, f"{kind.__name__} message is not one line: {text!r}"
     return text
 
 

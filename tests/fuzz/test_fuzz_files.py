@@ -140,6 +140,7 @@ def gains_in_schema(draw):
              k_att=draw(st.floats(0.1, 10.0)), t_att_s=draw(st.floats(0.005, 5.0)),
              c_v=draw(st.floats(0.0, 1e6) | st.just(0.0)), t_d_s=draw(st.floats(0.001, 2.0)))
     doc["meta"]["loop_rate_hz"] = draw(st.floats(1.0, 1000.0))
+    doc["meta"]["name"] = draw(st.sampled_from(["x", "", "a\nb", "a\rb", "\u2028"]) | st.text(max_size=12))
     if draw(st.booleans()):
         doc["reference_model"]["k_m"] = [draw(neg) for _ in range(4)]
     if draw(st.booleans()):
@@ -268,6 +269,36 @@ def test_a_file_that_is_not_utf8_is_a_one_line_error(scratch, kind):
     with pytest.raises(error) as err:
         load(scratch)
     one_line_error(err.value, error)
+
+
+LINE_BREAK_KEYS = {  # (kind, what): the file's text with a key holding a line break
+    ("gains", "section"): lambda t: t + '\n["a\\nb"]\nx = 1\n',
+    ("gains", "field"): lambda t: t.replace("[model]", '[model]\n"c\\u2028d" = 1', 1),
+    ("vehicle", "section"): lambda t: t + '\n["a\\nb"]\nx = 1\n',
+    ("vehicle", "field"): lambda t: t.replace("[body]", '[body]\n"c\\rd" = 1', 1),
+    ("mission", "field"): lambda t: t + '\n[[segment]]\nkind = "hold"\nduration_s = 1\n"a\\nb" = 2\n',
+}
+
+
+@pytest.mark.parametrize("kind, what", sorted(LINE_BREAK_KEYS))
+def test_a_key_with_a_line_break_is_named_on_one_line(scratch, kind, what):
+    """Found by the bench: an unknown section or field named "a\\nb" (TOML's quoted keys) put a
+    line break into the error message."""
+    text, load, error = LOADERS[kind]
+    scratch.write_text(LINE_BREAK_KEYS[kind, what](text), encoding="utf-8")
+    with pytest.raises(error) as err:
+        load(scratch)
+    one_line_error(err.value, error)
+
+
+def test_a_gains_name_with_a_line_break_is_refused(scratch):
+    """Found by the fuzzer: [meta] name = "a\\nb" loaded, and DesignError's message (which
+    starts with the name) was two lines."""
+    text = GAINS_BASES[0][1]
+    scratch.write_text(text.replace('name = "hexa960"', 'name = "a\\u2028b"', 1), encoding="utf-8")
+    with pytest.raises(GainsError, match="name must be one line") as err:
+        load_gains(scratch)
+    one_line_error(err.value, GainsError)
 
 
 def test_checks_can_fail():

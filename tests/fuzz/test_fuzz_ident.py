@@ -104,6 +104,21 @@ def test_a_ulog_topic_without_a_timestamp_field_is_refused(scratch):
     one_line_error(err.value, LogError)
 
 
+@pytest.mark.parametrize("old, new, velocity", [
+    (b"bool armed;", b"bool armec;", "local"),
+    (b"float vel_e_m_s;", b"float vel_e_m_x;", "gps"),
+    (b"float vy;", b"float vz;", "local"),
+])
+def test_a_ulog_topic_without_a_field_the_reader_uses(scratch, old, new, velocity):
+    """Found by the bench: a corrupt format without ``armed`` or ``vel_e_m_s`` raised KeyError.
+    Such a topic counts as missing (here the flight is still read from the other topics)."""
+    path = scratch / "missing-field.ulg"
+    data = SEEDS["synthetic"].replace(old, new, 1)
+    assert data != SEEDS["synthetic"]
+    path.write_bytes(data)
+    _read_and_identify(path, velocity)
+
+
 def test_absurd_record_cells_and_time_spans(scratch):
     """Found by the fuzzer: a velocity cell of 1e200 m/s made the fit's least squares raise
     ValueError (its residuals overflow), and a t_s column from -1e308 to 1e308 OverflowError

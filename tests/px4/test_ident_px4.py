@@ -1,5 +1,5 @@
 """The paper's pipeline on the real PX4: excitation flight -> the ULog PX4 wrote -> `flightctl identify`
--> design (c raised per the authority check) -> the 5 m/s step test flown with the designed gains.
+-> design with the paper's law (c raised per the authority check) -> the 5 m/s step test flown with the designed gains.
 
 One PX4 start for both flights (flightctl takes off again after PX4 disarmed).
 """
@@ -17,9 +17,14 @@ PAPER_C = 1.6  # the paper's switching gain: too little authority against SIH's 
 
 
 def test_identify_px4_ulog_design_and_fly(px4, fly, tmp_path):
-    # base tunables: the vehicle's gains file with the paper's c, so the design step has work to do
+    # base tunables: the vehicle's gains file with the paper's law and c, so the design step has
+    # work to do (the feed-forward law supplies the drag's attitude itself: no c to raise)
+    text = re.sub(r"(?m)^c\s*=.*$", f"c = {PAPER_C}", GAINS.read_text(encoding="utf-8"), count=1)
+    for option in ("tune", "feedforward", "hedge"):
+        text, n = re.subn(rf"(?m)^{option}\s*=\s*true", f"{option} = false", text, count=1)
+        assert n == 1, option
     base = tmp_path / "base.toml"
-    base.write_text(re.sub(r"(?m)^c\s*=.*$", f"c = {PAPER_C}", GAINS.read_text(encoding="utf-8"), count=1))
+    base.write_text(text)
 
     ulog, summary = pipeline.fly_excitation(px4, tmp_path, base)
     assert ulog.stat().st_size > 1_000_000

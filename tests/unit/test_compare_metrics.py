@@ -14,12 +14,14 @@ from flightctl.px4.compare import (LABELS, _standing, dominant_frequency_hz, hov
 from flightctl.runtime.record import COLUMNS
 
 
-def test_oscillation_amplitude_of_a_sinusoid_on_a_trend():
+def test_oscillation_amplitude_of_a_sinusoid_on_a_lean_and_a_slow_wander():
     t = np.arange(0, 10, 0.02)
-    x = 0.05 * np.sin(2 * np.pi * 2.0 * t) + 0.3 + 0.01 * t  # a lean, a slow drift, a 2 Hz wobble
-    assert oscillation_amplitude(x) == pytest.approx(0.05, rel=0.01)
-    assert dominant_frequency_hz(x, 0.02) == pytest.approx(2.0, abs=0.1)
-    assert oscillation_amplitude(0.3 + 0.01 * t) == pytest.approx(0.0, abs=1e-12)  # no wobble at all
+    slow = 0.3 + 0.01 * t + 0.05 * np.sin(2 * np.pi * 0.08 * t)  # a lean, a drift, a slow wander
+    for hz in (1.0, 2.0, 3.3):
+        x = 0.05 * np.sin(2 * np.pi * hz * t) + slow
+        assert oscillation_amplitude(x) == pytest.approx(0.05, rel=0.03), hz
+        assert dominant_frequency_hz(x, 0.02) == pytest.approx(hz, abs=0.1)
+    assert oscillation_amplitude(slow) < 0.002  # no wobble at all
     assert math.isnan(oscillation_amplitude(np.array([1.0, 2.0])))
 
 
