@@ -183,7 +183,7 @@ class VehicleConfig:
         return 1.0 / self.sim.physics_rate_hz
 
 
-def _name(key: str) -> str:
+def show_key(key: str) -> str:
     """A key of the file as a one-line message can show it (TOML keys may hold line breaks)."""
     return key if key.isprintable() else repr(key)
 
@@ -245,7 +245,7 @@ def _build_section(cls: type, table: Any, name: str, source: str) -> Any:
     known = {f.name for f in fields(cls)}
     for key in table:
         if key not in known:
-            raise VehicleFileError(f"{source}: {name}.{_name(key)}: unknown field")
+            raise VehicleFileError(f"{source}: {name}.{show_key(key)}: unknown field")
     kwargs = {}
     for f in fields(cls):
         where = f"{source}: {name}.{f.name}"
@@ -270,7 +270,7 @@ def config_from_dict(data: dict, source: str = "<memory>") -> VehicleConfig:
     """Validate a parsed TOML document into a :class:`VehicleConfig`."""
     for key in data:
         if key not in _SECTION_CLASSES:
-            raise VehicleFileError(f"{source}: [{_name(key)}]: unknown section")
+            raise VehicleFileError(f"{source}: [{show_key(key)}]: unknown section")
     sections = {}
     for name, cls in _SECTION_CLASSES.items():
         if name not in data:

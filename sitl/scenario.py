@@ -30,6 +30,8 @@ from pathlib import Path
 from types import MappingProxyType
 from typing import Any, Mapping
 
+from sitl.config import show_key
+
 LINK_KINDS = ("cut", "loss", "duplicate", "reorder", "latency", "garbage")
 SENSOR_KINDS = ("rtk_dropout", "rtk_jump", "attitude_bias", "vibration")
 VEHICLE_KINDS = ("motor_out", "payload_drop", "payload_pickup", "gust_front")
@@ -184,7 +186,7 @@ def _fault_from_table(table: Any, index: int, source: str) -> Fault:
     specs = FIELDS[kind]
     for key in table:
         if key not in ("kind", "start_s", "duration_s") and key not in specs:
-            raise FaultFileError(f"{at}.{key}: unknown field for kind {kind}")
+            raise FaultFileError(f"{at}.{show_key(key)}: unknown field for kind {kind}")
     if "start_s" not in table:
         raise FaultFileError(f"{at}.start_s: missing")
     start = _check(table["start_s"], _Spec(float, 0.0, 1e7), f"{at}.start_s")
@@ -228,7 +230,7 @@ def _check_flight(table, source: str) -> None:
     for key, value in table.items():
         kind = _FLIGHT_KEYS.get(key)
         if kind is None:
-            raise FaultFileError(f"{source}: flight.{key}: unknown key (mission, payload_kg)")
+            raise FaultFileError(f"{source}: flight.{show_key(key)}: unknown key (mission, payload_kg)")
         if isinstance(value, bool) or not isinstance(value, kind):
             raise FaultFileError(f"{source}: flight.{key}: wrong type, got {_show(value)}")
     kg = table.get("payload_kg", 0.0)
@@ -240,7 +242,7 @@ def scenario_from_dict(data: dict, source: str = "<memory>", default_name: str =
     """Validate a parsed TOML document into a :class:`Scenario`."""
     for key in data:
         if key not in ("name", "description", "fault", "flight"):
-            raise FaultFileError(f"{source}: {key}: unknown key (name, description, [flight], [[fault]])")
+            raise FaultFileError(f"{source}: {show_key(key)}: unknown key (name, description, [flight], [[fault]])")
     _check_flight(data.get("flight", {}), source)
     name = data.get("name", default_name or "faults")
     if not isinstance(name, str) or not name.strip():

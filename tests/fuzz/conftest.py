@@ -53,16 +53,17 @@ CI_EXAMPLES = {
     "design": 150,
     "vehicle": 300,
     "mission": 300,
+    "faults": 300,
     "commands": 300,
     "commands_signed": 300,
     "ident_ulog": 80,
     "ident_record": 80,
     "identify_cli": 20,
 }
-# bench: at most this many examples for the parsers too slow for 10,000 in the bench's ~40 min
-# (measured: ~0.11 s per ULog example, ~0.08 s per flight record, ~0.18 s per identify CLI run,
-# against 3-20 ms for every other parser)
-BENCH_CAPS: dict[str, int] = {"ident_ulog": 5_000, "ident_record": 5_000, "identify_cli": 1_000}
+# bench: at most this many examples for the command-line run of identify (~0.18 s each: a
+# process per example; it wraps the same ULog and record readers, which run the full count at
+# ~0.11 and ~0.08 s per example, against 3-20 ms for every other parser)
+BENCH_CAPS: dict[str, int] = {"identify_cli": 1_000}
 
 # deadline (ms) per example; the hang guard fires at GUARD_FACTOR times that. Typical examples
 # take 3-20 ms (the identification readers 0.1-0.2 s): the margins are wide because CI shares a

@@ -11,6 +11,9 @@
 * Mission: ``load_mission(path)`` / ``mission_from_dict(doc)`` on mutations of the built-in
   missions and of documents using every segment kind: a Mission whose targets are finite, or
   one line of ``MissionError``.
+* Fault scenarios: ``sitl.scenario.load_scenario(path)`` / ``scenario_from_dict`` on mutations
+  of every shipped file in faults/: a Scenario whose times and parameters are finite (a
+  duration may be inf: until the end), or one line of ``FaultFileError``.
 """
 
 from __future__ import annotations
@@ -30,6 +33,8 @@ from flightctl.builtin_missions import builtin_path
 from flightctl.design import DesignError, design
 from flightctl.gains import GainsError, builtin_gains_dir, gains_from_dict, load_gains
 from flightctl.mission import Mission, MissionError, load_mission, mission_from_dict
+from flightctl.fault_campaign import builtin_faults_dir
+from sitl.scenario import FaultFileError, Scenario, load_scenario, scenario_from_dict
 from sitl.config import DEFAULT_VEHICLE, VehicleConfig, VehicleFileError, config_from_dict, load_vehicle
 
 from .conftest import finite, fuzz_settings, fuzz_target, one_line_error
@@ -54,6 +59,8 @@ EVERY_KIND_MISSION = {"name": "all", "segment": [
 ]}
 MISSION_BASES = [_read(builtin_path(n)) for n in MISSION_NAMES]
 MISSION_BASES.append((EVERY_KIND_MISSION, __import__("tomli_w").dumps(EVERY_KIND_MISSION)))
+FAULT_BASES = [_read(p) for p in sorted(builtin_faults_dir().glob("*.toml"))]
+FAULT_NAMES = sorted({n for doc, _ in FAULT_BASES for n in schema_names(doc)} | {"fault", "flight", "kind"})
 MISSION_NAMES_ALL = sorted({n for doc, _ in MISSION_BASES for n in schema_names(doc)}
                            | {"velocity", "sine", "hold", "position", "north", "east", "kind"})
 
@@ -227,6 +234,42 @@ def test_mission_files_load_or_refuse_in_one_line(scratch, data, doc):
     _check_mission(lambda: mission_from_dict(doc, "fuzz.toml"))
 
 
+# ------------------------------------------------------------------------------ fault scenarios
+
+
+def _check_scenario(load) -> None:
+    try:
+        scenario = load()
+    except FaultFileError as exc:
+        one_line_error(exc, FaultFileError)
+        event("faults: FaultFileError")
+        return
+    event("faults: a Scenario")
+    assert isinstance(scenario, Scenario) and scenario.faults and isinstance(scenario.name, str)
+    for fault in scenario.faults:
+        assert finite(fault.start_s) and fault.start_s >= 0 and fault.duration_s > 0, fault
+        assert not math.isnan(fault.duration_s), fault
+        for value in fault.params.values():
+            if isinstance(value, (int, float)) and not isinstance(value, bool):
+                assert finite(value), fault
+
+
+@st.composite
+def fault_input(draw):
+    doc, text = draw(st.sampled_from(FAULT_BASES))
+    return draw(file_bytes(doc, text, FAULT_NAMES))
+
+
+@fuzz_settings("faults")
+@given(data=fault_input(), doc=st.sampled_from(FAULT_BASES).flatmap(
+    lambda base: mutated_doc(base[0], FAULT_NAMES)))
+@fuzz_target("faults")
+def test_fault_files_load_or_refuse_in_one_line(scratch, data, doc):
+    scratch.write_bytes(data)
+    _check_scenario(lambda: load_scenario(scratch))
+    _check_scenario(lambda: scenario_from_dict(doc, "fuzz.toml"))
+
+
 # What the fuzzer found (each escaped as a bare ValueError, OverflowError, RecursionError or
 # UnicodeDecodeError before the fix), pinned here so CI checks them whatever it samples.
 FOUND = {
@@ -249,6 +292,7 @@ LOADERS = {
     "gains": (GAINS_BASES[0][1], load_gains, GainsError),
     "vehicle": (VEHICLE_BASE[1], load_vehicle, VehicleFileError),
     "mission": (MISSION_BASES[0][1], load_mission, MissionError),
+    "faults": (FAULT_BASES[0][1], load_scenario, FaultFileError),
 }
 
 
@@ -277,6 +321,8 @@ LINE_BREAK_KEYS = {  # (kind, what): the file's text with a key holding a line b
     ("vehicle", "section"): lambda t: t + '\n["a\\nb"]\nx = 1\n',
     ("vehicle", "field"): lambda t: t.replace("[body]", '[body]\n"c\\rd" = 1', 1),
     ("mission", "field"): lambda t: t + '\n[[segment]]\nkind = "hold"\nduration_s = 1\n"a\\nb" = 2\n',
+    ("faults", "section"): lambda t: '"a\\rb" = 1\n' + t,
+    ("faults", "field"): lambda t: t.replace("[[fault]]", '[[fault]]\n"c\\nd" = 1', 1),
 }
 
 
