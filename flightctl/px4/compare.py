@@ -90,12 +90,15 @@ def sine_rms(record: Path) -> float:
     return float(np.sqrt(np.mean(np.sum(e ** 2, axis=1))))
 
 
-def oscillation_amplitude(x: np.ndarray, dt_s: float = 0.02, cutoff_hz: float = 0.3, edge_s: float = 0.5) -> float:
+def oscillation_amplitude(x: np.ndarray, dt_s: float = 0.02, cutoff_hz: float = 0.3, edge_s: float = 0.5,
+                          band_hz: tuple[float, float] | None = None) -> float:
     """Amplitude of the oscillation in ``x``: ``sqrt(2)`` times its RMS after a zero-phase
     high-pass (second-order Butterworth at ``cutoff_hz``, run forwards and back: gain
     ``1 / (1 + (f_c / f)^4)``), which passes 0.7 Hz and above within 4 % and takes out a lean
     held against wind, a drift and a slow wander (0.08 Hz: gain 0.005). A sinusoid of amplitude
     A at 1 Hz or above gives A within 1 %. ``edge_s`` at each end (the filter's start) is left out.
+    With ``band_hz = (lo, hi)`` a band-pass (the same Butterworth, forwards and back) instead:
+    the oscillation in that band only (a sinusoid at the band's geometric centre gives A).
     """
     from scipy.signal import butter, sosfiltfilt
 
@@ -105,7 +108,10 @@ def oscillation_amplitude(x: np.ndarray, dt_s: float = 0.02, cutoff_hz: float = 
         return math.nan
     k = np.arange(x.size)
     x = x - np.polyval(np.polyfit(k, x, 1), k)  # the filter's padding then starts from a level signal
-    sos = butter(2, cutoff_hz, btype="highpass", fs=1.0 / dt_s, output="sos")
+    if band_hz is None:
+        sos = butter(2, cutoff_hz, btype="highpass", fs=1.0 / dt_s, output="sos")
+    else:
+        sos = butter(2, band_hz, btype="bandpass", fs=1.0 / dt_s, output="sos")
     fast = sosfiltfilt(sos, x)[edge:x.size - edge]
     return float(math.sqrt(2.0) * np.sqrt(np.mean(fast ** 2)))
 
@@ -125,13 +131,18 @@ def dominant_frequency_hz(x: np.ndarray, dt_s: float) -> float:
     return float(freq[band][int(np.argmax(spectrum[band]))])
 
 
+# PX4's attitude dead time (~0.115 s) against a design without it: a 2-2.3 Hz hover oscillation
+DEAD_TIME_BAND_HZ = (1.5, 3.0)
+
+
 def hover_oscillation(record: Path, settle_s: float = 2.0, min_s: float = 3.0) -> dict:
     """The attitude oscillation while hovering: every piece of the mission with a zero target, from
     ``settle_s`` after it starts (the stop is over) to its end, if that leaves ``min_s``.
 
     ``amplitude_rad``: the largest of roll's and pitch's :func:`oscillation_amplitude` over the
-    pieces (the time-weighted RMS over pieces of each, then the larger axis); ``freq_hz`` the
-    dominant frequency of that axis in the longest piece; ``seconds`` the hover time measured.
+    pieces (the time-weighted RMS over pieces of each, then the larger axis); ``band_amplitude_rad``
+    the same in :data:`DEAD_TIME_BAND_HZ` only; ``freq_hz`` the dominant frequency of the larger
+    axis in the longest piece; ``seconds`` the hover time measured.
     """
     from flightctl.run_metrics import load_mission_rows
 
@@ -145,16 +156,19 @@ def hover_oscillation(record: Path, settle_s: float = 2.0, min_s: float = 3.0) -
         if keep.size and t[keep[-1]] - t[keep[0]] >= min_s:
             pieces.append(keep)
     if not pieces:
-        return {"amplitude_rad": math.nan, "freq_hz": math.nan, "seconds": 0.0}
+        return {"amplitude_rad": math.nan, "band_amplitude_rad": math.nan, "freq_hz": math.nan, "seconds": 0.0}
     longest = max(pieces, key=len)
     dt = float(np.median(np.diff(t[longest])))
-    out = {}
-    for axis in ("roll_rad", "pitch_rad"):
-        w = np.array([p.size for p in pieces], dtype=float)
-        amps = np.array([oscillation_amplitude(d[axis][p], dt) for p in pieces])
-        out[axis] = float(np.sqrt(np.sum(w * amps ** 2) / np.sum(w)))
+    w = np.array([p.size for p in pieces], dtype=float)
+
+    def over_pieces(axis: str, band_hz=None) -> float:
+        amps = np.array([oscillation_amplitude(d[axis][p], dt, band_hz=band_hz) for p in pieces])
+        return float(np.sqrt(np.sum(w * amps ** 2) / np.sum(w)))
+
+    out = {axis: over_pieces(axis) for axis in ("roll_rad", "pitch_rad")}
     worst = max(out, key=out.get)
     return {"amplitude_rad": out[worst], "roll_amplitude_rad": out["roll_rad"], "pitch_amplitude_rad": out["pitch_rad"],
+            "band_amplitude_rad": max(over_pieces(axis, DEAD_TIME_BAND_HZ) for axis in ("roll_rad", "pitch_rad")),
             "freq_hz": dominant_frequency_hz(d[worst][longest], dt),
             "seconds": float(sum(t[p[-1]] - t[p[0]] for p in pieces))}
 
@@ -202,6 +216,7 @@ def summarize(summary: dict, record: Path) -> dict:
         "skipped_periods": skipped_periods(record),
         "hover_osc_rad": hover["amplitude_rad"],
         "hover_osc_freq_hz": hover["freq_hz"],
+        "hover_osc_band_rad": hover["band_amplitude_rad"],
         "steps": steps,
     }
 
@@ -210,7 +225,8 @@ FIGURES = (("t90_s", "t90 (s)", "time to 90 % of a 5 m/s step"), ("overshoot_mps
            ("steady_rms_mps", "steady RMS (m/s)", "steady RMS error, last 2 s of each step and hover"),
            ("sine_rms_mps", "sine RMS (m/s)", "RMS error on the 2 m/s sine"),
            ("peak_tilt_deg", "peak tilt (deg)", "peak tilt"), ("altitude_max_dev_m", "alt. dev (m)", "largest altitude deviation"),
-           ("hover_osc_rad", "hover osc. (rad)", "attitude oscillation in hover (amplitude)"))
+           ("hover_osc_rad", "hover osc. (rad)", "attitude oscillation in hover (amplitude)"),
+           ("hover_osc_band_rad", "hover 1.5-3 Hz (rad)", "hover oscillation at the dead-time frequency"))
 
 
 def run_comparison(spec: CompareSpec, console=None, progress=None) -> dict:
@@ -358,8 +374,9 @@ def markdown(results: dict, spec: CompareSpec) -> str:
           "returns to hover (inf: some step never reached 90 % within its 8 s); steady RMS the mean over the last 2 s "
           "of every constant piece (steps and hovers); sine RMS over the sine's ticks (2-D). Errors are against the raw "
           "target, so RM-ISMC's reference model (its shaping lag) counts against it on the sine. Hover oscillation: "
-          "the amplitude (sqrt 2 x RMS about the trend) of roll or pitch, whichever is larger, over every hover piece "
-          "from 2 s after it starts.", "",
+          "the amplitude (sqrt 2 x RMS above 0.3 Hz: lean, drift and slow wander removed) of roll or pitch, "
+          "whichever is larger, over every hover piece from 2 s after it starts; hover 1.5-3 Hz: the same in the band "
+          "where PX4's attitude dead time makes a design without it oscillate (2-2.3 Hz).", "",
           "## Results", "", _md_table(["mass", "controller", *HEADERS], table_rows(results, spec)), ""]
     if "payload_change" in results:
         md += [f"## Change with payload (SIH_MASS {spec.masses_kg[0]:g} -> {spec.masses_kg[-1]:g} kg)", "",

@@ -51,6 +51,17 @@ def test_hover_oscillation_over_the_hover_pieces_only(tmp_path):
     assert h["pitch_amplitude_rad"] == pytest.approx(0.01, rel=0.1)
     assert h["freq_hz"] == pytest.approx(2.0, abs=0.15)
     assert h["seconds"] == pytest.approx((8 - 2) + (10 - 2), abs=0.1)
+    assert h["band_amplitude_rad"] == pytest.approx(0.05, rel=0.05)  # 2 Hz: the dead-time band
+
+
+def test_the_dead_time_band_leaves_out_a_slower_wobble(tmp_path):
+    """A 1 Hz hover wobble counts in the amplitude but not in the 1.5-3 Hz band of the dead-time oscillation."""
+    t = np.arange(0, 20, 0.02)
+    path = tmp_path / "flight.csv"
+    _record(path, t, np.zeros_like(t), 0.05 * np.sin(2 * np.pi * 1.0 * t), 0.0 * t)
+    h = hover_oscillation(path)
+    assert h["amplitude_rad"] == pytest.approx(0.05, rel=0.03)
+    assert h["band_amplitude_rad"] < 0.3 * 0.05
 
 
 def test_sine_rms_leaves_out_the_step_edges(tmp_path):
