@@ -58,6 +58,17 @@ def register(app: typer.Typer) -> None:
         t.add_row("eq. (12) residual", f"{s['reference_model']['eq12_residual']:.4f}")
         t.add_row("B_m = B3 K1", _fmt_vec(s["reference_model"]["B_m"]))
         t.add_row("reference-model poles", _poles_text(s["reference_model"]["poles"]))
+        tuning = s.get("reference_tuning")
+        if tuning:
+            t.add_row("reference tuned (tune)",
+                      f"k_m x {tuning['scale']:.3f}: a {tuning['step_mps']:g} m/s step asks {tuning['peak_u_rad']:.3f} of "
+                      f"{tuning['limit_rad']:.3f} rad at {tuning['mass_kg']:g} kg, its t90 {tuning['t90_s']:.2f} s")
+        law = s["law"]
+        t.add_row("law", ("feed-forward" if law["feedforward"] else "the paper's (eq. 20)")
+                  + (", hedged at the limit" if law["hedge"] else ""))
+        if (s.get("delay") or {}).get("t_delay_s"):
+            t.add_row("attitude dead time", f"{s['delay']['t_delay_s']:g} s ({s['delay']['periods']} periods + "
+                      f"{s['delay']['fraction']:.2f}): the filter predicts with the commands in flight")
         t.add_row("Kalman gain M (4x2)", "\n".join(_fmt_vec(r) for r in s["M"]))
         t.add_row("Kalman filter", f"on {s['kalman']['designed_on']}; error radius {s['kalman']['error_dynamics_radius']:.4f}")
         t.add_row("S, S B_s", f"{_fmt_vec(s['ismc']['S'])}, {s['ismc']['S_B_s']:.4f}")

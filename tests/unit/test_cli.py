@@ -33,6 +33,16 @@ def test_design_table_prints():
     assert r.returncode == 0 and "K1" in r.stdout and "switching authority" in r.stdout
 
 
+def test_design_table_reports_the_options_beyond_the_paper():
+    r = flightctl("design", "px4_sih_hex")
+    assert r.returncode == 0, r.stderr
+    text = " ".join(r.stdout.split())
+    assert "reference tuned (tune)" in text and "k_m x 5.6" in text
+    assert "feed-forward, hedged at the limit" in text and "attitude dead time" in text
+    paper = " ".join(flightctl("design", GAINS).stdout.split())
+    assert "the paper's (eq. 20)" in paper and "reference tuned" not in paper and "dead time" not in paper
+
+
 def test_bad_gains_file_gives_one_line_error(tmp_path):
     bad = tmp_path / "bad.toml"
     bad.write_text(GAINS.read_text().replace("t_att_s = 0.27", "t_att_s = -0.27"))
