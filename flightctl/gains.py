@@ -238,8 +238,6 @@ def _fail(src: str, section: str, field: str, why: str) -> GainsError:
     return GainsError(f"{src}: [{section}] {field} {why}")
 
 
-
-
 def _number(src: str, section: str, field: str, value: Any) -> float:
     # bool is an int in Python; a gain of `true` is a typo, not 1.0
     if isinstance(value, bool) or not isinstance(value, (int, float)):

@@ -114,8 +114,6 @@ def constant_velocity(vn_mps: float, ve_mps: float, duration_s: float) -> Missio
         {"kind": "velocity", "duration_s": duration_s, "velocity_ned_mps": [vn_mps, ve_mps]}]}, "--velocity")
 
 
-
-
 def _finite(value: int | float) -> bool:
     try:
         return math.isfinite(value)
