@@ -18,13 +18,14 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from flightctl.control import SteadyStateKalman  # noqa: E402
+from flightctl.control import SteadyStateKalman, make_controller  # noqa: E402
 from flightctl.control.fast import RmIsmcAxisTick  # noqa: E402
 from flightctl.control.ismc import RmIsmc  # noqa: E402
 from flightctl.design import design  # noqa: E402
 from flightctl.gains import load_gains  # noqa: E402
 
 GAINS = Path(__file__).resolve().parents[1] / "gains" / "hexa960.toml"
+GAINS_ALL_OPTIONS = GAINS.with_name("px4_sih_hex.toml")
 N = 20000
 
 
@@ -96,24 +97,40 @@ def run() -> dict:
         fx.tick(th, v, r)
         fy.tick(th, v, r)
 
-    # equivalence over the whole noisy flight, reference vs the hot path
-    kf, ctl = SteadyStateKalman.from_design(d), RmIsmc.from_design(d)
-    kf.reset()
-    ft = RmIsmcAxisTick(d)
-    worst = 0.0
-    for th, v, r in inputs:
-        u_ref = ctl.step(kf.update(np.array([th, v])), r, v).u_rad
-        kf.predict(u_ref)
-        worst = max(worst, abs(ft.tick(th, v, r) - u_ref))
+    # the vehicle file with every option beyond the paper (dead time, tuned reference, feed-forward, hedging)
+    d_all = design(load_gains(GAINS_ALL_OPTIONS))
+    all_axes = [RmIsmcAxisTick(d_all), RmIsmcAxisTick(d_all)]
+
+    def all_options_tick(th, v, r):
+        all_axes[0].tick(th, v, r)
+        all_axes[1].tick(th, v, r)
 
     return {
         "what": "one controller tick, both horizontal axes (Kalman update + RM-ISMC + reference model + predict)",
         "reference_filterpy_numpy": _time(reference_tick, inputs[:5000]),
         "plain_numpy": _time(numpy_tick, inputs),
         "scalar_hot_path": _time(fast_tick, inputs),
-        "max_abs_diff_u_rad_vs_reference": worst,
+        "max_abs_diff_u_rad_vs_reference": _worst_difference(d, inputs),
+        "scalar_hot_path_all_options": _time(all_options_tick, inputs),
+        "max_abs_diff_u_rad_vs_reference_all_options": _worst_difference(d_all, inputs),
+        "gains_all_options": GAINS_ALL_OPTIONS.stem,
         "target": "scalar_hot_path p99 < 15 us, diff < 1e-12",
     }
+
+
+def _worst_difference(d, inputs) -> float:
+    """Largest |u| difference over the whole noisy flight, the reference objects vs the hot path
+    (the reference fed as the runtime feeds it: the estimate the law needs, the command sent)."""
+    kf, ctl = SteadyStateKalman.from_design(d), make_controller("rmismc", d)
+    kf.reset()
+    ft = RmIsmcAxisTick(d)
+    worst = 0.0
+    for th, v, r in inputs:
+        kf.update(np.array([th, v]))
+        u_ref = ctl.step(kf.control_estimate(), r, v).u_rad
+        kf.predict(u_ref)
+        worst = max(worst, abs(ft.tick(th, v, r) - u_ref))
+    return worst
 
 
 if __name__ == "__main__":
