@@ -42,7 +42,7 @@ from flightctl.ident.signals import (
 ULOG_MAGIC = b"ULog\x01\x12\x35"
 CONTROL_RATE_HZ = RECORD_RATE_HZ
 MAX_GAP_S = 0.5  # a topic silent for longer than this is a dropout, not something to interpolate
-MAX_RECORD_SPAN_S = 24 * 3600.0  # a flight record's t_s range: longer is a clock jump, not a flight
+MAX_RECORD_SPAN_S = 24 * 3600.0  # a log's or record's time range: longer is a clock jump, not a flight
 MAX_RECORD_VALUE = 1e6  # |cell| above this (rad, m/s) is not a measurement: invalid, like an empty cell
 ARMING_STATE_ARMED = 2  # vehicle_status.arming_state (same value in old and new PX4)
 VELOCITY_SOURCES = ("local", "gps")
@@ -247,7 +247,11 @@ def read_ulog(path: str | Path, rate_hz: float = CONTROL_RATE_HZ, velocity: str 
     keep_s, t_sp = _times_s(sp, t0_us, False)
     if t_a.size < 2 or t_sp.size < 2:
         raise LogError(f"{path}: too few vehicle_attitude / vehicle_attitude_setpoint samples")
-    grid_s = uniform_grid_s(max(t_a[0], t_sp[0]), min(t_a[-1], t_sp[-1]), rate_hz)
+    t_from, t_to = max(t_a[0], t_sp[0]), min(t_a[-1], t_sp[-1])
+    if t_to - t_from > MAX_RECORD_SPAN_S:  # the grid would not fit in memory: corrupt timestamps
+        raise LogError(f"{path}: vehicle_attitude and vehicle_attitude_setpoint span {t_to - t_from:.3g} s together, "
+                       f"more than {MAX_RECORD_SPAN_S:.0f} s (corrupt timestamps?)")
+    grid_s = uniform_grid_s(t_from, t_to, rate_hz)
     if grid_s.size < 2:
         raise LogError(f"{path}: vehicle_attitude and vehicle_attitude_setpoint do not overlap in time")
 

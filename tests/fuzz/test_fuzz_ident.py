@@ -119,6 +119,19 @@ def test_a_ulog_topic_without_a_field_the_reader_uses(scratch, old, new, velocit
     _read_and_identify(path, velocity)
 
 
+def test_a_ulog_whose_timestamps_span_years_is_refused(scratch):
+    """Found by the bench: a bit flip in a timestamp's high bytes made the resampling grid 14e9
+    samples (MemoryError: 105 GiB) or, smaller, an example that ran for a minute."""
+    cols = synthetic_flight()
+    cols["t_s"] = cols["t_s"].copy()
+    cols["t_s"][-1] = cols["t_s"][0] + 30 * 24 * 3600.0
+    path = scratch / "years.ulg"
+    path.write_bytes(ulog_bytes(cols))
+    with pytest.raises(LogError, match="more than 86400 s") as err:
+        read_flight(path, 50.0, "local")
+    one_line_error(err.value, LogError)
+
+
 def test_absurd_record_cells_and_time_spans(scratch):
     """Found by the fuzzer: a velocity cell of 1e200 m/s made the fit's least squares raise
     ValueError (its residuals overflow), and a t_s column from -1e308 to 1e308 OverflowError

@@ -287,6 +287,10 @@ def test_live_sitl_thread_counts_garbage_and_still_answers(live_sitl, data):
     peer.send(peer.param_request(b"COM_OF_LOSS_T"))
     assert peer.wait_for(_is_param("COM_OF_LOSS_T")) is not None, "no PARAM_VALUE from the live SITL"
     peer.send(peer.heartbeat_request())
+    # the acknowledgement, not the next HEARTBEAT (the SITL sends one every second of its own
+    # accord: found by the bench, a periodic one came before the request had been read)
+    ack = peer.wait_for(lambda m: m.get_type() == "COMMAND_ACK" and m.command == MAV.MAV_CMD_REQUEST_MESSAGE)
+    assert ack is not None and ack.result == MAV.MAV_RESULT_ACCEPTED, "no COMMAND_ACK from the live SITL"
     hb = peer.wait_for(lambda m: m.get_type() == "HEARTBEAT")
     assert hb is not None and hb.autopilot == MAV.MAV_AUTOPILOT_PX4, "no HEARTBEAT from the live SITL"
     after = srv.drop_counters()
