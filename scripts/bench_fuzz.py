@@ -14,7 +14,8 @@ sample each run; the parsers capped in tests/fuzz/conftest.py ``BENCH_CAPS`` run
 * ``wall_s``: time in the parser's tests, ``max_example_s``: the slowest single example;
 * ``failures``: the first line of each failure.
 
-``FLIGHTCTL_FUZZ_BENCH_TIMEOUT_S`` bounds the whole run (default 3 hours).
+``FLIGHTCTL_FUZZ_BENCH_TIMEOUT_S`` bounds the whole run (default 3 hours). ``python
+scripts/bench_fuzz.py NODE_ID...`` reruns only those tests (for instance one parser after a fix).
 """
 
 from __future__ import annotations
@@ -32,7 +33,8 @@ REPO = Path(__file__).resolve().parent.parent
 DEFAULT_EXAMPLES = 10_000
 
 
-def run(examples: int | None = None) -> dict:
+def run(examples: int | None = None, tests: list[str] | None = None) -> dict:
+    """``tests``: pytest node ids to run instead of all of tests/fuzz (a rerun of one parser)."""
     examples = int(examples or os.environ.get("FLIGHTCTL_FUZZ_EXAMPLES") or DEFAULT_EXAMPLES)
     timeout_s = float(os.environ.get("FLIGHTCTL_FUZZ_BENCH_TIMEOUT_S", 3 * 3600))
     with tempfile.TemporaryDirectory(prefix="bench-fuzz-") as tmp:
@@ -41,7 +43,7 @@ def run(examples: int | None = None) -> dict:
                    HYPOTHESIS_STORAGE_DIRECTORY=str(Path(tmp) / "hypothesis"))  # failure patches: not in the repo
         cmd = [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "-W", "ignore::DeprecationWarning",
                "-W", "ignore::hypothesis.errors.HypothesisWarning", "--basetemp", str(Path(tmp) / "pytest"),
-               "tests/fuzz"]
+               *(tests or ["tests/fuzz"])]
         t0 = time.perf_counter()
         try:
             proc = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=timeout_s)
@@ -80,8 +82,9 @@ def run(examples: int | None = None) -> dict:
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--examples", type=int, default=None, help=f"examples per test (default {DEFAULT_EXAMPLES})")
+    ap.add_argument("tests", nargs="*", help="pytest node ids (default: all of tests/fuzz)")
     args = ap.parse_args()
-    result = run(args.examples)
+    result = run(args.examples, args.tests)
     print(json.dumps(result, indent=2))
     return 0 if result["pytest_exit_code"] == 0 else 1
 
