@@ -289,9 +289,16 @@ def test_live_sitl_thread_counts_garbage_and_still_answers(live_sitl, data):
     peer.send(peer.heartbeat_request())
     # the acknowledgement, not the next HEARTBEAT (the SITL sends one every second of its own
     # accord: found by the bench, a periodic one came before the request had been read)
-    ack = peer.wait_for(lambda m: m.get_type() == "COMMAND_ACK" and m.command == MAV.MAV_CMD_REQUEST_MESSAGE)
-    assert ack is not None and ack.result == MAV.MAV_RESULT_ACCEPTED, "no COMMAND_ACK from the live SITL"
-    hb = peer.wait_for(lambda m: m.get_type() == "HEARTBEAT")
+    # and the HEARTBEAT sent after it (in one wait: a wait drops what follows the message it wanted)
+    acks = []
+
+    def heartbeat_after_ack(m) -> bool:
+        if m.get_type() == "COMMAND_ACK" and m.command == MAV.MAV_CMD_REQUEST_MESSAGE:
+            acks.append(m)
+        return bool(acks) and m.get_type() == "HEARTBEAT"
+
+    hb = peer.wait_for(heartbeat_after_ack)
+    assert acks and acks[0].result == MAV.MAV_RESULT_ACCEPTED, "no COMMAND_ACK from the live SITL"
     assert hb is not None and hb.autopilot == MAV.MAV_AUTOPILOT_PX4, "no HEARTBEAT from the live SITL"
     after = srv.drop_counters()
     assert sitl.thread.is_alive()
