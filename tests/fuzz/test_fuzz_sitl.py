@@ -21,7 +21,7 @@ import socket
 import time
 
 import pytest
-from hypothesis import given
+from hypothesis import event, given
 from hypothesis import strategies as st
 
 from sitl import codec
@@ -38,6 +38,8 @@ KEY = bytes(range(7, 39))
 LINK_COUNTERS = ("rx_messages", "rx_bad_crc", "rx_garbage", "rx_unsigned", "rx_bad_signature", "rx_oversize")
 KNOWN_COMMANDS = [400, 176, 22, 21, 20, 511, 512, 520, 410, 519, 0, 65535]
 REPLY_WAIT_S = 5.0  # an answer that takes longer than this (wall) is a failure
+COMMAND_ATTEMPTS = 3  # a COMMAND_LONG sent again when unacknowledged (MAVLink command protocol)
+MARKER_COMPONENT = 191  # our own request's sender; the hostile frames come from component 190
 
 
 @st.composite
@@ -165,6 +167,7 @@ class Peer:
         self.sock.setblocking(False)
         self.dest = dest
         self.mav = codec.new_mavlink(255, 190)
+        self.marker = codec.new_mavlink(255, MARKER_COMPONENT)
         self.rx = codec.new_mavlink(255, 190)
 
     def send(self, data: bytes) -> None:
@@ -183,8 +186,10 @@ class Peer:
         return codec.pack(self.mav, self.mav.param_request_read_encode(1, 1, name, -1))
 
     def heartbeat_request(self) -> bytes:
-        return codec.pack(self.mav, self.mav.command_long_encode(1, 1, MAV.MAV_CMD_REQUEST_MESSAGE, 0,
-                                                                 MAV.MAVLINK_MSG_ID_HEARTBEAT, 0, 0, 0, 0, 0, 0))
+        """REQUEST_MESSAGE(HEARTBEAT) from MARKER_COMPONENT: its COMMAND_ACK (addressed to that
+        component) is told apart from the acknowledgements of hostile frames' commands."""
+        return codec.pack(self.marker, self.marker.command_long_encode(1, 1, MAV.MAV_CMD_REQUEST_MESSAGE, 0,
+                                                                       MAV.MAVLINK_MSG_ID_HEARTBEAT, 0, 0, 0, 0, 0, 0))
 
     def wait_for(self, wanted, service=None, timeout_s: float = REPLY_WAIT_S):
         """The first received message for which ``wanted(msg)``; pumps ``service`` while waiting.
@@ -286,18 +291,25 @@ def test_live_sitl_thread_counts_garbage_and_still_answers(live_sitl, data):
         peer.send(dgram)
     peer.send(peer.param_request(b"COM_OF_LOSS_T"))
     assert peer.wait_for(_is_param("COM_OF_LOSS_T")) is not None, "no PARAM_VALUE from the live SITL"
-    peer.send(peer.heartbeat_request())
-    # the acknowledgement, not the next HEARTBEAT (the SITL sends one every second of its own
-    # accord: found by the bench, a periodic one came before the request had been read)
-    # and the HEARTBEAT sent after it (in one wait: a wait drops what follows the message it wanted)
+    # the acknowledgement of our request and the HEARTBEAT after it (found by the bench: a periodic
+    # HEARTBEAT, or the acknowledgement of a hostile frame's own REQUEST_MESSAGE, came before the
+    # request had been read), in one wait (a wait drops what follows the message it wanted).
+    # Unacknowledged, the command is sent again, as the command protocol has a ground station do.
     acks = []
 
     def heartbeat_after_ack(m) -> bool:
-        if m.get_type() == "COMMAND_ACK" and m.command == MAV.MAV_CMD_REQUEST_MESSAGE:
+        if (m.get_type() == "COMMAND_ACK" and m.command == MAV.MAV_CMD_REQUEST_MESSAGE
+                and (m.target_system, m.target_component) == (255, MARKER_COMPONENT)):
             acks.append(m)
         return bool(acks) and m.get_type() == "HEARTBEAT"
 
-    hb = peer.wait_for(heartbeat_after_ack)
+    hb = None
+    for _ in range(COMMAND_ATTEMPTS):
+        peer.send(peer.heartbeat_request())
+        hb = peer.wait_for(heartbeat_after_ack, timeout_s=REPLY_WAIT_S / COMMAND_ATTEMPTS)
+        if hb is not None:
+            break
+        event("sitl thread: request_message sent again")
     assert acks and acks[0].result == MAV.MAV_RESULT_ACCEPTED, "no COMMAND_ACK from the live SITL"
     assert hb is not None and hb.autopilot == MAV.MAV_AUTOPILOT_PX4, "no HEARTBEAT from the live SITL"
     after = srv.drop_counters()
