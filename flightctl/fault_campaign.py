@@ -188,9 +188,9 @@ def write_report(outcomes: list[dict], out_dir: Path) -> Path:
              f"was watched for {OBSERVE_S:g} s of its time: airborne in a hold/land mode and upright, or landed.", "",
              f"Velocity errors are |target - velocity| in steady flight ({SETTLE_S:g} s after a target step); altitude "
              "loss in the mission and, after a hand-back to a hold, while the vehicle held on its own.", "",
-             f"Mean |r - v| is over the whole mission; 'growth' compares it with the same mission flown without faults "
-             f"({BASELINE} rows).", "",
-             "| scenario | controller | exit | how it ended | mean |r - v| (m/s) | growth | max |r - v| (m/s) "
+             "The mean error (|r - v|) is over the whole mission; 'growth' compares it with the same mission flown "
+             f"without faults ({BASELINE} rows).", "",
+             "| scenario | controller | exit | how it ended | mean error (m/s) | growth | max error (m/s) "
              "| in the fault (m/s) | max altitude loss (m) | ended | safe | record complete |",
              "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for o in outcomes:
