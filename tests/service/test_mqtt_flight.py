@@ -245,9 +245,12 @@ def test_two_vehicles_on_one_broker_and_watch_lists_both(sitl_factory, fly, tmp_
     assert set(rows) == {"veh1", "veh2"}, rows
     assert all(v["online"] and v["state"] == "mission" and v["mode"] == "OFFBOARD" for v in rows.values()), rows
     # each vehicle takes only its own commands
-    assert _command(probe, "veh2", {"id": "v", "command": "velocity", "vn_mps": 1.5, "ve_mps": 0.0, "hold_s": 5})["ok"]
+    # hold_s runs on the vehicle's clock, which the SITL may run faster than the 10 Hz (wall) telemetry
+    # samples it (fresh-clone CI: 5 s of hold passed between two samples): any part of the hold or
+    # its decay shows the command taken
+    assert _command(probe, "veh2", {"id": "v", "command": "velocity", "vn_mps": 1.5, "ve_mps": 0.0, "hold_s": 10})["ok"]
     t0 = time.monotonic()
-    probe.wait_for("flightctl/veh2/telemetry", lambda d: d["target_vn_mps"] == 1.5, 5, "veh2's target", t0)
+    probe.wait_for("flightctl/veh2/telemetry", lambda d: d["target_vn_mps"] > 0.0, 5, "veh2's target", t0)
     assert all(d["target_vn_mps"] == 0.0 for _, d in probe.on("flightctl/veh1/telemetry", t0))
     for vid, (_, f) in zip(("veh1", "veh2"), flights):
         assert _command(probe, vid, {"id": "end", "command": "abort"})["ok"]
