@@ -4,8 +4,8 @@
   real time). Sleeps coarsely on the event loop, then a short precise wait; missed periods are
   counted as overruns and skipped, never burst.
 * :class:`VehicleClockPacer` (``vehicle``): one tick per period of the vehicle's
-  ``time_boot_ms`` (PX4 in lockstep at a speed factor), on the ATTITUDE sample nearest each
-  period boundary.
+  ``time_boot_ms`` (PX4 in lockstep at a speed factor), on its ATTITUDE samples, thinned to the
+  loop rate by :class:`SampleCredit`.
 * :class:`VehicleClockPacer` (``lockstep``): one tick per lockstep batch of our SITL (its
   SYSTEM_TIME); the SITL waits for our setpoint before it steps.
 
@@ -71,6 +71,43 @@ class WallPacer:
             yield Tick(now, deadline, now)
 
 
+class SampleCredit:
+    """Which of the vehicle's samples start a tick: a token bucket on the vehicle's clock.
+
+    Credit grows by one per ``period_s`` of sample time (at most ``cap``); a sample whose credit
+    reaches ``threshold`` ticks and spends one. A stream at the loop rate with jitter ticks on
+    every sample (PX4 in lockstep sends ATTITUDE at 16, 20 or 24 ms: aligning ticks to a fixed
+    grid of period boundaries instead skipped a third of the periods, since a sample 12 ms before a
+    boundary and the next 12 ms after it are both "the other boundary's"); a faster stream is
+    thinned to the loop rate on average; two ticks are never closer than
+    ``threshold - (cap - 1)`` periods, so a burst of samples is never a burst of ticks.
+    Pure: vehicle times in, decisions out.
+    """
+
+    def __init__(self, period_s: float, threshold: float = 0.7, cap: float = 1.2):
+        if not 0.0 < threshold <= 1.0 or not 1.0 <= cap < 1.0 + threshold:
+            raise ValueError(f"credit threshold {threshold} and cap {cap}: need 0 < threshold <= 1 <= cap < 1 + threshold")
+        self.period_s = period_s
+        self.threshold = threshold
+        self.cap = cap
+        self._credit = cap
+        self._t_s: float | None = None  # vehicle time the credit is counted at
+
+    def _credit_at(self, time_boot_s: float) -> float:
+        if self._t_s is None or time_boot_s < self._t_s:  # the first sample, or the vehicle rebooted
+            return self.cap
+        return min(self.cap, self._credit + (time_boot_s - self._t_s) / self.period_s)
+
+    def ready(self, time_boot_s: float) -> bool:
+        """Whether a sample at this vehicle time starts a tick."""
+        return self._credit_at(time_boot_s) >= self.threshold - 1e-9
+
+    def spend(self, time_boot_s: float) -> None:
+        """A tick ran on the vehicle's state at this time (a ready sample or a recovered tick)."""
+        self._credit = self._credit_at(time_boot_s) - 1.0
+        self._t_s = time_boot_s
+
+
 class VehicleClockPacer:
     """``mode``: ``vehicle`` (ATTITUDE samples) or ``lockstep`` (SYSTEM_TIME batches).
 
@@ -94,7 +131,7 @@ class VehicleClockPacer:
         self.stats = PacerStats()
         self._event = asyncio.Event()
         self._trigger_wall_s = 0.0
-        self._next_tick_vehicle_s = 0.0  # vehicle mode: the sample that starts the next period
+        self.credit = SampleCredit(period_s)  # vehicle mode: which ATTITUDE samples tick
         self._last_tick_vehicle_s = float("-inf")  # vehicle time of the last tick (or batch)
         self._last_yield_vehicle_s: float | None = None
         self._stopped = False
@@ -104,7 +141,7 @@ class VehicleClockPacer:
         self._event.set()
 
     def on_attitude(self, time_boot_s: float, arrival_s: float) -> None:
-        if self.mode == "vehicle" and time_boot_s + 1e-6 >= self._next_tick_vehicle_s:
+        if self.mode == "vehicle" and self.credit.ready(time_boot_s):
             self._trigger(arrival_s)
 
     def on_batch(self, time_boot_s: float, arrival_s: float) -> None:
@@ -130,6 +167,8 @@ class VehicleClockPacer:
                 # hand-back a locked SITL waits for nobody and there is nothing new to record
                 if not self._stopped and (newer or (silent and self.silent_ticks())):
                     self._last_tick_vehicle_s = max(self._last_tick_vehicle_s, self.vehicle_time())
+                    if self.mode == "vehicle" and newer:
+                        self.credit.spend(self.vehicle_time())
                     self.stats.recovered_ticks += int(newer)
                     self._count_skips()
                     yield Tick(now, now, now)
@@ -138,12 +177,8 @@ class VehicleClockPacer:
             if self._stopped:
                 return
             if self.mode == "vehicle":
-                # tick on the sample nearest each period boundary: the next tick takes any sample past
-                # the midpoint to the next boundary. (Waiting for a sample at or past the boundary skips
-                # whole periods when the attitude stream runs at the loop rate with jitter, as PX4's
-                # does under load: 0.059 misses 0.060, 0.081 is next.)
                 t = self.vehicle_time()
-                self._next_tick_vehicle_s = (round(t / self.period_s) + 0.5) * self.period_s
+                self.credit.spend(t)
                 self._last_tick_vehicle_s = t
             self._count_skips()
             now = self.clock()

@@ -88,17 +88,18 @@ def test_rmismc_steps_then_sigterm_hands_back(px4, fly, tmp_path):
     age = [float(r["velocity_age_s"]) for r in mrows]
     assert sum(fresh) / len(fresh) > 0.8, sum(fresh) / len(fresh)
     assert max(age) < 0.1
-    # Paced on PX4's lockstep clock: 50 Hz of vehicle time whatever the speed factor. The median period
-    # is the pacing itself. PX4 does not wait for us, so a busy machine also skips periods: that is load,
-    # not pacing, and the flight figures above already hold with it. The skipped fraction is bounded only
-    # against a pacing bug: pacing on the wall clock with PX4 at speed factor 5 would skip 4 periods of 5.
+    # Paced on PX4's lockstep clock: 50 Hz of vehicle time whatever the speed factor, on PX4's ATTITUDE
+    # samples (16, 20 or 24 ms apart). The median period is the pacing itself. PX4 does not wait for us,
+    # so a busy machine may also skip periods: measured 0.0-0.3 % (one run beside a core-long busy loop);
+    # ticking on a fixed grid of period boundaries skipped 36 % (a fresh-clone CI and here), pacing on
+    # the wall clock with PX4 at speed factor 5 would skip 4 periods of 5.
     dt = sorted(b - a for a, b in zip(t, t[1:]))
     median, mean = dt[len(dt) // 2], sum(dt) / len(dt)
     skipped = sum(d > 1.5 * 0.02 for d in dt) / len(dt)
     print(f"pacing on PX4 time: median {median * 1000:.1f} ms, mean {mean * 1000:.1f} ms, skipped {skipped:.1%}")
     assert abs(median - 0.02) < 0.0015, median
     assert dt[0] > 0.005, dt[0]  # one tick per period: never a burst of ticks on one sample
-    assert skipped < 0.4, (skipped, mean)
+    assert skipped < 0.1, (skipped, mean)
     assert "vehicle" in flight.stderr and "type 2" in flight.stderr  # PX4 reports a quadrotor: fine
 
 
