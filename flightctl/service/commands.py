@@ -67,7 +67,7 @@ class CommandKeyError(ValueError):
 
 
 def _steady_tilt_rad(model_params: Any, mass_kg: float, k_att: float, speed_mps: float) -> float:
-    """Tilt (rad) that holds ``speed_mps`` against drag at ``mass_kg`` (design.py's attitude
+    """Tilt (rad) that holds ``speed_mps`` against drag at ``mass_kg`` (the design's attitude
     target times K_att). Module-level so the Envelope stays printable and comparable."""
     from flightctl.design import steady_attitude_target_rad  # scipy: only when gains are used
 
