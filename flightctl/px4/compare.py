@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from flightctl.px4 import missions
+from flightctl.px4.compare_metrics import summarize
 from flightctl.px4.sitl import Px4Sitl
 from flightctl.jsonio import dumps
 
@@ -68,157 +69,6 @@ def fly_one(spec: CompareSpec, controller: str, mass_kg: float, console=None) ->
         summary["ulogs"] = [str(p) for p in px4.ulogs()]
     (out / "run.json").write_text(dumps(summary), encoding="utf-8")
     return summary
-
-
-def sine_rms(record: Path) -> float:
-    """RMS tracking error over the sine pieces of the mission (a moving target)."""
-    from flightctl.run_metrics import load_mission_rows
-
-    d = load_mission_rows(record)
-    r = np.column_stack([d["target_vn_mps"], d["target_ve_mps"]])
-    v = np.column_stack([d["vn_mps"], d["ve_mps"]])
-    changed = np.zeros(len(r), dtype=bool)
-    changed[1:] = np.any(np.abs(np.diff(r, axis=0)) > 1e-9, axis=1)
-    # moving: the target changed on this tick and on the one before (a sine piece); a step's edge
-    # changes on one tick only (counting it added a 5 m/s error per step to the sine's RMS)
-    moving = changed.copy()
-    moving[1:] &= changed[:-1]
-    moving[0] = False
-    if moving.sum() < 10:
-        return math.nan
-    e = r[moving] - v[moving]
-    return float(np.sqrt(np.mean(np.sum(e ** 2, axis=1))))
-
-
-def oscillation_amplitude(x: np.ndarray, dt_s: float = 0.02, cutoff_hz: float = 0.3, edge_s: float = 0.5,
-                          band_hz: tuple[float, float] | None = None) -> float:
-    """Amplitude of the oscillation in ``x``: ``sqrt(2)`` times its RMS after a zero-phase
-    high-pass (second-order Butterworth at ``cutoff_hz``, run forwards and back: gain
-    ``1 / (1 + (f_c / f)^4)``), which passes 0.7 Hz and above within 4 % and takes out a lean
-    held against wind, a drift and a slow wander (0.08 Hz: gain 0.005). A sinusoid of amplitude
-    A at 1 Hz or above gives A within 1 %. ``edge_s`` at each end (the filter's start) is left out.
-    With ``band_hz = (lo, hi)`` a band-pass (the same Butterworth, forwards and back) instead:
-    the oscillation in that band only (a sinusoid at the band's geometric centre gives A).
-    """
-    from scipy.signal import butter, sosfiltfilt
-
-    x = np.asarray(x, dtype=float)
-    edge = int(round(edge_s / dt_s))
-    if x.size < 2 * edge + 8:
-        return math.nan
-    k = np.arange(x.size)
-    x = x - np.polyval(np.polyfit(k, x, 1), k)  # the filter's padding then starts from a level signal
-    if band_hz is None:
-        sos = butter(2, cutoff_hz, btype="highpass", fs=1.0 / dt_s, output="sos")
-    else:
-        sos = butter(2, band_hz, btype="bandpass", fs=1.0 / dt_s, output="sos")
-    fast = sosfiltfilt(sos, x)[edge:x.size - edge]
-    return float(math.sqrt(2.0) * np.sqrt(np.mean(fast ** 2)))
-
-
-def dominant_frequency_hz(x: np.ndarray, dt_s: float) -> float:
-    """The frequency of the largest spectral line of ``x`` above 0.5 Hz (mean and trend removed), 0 if flat."""
-    x = np.asarray(x, dtype=float)
-    if x.size < 8:
-        return math.nan
-    k = np.arange(x.size)
-    x = x - np.polyval(np.polyfit(k, x, 1), k)
-    spectrum = np.abs(np.fft.rfft(x * np.hanning(x.size)))
-    freq = np.fft.rfftfreq(x.size, dt_s)
-    band = freq > 0.5
-    if not band.any() or spectrum[band].max() <= 0.0:
-        return 0.0
-    return float(freq[band][int(np.argmax(spectrum[band]))])
-
-
-# PX4's attitude dead time (~0.115 s) against a design without it: a 2-2.3 Hz hover oscillation
-DEAD_TIME_BAND_HZ = (1.5, 3.0)
-
-
-def hover_oscillation(record: Path, settle_s: float = 2.0, min_s: float = 3.0) -> dict:
-    """The attitude oscillation while hovering: every piece of the mission with a zero target, from
-    ``settle_s`` after it starts (the stop is over) to its end, if that leaves ``min_s``.
-
-    ``amplitude_rad``: the largest of roll's and pitch's :func:`oscillation_amplitude` over the
-    pieces (the time-weighted RMS over pieces of each, then the larger axis); ``band_amplitude_rad``
-    the same in :data:`DEAD_TIME_BAND_HZ` only; ``freq_hz`` the dominant frequency of the larger
-    axis in the longest piece; ``seconds`` the hover time measured.
-    """
-    from flightctl.run_metrics import load_mission_rows
-
-    d = load_mission_rows(record)
-    t = d["t_s"]
-    hover = np.hypot(d["target_vn_mps"], d["target_ve_mps"]) < 1e-9
-    edges = np.flatnonzero(np.diff(np.concatenate(([0], hover.astype(int), [0]))))
-    pieces = []
-    for a, b in zip(edges[::2], edges[1::2]):
-        keep = np.arange(a, b)[t[a:b] >= t[a] + settle_s]
-        if keep.size and t[keep[-1]] - t[keep[0]] >= min_s:
-            pieces.append(keep)
-    if not pieces:
-        return {"amplitude_rad": math.nan, "band_amplitude_rad": math.nan, "freq_hz": math.nan, "seconds": 0.0}
-    longest = max(pieces, key=len)
-    dt = float(np.median(np.diff(t[longest])))
-    w = np.array([p.size for p in pieces], dtype=float)
-
-    def over_pieces(axis: str, band_hz=None) -> float:
-        amps = np.array([oscillation_amplitude(d[axis][p], dt, band_hz=band_hz) for p in pieces])
-        return float(np.sqrt(np.sum(w * amps ** 2) / np.sum(w)))
-
-    out = {axis: over_pieces(axis) for axis in ("roll_rad", "pitch_rad")}
-    worst = max(out, key=out.get)
-    return {"amplitude_rad": out[worst], "roll_amplitude_rad": out["roll_rad"], "pitch_amplitude_rad": out["pitch_rad"],
-            "band_amplitude_rad": max(over_pieces(axis, DEAD_TIME_BAND_HZ) for axis in ("roll_rad", "pitch_rad")),
-            "freq_hz": dominant_frequency_hz(d[worst][longest], dt),
-            "seconds": float(sum(t[p[-1]] - t[p[0]] for p in pieces))}
-
-
-def skipped_periods(record: Path, dt_s: float = 0.02) -> float:
-    """Fraction of OFFBOARD mission ticks more than 1.5 periods of PX4 time after the previous one.
-
-    A loaded machine that cannot keep up with PX4 at the speed factor skips control periods;
-    the controllers are discrete designs at 50 Hz, so such a flight says less about them.
-    """
-    from flightctl.run_metrics import load_mission_rows
-
-    t = load_mission_rows(record)["t_s"]
-    return float(np.mean(np.diff(t) > 1.5 * dt_s)) if t.size > 2 else math.nan
-
-
-def summarize(summary: dict, record: Path) -> dict:
-    """The comparison's figures for one flight."""
-    m = summary["metrics"]
-    steps = m.get("steps", [])
-    moves = [s for s in steps if np.linalg.norm(s["target_ned_mps"]) > 0.5]  # the 5 m/s steps
-    stops = [s for s in steps if np.linalg.norm(s["target_ned_mps"]) <= 0.5 and s["step_mps"] > 0.5]  # back to hover
-    both = moves + stops
-    hover = hover_oscillation(record)
-
-    def mean(key, items):
-        vals = [s[key] for s in items]
-        return float(np.mean(vals)) if vals else math.nan
-
-    return {
-        "exit_code": summary["exit_code"],
-        "exit_reason": summary["exit_reason"],
-        "t90_s": mean("t90_s", moves),
-        "t90_max_s": max((s["t90_s"] for s in moves), default=math.nan),
-        "t90_stop_s": mean("t90_s", stops),
-        "overshoot_mps": max((s["overshoot_mps"] for s in both), default=math.nan),
-        "steady_rms_mps": mean("steady_rms_mps", both),
-        "steady_rms_moving_mps": mean("steady_rms_mps", moves),
-        "sine_rms_mps": sine_rms(record),
-        "rms_error_mps": m.get("rms_error_mps", math.nan),
-        "error_mean_mps": m.get("error_mean_mps", math.nan),
-        "error_var": m.get("error_var", math.nan),
-        "peak_tilt_deg": math.degrees(m.get("peak_tilt_rad", math.nan)),
-        "altitude_max_dev_m": m.get("altitude_max_dev_m", math.nan),
-        "skipped_periods": skipped_periods(record),
-        "hover_osc_rad": hover["amplitude_rad"],
-        "hover_osc_freq_hz": hover["freq_hz"],
-        "hover_osc_band_rad": hover["band_amplitude_rad"],
-        "steps": steps,
-    }
 
 
 FIGURES = (("t90_s", "t90 (s)", "time to 90 % of a 5 m/s step"), ("overshoot_mps", "overshoot (m/s)", "largest overshoot"),
@@ -366,7 +216,7 @@ def _md_table(headers, rows) -> str:
 
 
 def markdown(results: dict, spec: CompareSpec) -> str:
-    md = [f"# RM-ISMC vs PID vs PX4's velocity controller on the real PX4 (SIH hexacopter)", "",
+    md = ["# RM-ISMC vs PID vs PX4's velocity controller on the real PX4 (SIH hexacopter)", "",
           f"Mission `{results['mission']}` (file `mission.toml`), gains `{spec.gains}`, each flight on a fresh PX4 "
           f"(SITL, SIH, lockstep at PX4_SIM_SPEED_FACTOR {spec.speed_factor:g}), take-off to {spec.takeoff_alt_m:g} m "
           "by PX4, then OFFBOARD. PX4's velocity controller flies with its default parameters. Velocity is PX4's own "

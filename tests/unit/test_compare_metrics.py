@@ -9,8 +9,8 @@ import math
 import numpy as np
 import pytest
 
-from flightctl.px4.compare import (LABELS, _standing, dominant_frequency_hz, hover_oscillation, oscillation_amplitude,
-                                   sine_rms)
+from flightctl.px4.compare import LABELS, _standing
+from flightctl.px4.compare_metrics import dominant_frequency_hz, hover_oscillation, oscillation_amplitude, sine_rms
 from flightctl.runtime.record import COLUMNS
 
 
