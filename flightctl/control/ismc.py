@@ -13,7 +13,7 @@ With ``integrate_innovation`` the integrand gains the filter's velocity innovati
 ``v_meas - v_d_hat``: in steady state that integrates the measured error, so a biased
 estimate (model mismatch) cannot leave a steady velocity error.
 
-Beyond the paper (:class:`flightctl.design.TrackingLaw`): with ``feedforward`` the error is
+Beyond the paper (:class:`flightctl.design.surface.TrackingLaw`): with ``feedforward`` the error is
 taken against the reference's physically consistent state ``X_t`` and ``u_ff`` replaces
 ``K2 X3 + K1 r``; with ``hedge`` the reference model is driven by ``r - (u - u_sent) / K1``.
 """
