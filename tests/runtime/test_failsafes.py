@@ -3,11 +3,13 @@ with the flight record intact."""
 
 from __future__ import annotations
 
+import math
 import signal
 
 import pytest
 
 from flightctl.mavlink import codec
+from flightctl.runtime.flight_control import Limits
 
 from .conftest import gcs_for, read_record
 from .udp_proxy import UdpProxy
@@ -50,7 +52,15 @@ def test_telemetry_cut_levels_then_hands_back_to_hold(sitl_factory, fly, tmp_pat
     states = [r["state"] for r in rows]
     assert "failsafe-level" in states
     level = [r for r in rows if r["state"] == "failsafe-level" and r["sent"] == 1.0]
-    assert level and all(r["roll_sp_rad"] == 0.0 and r["pitch_sp_rad"] == 0.0 for r in level)
+    assert level
+    # wings level, reached within the tilt-rate limit like any command (from the mission's last
+    # setpoint: a 0.083 rad tilt took two ticks, seen in a fresh-clone CI), then held exactly
+    before = [r for r in rows[:rows.index(level[0])] if r["sent"] == 1.0][-1]
+    tilts = [math.hypot(r["roll_sp_rad"], r["pitch_sp_rad"]) for r in [before] + level]
+    step = Limits().max_tilt_rate_rad_s * 0.02
+    assert all(b <= a and a - b <= step + 1e-9 for a, b in zip(tilts, tilts[1:])), tilts[:5]
+    reach = math.ceil(tilts[0] / step - 1e-9)
+    assert all(r["roll_sp_rad"] == 0.0 and r["pitch_sp_rad"] == 0.0 for r in level[reach:]), tilts[:5]
     after = rows[rows.index(level[-1]) + 1:]
     assert all(r["sent"] == 0.0 for r in after)  # nothing sent once handed back
 
