@@ -213,8 +213,9 @@ def test_identify_px4_sih_hexacopter(px4_ulog):
         # most of the lag is dead time on this vehicle: the delay variant fits much better
         assert r.attitude_delayed.quality.r2 > 0.98 and 0.05 < r.attitude_delayed.delay_s < 0.2
         assert v is not None
-        # measured: R^2 0.96 forward, 0.76 lateral (the lateral window also sees the end of the
-        # pitch doublets, which leak into the lateral velocity beyond what the roll explains)
-        assert v.quality.r2 > (0.9 if axis == "x" else 0.6)
+        # measured over 11 flights: R^2 0.861-0.964 forward (0.861 in a fresh-clone CI), 0.768-0.839
+        # lateral (the lateral window also sees the end of the pitch doublets, which leak into the
+        # lateral velocity beyond what the roll explains)
+        assert v.quality.r2 > (0.8 if axis == "x" else 0.6)
         # SIH: linear drag 1.0 N/(m/s) on a 1.0 kg vehicle, i.e. 2 C_v / m = 1.0 1/s
         assert 0.6 < v.drag_per_s < 1.5
