@@ -115,10 +115,16 @@ class Client(LockstepClient):
 
     # -------------------------------------------------------------- what arrived
     def batch_log(self) -> list[tuple[int, list[tuple[bytes, list]]]]:
-        """(batch end time_boot_ms, datagrams of that batch) from the terminators."""
+        """(batch end time_boot_ms, datagrams of that batch) from the terminators.
+
+        A terminator that repeats the last one is the SITL saying it again while it waits for
+        our reply (every ``LOCKSTEP_RESEND_S`` of wall time: a busy machine answers late), not
+        a batch: what arrives around it belongs to the next batch, as without the repeat."""
         out, pending = [], []
         for data, msgs in self.rx:
             if len(msgs) == 1 and msgs[0].get_type() == "SYSTEM_TIME":
+                if out and msgs[0].time_boot_ms == out[-1][0]:
+                    continue
                 out.append((msgs[0].time_boot_ms, pending))
                 pending = []
             else:
