@@ -213,9 +213,11 @@ def test_identify_px4_sih_hexacopter(px4_ulog):
         # most of the lag is dead time on this vehicle: the delay variant fits much better
         assert r.attitude_delayed.quality.r2 > 0.98 and 0.05 < r.attitude_delayed.delay_s < 0.2
         assert v is not None
-        # measured over 11 flights: R^2 0.861-0.964 forward (0.861 in a fresh-clone CI), 0.768-0.839
-        # lateral (the lateral window also sees the end of the pitch doublets, which leak into the
-        # lateral velocity beyond what the roll explains)
+        # R^2 forward: 0.78-0.96 over 12 flights while windows were cut evenly (the 0.78 window held
+        # 9 s of hover and only part of the pitch doublets, whose start varies with PX4's timing);
+        # 0.949-0.974 over 5 since windows are cut where the signal is quiet (the whole doublet
+        # block in one window). Lateral 0.77-0.85 (the lateral window also sees the end of the
+        # pitch doublets, which leak into the lateral velocity beyond what the roll explains)
         assert v.quality.r2 > (0.8 if axis == "x" else 0.6)
         # SIH: linear drag 1.0 N/(m/s) on a 1.0 kg vehicle, i.e. 2 C_v / m = 1.0 1/s
         assert 0.6 < v.drag_per_s < 1.5
