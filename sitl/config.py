@@ -188,13 +188,17 @@ def show_key(key: str) -> str:
     return key if key.isprintable() else repr(key)
 
 
-def _show(value: Any) -> str:
-    """``repr`` for a message: Python refuses to print an integer of more than 4300 digits
-    (a TOML hex literal can be one)."""
+def show_value(value: Any, max_chars: int | None = None) -> str:
+    """``repr`` for a one-line message, cut to ``max_chars`` (Python refuses to print an integer
+    of more than 4300 digits, and a TOML hex literal can be one; a list can be nested deeper
+    than repr recurses)."""
     try:
-        return repr(value)
+        text = repr(value)
     except ValueError:
         return "an integer too long to print"
+    except RecursionError:
+        return "a value nested too deep to print"
+    return text if max_chars is None or len(text) <= max_chars else text[: max_chars - 3] + "..."
 
 
 def _check_value(value: Any, meta: dict, where: str) -> Any:
@@ -202,11 +206,11 @@ def _check_value(value: Any, meta: dict, where: str) -> Any:
     n = meta.get("n")
     if kind is str:
         if not isinstance(value, str):
-            raise VehicleFileError(f"{where}: must be a string, got {_show(value)}")
+            raise VehicleFileError(f"{where}: must be a string, got {show_value(value)}")
         return value
     if n is not None:
         if not isinstance(value, (list, tuple)) or len(value) != n:
-            raise VehicleFileError(f"{where}: must be a list of {n} numbers, got {_show(value)}")
+            raise VehicleFileError(f"{where}: must be a list of {n} numbers, got {show_value(value)}")
         return tuple(_check_scalar(v, meta, f"{where}[{i}]") for i, v in enumerate(value))
     return _check_scalar(value, meta, where)
 
@@ -214,15 +218,15 @@ def _check_value(value: Any, meta: dict, where: str) -> Any:
 def _check_scalar(value: Any, meta: dict, where: str) -> float | int:
     kind = meta.get("kind", float)
     if isinstance(value, bool) or not isinstance(value, (int, float)):
-        raise VehicleFileError(f"{where}: must be a number, got {_show(value)}")
+        raise VehicleFileError(f"{where}: must be a number, got {show_value(value)}")
     if kind is int and not isinstance(value, int):
-        raise VehicleFileError(f"{where}: must be an integer, got {_show(value)}")
+        raise VehicleFileError(f"{where}: must be an integer, got {show_value(value)}")
     try:
         finite = math.isfinite(value)
     except OverflowError:  # an integer beyond any double
         finite = False
     if not finite:
-        raise VehicleFileError(f"{where}: must be finite, got {_show(value)}")
+        raise VehicleFileError(f"{where}: must be finite, got {show_value(value)}")
     lo, hi = meta.get("lo"), meta.get("hi")
     if lo is not None:
         if meta.get("lo_open") and not value > lo:

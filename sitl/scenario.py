@@ -30,7 +30,7 @@ from pathlib import Path
 from types import MappingProxyType
 from typing import Any, Mapping
 
-from sitl.config import show_key
+from sitl.config import show_key, show_value
 
 LINK_KINDS = ("cut", "loss", "duplicate", "reorder", "latency", "garbage")
 SENSOR_KINDS = ("rtk_dropout", "rtk_jump", "attitude_bias", "vibration")
@@ -128,13 +128,7 @@ class Scenario:
 
 
 def _show(value: Any) -> str:
-    """``repr`` for a message (Python refuses to print an integer of over 4300 digits, and a
-    TOML hex literal can be one; a list can be nested deeper than repr recurses)."""
-    try:
-        text = repr(value)
-    except (ValueError, RecursionError):
-        return "a value too large to print"
-    return text if len(text) <= 60 else text[:57] + "..."
+    return show_value(value, max_chars=60)
 
 
 def _to_float(value: int | float, where: str) -> float:
