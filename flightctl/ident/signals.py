@@ -132,69 +132,6 @@ class Window:
         return self.i1 - self.i0
 
 
-def rolling_std(x: np.ndarray, half_n: int) -> np.ndarray:
-    """Standard deviation of ``x`` over the ``2 half_n + 1`` samples centred on each sample
-    (fewer at the ends; NaN counts as the stretch's mean), in the unit of ``x``."""
-    x = np.asarray(x, dtype=float)
-    finite = np.isfinite(x)
-    x = np.where(finite, x - (np.mean(x[finite]) if finite.any() else 0.0), 0.0)
-    c1, c2 = np.r_[0.0, np.cumsum(x)], np.r_[0.0, np.cumsum(x * x)]
-    idx = np.arange(x.size)
-    lo, hi = np.maximum(idx - half_n, 0), np.minimum(idx + half_n + 1, x.size)
-    n = hi - lo
-    mean = (c1[hi] - c1[lo]) / n
-    return np.sqrt(np.maximum((c2[hi] - c2[lo]) / n - mean * mean, 0.0))
-
-
-def quiet_cuts(activity: np.ndarray, min_n: int, max_n: int) -> list[int]:
-    """Where to cut a stretch of ``activity.size`` samples into pieces of ``min_n`` to ``max_n``
-    samples: the interior cut indices minimising the summed ``activity`` at the cuts.
-
-    A cut costs the fit what the signal does there (each piece gets its own initial state), so
-    cuts go where the signal is quiet and a manoeuvre stays in one window. Tried with the fewest
-    pieces possible and with one more (which may let the cuts reach quiet spots); ties go to
-    fewer pieces, then to near-equal pieces (a flat signal is split evenly). Dynamic
-    programming over the cut positions.
-    """
-    activity = np.nan_to_num(np.asarray(activity, dtype=float), nan=0.0)
-    n = activity.size
-    # tie-break: a cut pays a tiny amount for its distance from the even split
-    tie = 1e-9 * (float(np.max(activity)) + 1.0) / max(n, 1)
-    idx = np.arange(n)
-    if n <= max_n:
-        return []
-    best: tuple[float, list[int]] | None = None
-    fewest = int(np.ceil(n / max_n))
-    for pieces in (fewest, fewest + 1):
-        if pieces * min_n > n:
-            break
-        # cost[j]: least summed activity of splitting [0, j) into k pieces; inf where impossible
-        cost = np.full(n + 1, np.inf)
-        cost[min_n : max_n + 1] = 0.0
-        back: list[np.ndarray] = []
-        span = max_n - min_n + 1
-        for k in range(1, pieces):
-            # piece k + 1 ends at j from cut k at i in [j - max_n, j - min_n], paying activity[i]
-            pay = np.r_[cost[:n] + activity + tie * np.abs(idx - k * n / pieces), np.inf]
-            padded = np.r_[np.full(max_n, np.inf), pay]
-            views = np.lib.stride_tricks.sliding_window_view(padded, span)[: n + 1]
-            # views[j] covers pay[j - max_n .. j - min_n]
-            arg = np.argmin(views, axis=1)
-            cost = views[np.arange(n + 1), arg]
-            back.append(np.arange(n + 1) - max_n + arg)
-        if not np.isfinite(cost[n]):
-            continue
-        cuts, j = [], n
-        for b in reversed(back):
-            j = int(b[j])
-            cuts.append(j)
-        if best is None or cost[n] < best[0]:
-            best = (float(cost[n]), sorted(cuts))
-    if best is None:  # cannot happen for n > max_n >= min_n, kept for safety
-        return []
-    return best[1]
-
-
 def split_windows(
     mask: np.ndarray,
     excitation_signal: np.ndarray,
@@ -202,29 +139,26 @@ def split_windows(
     min_len_s: float = 3.0,
     max_len_s: float = 20.0,
     trim_s: float = 1.0,
-    quiet_span_s: float = 1.0,
 ) -> list[Window]:
     """Cut the True stretches of ``mask`` into fitting windows.
 
     Each stretch loses ``trim_s`` at both ends (take-off, touch-down and the edges of a validity
-    gap are not the model's regime), is split into windows of at most ``max_len_s`` (each
-    window gets its own initial state, so a long output-error simulation cannot drift) at the
-    quietest points of ``excitation_signal`` (its rolling standard deviation over
-    ``quiet_span_s``; :func:`quiet_cuts`), and windows shorter than ``min_len_s`` are dropped.
-    ``excitation`` is the standard deviation of ``excitation_signal`` over the window (its units).
+    gap are not the model's regime), is split into near-equal windows of at most ``max_len_s``
+    (each window gets its own initial state, so a long output-error simulation cannot drift),
+    and windows shorter than ``min_len_s`` are dropped. ``excitation`` is the standard deviation
+    of ``excitation_signal`` over the window (its units).
     """
     trim = int(round(trim_s * rate_hz))
     min_n = max(int(round(min_len_s * rate_hz)), 2)
     max_n = max(int(round(max_len_s * rate_hz)), min_n)
-    half_n = max(int(round(quiet_span_s * rate_hz / 2)), 1)
     windows: list[Window] = []
     for i0, i1 in true_runs(mask):
         i0, i1 = i0 + trim, i1 - trim
         n = i1 - i0
         if n < min_n:
             continue
-        cuts = quiet_cuts(rolling_std(excitation_signal[i0:i1], half_n), min_n, max_n)
-        bounds = [i0] + [i0 + c for c in cuts] + [i1]
+        pieces = int(np.ceil(n / max_n))
+        bounds = np.linspace(i0, i1, pieces + 1).round().astype(int)
         for a, b in zip(bounds[:-1], bounds[1:]):
             if b - a >= min_n:
                 windows.append(Window(int(a), int(b), float(np.nanstd(excitation_signal[a:b]))))

@@ -15,6 +15,7 @@ import subprocess
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from .conftest import REPO_ROOT
@@ -194,14 +195,33 @@ def px4_ulog(tmp_path_factory) -> Path:
         subprocess.run([str(STOP), str(run_dir)], timeout=30)
 
 
+def doublet_span_s(signals) -> tuple[float, float]:
+    """(from, to) in the log's time (s) around one axis's doublets: from 2.5 s before the first
+    excursion of the setpoint (identify trims 1 s of it) to 4 s after the last (the velocity's
+    decay, 1/D = 1 s): 19 s, one window."""
+    t = signals.t_s
+    hit = t[np.abs(np.nan_to_num(signals.theta_sp_rad)) > 0.8 * DOUBLET_RAD]
+    assert hit.size, "no doublet in the log's setpoint"
+    # the last excursion of the block ends 1.5 s before its end (PX4's landing tilts later)
+    block = hit[hit <= hit[0] + doublet_duration_s() / 2 - 1.5]
+    return float(block[0]) - 2.5, float(block[-1]) + 4.0
+
+
 def test_identify_px4_sih_hexacopter(px4_ulog):
     from flightctl.ident.identify import identify_axis
     from flightctl.ident.logs import read_flight
 
     data = read_flight(px4_ulog)
     for axis in ("x", "y"):
-        r = identify_axis(data, axis, mass_kg=1.0, gravity_mps2=9.81)
+        # fit over this axis's doublets (as `identify --from --to` would): identify cuts a long
+        # flight into even windows of at most 20 s from take-off, and where the doublets fall
+        # in them varies with PX4's timing; a window of 9 s hover and part of the doublets fit
+        # the forward velocity with R^2 0.78 (a fresh-clone CI)
+        whole = identify_axis(data, axis, mass_kg=1.0, gravity_mps2=9.81, fit_velocity_stage=False)
+        t_from, t_to = doublet_span_s(whole.signals)
+        r = identify_axis(data, axis, mass_kg=1.0, gravity_mps2=9.81, t_from_s=t_from, t_to_s=t_to)
         a, v = r.attitude, r.velocity
+        assert len(r.attitude_windows) == 1 and len(r.velocity_windows) == 1
         print(
             f"PX4 SIH axis {axis}: K {a.k_att:.3f}+/-{a.k_att_ci95:.2g} T {a.t_att_s:.3f}+/-{a.t_att_ci95_s:.2g} s"
             f" R2 {a.quality.r2:.3f}; delay fit K {r.attitude_delayed.k_att:.3f} T {r.attitude_delayed.t_att_s:.3f}"
@@ -213,11 +233,9 @@ def test_identify_px4_sih_hexacopter(px4_ulog):
         # most of the lag is dead time on this vehicle: the delay variant fits much better
         assert r.attitude_delayed.quality.r2 > 0.98 and 0.05 < r.attitude_delayed.delay_s < 0.2
         assert v is not None
-        # R^2 forward: 0.78-0.96 over 12 flights while windows were cut evenly (the 0.78 window held
-        # 9 s of hover and only part of the pitch doublets, whose start varies with PX4's timing);
-        # 0.949-0.974 over 5 since windows are cut where the signal is quiet (the whole doublet
-        # block in one window). Lateral 0.77-0.85 (the lateral window also sees the end of the
-        # pitch doublets, which leak into the lateral velocity beyond what the roll explains)
-        assert v.quality.r2 > (0.8 if axis == "x" else 0.6)
+        # R^2 over the doublets: forward 0.961-0.973, lateral 0.869-0.874 in 4 flights (over the
+        # whole flight, in even windows, 0.78-0.96 and 0.72-0.84 in 12); the lateral fit also
+        # sees the end of the pitch doublets, which leak into the lateral velocity
+        assert v.quality.r2 > (0.85 if axis == "x" else 0.7)
         # SIH: linear drag 1.0 N/(m/s) on a 1.0 kg vehicle, i.e. 2 C_v / m = 1.0 1/s
         assert 0.6 < v.drag_per_s < 1.5

@@ -13,8 +13,6 @@ from flightctl.ident.signals import (
     quat_to_euler_rad,
     resample_hold,
     resample_linear,
-    rolling_std,
-    quiet_cuts,
     split_windows,
     true_runs,
 )
@@ -80,44 +78,3 @@ def test_windows_trim_split_and_drop_short():
     w = split_windows(mask, np.arange(3000.0), 50.0, min_len_s=3.0, max_len_s=20.0, trim_s=1.0)
     assert [(x.i0, x.i1) for x in w] == [(150, 950), (950, 1750), (1750, 2550)]
     assert true_runs(np.array([0, 1, 1, 0, 1], dtype=bool)) == [(1, 3), (4, 5)]
-
-
-def test_rolling_std_matches_the_direct_computation():
-    x = np.random.default_rng(0).normal(size=200)
-    got = rolling_std(x, 5)
-    want = [np.std(x[max(i - 5, 0) : i + 6]) for i in range(x.size)]
-    assert np.allclose(got, want, atol=1e-12)
-
-
-def test_windows_are_cut_where_the_signal_is_quiet():
-    """Three 12 s manoeuvres with 4 s of hover between them in one 50 s stretch: a 20 s window
-    limit needs cuts, and they fall in the hovers, never inside a manoeuvre (an even split
-    would cut the second and the third)."""
-    rate = 50.0
-    t = np.arange(0, 50, 1 / rate)
-    bursts = [(1.0, 13.0), (17.0, 29.0), (33.0, 45.0)]
-    x = np.zeros_like(t)
-    for a, b in bursts:
-        on = (t >= a) & (t < b)
-        x[on] = np.sin(2 * np.pi * 0.7 * (t[on] - a))
-    w = split_windows(np.ones(t.size, dtype=bool), x, rate, min_len_s=3.0, max_len_s=20.0, trim_s=0.0)
-    assert len(w) >= 3 and all(3.0 <= x_.n / rate <= 20.0 for x_ in w)
-    assert w[0].i0 == 0 and w[-1].i1 == t.size and all(a.i1 == b.i0 for a, b in zip(w, w[1:]))
-    for cut in (x_.i0 / rate for x_ in w[1:]):
-        assert not any(a <= cut <= b for a, b in bursts), cut
-    # each manoeuvre lies whole in one window
-    for a, b in bursts:
-        assert any(x_.i0 / rate <= a and b <= x_.i1 / rate for x_ in w)
-
-
-def test_quiet_cuts_respect_the_bounds_and_prefer_fewer_pieces():
-    assert quiet_cuts(np.ones(100), 10, 100) == []
-    flat = quiet_cuts(np.ones(300), 10, 100)
-    assert flat == [100, 200]
-    act = np.ones(250)
-    act[40] = 0.0  # a quiet spot only a fourth piece reaches: the same summed cost (2), so three
-    assert len(quiet_cuts(act, 10, 100)) == 2
-    act[140] = 0.0  # two of them: cost 1 with four pieces against 2 with three
-    cuts = quiet_cuts(act, 10, 100)
-    assert all(10 <= p <= 100 for p in np.diff([0, *cuts, 250]))
-    assert cuts[:2] == [40, 140] and len(cuts) == 3
