@@ -160,6 +160,10 @@ class VehicleClockPacer:
             try:
                 await asyncio.wait_for(self._event.wait(), timeout=recovery_s)
             except asyncio.TimeoutError:
+                if self._event.is_set():
+                    # the trigger came as the wait timed out (a busy event loop runs both in one
+                    # turn): tick on it, not a recovery (which would tick its sample twice)
+                    continue
                 now = self.clock()
                 newer = self.vehicle_time() > self._last_tick_vehicle_s
                 silent = now - self.last_heard_wall() > self.stale_wall_s
@@ -178,6 +182,8 @@ class VehicleClockPacer:
                 return
             if self.mode == "vehicle":
                 t = self.vehicle_time()
+                if t <= self._last_tick_vehicle_s:
+                    continue  # nothing newer than the last tick's state: its sample already ticked
                 self.credit.spend(t)
                 self._last_tick_vehicle_s = t
             self._count_skips()

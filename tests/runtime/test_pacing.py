@@ -117,3 +117,50 @@ def test_the_pacer_ticks_once_per_ready_sample_on_the_event_loop():
     assert min(b - a for a, b in zip(ticks, ticks[1:])) >= 0.5 * PERIOD_S - 1e-9
     rate_hz = (len(ticks) - 1) / (ticks[-1] - ticks[0])
     assert 45.0 < rate_hz < 50.1, rate_hz
+
+
+def test_a_trigger_racing_the_recovery_timeout_ticks_its_sample_once(monkeypatch):
+    """Under load the event loop can run the wall-time recovery timeout and the reader's trigger
+    for a new sample in one turn: the pacer then saw both (a PX4 flight recorded two ticks on one
+    sample, 0.8 ms apart, beside a busy core). Simulated here by a wait that times out just as
+    the trigger arrives; every tick must be on a newer vehicle time."""
+    import flightctl.runtime.pacing as pacing
+
+    state = {"t": 0.0, "raced": 0}
+    race_after = {0.1, 0.2, 0.3}  # the wait after the tick on these samples times out as a sample comes
+    real_wait_for = asyncio.wait_for
+
+    async def fly():
+        pacer = VehicleClockPacer("vehicle", PERIOD_S, lambda: state["t"], lambda: 0.0, lambda: False, 10.0)
+
+        async def racing_wait_for(aw, timeout):
+            if state["t"] in race_after:
+                race_after.discard(state["t"])
+                state["raced"] += 1
+                aw.close()
+                state["t"] = round(state["t"] + PERIOD_S, 6)  # the sample arrives as the wait ends
+                pacer.on_attitude(state["t"], 0.0)
+                raise asyncio.TimeoutError
+            return await real_wait_for(aw, timeout)
+
+        monkeypatch.setattr(pacing.asyncio, "wait_for", racing_wait_for)
+        ticks = []
+
+        async def consume():
+            async for tick in pacer:
+                ticks.append(state["t"])
+
+        task = asyncio.create_task(consume())
+        for _ in range(20):
+            state["t"] = round(state["t"] + PERIOD_S, 6)
+            pacer.on_attitude(state["t"], 0.0)
+            for _ in range(10):
+                await asyncio.sleep(0)
+        pacer.stop()
+        await task
+        return ticks, pacer.stats
+
+    ticks, stats = asyncio.run(fly())
+    assert state["raced"] == 3
+    assert all(b > a for a, b in zip(ticks, ticks[1:])), ticks
+    assert stats.recovered_ticks == 0 and len(ticks) == 23
