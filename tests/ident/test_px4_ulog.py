@@ -233,7 +233,7 @@ def test_identify_px4_sih_hexacopter(px4_ulog):
         # most of the lag is dead time on this vehicle: the delay variant fits much better
         assert r.attitude_delayed.quality.r2 > 0.98 and 0.05 < r.attitude_delayed.delay_s < 0.2
         assert v is not None
-        # R^2 over the doublets: forward 0.961-0.973, lateral 0.869-0.874 in 4 flights (over the
+        # R^2 over the doublets: forward 0.918-0.973, lateral 0.832-0.884 in 7 flights (over the
         # whole flight, in even windows, 0.78-0.96 and 0.72-0.84 in 12); the lateral fit also
         # sees the end of the pitch doublets, which leak into the lateral velocity
         assert v.quality.r2 > (0.85 if axis == "x" else 0.7)
