@@ -41,10 +41,6 @@ OFFBOARD_LINK_ID = 0
 GCS_LINK_ID = 1
 FREE_RUN_CHUNK_S = 0.01
 LOCKSTEP_RESEND_S = 0.05         # wall: repeat the batch terminator while waiting for a reply
-# ... at least this often per lockstep timeout: a client's answer to a repeat goes through the up
-# link faults and draws from their generators, so a repeat on every late answer of a busy client
-# would make a faulted lockstep run depend on the wall clock; a generous timeout repeats rarely
-LOCKSTEP_RESENDS_PER_TIMEOUT = 4
 
 DROP_COUNTERS = ("rx_bad_crc", "rx_garbage", "rx_oversize", "rx_nan", "rx_wrong_target",
                  "rx_bad_setpoint", "rx_unsupported", "rx_handler_error", "rx_unsigned",
@@ -213,7 +209,6 @@ class SitlServer:
             self.lockstep_engaged = starting = True
             self._end_batch()
         last_resend = wait_started
-        resend_every_s = max(LOCKSTEP_RESEND_S, o.lockstep_timeout_s / LOCKSTEP_RESENDS_PER_TIMEOUT)
         while not self.stop_event.is_set():
             if o.duration_s is not None and self.t_s >= o.duration_s - 1e-9:
                 break
@@ -236,13 +231,13 @@ class SitlServer:
                     self.counters["lockstep_timeouts"] += 1
                     anchor_wall, anchor_sim = time.monotonic(), self.t_s
                     continue
-                if now - last_resend >= (LOCKSTEP_RESEND_S if starting else resend_every_s):
+                if now - last_resend >= LOCKSTEP_RESEND_S:
                     # the batch terminator (or the reply) may have been lost: say it again;
                     # a duplicate reply is stale and does not release a second step
                     last_resend = now
                     self._end_batch(with_heartbeat=starting)
                     self.counters["lockstep_resends"] += 1
-                wait_readable(self.links, min(remaining, LOCKSTEP_RESEND_S if starting else resend_every_s))
+                wait_readable(self.links, min(remaining, LOCKSTEP_RESEND_S))
                 continue
             # free run at `speed`
             if o.lockstep and self._sp_since_step:

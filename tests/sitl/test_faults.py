@@ -71,6 +71,7 @@ class Client(LockstepClient):
         self.ts_sent: list[int] = []               # ts1 (ns) = the batch time we answered
         self.ts_replies: list[tuple[int, int]] = []  # (ts1, tc1 = SITL sim time handled, ns)
         self.texts: list[tuple[int, str, int]] = []  # (severity, text, batch ms)
+        self.answered_ms: int | None = None          # the batch our last setpoint answered
 
     def _recv(self, timeout_s: float) -> list:
         r, _, _ = select.select([self.sock], [], [], max(timeout_s, 0.0))
@@ -91,6 +92,13 @@ class Client(LockstepClient):
 
     def _on(self, m) -> bool:
         t = m.get_type()
+        if t == "SYSTEM_TIME" and m.time_boot_ms == self.answered_ms:
+            # the SITL repeats a terminator every 50 ms of wall time until a reply arrives; on
+            # this link a reply is never lost (a fault drops its data, yet it releases the step),
+            # so a repeat only means we were slow (a busy machine): answering it too would send
+            # one more datagram through the up faults, and their draws would hang on wall time
+            self.last[t] = m
+            return False
         if t == "TIMESYNC" and m.tc1 != 0:
             self.ts_replies.append((m.ts1, m.tc1))
         elif t == "STATUSTEXT":
@@ -100,6 +108,7 @@ class Client(LockstepClient):
     def _send_setpoint(self) -> None:
         if not self.streaming:
             return
+        self.answered_ms = self.time_boot_ms
         if self.timesync:
             ts1 = self.time_boot_ms * 1_000_000
             self._pending.append(self.mav.timesync_encode(0, ts1))
