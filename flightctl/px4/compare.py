@@ -20,6 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
+from flightctl.exits import ExitCode
 from flightctl.px4 import missions
 from flightctl.px4.compare_metrics import summarize
 from flightctl.px4.sitl import Px4Sitl
@@ -47,16 +48,39 @@ def mass_key(mass_kg: float) -> str:
     return f"m{mass_kg:g}kg"
 
 
-def fly_one(spec: CompareSpec, controller: str, mass_kg: float, console=None) -> dict:
+NOT_FLOWN_RETRIES = 1  # fresh PX4s after one that never let the flight start
+
+
+def fly_one(spec: CompareSpec, controller: str, mass_kg: float, console=None, progress=None) -> dict:
     """One flight on a fresh PX4; returns the run summary (also ``run.json`` in its folder).
 
     Both flightctl controllers fly with the runtime's tilt limit at the gains file's ``u_max_rad``;
-    PX4's own loop with its MPC_TILTMAX_AIR 45 deg.
+    PX4's own loop with its MPC_TILTMAX_AIR 45 deg. A PX4 that never lets the flight start (exit
+    NOT_FLOWN: on a starved machine SIH's baro and compass can time out during take-off and PX4
+    lands blind) is not a result of the controller: the flight is flown again on a fresh PX4 (at
+    most :data:`NOT_FLOWN_RETRIES` times); the first attempt's folder is kept beside it
+    (``<controller>-not-flown-1``) and named in the summary's ``not_flown``.
     """
+    out = spec.out_dir / mass_key(mass_kg) / controller
+    earlier: list[dict] = []
+    for attempt in range(1, NOT_FLOWN_RETRIES + 2):
+        summary = _fly_on_fresh_px4(spec, controller, mass_kg, out, console)
+        if summary["exit_code"] != ExitCode.NOT_FLOWN or attempt > NOT_FLOWN_RETRIES:
+            break
+        kept = out.with_name(f"{controller}-not-flown-{attempt}")
+        out.rename(kept)
+        earlier.append({"folder": str(kept), "exit_reason": summary["exit_reason"]})
+        if progress:
+            progress(f"PX4 did not let {LABELS[controller]} fly ({summary['exit_reason']}): once more on a fresh PX4")
+    summary["not_flown"] = earlier
+    (out / "run.json").write_text(dumps(summary), encoding="utf-8")
+    return summary
+
+
+def _fly_on_fresh_px4(spec: CompareSpec, controller: str, mass_kg: float, out: Path, console=None) -> dict:
     from flightctl.gains import load_gains
     from flightctl.runs import RunSpec, fly_run
 
-    out = spec.out_dir / mass_key(mass_kg) / controller
     params = {} if abs(mass_kg - NOMINAL_MASS_KG) < 1e-9 else {"SIH_MASS": mass_kg}
     with Px4Sitl(instance=spec.instance, speed_factor=spec.speed_factor, params=params,
                  run_dir=out / "px4") as px4:
@@ -67,7 +91,6 @@ def fly_one(spec: CompareSpec, controller: str, mass_kg: float, console=None) ->
         summary = fly_run(run, console=console)
         summary["px4_params"] = params
         summary["ulogs"] = [str(p) for p in px4.ulogs()]
-    (out / "run.json").write_text(dumps(summary), encoding="utf-8")
     return summary
 
 
@@ -88,7 +111,7 @@ def run_comparison(spec: CompareSpec, console=None, progress=None) -> dict:
         for ctl in spec.controllers:
             if progress:
                 progress(f"flying {LABELS[ctl]} at {mass:g} kg on a fresh PX4")
-            summary = fly_one(spec, ctl, mass, console=console)
+            summary = fly_one(spec, ctl, mass, console=console, progress=progress)
             record = spec.out_dir / mass_key(mass) / ctl / "flight.csv"
             results["runs"].setdefault(mass_key(mass), {})[ctl] = summarize(summary, record)
     if len(spec.masses_kg) > 1:
@@ -236,8 +259,9 @@ def markdown(results: dict, spec: CompareSpec) -> str:
     for mass in spec.masses_kg:
         for ctl in spec.controllers:
             r = results["runs"][mass_key(mass)][ctl]
+            again = "".join(f"; flown again after PX4 did not let it start: {a['exit_reason']}" for a in r.get("not_flown", []))
             md.append(f"**{LABELS[ctl]}, {mass:g} kg** (exit: {r['exit_reason']}; skipped control periods "
-                      f"{100 * r['skipped_periods']:.1f} %)")
+                      f"{100 * r['skipped_periods']:.1f} %{again})")
             md.append("")
             md.append(_md_table(["target N,E (m/s)", "step (m/s)", "t90 (s)", "overshoot (m/s)", "steady RMS (m/s)"],
                                 [(f"{s['target_ned_mps'][0]:.2f}, {s['target_ned_mps'][1]:.2f}", f"{s['step_mps']:.2f}",

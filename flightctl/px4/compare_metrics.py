@@ -18,6 +18,8 @@ def sine_rms(record: Path) -> float:
     from flightctl.run_metrics import load_mission_rows
 
     d = load_mission_rows(record)
+    if d["t_s"].size < 2:  # not flown
+        return math.nan
     r = np.column_stack([d["target_vn_mps"], d["target_ve_mps"]])
     v = np.column_stack([d["vn_mps"], d["ve_mps"]])
     changed = np.zeros(len(r), dtype=bool)
@@ -144,6 +146,7 @@ def summarize(summary: dict, record: Path) -> dict:
     return {
         "exit_code": summary["exit_code"],
         "exit_reason": summary["exit_reason"],
+        "not_flown": summary.get("not_flown", []),  # earlier attempts PX4 did not let start
         "t90_s": mean("t90_s", moves),
         "t90_max_s": max((s["t90_s"] for s in moves), default=math.nan),
         "t90_stop_s": mean("t90_s", stops),

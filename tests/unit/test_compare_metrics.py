@@ -83,3 +83,49 @@ def test_standing_rule():
     assert not _standing(1.2, {"pid": 1.0})[0]
     assert _standing(3.0, {"pid": math.inf, "px4": math.inf})[0]
     assert not _standing(math.inf, {"pid": 1.0})[0]
+
+
+def test_a_flight_that_never_reached_the_mission_summarises_as_not_flown(tmp_path):
+    """PX4 landed blind during take-off (its SIH sensors timed out on a starved machine): the
+    record has no mission tick, and every figure is NaN instead of a crash."""
+    from flightctl.px4.compare_metrics import skipped_periods, summarize
+
+    path = tmp_path / "flight.csv"
+    _record(path, [], [], [], [])
+    with open(path, "a", newline="") as f:  # take-off ticks only
+        w = csv.DictWriter(f, fieldnames=COLUMNS, extrasaction="ignore", restval="")
+        for k in range(50):
+            w.writerow({"t_s": f"{k * 0.02:.3f}", "state": "takeoff", "mode": "AUTO.TAKEOFF", "sent": "0"})
+    assert math.isnan(sine_rms(path)) and math.isnan(skipped_periods(path))
+    s = summarize({"exit_code": 4, "exit_reason": "timed out waiting for takeoff", "metrics": {"ticks": 0}}, path)
+    assert s["exit_code"] == 4 and s["not_flown"] == []
+    assert all(math.isnan(s[k]) for k in ("t90_s", "steady_rms_mps", "sine_rms_mps", "hover_osc_rad"))
+
+
+def test_compare_flies_again_on_a_fresh_px4_only_when_px4_did_not_let_the_flight_start(tmp_path, monkeypatch):
+    from flightctl.exits import ExitCode
+    from flightctl.px4 import compare
+
+    outcomes = {"rmismc": [ExitCode.NOT_FLOWN, ExitCode.OK], "pid": [ExitCode.NOT_FLOWN, ExitCode.NOT_FLOWN],
+                "px4": [ExitCode.FAILSAFE]}
+    flown = []
+
+    def fake_fly(spec, controller, mass_kg, out, console=None):
+        out.mkdir(parents=True)
+        (out / "flight.csv").write_text("t_s\n")
+        code = outcomes[controller].pop(0)
+        flown.append(controller)
+        return {"exit_code": int(code), "exit_reason": f"{controller} {code.name}", "metrics": {}}
+
+    monkeypatch.setattr(compare, "_fly_on_fresh_px4", fake_fly)
+    spec = compare.CompareSpec(out_dir=tmp_path, gains=tmp_path / "g.toml", mission={"name": "m"})
+    said = []
+    first = compare.fly_one(spec, "rmismc", 1.0, progress=said.append)
+    assert first["exit_code"] == ExitCode.OK and len(first["not_flown"]) == 1
+    assert (tmp_path / "m1kg" / "rmismc-not-flown-1" / "flight.csv").exists()
+    assert (tmp_path / "m1kg" / "rmismc" / "run.json").exists() and len(said) == 1
+    # at most one retry: a PX4 that refuses twice is reported as not flown
+    assert compare.fly_one(spec, "pid", 1.0)["exit_code"] == ExitCode.NOT_FLOWN
+    # a flight that started and then failed is a result, never flown again
+    assert compare.fly_one(spec, "px4", 1.0)["not_flown"] == []
+    assert flown == ["rmismc", "rmismc", "pid", "pid", "px4"]
