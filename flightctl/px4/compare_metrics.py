@@ -18,8 +18,6 @@ def sine_rms(record: Path) -> float:
     from flightctl.run_metrics import load_mission_rows
 
     d = load_mission_rows(record)
-    if d["t_s"].size < 2:  # not flown
-        return math.nan
     r = np.column_stack([d["target_vn_mps"], d["target_ve_mps"]])
     v = np.column_stack([d["vn_mps"], d["ve_mps"]])
     changed = np.zeros(len(r), dtype=bool)
@@ -28,7 +26,7 @@ def sine_rms(record: Path) -> float:
     # changes on one tick only (counting it added a 5 m/s error per step to the sine's RMS)
     moving = changed.copy()
     moving[1:] &= changed[:-1]
-    moving[0] = False
+    moving[:1] = False  # (a record without mission ticks, never flown, has no first tick)
     if moving.sum() < 10:
         return math.nan
     e = r[moving] - v[moving]

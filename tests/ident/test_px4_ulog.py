@@ -208,7 +208,7 @@ def doublet_span_s(signals) -> tuple[float, float]:
 
 
 def test_identify_px4_sih_hexacopter(px4_ulog):
-    from flightctl.ident.identify import identify_axis
+    from flightctl.ident.identify import axis_signals, identify_axis
     from flightctl.ident.logs import read_flight
 
     data = read_flight(px4_ulog)
@@ -217,8 +217,7 @@ def test_identify_px4_sih_hexacopter(px4_ulog):
         # flight into even windows of at most 20 s from take-off, and where the doublets fall
         # in them varies with PX4's timing; a window of 9 s hover and part of the doublets fit
         # the forward velocity with R^2 0.78 (a fresh-clone CI)
-        whole = identify_axis(data, axis, mass_kg=1.0, gravity_mps2=9.81, fit_velocity_stage=False)
-        t_from, t_to = doublet_span_s(whole.signals)
+        t_from, t_to = doublet_span_s(axis_signals(data, axis, gravity_mps2=9.81))
         r = identify_axis(data, axis, mass_kg=1.0, gravity_mps2=9.81, t_from_s=t_from, t_to_s=t_to)
         a, v = r.attitude, r.velocity
         assert len(r.attitude_windows) == 1 and len(r.velocity_windows) == 1
