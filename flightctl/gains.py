@@ -120,10 +120,14 @@ class LqrIsmcParams:
 
 @dataclass(frozen=True)
 class EnvelopeParams:
-    """The flight envelope the design must cover: top speed and payload (mass) range."""
+    """The flight envelope: top speed and payload (mass) range the design must cover, and the
+    leash the runtime keeps (distance from where flightctl took control, altitude band above
+    the local origin, m)."""
 
     max_speed_mps: float
     mass_range_kg: tuple[float, float]
+    max_distance_m: float = 200.0
+    altitude_band_m: tuple[float, float] = (1.0, 120.0)
 
 
 @dataclass(frozen=True)
@@ -211,7 +215,8 @@ _SCHEMA: dict[str, tuple[type, list[tuple]]] = {
     ),
     "envelope": (
         EnvelopeParams,
-        [("max_speed_mps", "float", "pos"), ("mass_range_kg", "float2", "pos")],
+        [("max_speed_mps", "float", "pos"), ("mass_range_kg", "float2", "pos"),
+         ("max_distance_m", "float", "pos", 200.0), ("altitude_band_m", "float2", "any", (1.0, 120.0))],
     ),
 }
 
@@ -229,6 +234,8 @@ _RANGES: dict[tuple[str, str], tuple[float, float]] = {
     ("reference_model", "tune_mass_kg"): (0.0, 500.0),
     ("ismc", "u_max_rad"): (0.01, 1.2),
     ("envelope", "max_speed_mps"): (0.1, 50.0),
+    ("envelope", "max_distance_m"): (1.0, 100_000.0),
+    ("envelope", "altitude_band_m"): (-1000.0, 10_000.0),
 }
 
 _CHECK_TEXT = {"pos": "> 0", "nonneg": ">= 0", "neg": "< 0"}
@@ -324,6 +331,9 @@ def _check_design_sanity(gains: Gains, src: str) -> None:
     lo, hi = gains.envelope.mass_range_kg
     if lo > hi:
         raise _fail(src, "envelope", "mass_range_kg", f"must be [low, high] (got [{lo:g}, {hi:g}])")
+    lo, hi = gains.envelope.altitude_band_m
+    if lo >= hi:
+        raise _fail(src, "envelope", "altitude_band_m", f"must be [low, high] with low < high (got [{lo:g}, {hi:g}])")
     if gains.ismc.s[3] == 0.0:
         # S B_s = s0 K/T + s1 g K/T; the integral weight is what makes it integral SMC
         raise _fail(src, "ismc", "s[3]", "must be non-zero (integral term of the sliding surface)")
