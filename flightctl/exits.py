@@ -50,6 +50,7 @@ class ExitStatus(enum.Enum):
     STALE_TELEMETRY = (ExitCode.FAILSAFE, "level", "telemetry stale: levelled, then handed back to the autopilot's hold")
     POSITION_LOST = (ExitCode.FAILSAFE, "level", "position lost: levelled, then handed back to the autopilot's hold")
     TILT_SATURATED = (ExitCode.FAILSAFE, "hold", "tilt saturated: handed back to the autopilot's hold")
+    LEASH = (ExitCode.FAILSAFE, "hold", "outside the leash: handed back to the autopilot's hold")
     VEHICLE_SATURATED = (ExitCode.FAILSAFE, "hold",
                          "the vehicle cannot follow (saturated): handed back to the autopilot's hold")
     DIVERGING = (ExitCode.FAILSAFE, "hold",

@@ -10,13 +10,15 @@ comparison are all built from it.
 from __future__ import annotations
 
 import asyncio
+import dataclasses
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 from flightctl.design import design
 from flightctl.jsonio import dumps
 from flightctl.gains import load_gains
-from flightctl.mission import Mission
+from flightctl.leash import Leash, mission_problem
+from flightctl.mission import Mission, MissionError
 from flightctl.run_metrics import flight_metrics
 from flightctl.runtime.app import FlightApp, FlyOptions
 from flightctl.mavlink.codec import MAV
@@ -108,11 +110,16 @@ def fly_run(spec: RunSpec, console=None) -> dict:
 def fly(options: FlyOptions, gains, targets, console=None, companions=()) -> dict:
     """Fly once with the runtime and return its summary (how it ended, the loop's and link's counts).
 
-    ``companions``: callables ``(app) -> service`` run beside the flight (the MQTT service); their
-    ``stats`` join the summary under their ``name``.
+    ``companions``: callables ``(port) -> service`` run beside the flight (the MQTT service), given
+    the flight's :class:`~flightctl.runtime.port.FlightPort`; their ``stats`` join the summary under
+    their ``name``.
     """
+    if isinstance(targets, Mission):  # (the commands refuse it in one line before they get here)
+        problem = mission_problem(targets, Leash.from_gains(gains), options.limits.max_tilt_rad)
+        if problem:
+            raise MissionError(problem)
     app = FlightApp(design(gains), targets, options, console=console)
-    app.companions = [make(app) for make in companions]
+    app.companions = [make(app.port()) for make in companions]
     code = asyncio.run(app.run())
     stats = app.stats
     return {
@@ -129,6 +136,10 @@ def fly(options: FlyOptions, gains, targets, console=None, companions=()) -> dic
                                  "dropped_stale_setpoints")},
         "link": vars(app.link.counters),
         "gcs_link": vars(app.gcs.counters) if app.gcs is not None else None,
+        "gcs_bridge": app.bridge.stats if app.bridge is not None else None,
+        "engage": options.engage,
+        "streams": app.streams.summary(),
+        "disk": dataclasses.asdict(app.disk.stats),
         "out_of_order": app.tm.out_of_order,
         "transitions": [[t, a.value, b.value] for t, a, b in app.supervisor.transitions],
         **{getattr(c, "name", type(c).__name__): c.stats for c in app.companions},

@@ -81,11 +81,11 @@ class SoakDriver:
 
     name = "soak"
 
-    def __init__(self, app, checker, duration_s: float, seed: int):
+    def __init__(self, port, checker, duration_s: float, seed: int):
         from flightctl.service.live import CommandHandler
 
-        self.app = app
-        self.handler = CommandHandler(app, checker)
+        self.port = port
+        self.handler = CommandHandler(port, checker)
         self.duration_s = duration_s
         self.rng = random.Random(seed)
         self.stats = {"commands": 0, "accepted": 0, "refused": 0, "mission_s": 0.0}
@@ -106,12 +106,13 @@ class SoakDriver:
         return {"id": n, "command": "controller", "controller": rng.choice(["rmismc", "pid", "rmismc"])}
 
     async def run(self) -> None:
-        app, n, started, due = self.app, 0, None, 0.0
+        n, started, due = 0, None, 0.0
         while not self._closing:
             await asyncio.sleep(0.005)
-            if app.supervisor.state is not State.MISSION:
+            flight = self.port.snapshot()
+            if flight.state != State.MISSION.value:
                 continue
-            now = app.now()
+            now = flight.t_s
             started = now if started is None else started
             self.stats["mission_s"] = now - started
             if now - started >= self.duration_s:
@@ -203,7 +204,7 @@ def soak(minutes: float, seed: int, out_dir: Path, gains_name: str = "sitl_hexa9
                          seed=seed + k) as sitl:
             opts.url = sitl.pymavlink_url
             summary = fly(opts, gains, LiveTargets(None),
-                          companions=[lambda app: SoakDriver(app, checker, left_s, seed + k)])
+                          companions=[lambda port: SoakDriver(port, checker, left_s, seed + k)])
         mission_s = summary["soak"]["mission_s"]
         flown_s += mission_s
         found = check_record(folder / "run" / "flight.csv", opts.limits.max_tilt_rad, opts.limits.max_tilt_rate_rad_s)

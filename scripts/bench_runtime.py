@@ -6,6 +6,14 @@ Flies ``flightctl fly --clock wall`` against the SITL at 1x real time (not locks
 ``DURATION_S`` of mission after take-off, then reads the flight record. A second run adds a
 process spinning on one core. Latency is also measured in lockstep, where each tick is
 caused by one telemetry batch (batch terminator in -> setpoint out).
+
+``slow_disk``: the idle flight again with every ``os.fsync``/``os.fdatasync`` of the flightctl
+process taking 50 ms longer (a slow SD card), wrapped in from outside (``python -c`` wraps them,
+then runs the CLI: no product code knows), beside the normal flight: nothing slow on the 50 Hz
+path means the two are alike.
+
+``BENCH_RUNTIME_S`` sets the mission length (default 60 s); ``BENCH_RUNTIME_CASES`` picks cases
+(comma-separated names of the result's keys, e.g. ``realtime_idle,slow_disk``; default all).
 """
 
 from __future__ import annotations
@@ -30,6 +38,26 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 DURATION_S = float(os.environ.get("BENCH_RUNTIME_S", "60"))
+CASES = {c for c in os.environ.get("BENCH_RUNTIME_CASES", "").split(",") if c}
+SLOW_SYNC_S = 0.050
+
+# run the CLI with every fsync/fdatasync made slow, counting them (reported on stderr at exit)
+_SLOW_DISK = """
+import atexit, os, sys, time
+delay_s, calls = float(os.environ["BENCH_SLOW_SYNC_S"]), [0]
+def slowed(real):
+    def call(fd):
+        calls[0] += 1
+        time.sleep(delay_s)
+        return real(fd)
+    return call
+os.fsync = slowed(os.fsync)
+if hasattr(os, "fdatasync"):
+    os.fdatasync = slowed(os.fdatasync)
+atexit.register(lambda: print(f"bench: slowed_syncs={calls[0]}", file=sys.stderr))
+from flightctl.cli import app
+app()
+"""
 
 
 def _spin(stop):
@@ -62,7 +90,7 @@ def _mosquitto():
 
 
 def _fly(clock: str, speed: str, lockstep: bool, duration_s: float, busy: bool, realtime: int = 0,
-         mqtt: str | None = None) -> dict:
+         mqtt: str | None = None, slow_sync_s: float = 0.0) -> dict:
     from sitl.runner import SitlProcess
 
     stop = multiprocessing.Event()
@@ -74,13 +102,15 @@ def _fly(clock: str, speed: str, lockstep: bool, duration_s: float, busy: bool, 
                 tempfile.TemporaryDirectory() as tmp:
             before = resource.getrusage(resource.RUSAGE_CHILDREN)
             t0 = time.monotonic()
+            python = [sys.executable, "-c", _SLOW_DISK] if slow_sync_s else [sys.executable, "-m", "flightctl"]
             proc = subprocess.run(
-                [sys.executable, "-m", "flightctl", "fly", "--connect", f"udpin:127.0.0.1:{sitl.client_port}",
+                [*python, "fly", "--connect", f"udpin:127.0.0.1:{sitl.client_port}",
                  "--gains", str(REPO / "gains" / "sitl_hexa960.toml"), "--clock", clock, "--takeoff", "5",
                  "--velocity", "2,0", "--duration", str(duration_s), "--out", tmp, "--no-live",
                  "--realtime", str(realtime),
                  *(["--mqtt", mqtt, "--vehicle-id", "bench", "--telemetry-hz", "10"] if mqtt else [])],
-                capture_output=True, text=True, cwd=REPO, timeout=duration_s * 3 + 120)
+                capture_output=True, text=True, cwd=REPO, timeout=duration_s * 3 + 120,
+                env={**os.environ, "BENCH_SLOW_SYNC_S": str(slow_sync_s)})
             wall = time.monotonic() - t0
             after = resource.getrusage(resource.RUSAGE_CHILDREN)
             rows = list(csv.DictReader(open(Path(tmp) / "flight.csv")))
@@ -104,8 +134,10 @@ def _fly(clock: str, speed: str, lockstep: bool, duration_s: float, busy: bool, 
         return {"p50": float(np.percentile(np.abs(a), 50)), "p99": float(np.percentile(np.abs(a), 99)),
                 "max": float(np.max(np.abs(a)))} if a.size else {}
 
+    slowed = [line.split("=", 1)[1] for line in proc.stderr.splitlines() if line.startswith("bench: slowed_syncs=")]
     return {
         "exit_code": proc.returncode, "mission_ticks": len(mission),
+        **({"slowed_syncs": int(slowed[-1]) if slowed else None, "slow_sync_s": slow_sync_s} if slow_sync_s else {}),
         "tick_lateness_ms": pct(lateness), "period_jitter_ms": pct(period - 20.0),
         "rate_hz": rate, "drift_pct": (rate / 50.0 - 1.0) * 100.0,
         "overruns": int(mission[-1]["overruns"]) if mission else None,
@@ -116,20 +148,40 @@ def _fly(clock: str, speed: str, lockstep: bool, duration_s: float, busy: bool, 
     }
 
 
+def _side_by_side(normal: dict, slow: dict) -> dict:
+    """Tick lateness p50/p99 and period jitter p99 (ms) of the normal and the slow-disk flight."""
+    def brief(r):
+        return {"exit_code": r["exit_code"], "tick_lateness_p50_ms": r["tick_lateness_ms"].get("p50"),
+                "tick_lateness_p99_ms": r["tick_lateness_ms"].get("p99"),
+                "period_jitter_p99_ms": r["period_jitter_ms"].get("p99"), "overruns": r["overruns"]}
+    name = f"fsync_plus_{SLOW_SYNC_S * 1e3:g}ms"
+    return {"normal": brief(normal), name: {**brief(slow), "slowed_syncs": slow.get("slowed_syncs")},
+            f"{name}_full": slow}  # the normal flight in full is realtime_idle
+
+
 def run() -> dict:
-    mqtt = {}
-    if shutil.which("mosquitto"):
+    def wanted(name):
+        return not CASES or name in CASES
+
+    out = {"what": f"flightctl fly --clock wall at 50 Hz vs the SITL at 1x, {DURATION_S:g} s mission"}
+    idle = None
+    if wanted("realtime_idle") or wanted("slow_disk"):
+        idle = out["realtime_idle"] = _fly("wall", "1", False, DURATION_S, busy=False)
+    if wanted("slow_disk"):
+        slow = _fly("wall", "1", False, DURATION_S, busy=False, slow_sync_s=SLOW_SYNC_S)
+        out["slow_disk"] = _side_by_side(idle, slow)
+    if wanted("realtime_idle_mqtt_telemetry") and shutil.which("mosquitto"):
         with _mosquitto() as url:  # the same idle flight, publishing MQTT telemetry at 10 Hz to a local broker
-            mqtt = {"realtime_idle_mqtt_telemetry": _fly("wall", "1", False, DURATION_S, busy=False, mqtt=url)}
-    return {
-        "what": f"flightctl fly --clock wall at 50 Hz vs the SITL at 1x, {DURATION_S:g} s mission",
-        "realtime_idle": _fly("wall", "1", False, DURATION_S, busy=False),
-        **mqtt,
-        "realtime_busy_neighbour": _fly("wall", "1", False, DURATION_S, busy=True),
-        "realtime_busy_neighbour_sched_fifo": _fly("wall", "1", False, DURATION_S, busy=True, realtime=50),
-        "lockstep_latency": _fly("lockstep", "max", True, 20.0, busy=False),
-        "targets": "p99 jitter < 0.3 ms, zero drift, < 5 % of one core, latency p99 < 2 ms",
-    }
+            out["realtime_idle_mqtt_telemetry"] = _fly("wall", "1", False, DURATION_S, busy=False, mqtt=url)
+    if wanted("realtime_busy_neighbour"):
+        out["realtime_busy_neighbour"] = _fly("wall", "1", False, DURATION_S, busy=True)
+    if wanted("realtime_busy_neighbour_sched_fifo"):
+        out["realtime_busy_neighbour_sched_fifo"] = _fly("wall", "1", False, DURATION_S, busy=True, realtime=50)
+    if wanted("lockstep_latency"):
+        out["lockstep_latency"] = _fly("lockstep", "max", True, 20.0, busy=False)
+    out["targets"] = ("p99 jitter < 0.3 ms, zero drift, < 5 % of one core, latency p99 < 2 ms; "
+                      "slow_disk: the fsync_plus run like the normal one")
+    return out
 
 
 if __name__ == "__main__":

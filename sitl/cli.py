@@ -88,6 +88,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "from the first switch to OFFBOARD; a bad file exits 2")
     p.add_argument("--fault-log", metavar="FILE",
                    help="write each fault's start and end as JSON lines (flushed at once)")
+    p.add_argument("--setpoint-log", metavar="FILE",
+                   help="write every offboard setpoint received (sim time, kind, attitude and thrust or "
+                        "velocity, the mode and arming at that moment) as JSON lines")
     p.add_argument("--quiet", action="store_true",
                    help="no exit summary (the 'SITL ready' start-up line is always printed)")
     return p
@@ -108,7 +111,8 @@ def options_from_args(args: argparse.Namespace) -> SitlOptions:
         wind_ned_mps=wind_from_speed_direction(args.wind, args.wind_from)
         if args.wind is not None else None,
         gust_sigma_mps=args.gust, params=dict(args.param), signing_key_file=args.signing_key,
-        faults_file=args.faults, fault_log_file=args.fault_log, quiet=args.quiet)
+        faults_file=args.faults, fault_log_file=args.fault_log, setpoint_log_file=args.setpoint_log,
+        quiet=args.quiet)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -101,6 +101,8 @@ class CommandHandler:
 
     def _set_interval(self, link, msg_id: int, interval_us: float) -> int:
         name = NAMES_BY_ID.get(msg_id)
+        if name == "HEARTBEAT":
+            return MAV.MAV_RESULT_FAILED        # PX4 keeps its heartbeat at 1 Hz (mavlink_receiver.cpp)
         if name is None or not self.scheduler.set_interval(
                 link, name, interval_us, self.ap.t_s, self.ap.vehicle.dt_s):
             return MAV.MAV_RESULT_UNSUPPORTED

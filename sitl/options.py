@@ -43,6 +43,7 @@ class SitlOptions:
     signing_key_file: str | None = None     # 32/40-byte key file: sign and require signing
     faults_file: str | None = None          # fault scenario (faults/*.toml; sitl/scenario.py)
     fault_log_file: str | None = None       # JSON lines: each fault's start and end
+    setpoint_log_file: str | None = None    # JSON lines: every offboard setpoint received, and the mode
     quiet: bool = False
     announce: bool = True                   # print the "SITL ready" line
 

@@ -13,13 +13,14 @@ resume.
 
 from __future__ import annotations
 
+import json
 import math
 import sys
 import threading
 import time
 from collections import Counter
 
-from . import codec
+from . import codec, quat
 from .codec import MAV
 from .commander import Autopilot, mode_of_main_sub
 from .commands import CommandHandler
@@ -73,6 +74,13 @@ class SitlServer:
                 fault_log = open(opts.fault_log_file, "w", encoding="utf-8")
             except OSError as e:
                 raise FaultFileError(f"{opts.fault_log_file}: cannot write the fault log: "
+                                     f"{e.strerror}") from None
+        self.setpoint_log = None
+        if opts.setpoint_log_file:
+            try:
+                self.setpoint_log = open(opts.setpoint_log_file, "w", encoding="utf-8", buffering=1)
+            except OSError as e:
+                raise FaultFileError(f"{opts.setpoint_log_file}: cannot write the setpoint log: "
                                      f"{e.strerror}") from None
         self.v = self.ap.vehicle
         self.system_id = opts.instance + 1
@@ -131,6 +139,8 @@ class SitlServer:
             link.close()
         if self.faults is not None:
             self.faults.close()
+        if self.setpoint_log is not None:
+            self.setpoint_log.close()
 
     def fault_counters(self) -> dict[str, int]:
         """What the link faults did, e.g. down_loss_dropped, up_latency_delayed."""
@@ -396,9 +406,22 @@ class SitlServer:
         except codec.SetpointError as e:
             self.counters[e.counter] += 1
             return
+        if self.setpoint_log is not None:
+            self._log_setpoint(msg, sp)
         self.ap.offboard_setpoint(sp)
         if paced:
             self._release_step(msg)
+
+    def _log_setpoint(self, msg, sp: tuple) -> None:
+        """One JSON line per setpoint received: what the vehicle was told, and in which mode."""
+        entry = {"t_s": round(self.t_s, 4), "kind": sp[0], "mode": self.ap.mode, "armed": self.ap.armed,
+                 "src": [msg.get_srcSystem(), msg.get_srcComponent()]}
+        if sp[0] == "attitude":
+            roll, pitch, yaw = quat.to_euler(sp[1])
+            entry.update(roll_rad=roll, pitch_rad=pitch, yaw_rad=yaw, thrust=sp[2])
+        elif sp[0] == "velocity":
+            entry["velocity_ned_mps"] = [float(x) for x in sp[1]]
+        self.setpoint_log.write(json.dumps(entry) + "\n")
 
     def _release_step(self, msg) -> None:
         if self._is_stale_reply(msg.time_boot_ms):

@@ -25,8 +25,11 @@ def register(app: typer.Typer) -> None:
         mission: Optional[Path] = typer.Option(None, help="mission TOML file"),
         velocity: Optional[str] = typer.Option(None, help="VN,VE: hold this NED velocity (m/s) for --duration"),
         duration: float = typer.Option(10.0, help="seconds of --velocity"),
-        takeoff: Optional[float] = typer.Option(None, help="arm and take off to this altitude (m) first"),
-        land: bool = typer.Option(True, help="land when the mission ends"),
+        engage: str = typer.Option("auto", help="auto: flightctl takes OFFBOARD (with --takeoff, or on an armed, "
+                                   "airborne vehicle); pilot: stream, wait until the pilot or a ground station selects "
+                                   "OFFBOARD, never arm or change the mode"),
+        takeoff: Optional[float] = typer.Option(None, help="arm and take off to this altitude (m) first (--engage auto)"),
+        land: bool = typer.Option(True, help="land when the mission ends (--engage auto; a pilot lands it)"),
         clock: str = typer.Option("wall", help="wall (50 Hz real time), vehicle (pace on time_boot_ms), lockstep (our SITL)"),
         out: Optional[Path] = typer.Option(None, "--out", help="run folder for flight.csv and flight.tlog "
                                            "(new or empty; default runs/<time>-fly)"),
@@ -42,11 +45,16 @@ def register(app: typer.Typer) -> None:
         live: bool = typer.Option(True, help="print progress once a second (stderr)"),
         realtime: int = typer.Option(0, help="SCHED_FIFO priority for the loop (1-99; needs root/CAP_SYS_NICE); 0 = normal"),
         gcs: Optional[str] = typer.Option(None, help="a ground station to share the vehicle link with (any URL form, "
-                                          "e.g. udpout://127.0.0.1:14550): everything forwarded both ways"),
+                                          "e.g. udpout://127.0.0.1:14550, or udpin://0.0.0.0:14550 for whoever "
+                                          "connects): it sees everything and may change the mode, not steer"),
+        trim_streams: Optional[bool] = typer.Option(None, "--trim-streams/--no-trim-streams",
+                                                    help="stop the vehicle streams flightctl never reads (default: "
+                                                    "only without --gcs); every changed rate is restored at exit"),
         signing_key_file: Optional[Path] = typer.Option(None, "--signing-key", help="MAVLink 2 signing: the 32-byte "
                                                         "secret key file (or PX4's mavlink-signing-key.bin); sign ours, "
                                                         "drop unsigned frames"),
         connect_timeout: float = typer.Option(30.0, help="seconds to wait for the vehicle's HEARTBEAT and estimate"),
+        arm_timeout: float = typer.Option(60.0, help="--takeoff: seconds to keep retrying arming the vehicle refuses"),
         mqtt: Optional[str] = typer.Option(None, help="mqtt://USER:PASS@HOST:PORT (or mqtts://): telemetry, status and "
                                            "live commands (docs/mqtt.md); without --mission/--velocity, hover and "
                                            "follow commands"),
@@ -63,16 +71,26 @@ def register(app: typer.Typer) -> None:
         from flightctl.mission import MissionError, constant_velocity, load_mission
         from flightctl.runs import fly
         from flightctl.runtime.app import FlyOptions
+        from flightctl.leash import Leash, mission_problem
+        from flightctl.runtime.engagement import ENGAGE_MODES
         from flightctl.runtime.flight_control import Limits
 
         if controller not in CONTROLLERS:
             fail(f"unknown controller {controller!r} (choose from {', '.join(CONTROLLERS)})")
+        if engage not in ENGAGE_MODES:
+            fail(f"--engage must be {' or '.join(ENGAGE_MODES)} (got {engage!r})")
+        if engage == "pilot" and takeoff is not None:
+            fail("--takeoff arms and takes off: with --engage pilot the pilot does (give one or the other)")
+        if trim_streams and gcs is not None:
+            fail("--trim-streams: the link is shared with a ground station (--gcs), which needs those streams")
         if clock not in ("wall", "vehicle", "lockstep"):
             fail(f"--clock must be wall, vehicle or lockstep (got {clock!r})")
         if velocity_source not in ("local", "gps"):
             fail(f"--velocity-source must be local or gps (got {velocity_source!r})")
         if not 0.5 <= connect_timeout <= 3600:
             fail(f"--connect-timeout must be in [0.5, 3600] s (got {connect_timeout:g})")
+        if not 1.0 <= arm_timeout <= 600:
+            fail(f"--arm-timeout must be in [1, 600] s (got {arm_timeout:g})")
         if not 0.05 <= max_tilt <= 1.0:
             fail(f"--max-tilt must be in [0.05, 1.0] rad (got {max_tilt:g})")
         for name, value, lo in (("--system-id", system_id, 1), ("--component-id", component_id, 1),
@@ -95,6 +113,10 @@ def register(app: typer.Typer) -> None:
             fail(str(exc))
         except ValueError:
             fail(f"bad --velocity {velocity!r}: use VN,VE in m/s")
+        if m is not None:
+            problem = mission_problem(m, Leash.from_gains(g), max_tilt)
+            if problem:
+                fail(f"{problem} (--gains {gains})")
         signing_key = None
         if signing_key_file is not None:
             try:
@@ -115,7 +137,8 @@ def register(app: typer.Typer) -> None:
                           velocity_source=velocity_source, hover_thrust=hover_thrust, live=live,
                           velocity_command=px4_velocity, realtime_priority=realtime, system_id=system_id,
                           component_id=component_id, target_system=target_system, baud=baud, gcs_url=gcs,
-                          signing_key=signing_key, connect_timeout_s=connect_timeout)
+                          signing_key=signing_key, connect_timeout_s=connect_timeout, arm_timeout_s=arm_timeout, engage=engage,
+                          trim_streams=trim_streams)
         try:
             summary = fly(opts, g, targets, console=console, companions=companions)
         except LinkError as exc:
@@ -143,13 +166,16 @@ def _live_service(url: str, vehicle_id, tls_ca, telemetry_hz: float, command_key
         key = load_command_key(command_key) if command_key is not None else None
     except (MqttUrlError, CommandKeyError) as exc:
         fail(str(exc))
+    if tls_ca is not None and not parsed.tls:
+        # a CA with a plain URL would connect unencrypted while the operator believes it is TLS
+        fail(f"--mqtt-tls needs an mqtts:// URL (got {parsed})")
     if tls_ca is not None and not tls_ca.is_file():
         fail(f"--mqtt-tls {tls_ca}: no such file")
     if not 0.2 <= telemetry_hz <= 50:
         fail(f"--telemetry-hz must be in [0.2, 50] (got {telemetry_hz:g})")
-    checker = CommandChecker(Envelope.from_gains(gains, max_tilt), key=key)
+    checker = CommandChecker(Envelope.from_gains(gains, max_tilt), key=key, vehicle_id=vid)
 
-    def make(app):
-        return LiveService(app, parsed, vid, checker, gains.name, telemetry_hz, str(tls_ca) if tls_ca else None)
+    def make(port):  # port: the flight's FlightPort (flightctl.runtime.port), the service's only view of it
+        return LiveService(port, parsed, vid, checker, gains.name, telemetry_hz, str(tls_ca) if tls_ca else None)
 
     return [make], LiveTargets(MissionTargets(mission) if mission is not None else None)

@@ -41,6 +41,21 @@ def _load_mission(name_or_file: str):
         fail(str(exc))
 
 
+def _check_leash(m, gains_path: Path, max_tilt_rad: float | None = None) -> None:
+    """A mission that would carry the vehicle beyond the gains file's leash is refused before it flies."""
+    from flightctl.gains import GainsError, load_gains
+    from flightctl.leash import Leash, mission_problem
+    from flightctl.runtime.flight_control import Limits
+
+    try:
+        gains = load_gains(gains_path)
+    except GainsError as exc:
+        fail(str(exc))
+    problem = mission_problem(m, Leash.from_gains(gains), max_tilt_rad or Limits().max_tilt_rad)
+    if problem:
+        fail(f"{problem} (gains {gains_path})")
+
+
 def _sitl_spec(vehicle, payload, wind, cg_offset, seed):
     from flightctl.runs import SitlSpec
 
@@ -152,6 +167,7 @@ def mission_run(
             print_json({"mission": "payload", "out": str(out), "report": str(report), "exit_code": code, "table4": t4})
         raise typer.Exit(code)
     m = _load_mission(mission)
+    _check_leash(m, gains_path)
     out = new_run_dir(out, m.name)
     spec = RunSpec(m, gains_path, out, controller=controller, connect=connect, sitl=base if sitl else None,
                    takeoff_alt_m=takeoff, label=f"{controller} {m.name}")

@@ -121,10 +121,16 @@ class SystemTime:
 
 
 @dataclass(frozen=True)
-class AutopilotThrust:
-    """ATTITUDE_TARGET's collective: while the autopilot holds, that is its hover thrust."""
+class AutopilotTarget:
+    """ATTITUDE_TARGET: what the autopilot's attitude loop is tracking. While the autopilot flies
+    (Hold, Position), that is its own attitude setpoint and its collective is its hover thrust:
+    the setpoint an offboard program streams to take over without a jolt."""
 
+    time_boot_s: float
     thrust_norm: float
+    roll_rad: float
+    pitch_rad: float
+    yaw_rad: float
 
 
 @dataclass(frozen=True)
@@ -197,7 +203,10 @@ def decode(msg, vehicle_system_id: int | None = None):
     if kind == "SYSTEM_TIME":
         return SystemTime(msg.time_boot_ms / 1000.0)
     if kind == "ATTITUDE_TARGET":
-        return AutopilotThrust(msg.thrust) if math.isfinite(msg.thrust) and 0.0 < msg.thrust < 1.0 else None
+        q = tuple(msg.q)
+        if not (_finite(msg.thrust, *q) and 0.0 < msg.thrust < 1.0 and abs(sum(c * c for c in q) - 1.0) < 0.01):
+            return None  # no setpoint (idle on the ground: thrust 0, or a zero quaternion)
+        return AutopilotTarget(msg.time_boot_ms / 1000.0, msg.thrust, *euler_from_quaternion(q))
     if kind == "EXTENDED_SYS_STATE":
         return LandedState(msg.landed_state)
     if kind == "COMMAND_ACK":

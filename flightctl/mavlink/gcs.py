@@ -119,6 +119,19 @@ class GroundStation:
         fut = asyncio.run_coroutine_threadsafe(self.offboard.set_mode(mode, timeout_s, trust_ack=True), self._loop)
         return fut.result(timeout_s + 2.0)
 
+    def arm(self, timeout_s: float = 20.0) -> None:
+        """Arm as a pilot would from the ground station (PX4's refusals right after boot retried)."""
+        asyncio.run_coroutine_threadsafe(self.offboard.arm(timeout_s), self._loop).result(timeout_s + 5.0)
+
+    def take_off(self, altitude_m: float) -> None:
+        """MIS_TAKEOFF_ALT, then MAV_CMD_NAV_TAKEOFF (raises CommandRefused when refused)."""
+        self._call(self.link.send, codec.param_set(self.tm.system_id, "MIS_TAKEOFF_ALT", altitude_m))
+        asyncio.run_coroutine_threadsafe(self.offboard.take_off(), self._loop).result(30.0)
+
+    def send(self, msg) -> None:
+        """Send any message as the ground station (from its own thread)."""
+        self._call(self.link.send, msg)
+
     async def _shutdown(self) -> None:
         self._heartbeat_task.cancel()
         await asyncio.gather(self._heartbeat_task, return_exceptions=True)

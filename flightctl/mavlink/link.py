@@ -7,14 +7,19 @@ and dropped. Every message goes out through :meth:`MavlinkLink.send`, which fram
 link's identity (the vehicle's system id, component 191 by default) and advances the link's
 sequence number, so the receiver can count lost frames. Every frame in or out can go to a
 ``.tlog`` (8-byte big-endian microseconds, then the raw frame: what MAVProxy and QGroundControl
-read); a tlog is created for one flight and never appended to.
+read), written by a disk-writer thread; a tlog is created for one flight and never appended to.
+
+Nothing here blocks the event loop: UDP and TCP writes go to the kernel or the transport's
+buffer, a serial port is written by a thread of its own from a bounded queue (full: the frame is
+dropped and counted in ``tx_dropped``), the tlog is queued for its writer thread (both threads in
+:mod:`flightctl.runtime.link_io`). An exception in the consumer (``on_message``) is not a bad
+frame: it is counted in ``consumer_errors`` and handed to ``on_error``; the link carries on.
 """
 
 from __future__ import annotations
 
 import asyncio
 import socket
-import struct
 import threading
 import time
 from dataclasses import dataclass, field
@@ -23,8 +28,10 @@ from typing import Callable
 
 from flightctl.mavlink import signing
 from flightctl.mavlink.codec import COMPANION_COMPONENT_ID, DEFAULT_SYSTEM_ID, new_mavlink, reset_parser
+from flightctl.runtime.link_io import ChunkSink, SerialSender, TlogWriter  # noqa: F401 (TlogWriter: re-exported)
 
 MessageCallback = Callable[[object, float], None]
+ErrorCallback = Callable[[BaseException, object], None]  # (the exception, the message being handled)
 
 DEFAULT_BAUD = 115200  # pymavlink's default; USB (ttyACM) ignores it
 URL_FORMS = ("udpin://HOST:PORT (udp://:14540, udpin:0.0.0.0:14540), udpout://HOST:PORT, "
@@ -103,29 +110,15 @@ class LinkCounters:
     rx_bytes: int = 0
     rx_messages: int = 0
     rx_bad: int = 0
-    tx_messages: int = 0
+    tx_messages: int = 0  # frames handed on: to the kernel (UDP), the transport (TCP), the serial writer's queue
     tx_errors: int = 0
+    tx_dropped: int = 0  # serial: the writer's queue was full (the port is not draining), the frame never left
+    consumer_errors: int = 0  # exceptions raised by on_message (a bug of ours, not a bad frame)
     tx_no_peer: int = 0  # frames that had nowhere to go yet (udpin before the vehicle spoke)
     rx_unsigned: int = 0  # dropped by a signing link: no signature
     rx_bad_signature: int = 0  # dropped by a signing link: wrong key, or a replayed (old) timestamp
     last_rx_s: float = field(default=0.0)
     last_error: str = ""
-
-
-class TlogWriter:
-    """Raw MAVLink log: ``>Q`` microseconds since the epoch, then the frame. Flushed on request."""
-
-    def __init__(self, path: Path):
-        self._f = open(path, "xb", buffering=64 * 1024)  # one flight per file: never append
-
-    def write(self, data: bytes) -> None:
-        self._f.write(struct.pack(">Q", int(time.time() * 1e6)) + data)
-
-    def flush(self) -> None:
-        self._f.flush()
-
-    def close(self) -> None:
-        self._f.close()
 
 
 class MavlinkLink:
@@ -135,14 +128,27 @@ class MavlinkLink:
     PX4's default 1. ``component_id``: MAV_COMP_ID_ONBOARD_COMPUTER unless told otherwise.
     ``signing_key``: sign what we send (signature link id ``link_id``) and drop whatever arrives
     unsigned, badly signed or replayed.
+    ``tlog``: a path (a writer thread of its own) or a sink of the run's DiskWriter, or None.
+    ``on_error(exc, msg)``: called (in the event loop, inside the ``except``) when ``on_message``
+    raises; counted in ``consumer_errors`` either way, and the link carries on.
+    ``reply_to`` (udpin): ``"vehicle"`` sends to where the vehicle (:meth:`follow_vehicle`) speaks
+    from, and to whoever spoke last until it is known; ``"any"`` always to whoever spoke last on
+    the port, whatever its system id (a ground station's port: QGroundControl is system 255).
+    ``serial_tx_frames``: the serial writer's queue bound (frames; ~1 s of setpoints at 50 Hz).
     """
 
-    def __init__(self, url: str, on_message: MessageCallback, tlog: Path | None = None,
+    def __init__(self, url: str, on_message: MessageCallback | None = None, tlog: Path | ChunkSink | None = None,
                  clock: Callable[[], float] = time.monotonic, system_id: int | None = None,
                  component_id: int = COMPANION_COMPONENT_ID, baud: int | None = None,
-                 signing_key: bytes | None = None, link_id: int = 0):
+                 signing_key: bytes | None = None, link_id: int = 0, on_error: ErrorCallback | None = None,
+                 reply_to: str = "vehicle", serial_tx_frames: int = 64):
+        if reply_to not in ("vehicle", "any"):
+            raise ValueError(f"reply_to must be 'vehicle' or 'any', not {reply_to!r}")
         self.endpoint = parse_url(url, baud)
         self.on_message = on_message
+        self.on_error = on_error
+        self.reply_to = reply_to
+        self._serial_tx_frames = serial_tx_frames
         self.counters = LinkCounters()
         self._clock = clock
         self._fixed_system_id = system_id is not None
@@ -152,11 +158,12 @@ class MavlinkLink:
         if signing_key is not None:
             signing.sign_outgoing(self.tx, signing_key, link_id)
             signing.require_signed(self._rx, signing_key)
-        self._tlog = TlogWriter(tlog) if tlog else None
+        self._tlog = TlogWriter(tlog) if tlog is not None else None
         self._transport = None
         self._writer: asyncio.StreamWriter | None = None
         self._server: asyncio.AbstractServer | None = None
         self._serial = None
+        self._serial_tx: SerialSender | None = None
         self._remote: tuple | None = None  # udpin: where to send (the vehicle's address once known)
         self._address_of: dict[int, tuple] = {}  # udpin: system id -> the address it last spoke from
         self._vehicle: int | None = None
@@ -174,11 +181,12 @@ class MavlinkLink:
 
     def follow_vehicle(self, vehicle_system_id: int) -> None:
         """The vehicle we fly: speak as one of its components (unless a system id was given) and,
-        listening on UDP, send to where it speaks from (several vehicles may share the port)."""
+        listening on UDP, send to where it speaks from (several vehicles may share the port;
+        with ``reply_to="any"`` still to whoever spoke last)."""
         self._vehicle = vehicle_system_id
         if not self._fixed_system_id:
             self.tx.srcSystem = vehicle_system_id
-        if vehicle_system_id in self._address_of:
+        if self.reply_to == "vehicle" and vehicle_system_id in self._address_of:
             self._remote = self._address_of[vehicle_system_id]
 
     # -- receiving -------------------------------------------------------------------------
@@ -186,7 +194,8 @@ class MavlinkLink:
         """Parse bytes from the wire and dispatch every good message.
 
         ``datagram``: ``data`` is one whole UDP datagram, so no frame continues past it;
-        ``sender``: its address (udpin replies to the vehicle's).
+        ``sender``: its address (udpin: where replies go, see ``reply_to``; only a good frame,
+        signed when the link signs, can move them).
         """
         now = self._clock()
         self.counters.rx_bytes += len(data)
@@ -210,21 +219,28 @@ class MavlinkLink:
             if sender is not None:
                 system = msg.get_srcSystem()
                 self._address_of[system] = sender
-                if self._vehicle is None or system == self._vehicle:
+                if self.reply_to == "any" or self._vehicle is None or system == self._vehicle:
                     self._remote = sender  # reply to whoever talks to us, as PX4 does, until we know the vehicle
             if self._tlog:
                 self._tlog.write(msg.get_msgbuf())
             try:
                 self.on_message(msg, now)
-            except Exception:  # a consumer bug must not kill the link; count it
-                self.counters.rx_bad += 1
+            except Exception as exc:  # a bug of ours, not a bad frame: count it, report it, carry on
+                self.counters.consumer_errors += 1
+                if self.on_error is not None:
+                    try:
+                        self.on_error(exc, msg)
+                    except Exception:  # noqa: BLE001 - the error path must not kill the link either
+                        pass
         if self.signed:
             self.counters.rx_unsigned, self.counters.rx_bad_signature = signing.rejected(self._rx)
 
     # -- sending ---------------------------------------------------------------------------
     def send(self, msg) -> bool:
-        """Frame ``msg`` as us and queue it without blocking; False if there is nowhere to send
-        it yet (the sequence number only advances for frames that leave)."""
+        """Frame ``msg`` as us and hand it on without blocking; False if there is nowhere to send
+        it yet or it was dropped. The sequence number advances only for frames handed on ("sent":
+        to the kernel for UDP, the transport's buffer for TCP, the writer's queue for serial; a
+        serial write that then fails is a tx_error, and the receiver sees the gap as a loss)."""
         if not self._can_send():
             self.counters.tx_no_peer += 1
             return False
@@ -246,7 +262,7 @@ class MavlinkLink:
     def _can_send(self) -> bool:
         if self._transport is not None:
             return self.endpoint.kind != "udpin" or self._remote is not None
-        return self._writer is not None or self._serial is not None
+        return self._writer is not None or self._serial_tx is not None
 
     def _write(self, data: bytes) -> bool:
         try:
@@ -257,16 +273,21 @@ class MavlinkLink:
                     self._transport.sendto(data)
             elif self._writer is not None:
                 self._writer.write(data)
-            else:
-                self._serial.write(data)
-        except Exception as exc:  # OSError, serial.SerialException, a closed transport
-            self.counters.tx_errors += 1
-            self.counters.last_error = f"{exc.__class__.__name__}: {exc}"
+            elif not self._serial_tx.put(data):
+                self.counters.tx_dropped += 1  # the port is not draining: never wait for it
+                return False
+        except Exception as exc:  # OSError, a closed transport
+            self._tx_error(exc)
             return False
         self.counters.tx_messages += 1
         if self._tlog:
             self._tlog.write(data)
         return True
+
+    def _tx_error(self, exc: BaseException) -> None:
+        """A frame that did not leave (here, the UDP transport's report, or the serial thread's)."""
+        self.counters.tx_errors += 1
+        self.counters.last_error = f"{exc.__class__.__name__}: {exc}"
 
     @property
     def mav(self):
@@ -274,7 +295,13 @@ class MavlinkLink:
         return self.tx
 
     # -- lifecycle -------------------------------------------------------------------------
-    async def open(self) -> None:
+    async def open(self, on_message: MessageCallback | None = None) -> None:
+        """Bind, connect or open the device; ``on_message`` (if given) is the consumer from now on
+        (so a consumer built after the link, e.g. one that also writes to it, is wired here)."""
+        if on_message is not None:
+            self.on_message = on_message
+        if self.on_message is None:
+            raise ValueError("a link needs a consumer for what it receives (on_message)")
         loop = asyncio.get_running_loop()
         ep = self.endpoint
         if ep.kind in ("udpin", "udpout"):
@@ -285,8 +312,7 @@ class MavlinkLink:
                     link.feed(data, datagram=True, sender=addr if ep.kind == "udpin" else None)
 
                 def error_received(self, exc):
-                    link.counters.tx_errors += 1
-                    link.counters.last_error = f"{exc.__class__.__name__}: {exc}"
+                    link._tx_error(exc)
 
             if ep.kind == "udpin":
                 self._transport, _ = await loop.create_datagram_endpoint(_Proto, local_addr=(ep.host, ep.port))
@@ -345,10 +371,12 @@ class MavlinkLink:
         import serial  # pyserial, which pymavlink uses for serial ports too
 
         try:
+            # write_timeout: a stuck port shows as a tx_error in last_error, and its thread moves on
             self._serial = serial.Serial(self.endpoint.device, self.endpoint.baud, timeout=0.05, write_timeout=0.5)
         except (OSError, ValueError, serial.SerialException) as exc:
             raise LinkError(f"cannot open {self.endpoint.device}: {exc}") from None
         port = self._serial
+        self._serial_tx = SerialSender(port.write, loop, self._serial_tx_frames, self._tx_error, lambda: port.is_open)
 
         def reader():
             while port.is_open:
@@ -365,6 +393,7 @@ class MavlinkLink:
         threading.Thread(target=reader, name="mavlink-serial", daemon=True).start()
 
     def flush_log(self) -> None:
+        """Harmless at any rate: the tlog's writer thread writes and syncs on its own."""
         if self._tlog:
             self._tlog.flush()
 
@@ -378,6 +407,9 @@ class MavlinkLink:
             self._writer.close()
         if self._server is not None:
             self._server.close()
+        if self._serial_tx is not None:
+            self._serial_tx.close(drain_s=0.5)  # the last frames (a hand-back) still leave
+            self._serial_tx = None
         if self._serial is not None:
             self._serial.close()
         if self._tlog:

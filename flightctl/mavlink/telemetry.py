@@ -34,7 +34,8 @@ class Telemetry:
     gps: codec.GpsVelocity | None = None
     gps_wall_s: float = -math.inf
     landed_state: int = MAV.MAV_LANDED_STATE_UNDEFINED
-    autopilot_thrust: float | None = None  # the autopilot's own collective (its hover thrust while it holds)
+    autopilot_target: codec.AutopilotTarget | None = None  # what its attitude loop tracks (ATTITUDE_TARGET)
+    autopilot_target_wall_s: float = -math.inf
     vehicle_time_s: float = 0.0
     out_of_order: int = 0
     acks: dict = field(default_factory=dict)  # command -> MAV_RESULT, acks addressed to us only
@@ -45,6 +46,19 @@ class Telemetry:
     def airborne(self) -> bool:
         return codec.LandedState(self.landed_state).airborne
 
+    @property
+    def landed_state_known(self) -> bool:
+        return self.landed_state != MAV.MAV_LANDED_STATE_UNDEFINED
+
+    @property
+    def armed(self) -> bool | None:
+        return None if self.heartbeat is None else self.heartbeat.armed
+
+    @property
+    def autopilot_thrust(self) -> float | None:
+        """The autopilot's own collective (its hover thrust while it holds)."""
+        return None if self.autopilot_target is None else self.autopilot_target.thrust_norm
+
 
 class TelemetryReader:
     """``on_message(msg, arrival_s)`` for a :class:`~flightctl.mavlink.link.MavlinkLink`.
@@ -54,13 +68,15 @@ class TelemetryReader:
     """
 
     def __init__(self, tm: Telemetry, us: Callable[[], tuple[int, int]], target_system: int | None = None,
-                 on_vehicle: Callable[[int], None] | None = None):
+                 on_vehicle: Callable[[int], None] | None = None,
+                 on_attitude: Callable[[float, float], None] | None = None,
+                 on_batch: Callable[[float, float], None] | None = None):
         self.tm = tm
         self.us = us
         self.target_system = target_system
         self.on_vehicle = on_vehicle
-        self.on_attitude: Callable[[float, float], None] | None = None  # (time_boot_s, arrival_s)
-        self.on_batch: Callable[[float, float], None] | None = None  # SYSTEM_TIME (lockstep batch end)
+        self.on_attitude = on_attitude  # (time_boot_s, arrival_s): a new ATTITUDE sample
+        self.on_batch = on_batch  # (time_boot_s, arrival_s): SYSTEM_TIME (a lockstep batch ends)
 
     def on_message(self, msg, arrival_s: float) -> None:
         tm = self.tm
@@ -110,8 +126,8 @@ class TelemetryReader:
         if self.on_batch is not None:
             self.on_batch(value.time_boot_s, arrival_s)
 
-    def _thrust(self, value: codec.AutopilotThrust, arrival_s: float) -> None:
-        self.tm.autopilot_thrust = value.thrust_norm
+    def _target(self, value: codec.AutopilotTarget, arrival_s: float) -> None:
+        self.tm.autopilot_target, self.tm.autopilot_target_wall_s = value, arrival_s
 
     def _landed(self, value: codec.LandedState, arrival_s: float) -> None:
         self.tm.landed_state = value.landed_state
@@ -135,7 +151,7 @@ _HANDLERS = {
     codec.LocalPosition: TelemetryReader._position,
     codec.GpsVelocity: TelemetryReader._gps,
     codec.SystemTime: TelemetryReader._system_time,
-    codec.AutopilotThrust: TelemetryReader._thrust,
+    codec.AutopilotTarget: TelemetryReader._target,
     codec.LandedState: TelemetryReader._landed,
     codec.CommandAck: TelemetryReader._ack,
     codec.StatusText: TelemetryReader._text,

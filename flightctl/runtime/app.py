@@ -1,14 +1,17 @@
-"""``flightctl fly``: the 50 Hz offboard runtime, wired from its parts.
+"""``flightctl fly``: the 50 Hz offboard runtime, wired from its parts in dependency order.
 
     link -> TelemetryReader -> Telemetry          (flightctl/mavlink/telemetry.py)
-    pacer (wall | vehicle | lockstep) -> ControlLoop.tick -> setpoint, record row
-    Supervisor: the flight's state (connect ... hand back); failsafe monitors end it
+    pacer (wall | vehicle | lockstep) -> ControlLoop.tick -> Supervisor.review -> setpoint, record row
+    Supervisor: the flight's state (connect ... hand back), engagement, failsafes
     Offboard: commands, modes, arming (flightctl/mavlink/offboard.py)
-    optional: a ground station on the same link (everything forwarded both ways)
+    StreamRates: the vehicle's streams, asked for at connect and put back at exit
+    optional: a ground station on the same link (GcsBridge: it may change the mode, not steer)
+    services beside the flight (MQTT) see it through a FlightPort (flightctl/runtime/port.py)
 
-Signals become an event; shutdown hands control back to the autopilot, flushes the record and
-exits. A crash in any task ends the flight the safe way (the autopilot's hold) with
-ExitCode.INTERNAL_ERROR, and its traceback goes to stderr and to ``error.log`` in the run folder.
+Signals become an event; shutdown hands control back to the autopilot, puts the vehicle's
+streams back, flushes the record and exits. A crash in any task ends the flight the safe way
+(the autopilot's hold) with ExitCode.INTERNAL_ERROR, and its traceback goes to stderr and to
+``error.log`` in the run folder.
 """
 
 from __future__ import annotations
@@ -21,18 +24,23 @@ import traceback
 from typing import Callable
 
 from flightctl.exits import Exit, ExitCode, ExitStatus
+from flightctl.leash import Leash
 from flightctl.mavlink import codec
 from flightctl.mavlink.link import MavlinkLink
 from flightctl.mavlink.offboard import Offboard
+from flightctl.mavlink.telemetry import Telemetry, TelemetryReader
 from flightctl.mission import Mission
 from flightctl.runtime.control_loop import ControlLoop
+from flightctl.runtime.disk import DiskWriter
+from flightctl.runtime.gcs_bridge import GcsBridge
 from flightctl.runtime.options import FlyOptions
 from flightctl.runtime.pacing import Tick, make_pacer
+from flightctl.runtime.port import HOVER_SPEED_MPS, FlightSnapshot
 from flightctl.runtime.record import FlightRecord
-from flightctl.runtime.supervisor import Supervisor
+from flightctl.runtime.streams import StreamRates
+from flightctl.runtime.supervisor import SetpointCount, State, Supervisor
 from flightctl.runtime.targets import MissionTargets
-from flightctl.mavlink.telemetry import Telemetry, TelemetryReader
-from flightctl.runtime.vehicle_setup import VehicleSetup
+from flightctl.runtime.vehicle_setup import VehicleSetup, flight_control
 
 __all__ = ["FlightApp", "FlyOptions"]
 GCS_LINK_ID = 1  # signature link id of the ground-station link (the vehicle link is 0)
@@ -45,30 +53,40 @@ class FlightApp:
         self.console = console
         self.clock = clock
         self.targets = MissionTargets(targets) if isinstance(targets, Mission) else targets
-        self.tm = Telemetry()
+        self.leash = Leash.from_gains(design.gains)
         options.record_dir.mkdir(parents=True, exist_ok=True)
         self.record_dir = options.record_dir
-        self.record = FlightRecord(options.record_dir / "flight.csv")
-        self.link = MavlinkLink(opt.url, self._from_vehicle, tlog=opt.record_dir / "flight.tlog" if opt.raw_tlog else None,
-                                clock=clock, system_id=opt.system_id, component_id=opt.component_id, baud=opt.baud,
-                                signing_key=opt.signing_key)
-        self.gcs = None if opt.gcs_url is None else MavlinkLink(
-            opt.gcs_url, self._from_gcs, clock=clock, system_id=opt.system_id, component_id=opt.component_id,
-            signing_key=opt.signing_key, link_id=GCS_LINK_ID)
-        self.reader = TelemetryReader(self.tm, lambda: (self.link.system_id, self.link.component_id),
-                                      opt.target_system, on_vehicle=self._found_vehicle)
-        self.offboard = Offboard(self.link.send, self.tm, lambda: self.tm.system_id or 1, clock, self.say)
-        self.stop = asyncio.Event()
-        self.supervisor = Supervisor(opt, self.tm, self.offboard, self.targets, self.stop, self.now, clock, self.say,
-                                     None, lambda: self.loop.stats["sent"])
-        self.pacer = make_pacer(opt.clock, design.dt_s, self.tm, lambda: self.supervisor.streaming, opt.stale_wall,
+        self.tm = Telemetry()
+        # every file of the run folder through one writer thread: nothing slow on the 50 Hz path
+        self.disk = DiskWriter()
+        self.record = FlightRecord(opt.record_dir / "flight.csv", writer=self.disk)
+        self.errors = self.disk.open(opt.record_dir / "error.log", lazy=True)  # created on the first traceback
+        tlog = self.disk.open(opt.record_dir / "flight.tlog") if opt.raw_tlog else None
+        # the links get their consumers when opened (run): those are built after them, and write to them
+        self.link = MavlinkLink(opt.url, tlog=tlog, clock=clock, system_id=opt.system_id,
+                                component_id=opt.component_id, baud=opt.baud, signing_key=opt.signing_key,
+                                on_error=self._consumer_error)
+        self.offboard = Offboard(self.link.send, self.tm, self._vehicle_system, clock, self.say)
+        self.streams = StreamRates(self.offboard)
+        self.fc = flight_control(opt, design)
+        self.setup = VehicleSetup(opt, design, self.tm, self.link, self.offboard, self.streams, self.fc, clock, self.say)
+        self.sent = SetpointCount()
+        self.supervisor = supervisor = Supervisor(opt, self.tm, self.offboard, self.targets, self.setup, self.leash,
+                                                  self.sent, self.now, clock, self.say)
+        self.pacer = make_pacer(opt.clock, design.dt_s, self.tm, lambda: supervisor.streaming, opt.stale_wall,
                                 clock, opt.precise_wait_s)
-        self.reader.on_attitude = getattr(self.pacer, "on_attitude", None)
-        self.reader.on_batch = getattr(self.pacer, "on_batch", None)
-        self.loop = ControlLoop(opt, self.tm, self.supervisor, self.targets, self.link.send, self.offboard.mode,
-                                lambda: self.tm.system_id or 1, self.record, self.now, clock,
-                                lambda: self.pacer.stats.overruns, lambda: self.pacer.stats.skipped_periods, self.say)
-        self.supervisor.setup = VehicleSetup(opt, design, self.tm, self.link, self._set_flight_control, clock, self.say)
+        self.loop = loop = ControlLoop(opt, self.tm, supervisor, self.targets, self.fc, self.link.send,
+                                       self.offboard.mode, self._vehicle_system, self.record, self.now, clock,
+                                       self.pacer.stats, self.sent, self.say)
+        self.gcs = self.bridge = None
+        if opt.gcs_url is not None:
+            self.bridge = GcsBridge(self.link.send_raw, lambda: loop.sending)
+            self.gcs = MavlinkLink(opt.gcs_url, clock=clock, system_id=opt.system_id, component_id=opt.component_id,
+                                   signing_key=opt.signing_key, link_id=GCS_LINK_ID, reply_to="any",
+                                   on_error=self._consumer_error)
+        self.reader = TelemetryReader(self.tm, self._us, opt.target_system, on_vehicle=self._found_vehicle,
+                                      on_attitude=getattr(self.pacer, "on_attitude", None),
+                                      on_batch=getattr(self.pacer, "on_batch", None))
         # services beside the flight (MQTT): objects with async run() and async close(), added by the caller
         self.companions: list = []
 
@@ -81,21 +99,33 @@ class FlightApp:
         if self.console is not None:
             self.console.print(f"[bold cyan]flightctl[/bold cyan] {text}")
 
+    def _vehicle_system(self) -> int:
+        return self.tm.system_id or 1
+
+    def _us(self) -> tuple[int, int]:
+        return self.link.system_id, self.link.component_id
+
     def _found_vehicle(self, system_id: int) -> None:
         self.link.follow_vehicle(system_id)
         if self.gcs is not None:
             self.gcs.follow_vehicle(system_id)
-
-    def _set_flight_control(self, fc) -> None:
-        self.loop.fc = fc
 
     def _from_vehicle(self, msg, arrival_s: float) -> None:
         self.reader.on_message(msg, arrival_s)
         if self.gcs is not None:
             self.gcs.send_raw(msg.get_msgbuf())  # the ground station sees the vehicle as if directly
 
-    def _from_gcs(self, msg, arrival_s: float) -> None:
-        self.link.send_raw(msg.get_msgbuf())  # its commands (a mode change) reach the vehicle as sent
+    def _consumer_error(self, exc: BaseException, msg) -> None:
+        """A bug of ours in a message consumer: its traceback to error.log; past a few, the flight ends."""
+        self.errors.write_text(f"consumer of {msg.get_type()}:\n{''.join(traceback.format_exception(exc))}\n")
+        errors = self.link.counters.consumer_errors + (self.gcs.counters.consumer_errors if self.gcs else 0)
+        if errors > self.opt.consumer_error_limit:
+            self.supervisor.end(Exit(ExitStatus.INTERNAL_ERROR, f"internal error: {errors} exceptions in message "
+                                     f"consumers (the last: {exc.__class__.__name__} on {msg.get_type()}, error.log)"))
+
+    def port(self) -> "AppPort":
+        """The narrow interface for services beside the flight (flightctl/runtime/port.py)."""
+        return AppPort(self)
 
     # -- what the flight came to ------------------------------------------------------------
     @property
@@ -114,8 +144,8 @@ class FlightApp:
     def stats(self) -> dict:
         p = self.pacer.stats
         return {"ticks": p.ticks, "overruns": p.overruns, "recovered_ticks": p.recovered_ticks,
-                "skipped_periods": p.skipped_periods,
-                "lateness_s": p.lateness_s, **self.loop.stats}
+                "skipped_periods": p.skipped_periods, "lateness_s": p.lateness_s, "sent": self.sent.sent,
+                "dropped_stale_setpoints": self.sent.dropped_stale, "stale_events": self.supervisor.stale_events}
 
     # -- tasks ------------------------------------------------------------------------------
     async def _control(self) -> None:
@@ -127,7 +157,6 @@ class FlightApp:
             self.link.send(codec.heartbeat())
             if self.gcs is not None:
                 self.gcs.send(codec.heartbeat())
-            self.link.flush_log()
             if self.console is not None and self.opt.live:
                 self._live()
             await asyncio.sleep(1.0)
@@ -151,8 +180,7 @@ class FlightApp:
         except asyncio.CancelledError:
             raise
         except Exception as exc:
-            with open(self.record_dir / "error.log", "a", encoding="utf-8") as log:
-                log.write(f"task {name}:\n{traceback.format_exc()}\n")
+            self.errors.write_text(f"task {name}:\n{traceback.format_exc()}\n")
             if self.console is not None:
                 self.console.print(f"[bold red]flightctl[/bold red] task {name} crashed: {exc!r}")
             self.supervisor.end(Exit(ExitStatus.INTERNAL_ERROR, f"internal error in {name} ({exc.__class__.__name__}: "
@@ -176,9 +204,9 @@ class FlightApp:
                 loop.add_signal_handler(sig, self.supervisor.on_signal)
             except (NotImplementedError, RuntimeError):  # not the main thread (tests)
                 pass
-        await self.link.open()
+        await self.link.open(self._from_vehicle)
         if self.gcs is not None:
-            await self.gcs.open()
+            await self.gcs.open(self.bridge.from_gcs)
         tasks = [asyncio.create_task(self._guarded("control", self._control()), name="control"),
                  asyncio.create_task(self._guarded("housekeeping", self._housekeeping()), name="housekeeping")]
         services = [asyncio.create_task(self._guarded(type(c).__name__, c.run())) for c in self.companions]
@@ -186,6 +214,8 @@ class FlightApp:
             await self._guarded("supervisor", self.supervisor.fly())
             await self._guarded("hand-back", self.supervisor.finish())  # after a crash of the flight itself
         finally:
+            # leave the link as found: every stream rate flightctl changed back to its default
+            await self._guarded("stream restore", self.streams.restore())
             for c in self.companions:  # a last word (MQTT: the retained "offline"), briefly
                 await c.close()
             if services:
@@ -201,7 +231,50 @@ class FlightApp:
             self.link.close()
             if self.gcs is not None:
                 self.gcs.close()
+            # last: every row, frame and traceback written and synced (off the event loop's thread)
+            await asyncio.to_thread(self.disk.close)
         return self.exit_code
 
     def request_stop(self) -> None:
         self.supervisor.on_signal()
+
+
+class AppPort:
+    """The :class:`~flightctl.runtime.port.FlightPort` of a running :class:`FlightApp`."""
+
+    def __init__(self, app: FlightApp):
+        self._app = app
+
+    def snapshot(self) -> FlightSnapshot:
+        app = self._app
+        tm, sup, loop, stats = app.tm, app.supervisor, app.loop, app.pacer.stats
+        p, a, inp = tm.position, tm.attitude, loop.last_input
+        lateness = sorted(abs(x) for x in list(stats.lateness_s)[-500:])
+        now = app.now()
+        calm = p is not None and (p.vn_mps ** 2 + p.ve_mps ** 2) ** 0.5 < HOVER_SPEED_MPS
+        hovering_target = getattr(app.targets, "hovering_target", lambda now_s: True)(now)
+        ep = sup.engage_point_ne_m
+        targeted = inp is not None and sup.state is State.MISSION
+        return FlightSnapshot(
+            t_s=now, state=sup.state.value, mode=app.offboard.mode(), armed=bool(tm.armed), engage=app.opt.engage,
+            controller=loop.fc.kind, vn_mps=p.vn_mps if p else None, ve_mps=p.ve_mps if p else None,
+            z_m=p.z_m if p else None, target_vn_mps=inp.target_vn_mps if targeted else None,
+            target_ve_mps=inp.target_ve_mps if targeted else None,
+            tilt_rad=(a.roll_rad ** 2 + a.pitch_rad ** 2) ** 0.5 if a else None,
+            hovering=calm and hovering_target,
+            offset_ne_m=(p.x_m - ep[0], p.y_m - ep[1]) if (p is not None and ep is not None) else None,
+            loop_ticks=stats.ticks, loop_overruns=stats.overruns,
+            lateness_p99_ms=1e3 * lateness[int(0.99 * (len(lateness) - 1))] if lateness else None)
+
+    def request_controller(self, name: str) -> None:
+        self._app.loop.request_controller(name)
+
+    def apply_command(self, cmd) -> None:
+        app = self._app
+        if cmd.command == "abort" and app.supervisor.state is not State.MISSION:
+            app.supervisor.end(Exit(ExitStatus.ABORT_COMMANDED))  # before the take-over: the flight just ends
+        else:
+            app.targets.apply(cmd, app.now())
+
+    def say(self, text: str) -> None:
+        self._app.say(text)

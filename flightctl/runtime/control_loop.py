@@ -1,14 +1,19 @@
 """One control tick: telemetry and target in, a setpoint out (or none), a record row.
 
+    measurements -> one Observation -> Supervisor.review (decides) -> the state, read once
+    -> its policy (POLICIES) -> the setpoint -> sent -> the record row
+
 No zombie setpoints: the only code that sends a setpoint is :meth:`ControlLoop.tick`, right
 after it computed it. If the loop stalls, nothing goes out and the autopilot's own
 offboard-loss failsafe (COM_OF_LOSS_T) takes over; a setpoint older than ``stall_s`` when it
 would leave is dropped, not sent.
 
-What it sends depends on the flight state, which only the supervisor changes: before the
-take-over the attitude the vehicle already has (so the switch to OFFBOARD changes nothing for
-it), in the mission the control law's output, in the failsafe wings level, after the hand-back
-nothing. In the mission every tick goes past the failsafe monitors.
+What each state streams (:attr:`ControlLoop.policies`): before flightctl has the vehicle, a
+setpoint the vehicle can take without a jolt (the attitude its autopilot holds and the hover
+thrust; idle on a vehicle disarmed or on the ground; nothing while another program's OFFBOARD
+flies it); while taking OFFBOARD the attitude held when it was asked for; in the mission the
+control law; in a failsafe and through the hand-back wings level (zero velocity when PX4's own
+velocity loop flies), until the heartbeat shows the vehicle out of OFFBOARD; then nothing.
 """
 
 from __future__ import annotations
@@ -21,140 +26,179 @@ from flightctl.runtime import failsafes
 from flightctl.runtime.flight_control import FlightControl, TickInput, TickOutput
 from flightctl.runtime.pacing import Tick
 from flightctl.runtime.record import FlightRecord, tick_row
-from flightctl.runtime.supervisor import State
+from flightctl.runtime.supervisor import SetpointCount, State, Supervisor
 from flightctl.runtime.velocity import VelocitySelector
+
+S = State
+AUTOPILOT_TARGET_MAX_AGE_S = 0.3  # an ATTITUDE_TARGET this fresh is what the autopilot holds now
+HOVER_LEARN_MAX_VD_MPS = 0.3  # the autopilot's collective is its hover thrust only while it holds height
 
 
 class ControlLoop:
-    def __init__(self, opt, tm, supervisor, targets, send: Callable[[object], bool], mode: Callable[[], str],
-                 target_system: Callable[[], int], record: FlightRecord, now: Callable[[], float],
-                 wall: Callable[[], float], overruns: Callable[[], int] = lambda: 0,
-                 skipped: Callable[[], int] = lambda: 0,
+    def __init__(self, opt, tm, supervisor: Supervisor, targets, fc: FlightControl, send: Callable[[object], bool],
+                 mode: Callable[[], str], target_system: Callable[[], int], record: FlightRecord,
+                 now: Callable[[], float], wall: Callable[[], float], pacer_stats, sent: SetpointCount,
                  say: Callable[[str], None] = lambda text: None):
         self.opt = opt
         self.tm = tm
         self.sup = supervisor
         self.targets = targets
+        self.fc = fc
         self.send = send
         self.mode = mode
         self.target_system = target_system
         self.record = record
         self.now = now
         self.wall = wall
-        self.overruns = overruns
-        self.skipped = skipped
-        self.fc: FlightControl | None = None  # once the vehicle is known (the supervisor's setup)
-        self.before = [failsafes.StaleTelemetry(opt.stale_s, opt.stale_wall, opt.clock != "wall"), failsafes.ModeTaken(),
-                       failsafes.PositionLost(opt.rtk_loss_limit_s, opt.velocity_loss_limit_s)]
+        self.pacer_stats = pacer_stats
+        self.sent = sent
         self.selector = VelocitySelector(opt.velocity_source, opt.rtk_bridge_s, say=say)
         self.velocity = None
-        # with PX4's own velocity loop flying, our attitude output and tilt limit say nothing about the vehicle
-        self.after = [] if opt.velocity_command else [
-            failsafes.TiltSaturated(opt.tilt_saturated_s),
-            failsafes.EstimateDiverging(opt.divergence_mps, opt.divergence_s),
-            failsafes.VehicleSaturated()]
-        self.stats = {"sent": 0, "dropped_stale_setpoints": 0, "stale_events": 0}
+        self.policies: dict[State, Callable[[TickInput], TickOutput | None]] = {
+            S.CONNECTING: self._bumpless, S.ARMING: self._bumpless, S.TAKEOFF: self._bumpless,
+            S.PRIMING: self._bumpless, S.WAITING: self._waiting, S.ENTER_OFFBOARD: self._entering,
+            S.MISSION: self._mission, S.FAILSAFE_LEVEL: self._level, S.HANDING_BACK: self._handing_back,
+            S.LANDING: self._silent, S.DONE: self._silent}
         self.last_output: TickOutput | None = None
         self.last_input: TickInput | None = None
-        self.requested_controller: str | None = None  # a switch of control law, taken at the next mission tick
+        self.sending = False  # the last tick sent a setpoint (a ground station's setpoints are dropped then)
+        self._requested_controller: str | None = None
+        self._law_output: TickOutput | None = None  # the control law's output on the previous tick
         self._held_attitude: tuple[float, float] | None = None
         self._last_tick_wall: float | None = None
 
+    def request_controller(self, name: str) -> None:
+        """Switch the control law at the next mission tick (bumpless: FlightControl.switched)."""
+        self._requested_controller = name
+
     # -- inputs -----------------------------------------------------------------------------
-    def _tick_input(self, state: State, wall_now: float) -> TickInput | None:
+    def _measurements(self, wall_now: float) -> TickInput | None:
         tm = self.tm
         if tm.attitude is None or tm.position is None:
             return None
         v = self.velocity = self.selector.select(tm, self.now(), wall_now, self.opt.clock != "wall")
         a, p = tm.attitude, tm.position
-        tvn = tve = 0.0
-        if state is State.MISSION:
-            tvn, tve = self.targets.target(self.now(), (p.x_m, p.y_m))
-        return TickInput(a.roll_rad, a.pitch_rad, a.yaw_rad, v.vn_mps, v.ve_mps, p.vd_mps, p.z_m, v.fresh, tvn, tve,
+        return TickInput(a.roll_rad, a.pitch_rad, a.yaw_rad, v.vn_mps, v.ve_mps, p.vd_mps, p.z_m, v.fresh, 0.0, 0.0,
                          v.vertical_valid)
 
-    def _observation(self, wall_now: float, out: TickOutput | None = None) -> failsafes.Observation:
-        tm, v = self.tm, self.velocity
+    def _observation(self, inp: TickInput, wall_now: float) -> failsafes.Observation:
+        """The tick as the supervisor judges it: this tick's measurements, the law's previous output."""
+        tm, v, law = self.tm, self.velocity, self._law_output
+        p, engaged_at = tm.position, self.sup.engage_point_ne_m
+        distance = math.hypot(p.x_m - engaged_at[0], p.y_m - engaged_at[1]) if engaged_at is not None else 0.0
+        attitude_error = 0.0 if law is None else math.hypot(inp.roll_rad - law.roll_sp_rad,
+                                                             inp.pitch_rad - law.pitch_sp_rad)
         return failsafes.Observation(
             attitude_age_wall_s=wall_now - tm.attitude_wall_s,
             attitude_age_vehicle_s=tm.vehicle_time_s - tm.attitude.time_boot_s,
             rtk_age_s=v.rtk_age_s, velocity_age_s=v.velocity_age_s,
-            mode=self.mode(), tilt_limited=bool(out and out.tilt_limited),
-            attitude_error_rad=self._attitude_error(),
-            thrust_saturated=bool(out and out.thrust_norm >= self.opt.limits.thrust_max - 1e-9),
-            v_fwd_mps=out.v_fwd_mps if out else 0.0, v_right_mps=out.v_right_mps if out else 0.0,
-            v_est_fwd_mps=out.est_fwd[2] if out else 0.0, v_est_right_mps=out.est_right[2] if out else 0.0)
-
-    def _attitude_error(self) -> float:
-        """How far the vehicle's tilt is from the one we asked for on the previous tick (rad)."""
-        sp, a = self.last_output, self.tm.attitude
-        if sp is None or a is None or self.sup.state is not State.MISSION:
-            return 0.0
-        return math.hypot(a.roll_rad - sp.roll_sp_rad, a.pitch_rad - sp.pitch_sp_rad)
+            mode=self.mode(), tilt_limited=bool(law and law.tilt_limited), attitude_error_rad=attitude_error,
+            thrust_saturated=bool(law and law.thrust_norm >= self.opt.limits.thrust_max - 1e-9),
+            v_fwd_mps=law.v_fwd_mps if law else 0.0, v_right_mps=law.v_right_mps if law else 0.0,
+            v_est_fwd_mps=law.est_fwd[2] if law else 0.0, v_est_right_mps=law.est_right[2] if law else 0.0,
+            distance_from_engage_m=distance, altitude_m=-inp.z_m if inp.vertical_valid else None)
 
     # -- the tick -----------------------------------------------------------------------------
     def tick(self, t: Tick) -> None:
-        inp = self._tick_input(self.sup.state, t.wall_s)
-        out, sent, latency = None, False, None
-        if inp is not None and self.fc is not None:
-            out = self._compute(inp, t.wall_s)
-            if out is not None and self.sup.streaming:
-                sent, latency = self._send(inp, out, t)
+        inp = self._measurements(t.wall_s)
+        out, sent, latency, state = None, False, None, self.sup.state
+        if inp is not None:
+            self.sup.review(self.now(), self._observation(inp, t.wall_s))
+            state = self.sup.state  # read once: what the tick streams follows from it alone
+            out = self.policies[state](inp)
+            if out is not None:
+                sent, latency = self._send(state, inp, out, t)
+        self.sending = sent
         self.last_output, self.last_input = out, inp
         if inp is not None:  # nothing to record before the first attitude and position
             period = t.wall_s - self._last_tick_wall if self._last_tick_wall is not None else None
             self._last_tick_wall = t.wall_s
-            self.record.write(tick_row(self.now(), t.wall_s, t.deadline_s, self.tm, self.mode(), self.sup.state.value,
-                                       sent, self.overruns(), inp, out, latency, period, self.velocity.source,
-                                       self.skipped()),
+            self.record.write(tick_row(self.now(), t.wall_s, t.deadline_s, self.tm, self.mode(), state.value,
+                                       sent, self.pacer_stats.overruns, inp, out, latency, period,
+                                       self.velocity.source, self.pacer_stats.skipped_periods),
                               t.wall_s)
 
-    def _compute(self, inp: TickInput, wall_now: float) -> TickOutput | None:
-        fc, sup, now = self.fc, self.sup, self.now()
-        if sup.state is State.MISSION:
-            ended = failsafes.check(self.before, now, self._observation(wall_now))
-            if ended is not None:
-                self.stats["stale_events"] += int(ended.status.action == "level")  # stale or lost: both level
-                sup.end(ended)
-        state = sup.state
-        if state is State.MISSION:
-            if self.requested_controller is not None:
-                fc = self.fc = fc.switched(self.requested_controller, inp)
-                self.requested_controller = None
-            out = fc.tick(inp)
-            ended = failsafes.check(self.after, now, self._observation(wall_now, out))
-            if ended is not None:
-                sup.end(ended)  # the setpoint just computed is not sent: we are handing back
-            return out
-        if state is State.FAILSAFE_LEVEL:
-            return fc.level_hold(inp)
-        if state is State.ENTER_OFFBOARD:
-            # the switch may take effect any tick now: keep asking for the attitude the vehicle had
-            # when we asked for it (following the measured attitude would decay it)
-            if self._held_attitude is None:
-                self._held_attitude = (inp.roll_rad, inp.pitch_rad)
-            fc.engage(inp)
-            return fc.hold_attitude(inp, *self._held_attitude)
-        if sup.streaming:
-            fc.engage(inp)  # follow the vehicle until we take over
-            if self.tm.autopilot_thrust is not None and self.opt.hover_thrust is None and self.mode() == "AUTO.LOITER":
-                # while the autopilot holds, its collective is the hover thrust (PX4's estimate)
-                fc.set_hover_thrust(0.9 * fc.hover_thrust_initial + 0.1 * self.tm.autopilot_thrust)
-            return fc.hold_attitude(inp, inp.roll_rad, inp.pitch_rad)
+    # -- what each state streams ----------------------------------------------------------------
+    def _bumpless(self, inp: TickInput) -> TickOutput | None:
+        """Before flightctl has the vehicle: the attitude its autopilot holds (its ATTITUDE_TARGET,
+        else the measured attitude) and the hover-thrust estimate, so that OFFBOARD, whenever the
+        switch comes, changes nothing for the vehicle; nothing while another program's OFFBOARD flies it."""
+        self._law_output = None
+        hb = self.tm.heartbeat
+        if hb is None or hb.mode == "OFFBOARD":
+            return None
+        self.fc.engage(inp)  # follow the vehicle until flightctl takes over
+        self._learn_hover_thrust(inp)
+        target = self.tm.autopilot_target
+        if target is not None and self.wall() - self.tm.autopilot_target_wall_s < AUTOPILOT_TARGET_MAX_AGE_S:
+            return self.fc.hold_attitude(inp, target.roll_rad, target.pitch_rad)
+        return self.fc.hold_attitude(inp, inp.roll_rad, inp.pitch_rad)
+
+    def _waiting(self, inp: TickInput) -> TickOutput | None:
+        """The pilot's engagement: bumpless while airborne, idle on a vehicle disarmed or landed."""
+        self._law_output = None
+        if not self.sup.waiting_stream:
+            return None
+        if self.sup.waiting_idle:
+            return self.fc.idle(inp)
+        hb = self.tm.heartbeat
+        if hb is not None and hb.mode == "OFFBOARD":  # (the tick that engages is the mission's)
+            return None
+        return self._bumpless(inp)
+
+    def _learn_hover_thrust(self, inp: TickInput) -> None:
+        tm, fc = self.tm, self.fc
+        if (self.opt.hover_thrust is None and tm.autopilot_thrust is not None and tm.airborne
+                and abs(inp.vd_mps) < HOVER_LEARN_MAX_VD_MPS):
+            # while the autopilot holds height, its collective is the hover thrust (PX4's estimate)
+            fc.set_hover_thrust(0.9 * fc.hover_thrust_initial + 0.1 * tm.autopilot_thrust)
+
+    def _entering(self, inp: TickInput) -> TickOutput:
+        """The switch may take effect any tick now: keep asking for the attitude the vehicle had when
+        flightctl asked for it (following the measured attitude would decay it)."""
+        self._law_output = None
+        if self._held_attitude is None:
+            self._held_attitude = (inp.roll_rad, inp.pitch_rad)
+        self.fc.engage(inp)
+        return self.fc.hold_attitude(inp, *self._held_attitude)
+
+    def _mission(self, inp: TickInput) -> TickOutput:
+        p = self.tm.position
+        inp.target_vn_mps, inp.target_ve_mps = self.targets.target(self.now(), (p.x_m, p.y_m))
+        if self._requested_controller is not None:
+            self.fc = self.fc.switched(self._requested_controller, inp)
+            self._requested_controller = None
+        out = self._law_output = self.fc.tick(inp)
+        return out
+
+    def _level(self, inp: TickInput) -> TickOutput:
+        self._law_output = None
+        return self.fc.level_hold(inp)
+
+    def _handing_back(self, inp: TickInput) -> TickOutput | None:
+        """Level until the heartbeat shows the vehicle out of OFFBOARD (the supervisor says how long)."""
+        self._law_output = None
+        return self.fc.level_hold(inp) if self.sup.hand_back_streams else None
+
+    def _silent(self, inp: TickInput) -> None:
+        self._law_output = None
         return None
 
-    def _send(self, inp: TickInput, out: TickOutput, t: Tick) -> tuple[bool, float | None]:
+    # -- out ----------------------------------------------------------------------------------
+    def _send(self, state: State, inp: TickInput, out: TickOutput, t: Tick) -> tuple[bool, float | None]:
         if self.wall() - t.wall_s > self.opt.stall_s:
-            self.stats["dropped_stale_setpoints"] += 1  # never send a setpoint from the past
+            self.sent.dropped_stale += 1  # never send a setpoint from the past
             return False, None
         ms = round(self.tm.vehicle_time_s * 1000)  # the batch stamp exactly (int() truncates 4.18 s to 4179)
-        if self.opt.velocity_command and self.sup.state is State.MISSION:
-            msg = codec.velocity_target(ms, self.target_system(), inp.target_vn_mps, inp.target_ve_mps, 0.0,
-                                        self.fc.yaw_hold_rad, z_m=self.fc.z_hold_m)
+        if self.opt.velocity_command and state in (S.MISSION, S.FAILSAFE_LEVEL, S.HANDING_BACK):
+            # PX4's own velocity loop flies: the mission's target, or zero velocity to level and stop
+            vn, ve = (inp.target_vn_mps, inp.target_ve_mps) if state is S.MISSION else (0.0, 0.0)
+            msg = codec.velocity_target(ms, self.target_system(), vn, ve, 0.0, self.fc.yaw_hold_rad,
+                                        z_m=self.fc.z_hold_m)
         else:
             msg = codec.attitude_target(ms, self.target_system(), out.roll_sp_rad, out.pitch_sp_rad, out.yaw_sp_rad,
                                         out.thrust_norm)
         self.send(msg)
-        self.stats["sent"] += 1
+        self.sent.sent += 1
         arrival = t.trigger_wall_s if self.opt.clock != "wall" else self.tm.attitude_wall_s
         return True, self.wall() - arrival

@@ -29,6 +29,8 @@ class Observation:
     v_est_right_mps: float = 0.0
     attitude_error_rad: float = 0.0  # |measured tilt - the tilt we asked for a tick ago| (vector)
     thrust_saturated: bool = False  # the altitude loop asks for its maximum collective
+    distance_from_engage_m: float = 0.0  # horizontal, from where flightctl took control
+    altitude_m: float | None = None  # above the local origin (-z); None: unknown
 
 
 class StaleTelemetry:
@@ -134,6 +136,24 @@ class VehicleSaturated:
             return Exit(ExitStatus.VEHICLE_SATURATED, f"collective thrust at its maximum for more than "
                                                       f"{self.thrust.limit_s:g} s")
         return None
+
+
+class LeashBroken:
+    """Wind or a fault carried the vehicle beyond the leash (distance from the engage point, or
+    outside the altitude band): hand back to the autopilot's hold. Commands and missions that
+    would leave it are refused before they fly (flightctl/leash.py); this catches the rest."""
+
+    def __init__(self, leash):
+        self.leash = leash
+
+    def update(self, now_s: float, obs: Observation) -> Exit | None:
+        problem = None
+        if obs.distance_from_engage_m > self.leash.max_distance_m:
+            problem = (f"{obs.distance_from_engage_m:.1f} m from where flightctl took control, beyond the "
+                       f"envelope's max_distance_m {self.leash.max_distance_m:g}")
+        elif obs.altitude_m is not None:
+            problem = self.leash.altitude_problem(obs.altitude_m)
+        return Exit(ExitStatus.LEASH, problem) if problem else None
 
 
 def check(monitors, now_s: float, obs: Observation) -> Exit | None:

@@ -239,6 +239,14 @@ class FlightControl:
         thrust = self._thrust(inp, roll, pitch)
         return self._output(roll, pitch, thrust, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, limited)
 
+    def idle(self, inp: TickInput) -> TickOutput:
+        """A vehicle disarmed or on the ground: level at its heading, zero collective (the motors
+        idle if OFFBOARD is selected there; nothing climbs until a pilot takes off)."""
+        self.engage(inp)
+        self._last_roll_sp = self._last_pitch_sp = 0.0
+        return TickOutput(0.0, 0.0, inp.yaw_rad, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, False,
+                          hover_thrust=self.hover_thrust)
+
     def tick(self, inp: TickInput) -> TickOutput:
         c, s = math.cos(self.yaw_hold_rad), math.sin(self.yaw_hold_rad)
         v_fwd = c * inp.vn_mps + s * inp.ve_mps

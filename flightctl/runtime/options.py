@@ -45,13 +45,21 @@ class FlyOptions:
     raw_tlog: bool = True
     velocity_command: bool = False  # fly the mission with PX4's own velocity controller instead
     vertical: VerticalGains | None = None  # None: by the gains file's velocity lag (see UNLAGGED_VERTICAL)
-    trim_streams: bool = True  # ask the autopilot to stop streams the runtime never reads (CPU at speed factor > 1)
+    trim_streams: bool | None = None  # stop streams the runtime never reads (CPU at a speed factor > 1);
+    #                                    None: only on a link no one else uses (never with gcs_url)
+    engage: str = "auto"  # auto: take OFFBOARD (only with takeoff_alt_m or airborne); pilot: wait for the pilot's
+    handback_stream_s: float = 3.0  # hand-back: stream level until the heartbeat leaves OFFBOARD, at most this long
+    consumer_error_limit: int = 5  # exceptions in message consumers before the flight ends (INTERNAL_ERROR)
     system_id: int | None = None  # ours; None: the vehicle's (a component of the vehicle we fly)
     component_id: int = COMPANION_COMPONENT_ID
     target_system: int | None = None  # the vehicle to fly when several share the link; None: the first heard
     baud: int | None = None  # serial links whose URL gives no baud rate
     gcs_url: str | None = None  # a ground station to share the vehicle link with (forwarded both ways)
     signing_key: bytes | None = None  # MAVLink 2 signing: sign ours, require it of everything we hear
+
+    @property
+    def trims_streams(self) -> bool:
+        return self.gcs_url is None if self.trim_streams is None else self.trim_streams
 
     @property
     def stale_wall(self) -> float:

@@ -1,21 +1,37 @@
-"""The flight record: one CSV row per control tick, flushed at least once a second.
+"""The flight record: one CSV row per control tick, handed to a disk-writer thread.
 
 ``latency_s`` is the time from the arrival of the telemetry the tick used (the lockstep batch
 or the newest ATTITUDE) to its setpoint leaving the socket.
 
 The columns start with the ones ``flightctl identify`` reads (``t_s, roll_rad, pitch_rad,
 yaw_rad, roll_sp_rad, pitch_sp_rad, vn_mps, ve_mps, vd_mps, airborne``), so a flight can be
-identified straight from its record. A crash or a kill loses at most the last second.
+identified straight from its record. The tick formats its row (after its setpoint left) and
+queues it as one chunk; a :class:`~flightctl.runtime.disk.DiskWriter` thread writes and syncs
+the file, so the tick never waits on the disk. A ``kill -9`` loses at most the last fraction of
+a second, a power loss about the last second; the file only holds whole rows but for the very
+end after a kill.
+
+Why the tick formats (60-75 us a row on the 2-core development VM, mostly ~40 float reprs; the
+same as ``csv.DictWriter.writerow`` before; queueing the dict instead would cost ~0.2 us) rather
+than the thread: a Python thread cannot format in parallel with the event loop (the GIL), so
+moving it only moves *when* the loop loses that time. In the tick it is at a fixed point, right
+after the setpoint was sent, ~20 ms before the next deadline. In the thread it would land
+wherever the thread runs, and after a disk stall the thread would format the whole backlog in
+one GIL hold (up to the 5 ms switch interval): measured, 7 of 1451 ticks were more than 1 ms late
+(max 6.7 ms) with thread-side formatting and 2 s stalls, against 1 (max 2.2 ms) formatting in the
+tick. The thread runs little Python between its syscalls, which release the GIL.
 """
 
 from __future__ import annotations
 
 import csv
-import io
 import math
-import os
 import time
+import weakref
 from pathlib import Path
+from types import SimpleNamespace
+
+from flightctl.runtime.disk import DiskWriter
 
 COLUMNS = (
     "t_s", "roll_rad", "pitch_rad", "yaw_rad", "roll_sp_rad", "pitch_sp_rad", "vn_mps", "ve_mps", "vd_mps",
@@ -32,45 +48,59 @@ COLUMNS = (
 
 
 class FlightRecord:
-    """Append-only CSV writer; :meth:`write` takes a dict with (a subset of) :data:`COLUMNS`.
+    """Append-only CSV record; :meth:`write` takes a dict with (a subset of) :data:`COLUMNS`.
 
-    Rows collect in memory as text and go to the file in one ``write`` per flush, so the file only
-    ever holds whole rows: a ``kill -9`` loses at most the last ``flush_interval_s``, never tears a row.
+    ``writer``: the run's :class:`DiskWriter` (the record's file is one of its sinks, closed by
+    :meth:`close`; the writer is closed by its owner); None makes one this record owns and closes.
+    ``flush_interval_s``: the writer is woken at least this often of ``now_s`` (and on the first
+    row), so rows reach the kernel (survive a kill -9) within it. The file is created here with
+    ``O_EXCL`` (FileExistsError: one flight per file, never overwritten).
     """
 
-    def __init__(self, path: Path, flush_interval_s: float = 0.5):
+    def __init__(self, path: Path, flush_interval_s: float = 0.5, writer: DiskWriter | None = None):
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._fd = os.open(self.path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)  # one flight per file: never overwrite
-        self._buf = io.StringIO()
-        self._w = csv.DictWriter(self._buf, fieldnames=COLUMNS, extrasaction="ignore", restval="", lineterminator="\r\n")
-        self._w.writeheader()
+        self._own_writer = writer is None
+        self.writer = DiskWriter(name="record-writer") if writer is None else writer
+        try:
+            self._sink = self.writer.open(self.path)
+        except BaseException:
+            if self._own_writer:
+                self.writer.close()
+            raise
+        if self._own_writer:  # a record dropped without close() still ends its thread
+            weakref.finalize(self, self.writer.close, 0)
+        self._lines: list[str] = []
+        # csv.writer into a list: the C writer's quoting, no StringIO to reset per row
+        self._csv = csv.writer(SimpleNamespace(write=self._lines.append), lineterminator="\r\n")
+        self._csv.writerow(COLUMNS)
+        self._sink.write(self._lines.pop().encode("utf-8"))
         self._flush_interval_s = flush_interval_s
         self._last_flush_s = -math.inf
-        self.rows = 0
+        self.rows = 0  # rows handed to the writer (``dropped_rows`` more were refused: queue full)
 
     def write(self, row: dict, now_s: float) -> None:
-        self._w.writerow(row)
-        self.rows += 1
+        """Format ``row`` and queue it; never blocks (a full queue drops the row and counts it)."""
+        self._csv.writerow([row.get(k, "") for k in COLUMNS])
+        if self._sink.write(self._lines.pop().encode("utf-8")):
+            self.rows += 1
         if now_s - self._last_flush_s >= self._flush_interval_s:
-            self.flush()
             self._last_flush_s = now_s
+            self.writer.wake()
+
+    @property
+    def dropped_rows(self) -> int:
+        return self._sink.dropped
 
     def flush(self) -> None:
-        data = self._buf.getvalue().encode("utf-8")
-        if data:
-            view = memoryview(data)
-            while view:
-                view = view[os.write(self._fd, view):]
-            self._buf.seek(0)
-            self._buf.truncate()
-        os.fsync(self._fd)  # survive a kill -9 / power loss of the process, not just exit
+        """Ask the writer to write the queued rows now (returns at once)."""
+        self.writer.wake()
 
     def close(self) -> None:
-        if self._fd is not None:
-            self.flush()
-            os.close(self._fd)
-            self._fd = None
+        """End the file; with a writer of its own, wait until every row is written and synced."""
+        self._sink.close()
+        if self._own_writer:
+            self.writer.close()
 
 
 _EST = ("theta_rad", "a_mps2", "v_mps", "vd_mps")

@@ -1,10 +1,21 @@
-"""The supervisor: the only writer of the flight state, like PX4's Commander.
+"""The supervisor: the only writer of the flight state, and the only one who decides, like PX4's
+Commander.
 
-The flight follows a careful pilot's order: connect, (arm and take off), stream setpoints,
-wait for a calm hover, switch to OFFBOARD, fly, hand back (hold, then land if asked). The
-control loop and the failsafe monitors never change the state themselves: they call
-:meth:`Supervisor.end` with an :class:`~flightctl.exits.Exit`, and the state moves only along
-the edges in :data:`EDGES`.
+Two ways into a flight (:mod:`flightctl.runtime.engagement`):
+
+* ``auto``: connect, (arm and take off), stream setpoints, wait for a calm hover, switch to
+  OFFBOARD, fly, hand back (hold, then land if asked). Only with a take-off or on an armed,
+  airborne vehicle; otherwise nothing is flown and neither the mode nor the arming is touched.
+* ``pilot``: connect, stream bumpless setpoints and wait; fly from the tick in which the pilot
+  (or a ground station) is seen selecting OFFBOARD; never arm, never select OFFBOARD, never land
+  unless told to by a live command.
+
+Once per control tick :meth:`Supervisor.review` reads one :class:`~flightctl.runtime.failsafes.Observation`
+at one ``now``: it runs the failsafe monitors of the state (from ``enter-offboard`` on), the
+pilot's engagement, the mission's end, a signal, the level phase's timer and the hand-back's
+level stream. The control loop only reads the state (once per tick) and what the supervisor
+decided; the asynchronous steps (commands to the vehicle) are :meth:`fly` and :meth:`finish`.
+The state moves only along :data:`EDGES`.
 """
 
 from __future__ import annotations
@@ -18,6 +29,8 @@ from flightctl.exits import Exit, ExitStatus
 from flightctl.mavlink import codec
 from flightctl.mavlink.codec import MAV
 from flightctl.mavlink.offboard import CommandRefused, Offboard
+from flightctl.runtime import failsafes
+from flightctl.runtime.engagement import PilotEngagement, auto_refusal, vehicle_readiness
 
 
 class State(enum.Enum):
@@ -25,6 +38,7 @@ class State(enum.Enum):
     ARMING = "arming"
     TAKEOFF = "takeoff"
     PRIMING = "priming"
+    WAITING = "waiting"  # pilot: streaming bumpless setpoints until the pilot selects OFFBOARD
     ENTER_OFFBOARD = "enter-offboard"
     MISSION = "mission"
     FAILSAFE_LEVEL = "failsafe-level"
@@ -36,10 +50,11 @@ class State(enum.Enum):
 S = State
 # the allowed transitions; anything else is a bug (RuntimeError), which the app turns into a safe hold
 EDGES = {
-    S.CONNECTING: {S.ARMING, S.PRIMING, S.HANDING_BACK},
+    S.CONNECTING: {S.ARMING, S.PRIMING, S.WAITING, S.HANDING_BACK, S.DONE},
     S.ARMING: {S.TAKEOFF, S.HANDING_BACK},
     S.TAKEOFF: {S.PRIMING, S.HANDING_BACK},
-    S.PRIMING: {S.ENTER_OFFBOARD, S.HANDING_BACK},
+    S.PRIMING: {S.ENTER_OFFBOARD, S.HANDING_BACK, S.DONE},
+    S.WAITING: {S.MISSION, S.DONE},
     S.ENTER_OFFBOARD: {S.MISSION, S.HANDING_BACK},
     S.MISSION: {S.FAILSAFE_LEVEL, S.HANDING_BACK},
     S.FAILSAFE_LEVEL: {S.HANDING_BACK},
@@ -47,31 +62,67 @@ EDGES = {
     S.LANDING: {S.DONE},
     S.DONE: set(),
 }
-# states in which the control loop streams setpoints
-STREAMING = {S.CONNECTING, S.ARMING, S.TAKEOFF, S.PRIMING, S.ENTER_OFFBOARD, S.MISSION, S.FAILSAFE_LEVEL}
+# states in which the control loop may stream setpoints (what it streams: control_loop.POLICIES)
+STREAMING = {S.CONNECTING, S.ARMING, S.TAKEOFF, S.PRIMING, S.WAITING, S.ENTER_OFFBOARD, S.MISSION,
+             S.FAILSAFE_LEVEL, S.HANDING_BACK}
+# states in which flightctl has (or is taking) the vehicle: the failsafe monitors run
+MONITORED = {S.ENTER_OFFBOARD, S.MISSION}
+
+
+def build_monitors(opt, leash) -> dict[State, list]:
+    """The failsafe monitors of each monitored state (shared objects: their timers carry over)."""
+    stale = failsafes.StaleTelemetry(opt.stale_s, opt.stale_wall, opt.clock != "wall")
+    lost = failsafes.PositionLost(opt.rtk_loss_limit_s, opt.velocity_loss_limit_s)
+    leashed = failsafes.LeashBroken(leash)
+    # with PX4's own velocity loop flying, our attitude output and tilt limit say nothing about the vehicle
+    law = [] if opt.velocity_command else [failsafes.TiltSaturated(opt.tilt_saturated_s),
+                                           failsafes.EstimateDiverging(opt.divergence_mps, opt.divergence_s),
+                                           failsafes.VehicleSaturated()]
+    return {S.ENTER_OFFBOARD: [stale, lost, leashed],
+            S.MISSION: [stale, failsafes.ModeTaken(), lost, leashed, *law]}
+
+
+class SetpointCount:
+    """How many setpoints the control loop sent (the supervisor primes on it; the loop counts)."""
+
+    def __init__(self):
+        self.sent = 0
+        self.dropped_stale = 0
 
 
 class Supervisor:
     """``setup``: the connection phase (streams, hover thrust, clock check), run after the first
-    HEARTBEAT; ``now()``: mission time; ``wall()``: the monotonic clock."""
+    HEARTBEAT; ``now()``: mission time; ``wall()``: the monotonic clock; ``leash``: the envelope's
+    leash; ``sent``: the loop's :class:`SetpointCount`."""
 
-    def __init__(self, opt, tm, offboard: Offboard, targets, stop: asyncio.Event, now: Callable[[], float],
-                 wall: Callable[[], float], say: Callable[[str], None], setup, setpoints_sent: Callable[[], int]):
+    def __init__(self, opt, tm, offboard: Offboard, targets, setup, leash, sent: SetpointCount,
+                 now: Callable[[], float], wall: Callable[[], float], say: Callable[[str], None]):
         self.opt = opt
         self.tm = tm
         self.offboard = offboard
         self.targets = targets
-        self.stop = stop
+        self.setup = setup
+        self.leash = leash
+        self.sent = sent
         self.now = now
         self.wall = wall
         self.say = say
-        self.setup = setup
-        self.setpoints_sent = setpoints_sent
         self.state = S.CONNECTING
         self.exit: Exit | None = None
-        self.halt = asyncio.Event()  # set by a signal or an early end: every wait of the flight gives up
+        self.stop = asyncio.Event()  # a signal: stop the flight the safe way
+        self.halt = asyncio.Event()  # a signal or an early end: every wait of the flight gives up
         self.transitions: list[tuple[float, State, State]] = []
+        self.monitors = build_monitors(opt, leash)
+        self.pilot = PilotEngagement()
+        self.engaged = False  # flightctl asked for (auto) or was given (pilot) OFFBOARD: it must hand back
+        self.took_off = False  # flightctl armed or launched the vehicle (auto --takeoff): a stop lands it
+        self.waiting_stream = False  # WAITING: stream at all (not while another program's OFFBOARD flies it)
+        self.waiting_idle = True  # WAITING: the vehicle is disarmed or landed (stream the idle setpoint)
+        self.engage_point_ne_m: tuple[float, float] | None = None
+        self.stale_events = 0
+        self.hand_back_streams = False  # HANDING_BACK: still stream level (the vehicle is still in OFFBOARD)
         self._failsafe_since_wall_s: float | None = None
+        self._handing_back_since_wall_s: float | None = None
 
     # -- the only writers of the state -------------------------------------------------------
     def _enter(self, state: State) -> None:
@@ -82,6 +133,11 @@ class Supervisor:
         self.say(f"{self.state.value} -> {state.value}")
         self.transitions.append((self.now(), self.state, state))
         self.state = state
+        if state is S.FAILSAFE_LEVEL:
+            self._failsafe_since_wall_s = self.wall()  # wall time: the vehicle's clock is what went silent
+        elif state is S.HANDING_BACK:
+            self._handing_back_since_wall_s = self.wall()
+            self.hand_back_streams = self.engaged and self.offboard.mode() == "OFFBOARD"
 
     def _advance(self, state: State) -> None:
         """The flight's next step, unless it already ended (a command or a task ended it meanwhile)."""
@@ -89,8 +145,13 @@ class Supervisor:
             raise CommandRefused(self.exit.reason)
         self._enter(state)
 
+    def _take_control(self, position_ne_m: tuple[float, float]) -> None:
+        """From here on flightctl flies: the mission's clock and the leash start where the vehicle is."""
+        self.engage_point_ne_m = position_ne_m
+        self.targets.start(self.now(), position_ne_m)
+
     def on_signal(self) -> None:
-        """SIGINT/SIGTERM: hold, then land, from wherever the flight is."""
+        """SIGINT/SIGTERM: hand back (and, in auto, land), from wherever the flight is."""
         self.stop.set()
         self.halt.set()
 
@@ -102,38 +163,98 @@ class Supervisor:
         if self.state in (S.HANDING_BACK, S.LANDING, S.DONE):
             return
         if exit_.status.action == "level" and self.state is S.MISSION:
-            self._failsafe_since_wall_s = self.wall()  # wall time: the vehicle's clock is what went silent
             self._enter(S.FAILSAFE_LEVEL)
-        else:
+        elif self.engaged or self.took_off:
             self._enter(S.HANDING_BACK)
+        # before flightctl took anything: finish() ends the flight without touching the vehicle
 
     @property
     def streaming(self) -> bool:
         return self.state in STREAMING
 
+    # -- once per tick: the one place that decides -----------------------------------------
+    def review(self, now_s: float, obs: failsafes.Observation) -> None:
+        """The tick's decisions, on its one observation at its one ``now``."""
+        state = self.state
+        if state in MONITORED:
+            ended = failsafes.check(self.monitors[state], now_s, obs)
+            if ended is not None:
+                self.stale_events += int(ended.status.action == "level")  # stale or lost: both level first
+                self.end(ended)
+        if self.state is S.WAITING:
+            self._review_waiting(obs)
+        elif self.state is S.MISSION:
+            ended = self.targets.finished(now_s)
+            if ended is not None:
+                self.end(ended)
+        elif self.state is S.FAILSAFE_LEVEL:
+            if self.wall() - self._failsafe_since_wall_s >= self.opt.failsafe_level_s:
+                self._enter(S.HANDING_BACK)
+        if self.state is S.HANDING_BACK:
+            # never leave the last setpoint in force: level until the heartbeat shows another mode
+            in_offboard = self.offboard.mode() == "OFFBOARD"
+            patience = self.wall() - self._handing_back_since_wall_s < self.opt.handback_stream_s
+            self.hand_back_streams = self.hand_back_streams and in_offboard and patience
+
+    def _review_waiting(self, obs: failsafes.Observation) -> None:
+        hb = self.tm.heartbeat
+        readiness = vehicle_readiness(self.tm.armed, self.tm.airborne if self.tm.landed_state_known else None)
+        decision = self.pilot.update(hb.mode if hb is not None else "", readiness)
+        self.waiting_stream, self.waiting_idle = decision.stream, decision.idle
+        if decision.note:
+            self.say(decision.note)
+        if decision.engage and self.exit is None:
+            p = self.tm.position
+            self.engaged = True
+            self._take_control((p.x_m, p.y_m))
+            self._enter(S.MISSION)
+            self.say(f"OFFBOARD (the pilot's): flying {self.targets.describe()}")
+
     # -- the flight ---------------------------------------------------------------------------
     async def fly(self) -> None:
         try:
             await self._connect()
-            if self.opt.takeoff_alt_m is not None:
-                await self._arm_and_take_off()
-            await self._enter_offboard()
-            await self._fly_targets()
+            if self.opt.engage == "pilot":
+                self._advance(S.WAITING)
+                await self._until(lambda: self.state is not S.WAITING or self.exit is not None)
+            else:
+                self._check_auto()
+                if self.opt.takeoff_alt_m is not None:
+                    await self._arm_and_take_off()
+                await self._enter_offboard()
+            await self._until(lambda: self.state not in (S.MISSION, S.FAILSAFE_LEVEL))
         except CommandRefused as exc:  # (when the flight already ended, the first reason stays)
             self.end(Exit(ExitStatus.STOPPED_BY_SIGNAL) if self.stop.is_set() else Exit(ExitStatus.NOT_FLOWN, str(exc)))
         await self.finish()
+
+    async def _until(self, done: Callable[[], bool]) -> None:
+        """Wait while the ticks decide (:meth:`review`); a signal ends the flight even if no tick comes."""
+        while not done():
+            if self.stop.is_set():
+                self.end(Exit(ExitStatus.STOPPED_BY_SIGNAL))
+            await asyncio.sleep(0.005)
 
     async def _connect(self) -> None:
         await self.offboard.wait_for(lambda: self.tm.heartbeat is not None, self.opt.connect_timeout_s,
                                      self.setup.no_vehicle_text, self.halt)
         hb = self.tm.heartbeat
-        self.say(f"vehicle {hb.system_id}: autopilot {hb.autopilot}, type {hb.vehicle_type}, mode {hb.mode}")
+        self.say(f"vehicle {hb.system_id}: autopilot {hb.autopilot}, type {hb.vehicle_type}, mode {hb.mode}, "
+                 f"{'armed' if hb.armed else 'disarmed'}")
         await self.setup.connected(self.offboard, self.halt)
+
+    def _check_auto(self) -> None:
+        """``--engage auto`` takes OFFBOARD only with a take-off or on an armed, airborne vehicle."""
+        tm = self.tm
+        readiness = vehicle_readiness(tm.armed, tm.airborne if tm.landed_state_known else None)
+        refusal = auto_refusal(readiness, self.opt.takeoff_alt_m is not None, tm.heartbeat.mode)
+        if refusal is not None:
+            raise CommandRefused(refusal)
 
     async def _arm_and_take_off(self) -> None:
         self._advance(S.ARMING)
         alt = self.opt.takeoff_alt_m
         self.offboard.send(codec.param_set(self.offboard.target(), "MIS_TAKEOFF_ALT", alt))
+        self.took_off = True
         await self.offboard.arm(self.opt.arm_timeout_s)
         self._advance(S.TAKEOFF)
         await self.offboard.take_off()
@@ -153,7 +274,7 @@ class Supervisor:
         self._advance(S.PRIMING)
         # PX4 refuses OFFBOARD unless setpoints already stream; stream for prime_s first
         t0 = self.now()
-        await self.offboard.wait_for(lambda: self.setpoints_sent() > 0 and self.now() - t0 >= self.opt.prime_s, 30.0,
+        await self.offboard.wait_for(lambda: self.sent.sent > 0 and self.now() - t0 >= self.opt.prime_s, 30.0,
                                      "setpoints to stream", self.halt)
         # like a pilot, take over a settled hover: the autopilot's hold may still be braking
         # after take-off (or fighting a gust); give it up to settle_timeout_s
@@ -165,39 +286,46 @@ class Supervisor:
             if settled_since is not None and self.now() - settled_since >= 1.0:
                 break
             await asyncio.sleep(0.01)
+        p = self.tm.position
+        problem = self.leash.altitude_problem(-p.z_m)
+        if problem is not None:
+            raise CommandRefused(f"not taking OFFBOARD: {problem}")
+        self.engaged = True  # from the request on: whatever the answer, a hand-back follows
+        self.engage_point_ne_m = (p.x_m, p.y_m)
         self._advance(S.ENTER_OFFBOARD)
         if not await self.offboard.set_mode("OFFBOARD", self.opt.offboard_timeout_s, trust_ack=True):
             reason = self.tm.statustext[-1] if self.tm.statustext else "no reason given"
             raise CommandRefused(f"the vehicle did not enter OFFBOARD ({reason})")
         p = self.tm.position
-        self.targets.start(self.now(), (p.x_m, p.y_m))
+        self._take_control((p.x_m, p.y_m))
         self._advance(S.MISSION)
         self.say(f"OFFBOARD: flying {self.targets.describe()}")
 
-    async def _fly_targets(self) -> None:
-        while self.state is S.MISSION:
-            ended = Exit(ExitStatus.STOPPED_BY_SIGNAL) if self.stop.is_set() else self.targets.finished(self.now())
-            if ended is not None:
-                self.end(ended)
-            await asyncio.sleep(0.005)
-        while self.state is S.FAILSAFE_LEVEL:
-            if self.wall() - self._failsafe_since_wall_s >= self.opt.failsafe_level_s:
-                self._enter(S.HANDING_BACK)
-            await asyncio.sleep(0.005)
+    def _lands(self, action: str) -> bool:
+        """Whether the hand-back lands: in auto as asked (and on a signal); a pilot's flight only on a
+        land command, never on a signal or a mission's end (the pilot lands it)."""
+        if self.opt.engage == "pilot":
+            return action == "land-now" and not self.stop.is_set()
+        return action == "land-now" or (action == "land" and self.opt.land_at_end) or self.stop.is_set()
 
     async def finish(self) -> None:
-        """Hand control back: hold, then land if asked; never fight a pilot who took over."""
+        """Hand control back: hold, then land if asked; never fight a pilot who took over, and
+        never touch a vehicle flightctl did not take."""
         if self.state is S.DONE:
             return
         if self.exit is None:
             self.end(Exit(ExitStatus.STOPPED_BY_SIGNAL if self.stop.is_set() else ExitStatus.NOT_FLOWN))
+        if not (self.engaged or self.took_off):
+            self._enter(S.DONE)
+            return
         self._enter(S.HANDING_BACK)
         action = self.exit.status.action
         armed = self.tm.heartbeat is not None and self.tm.heartbeat.armed
         if action != "release" and armed:
             if self.offboard.mode() in ("OFFBOARD", ""):
-                await self.offboard.set_mode("AUTO.LOITER", 3.0)
-            if action == "land-now" or (action == "land" and self.opt.land_at_end) or self.stop.is_set():
+                # the heartbeat, not the acknowledgement, says when the level stream may stop
+                await self.offboard.set_mode("AUTO.LOITER", max(3.0, self.opt.handback_stream_s))
+            if self._lands(action):
                 self._enter(S.LANDING)
                 if await self.offboard.set_mode("AUTO.LAND", 3.0):
                     await self._wait_landed()

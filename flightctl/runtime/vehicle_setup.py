@@ -1,5 +1,6 @@
-"""Once the vehicle answers: ask for the streams the loop needs, read its hover thrust, check its
-clock, and build the flight control for it."""
+"""Once the vehicle answers: ask for the streams the loop needs (remembered, to be put back at
+exit), read its hover thrust and offboard-loss timeout, check its clock, and wait for its landed
+state (engagement needs it)."""
 
 from __future__ import annotations
 
@@ -10,12 +11,7 @@ from flightctl.mavlink import codec
 from flightctl.mavlink.codec import MAV
 from flightctl.mavlink.offboard import CommandRefused, Offboard
 from flightctl.runtime.flight_control import FlightControl, VerticalGains
-
-# streams PX4's onboard link sends that the runtime never reads (trimmed at connect)
-UNUSED_STREAMS = (MAV.MAVLINK_MSG_ID_HIGHRES_IMU, MAV.MAVLINK_MSG_ID_ODOMETRY, MAV.MAVLINK_MSG_ID_ATTITUDE_QUATERNION,
-                  MAV.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, MAV.MAVLINK_MSG_ID_ALTITUDE, MAV.MAVLINK_MSG_ID_DISTANCE_SENSOR,
-                  MAV.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW, MAV.MAVLINK_MSG_ID_VFR_HUD,
-                  MAV.MAVLINK_MSG_ID_POSITION_TARGET_GLOBAL_INT)
+from flightctl.runtime.streams import UNUSED_STREAMS, StreamRates
 
 # The vertical loop's defaults are soft because RTK velocity arrives ~0.2 s late (VerticalGains).
 # A gains file whose velocity has (almost) no lag, like PX4's EKF estimate (t_d_s ~ 0), gets PX4's
@@ -23,16 +19,30 @@ UNUSED_STREAMS = (MAV.MAVLINK_MSG_ID_HIGHRES_IMU, MAV.MAVLINK_MSG_ID_ODOMETRY, M
 # the altitude wander 0.35-0.58 m over 5 m/s steps, these hold it at ~0.42 m (3 of 3 flights).
 UNLAGGED_VELOCITY_S = 0.05
 UNLAGGED_VERTICAL = VerticalGains(kp_z=1.0, kp_vz=4.0, ki_vz=2.0)
+LANDED_STATE_WAIT_S = 2.0  # EXTENDED_SYS_STATE comes at 5 Hz on PX4's onboard link
+DEFAULT_OFFBOARD_LOSS_S = 1.0  # PX4's COM_OF_LOSS_T default, until the vehicle says otherwise
+
+
+def vertical_gains(opt, design) -> VerticalGains:
+    return opt.vertical or (UNLAGGED_VERTICAL if design.gains.model.t_d_s < UNLAGGED_VELOCITY_S else VerticalGains())
+
+
+def flight_control(opt, design) -> FlightControl:
+    """The vehicle's flight control, before the vehicle is heard (its hover thrust comes at connect)."""
+    return FlightControl(design, opt.controller, opt.limits, vertical=vertical_gains(opt, design),
+                         hover_thrust=opt.hover_thrust or 0.5)
 
 
 class VehicleSetup:
-    def __init__(self, opt, design, tm, link, on_flight_control: Callable[[FlightControl], None],
+    def __init__(self, opt, design, tm, link, offboard: Offboard, streams: StreamRates, fc: FlightControl,
                  wall: Callable[[], float], say: Callable[[str], None]):
         self.opt = opt
         self.design = design
         self.tm = tm
         self.link = link
-        self.on_flight_control = on_flight_control
+        self.offboard = offboard
+        self.streams = streams
+        self.fc = fc
         self.wall = wall
         self.say = say
 
@@ -41,19 +51,24 @@ class VehicleSetup:
         error = f" (last link error: {self.link.counters.last_error})" if self.link.counters.last_error else ""
         return f"a HEARTBEAT from {which} on {self.link.endpoint}{error}"
 
+    @property
+    def offboard_loss_s(self) -> float:
+        """PX4's COM_OF_LOSS_T: how long the vehicle flies the last setpoint after flightctl stops."""
+        return float(self.tm.params.get("COM_OF_LOSS_T", DEFAULT_OFFBOARD_LOSS_S))
+
     async def connected(self, offboard: Offboard, stop: asyncio.Event) -> None:
-        target, send = offboard.target(), offboard.send
-        # ask for the streams at the loop rate: PX4 sends LOCAL_POSITION_NED at ~30 Hz on the onboard link
+        target = offboard.target()
+        # the streams at the loop rate: PX4 sends LOCAL_POSITION_NED at ~30 Hz on the onboard link;
+        # ATTITUDE_TARGET (what the autopilot holds: the bumpless setpoint, its hover thrust) at 10 Hz
         rate = 1.0 / self.design.dt_s
         for msg_id, hz in ((MAV.MAVLINK_MSG_ID_LOCAL_POSITION_NED, rate), (MAV.MAVLINK_MSG_ID_ATTITUDE, rate),
                            (MAV.MAVLINK_MSG_ID_ATTITUDE_TARGET, 10.0)):
-            send(codec.message_interval(target, msg_id, hz))
-        if self.opt.trim_streams:
-            # PX4's onboard link sends ~420 messages/s, of which we read ~115: at PX4_SIM_SPEED_FACTOR 5
-            # parsing the rest costs more CPU than the controller
+            self.streams.ask(msg_id, hz)
+        if self.opt.trims_streams:
             for msg_id in UNUSED_STREAMS:
-                send(codec.message_interval(target, msg_id, 0.0))
-        send(codec.param_request_read(target, "MPC_THR_HOVER"))
+                self.streams.ask(msg_id, 0.0)
+        for name in ("MPC_THR_HOVER", "COM_OF_LOSS_T"):
+            offboard.send(codec.param_request_read(target, name))
         await offboard.wait_for(lambda: self.tm.attitude is not None and self.tm.position is not None,
                                 self.opt.connect_timeout_s, "attitude and local position (a valid estimate)", stop)
         wall0, vehicle0 = self.wall(), self.tm.vehicle_time_s
@@ -64,9 +79,10 @@ class VehicleSetup:
             # fraction of the loop rate on the vehicle, and its timeouts would not be ours
             raise CommandRefused(f"the vehicle's clock runs {speed:.1f}x faster than wall time (a sped-up SITL): "
                                  "use --clock vehicle")
+        t_end = self.wall() + LANDED_STATE_WAIT_S
+        while not self.tm.landed_state_known and self.wall() < t_end and not stop.is_set():
+            await asyncio.sleep(0.02)
         hover = self.opt.hover_thrust or float(self.tm.params.get("MPC_THR_HOVER", 0.5))
-        vertical = self.opt.vertical or (UNLAGGED_VERTICAL if self.design.gains.model.t_d_s < UNLAGGED_VELOCITY_S
-                                         else VerticalGains())
-        self.on_flight_control(FlightControl(self.design, self.opt.controller, self.opt.limits, vertical=vertical,
-                                             hover_thrust=hover))
-        self.say(f"hover thrust {hover:.3f}, controller {self.opt.controller}")
+        self.fc.set_hover_thrust(hover)
+        self.say(f"hover thrust {hover:.3f}, controller {self.opt.controller}, offboard loss after "
+                 f"{self.offboard_loss_s:g} s (COM_OF_LOSS_T)")

@@ -74,12 +74,15 @@ def check_vehicle_id(vehicle_id: str) -> str:
 
 
 class MqttService:
-    """``status``: the retained online message; ``snapshot()``: one telemetry message;
+    """``status``: the retained online message (a dict, or a callable read at each connect, so the
+    status a reconnect publishes is current); ``snapshot()``: one telemetry message;
     ``handle_command(payload)``: the ack of a command (checked and applied by the caller)."""
 
-    def __init__(self, url: MqttUrl, vehicle_id: str, status: dict, snapshot: Callable[[], dict],
+    def __init__(self, url: MqttUrl, vehicle_id: str, status: dict | Callable[[], dict], snapshot: Callable[[], dict],
                  handle_command: Callable[[bytes], dict], telemetry_hz: float = 10.0, tls_ca: str | None = None,
                  queue_size: int = 50, say: Callable[[str], None] = lambda text: None):
+        if tls_ca is not None and not url.tls:  # a CA for a plain connection would only look secure
+            raise MqttUrlError(f"a TLS CA needs an mqtts:// URL (got {url})")
         self.url = url
         self.vehicle_id = vehicle_id
         self.status = status
@@ -114,8 +117,9 @@ class MqttService:
                 async with self._client() as client:
                     self.stats["connected"], backoff = True, 0.5
                     self.say(f"MQTT connected to {self.url} as {self.vehicle_id}")
-                    await client.publish(topic(self.vehicle_id, "status"), json.dumps(
-                        {**self.status, "online": True, "t_unix_s": time.time()}), qos=1, retain=True)
+                    await client.publish(topic(self.vehicle_id, "status"), dumps(
+                        {**self.status_doc(), "online": True, "t_unix_s": time.time()}, indent=None), qos=1,
+                        retain=True)
                     await client.subscribe(topic(self.vehicle_id, "cmd"), qos=0)
                     await self._serve(client)
                     return
@@ -149,6 +153,10 @@ class MqttService:
 
     async def close(self) -> None:
         self._closing.set()
+
+    def status_doc(self) -> dict:
+        """The status as published at the next connect (before ``online`` and ``t_unix_s``)."""
+        return dict(self.status() if callable(self.status) else self.status)
 
     # -- in and out ----------------------------------------------------------------------------
     async def _commands(self, client: aiomqtt.Client) -> None:

@@ -4,12 +4,14 @@ tests/unit/test_commands.py has its own hypothesis tests; these run under the fu
 (hundreds in CI, 10,000 in the bench) with nastier input: bytes across the size limit, invalid
 UTF-8 and lone surrogates, NaN/Infinity/1e999, integers past a double and past Python's digit
 limit, duplicate fields, nesting far past the depth limit, damaged valid commands, inline
-missions with hostile segments; with a key, correctly authenticated hostile inner commands,
-tampered MACs, wrong keys, stale times and replays.
+missions with hostile segments; from anywhere around the leash; with a key, correctly
+authenticated hostile inner commands, tampered MACs, wrong keys, stale times, replays and
+commands signed for another vehicle (or for none).
 
 Invariants: ``check`` answers every payload with a Command or a one-line Refusal (never the
 ``internal`` category, which would be a bug in the checker), the ack is strict JSON, the
-stats add up, and whatever is accepted is inside the envelope (speeds, hold time, missions).
+stats add up, and whatever is accepted is inside the envelope (speeds, steady tilt, hold time,
+missions, the leash from where the vehicle is) and, with a key, was signed for this vehicle.
 """
 
 from __future__ import annotations
@@ -23,6 +25,7 @@ from hypothesis import event, given
 from hypothesis import strategies as st
 
 from flightctl.gains import load_gains
+from flightctl.leash import mission_reach_m, velocity_reach_m
 from flightctl.service.commands import (
     CATEGORIES,
     HOLD_RANGE_S,
@@ -39,6 +42,7 @@ from .conftest import REPO, fuzz_settings, fuzz_target
 from .toml_docs import damaged_text
 
 KEY = bytes(range(40, 80))
+VEHICLE = "veh1"
 NOW_UNIX_S = 1_765_790_000.0
 ENVELOPE = Envelope.from_gains(load_gains(REPO / "gains" / "hexa960.toml"), max_tilt_rad=0.35)
 
@@ -103,7 +107,7 @@ def payload(draw, signed: bool) -> bytes:
                                 if signed else ["json", "json", "json", "bytes", "big"]))
     if kind == "authentic":  # a well-formed command, correctly signed, fresh: the checker's happy path
         inner = dict(draw(st.sampled_from(GOOD)), ts=NOW_UNIX_S + draw(st.floats(-20.0, 20.0)),
-                     nonce=draw(st.text("0123456789abcdef", min_size=8, max_size=64)))
+                     nonce=draw(st.text("0123456789abcdef", min_size=8, max_size=64)), vehicle_id=VEHICLE)
         text = _text(inner)
         mac = hmac.new(KEY, text.encode("utf-8"), hashlib.sha256).hexdigest()
         return _text({"signed": text, "hmac": mac}).encode("utf-8")
@@ -131,6 +135,9 @@ def signed_wrapper(draw, inner_text: str) -> str:
                                             math.nan, 10**400]) | st.floats(NOW_UNIX_S - 40, NOW_UNIX_S + 40))
         inner["nonce"] = draw(st.sampled_from(["n" * 8, "fuzznonce", "short", "x" * 65, 7, None])
                               | st.text(min_size=8, max_size=64))
+        vehicle = draw(st.sampled_from([VEHICLE, VEHICLE, VEHICLE, "veh2", "", "VEH1", 1, None, "absent"]))
+        if vehicle != "absent":
+            inner["vehicle_id"] = vehicle
         inner_text = _text(inner)
     key = draw(st.sampled_from([KEY, KEY, KEY, bytes(32), KEY[::-1]]))
     mac = hmac.new(key, inner_text.encode("utf-8", "surrogatepass"), hashlib.sha256).hexdigest()
@@ -151,8 +158,10 @@ def signed_wrapper(draw, inner_text: str) -> str:
     return _text(wrapper)
 
 
+OFFSETS = st.none() | st.tuples(st.floats(-250.0, 250.0), st.floats(-250.0, 250.0)) | st.sampled_from(
+    [(0.0, 0.0), (199.0, 0.0), (0.0, -200.0), (math.nan, 0.0), (math.inf, 0.0)])
 VIEWS = st.builds(FlightView, st.sampled_from(["mission", "mission", "priming", "done", "landing", ""]), st.booleans(),
-                  st.sampled_from(["rmismc", "pid"]))
+                  st.sampled_from(["rmismc", "pid"]), OFFSETS)
 
 
 def _check_answers(checker: CommandChecker, payloads: list[bytes], view: FlightView, mono: list[float]) -> list:
@@ -172,15 +181,23 @@ def _check_answers(checker: CommandChecker, payloads: list[bytes], view: FlightV
             assert result.id is None or isinstance(result.id, (str, int))
             continue
         event(f"commands: Command {result.command}")
+        leash_m, start = ENVELOPE.leash.max_distance_m, view.start_ne_m
         if result.command == "velocity":
+            speed = math.hypot(result.vn_mps, result.ve_mps)
             assert math.isfinite(result.vn_mps) and math.isfinite(result.ve_mps)
-            assert math.hypot(result.vn_mps, result.ve_mps) <= ENVELOPE.max_speed_mps
+            assert speed <= ENVELOPE.max_speed_mps
+            assert ENVELOPE.steady_tilt_rad(speed) <= ENVELOPE.max_tilt_rad
             assert HOLD_RANGE_S[0] <= result.hold_s <= HOLD_RANGE_S[1]
+            assert velocity_reach_m(start, result.vn_mps, result.ve_mps, result.hold_s,
+                                    ENVELOPE.max_tilt_rad) <= leash_m
         if result.command == "mission":
             assert result.mission is not None and result.mission.segments
             for seg in result.mission.segments:
-                assert math.hypot(*seg.velocity_ned_mps) <= ENVELOPE.max_speed_mps
-                assert abs(seg.amplitude_mps) <= ENVELOPE.max_speed_mps
+                for speed in (math.hypot(*seg.velocity_ned_mps), abs(seg.amplitude_mps),
+                              seg.max_speed_mps if seg.kind == "position" else 0.0):
+                    assert speed <= ENVELOPE.max_speed_mps
+                    assert ENVELOPE.steady_tilt_rad(speed) <= ENVELOPE.max_tilt_rad
+            assert mission_reach_m(result.mission, ENVELOPE.max_tilt_rad, start_ne_m=start) <= leash_m
     s = checker.stats
     assert s["received"] == s["accepted"] + s["refused"] == len(payloads)
     assert sum(s[c] for c in CATEGORIES) == s["refused"]
@@ -200,10 +217,12 @@ def test_command_checker_answers_every_payload(payloads, view, mono):
        mono=st.lists(st.floats(0.0, 1e6), min_size=1, max_size=3), replay=st.booleans())
 @fuzz_target("commands_signed")
 def test_signed_command_checker_answers_every_payload(payloads, view, mono, replay):
-    checker = CommandChecker(ENVELOPE, key=KEY, max_nonces=3)
+    checker = CommandChecker(ENVELOPE, key=KEY, max_nonces=3, vehicle_id=VEHICLE)
     if replay:  # the same bytes again: a replay must be refused, never accepted twice
         payloads = payloads + payloads[:1]
     results = _check_answers(checker, payloads, view, mono)
     # an authenticated payload is accepted at most once, however often it arrives
     accepted = [p for p, r in zip(payloads, results) if isinstance(r, Command)]
     assert len(accepted) == len(set(accepted)), "a replayed command was accepted"
+    for p in accepted:  # and only ever one signed for this vehicle
+        assert json.loads(json.loads(p)["signed"])["vehicle_id"] == VEHICLE

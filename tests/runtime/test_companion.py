@@ -108,11 +108,12 @@ def test_unsigned_frames_are_ignored_by_a_signing_vehicle_and_by_a_signing_fligh
     _, keyfile = _key(tmp_path)
     hold = tmp_path / "hold.toml"
     hold.write_text('name = "ground"\n[[segment]]\nkind = "hold"\nduration_s = 2\n')
-    # flightctl unsigned, the vehicle signing: its commands never take effect
+    # flightctl unsigned, the vehicle signing: its commands never take effect (arming is never answered)
     signing_sitl = sitl_factory(gcs=False, extra_args=["--signing-key", keyfile])
-    f = fly(signing_sitl, tmp_path / "unsigned", "--mission", str(hold))
+    f = fly(signing_sitl, tmp_path / "unsigned", "--mission", str(hold), "--takeoff", "3", "--arm-timeout", "2")
     assert f.wait(120) == ExitCode.NOT_FLOWN, f.stderr[-2000:]
-    assert "did not enter OFFBOARD" in f.summary["exit_reason"]
+    # never acknowledged: the newest word from the vehicle is its count of unsigned frames dropped
+    assert "arming refused for 2 s: rx drop unsig=" in f.summary["exit_reason"]
     signing_sitl.__exit__(None, None, None)
     signing_sitl._drain.join(5)
     summary_line = next(line for line in signing_sitl.output_lines if line.startswith("SITL stopped"))
@@ -171,3 +172,35 @@ def test_a_crash_in_the_control_loop_hands_back_to_hold(sitl_factory, tmp_path, 
     assert "Traceback" in log and "injected fault" in log
     rows = read_record(tmp_path / "run" / "flight.csv")
     assert "mission" in {r["state"] for r in rows} and rows[-1]["state"] == "done"  # the record is whole
+
+
+def test_exceptions_in_a_message_consumer_go_to_error_log_and_past_a_few_end_the_flight(sitl_factory, tmp_path,
+                                                                                        monkeypatch):
+    """In process: the GPS_RAW_INT consumer raises once the vehicle is up; each traceback is in
+    error.log (never a silent bad-frame count), and the sixth ends the flight the safe way (exit 5)."""
+    from flightctl.gains import load_gains
+    from flightctl.mavlink import telemetry
+    from flightctl.mission import constant_velocity
+    from flightctl.runs import fly
+    from flightctl.runtime.options import FlyOptions
+
+    sitl = sitl_factory()
+    real = telemetry.TelemetryReader._gps
+
+    def failing_gps(self, value, arrival_s):
+        if self.tm.position is not None and self.tm.position.z_m < -2.5:
+            raise KeyError("injected consumer bug")
+        return real(self, value, arrival_s)
+
+    monkeypatch.setitem(telemetry._HANDLERS, codec.GpsVelocity, failing_gps)
+    opts = FlyOptions(url=sitl.pymavlink_url, clock="lockstep", takeoff_alt_m=3.0, record_dir=tmp_path / "run")
+    with gcs_for(sitl) as gcs:
+        summary = fly(opts, load_gains(SITL_GAINS), constant_velocity(2.0, 0.0, 20.0))
+        gcs.wait_until(lambda g: g.mode in ("AUTO.LOITER", "AUTO.LAND") and g.armed, 10, "the autopilot's hold")
+    assert summary["exit_code"] == ExitCode.INTERNAL_ERROR, summary["exit_reason"]
+    assert "6 exceptions in message consumers" in summary["exit_reason"] and "GPS_RAW_INT" in summary["exit_reason"]
+    assert summary["link"]["consumer_errors"] >= 6 and summary["link"]["rx_bad"] == 0
+    log = (tmp_path / "run" / "error.log").read_text()
+    assert log.count("consumer of GPS_RAW_INT") == summary["link"]["consumer_errors"]
+    assert "Traceback" in log and "injected consumer bug" in log
+    assert read_record(tmp_path / "run" / "flight.csv")[-1]["state"] == "done"

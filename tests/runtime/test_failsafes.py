@@ -61,8 +61,12 @@ def test_telemetry_cut_levels_then_hands_back_to_hold(sitl_factory, fly, tmp_pat
     assert all(b <= a and a - b <= step + 1e-9 for a, b in zip(tilts, tilts[1:])), tilts[:5]
     reach = math.ceil(tilts[0] / step - 1e-9)
     assert all(r["roll_sp_rad"] == 0.0 and r["pitch_sp_rad"] == 0.0 for r in level[reach:]), tilts[:5]
-    after = rows[rows.index(level[-1]) + 1:]
-    assert all(r["sent"] == 0.0 for r in after)  # nothing sent once handed back
+    # the hand-back holds: level until the heartbeat shows the vehicle out of OFFBOARD (here, with the
+    # link cut, never: for handback_stream_s), then nothing more
+    handing_back = [r for r in rows if r["state"] == "handing-back" and r["sent"] == 1.0]
+    assert handing_back and all(r["roll_sp_rad"] == 0.0 and r["pitch_sp_rad"] == 0.0 for r in handing_back)
+    after = rows[rows.index(handing_back[-1]) + 1:]
+    assert all(r["sent"] == 0.0 for r in after)
 
 
 def test_gcs_mode_change_stops_commanding_at_once(sitl_factory, fly, tmp_path):
@@ -132,14 +136,14 @@ def test_corrupt_and_hostile_packets_do_not_disturb_the_flight(sitl_factory, fly
 def test_tilt_saturated_too_long_hands_back_to_hold(sitl_factory, fly, tmp_path):
     """A target the tilt limit cannot reach: saturated for > 3 s -> hold, not a runaway."""
     sitl = sitl_factory()
-    f = fly(sitl, tmp_path / "run", "--takeoff", "5", "--velocity", "15,0", "--duration", "30", "--max-tilt", "0.15")
+    f = fly(sitl, tmp_path / "run", "--takeoff", "5", "--velocity", "15,0", "--duration", "7", "--max-tilt", "0.15")
     code = f.wait(120)
     assert code == 1, f.stdout + f.stderr[-2000:]
     assert "tilt saturated for more than 3 s" in f.summary["exit_reason"]
     rows = _record_ok(tmp_path / "run" / "flight.csv")
     mission = [r for r in rows if r["state"] == "mission" and r["sent"] == 1.0]
     assert mission and max(abs(r["pitch_sp_rad"]) for r in mission) <= 0.15 + 1e-9
-    assert mission[-1]["t_s"] - mission[0]["t_s"] < 10.0  # handed back long before the 30 s mission ended
+    assert mission[-1]["t_s"] - mission[0]["t_s"] < 6.0  # handed back before the 7 s mission ended
 
 
 def test_kill_9_mid_flight_the_vehicle_fails_safe_and_the_record_reads_to_its_last_flush(sitl_factory, fly, tmp_path):

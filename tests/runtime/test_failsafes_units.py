@@ -10,6 +10,7 @@ from dataclasses import replace
 import pytest
 
 from flightctl.exits import ExitCode, ExitStatus
+from flightctl.leash import Leash
 from flightctl.mavlink import codec
 from flightctl.mavlink.offboard import Offboard
 from flightctl.mavlink.telemetry import Telemetry
@@ -20,7 +21,8 @@ from flightctl.runtime.flight_control import FlightControl
 from flightctl.runtime.options import FlyOptions
 from flightctl.runtime.pacing import Tick
 from flightctl.runtime.record import FlightRecord
-from flightctl.runtime.supervisor import State, Supervisor
+from flightctl.runtime.pacing import PacerStats
+from flightctl.runtime.supervisor import SetpointCount, State, Supervisor
 from flightctl.runtime.targets import MissionTargets
 
 FRESH = failsafes.Observation(attitude_age_wall_s=0.01, attitude_age_vehicle_s=0.02, mode="OFFBOARD",
@@ -124,24 +126,30 @@ class SteppedClock:
 class Flight:
     """A supervisor in MISSION, its control loop, a vehicle that is only a Telemetry filled by hand."""
 
-    def __init__(self, paper_design, tmp_path, **opts):
+    def __init__(self, paper_design, tmp_path, state: State = State.MISSION, **opts):
         self.clock = SteppedClock()
         self.opt = FlyOptions(url="udpin://127.0.0.1:14540", record_dir=tmp_path, **opts)
         self.tm = Telemetry(system_id=1, component_id=1)
         self.sent: list = []
         self.targets = MissionTargets(constant_velocity(2.0, 0.0, 60.0))
         self.offboard = Offboard(self.sent.append, self.tm, lambda: 1, self.clock)
-        self.sup = Supervisor(self.opt, self.tm, self.offboard, self.targets, asyncio.Event(), self.clock, self.clock,
-                              lambda text: None, None, lambda: len(self.sent))
+        self.count = SetpointCount()
+        self.sup = Supervisor(self.opt, self.tm, self.offboard, self.targets, None, Leash.from_gains(paper_design.gains),
+                              self.count, self.clock, self.clock, lambda text: None)
         self.record = FlightRecord(tmp_path / "flight.csv")
-        self.loop = ControlLoop(self.opt, self.tm, self.sup, self.targets, self._send, self.offboard.mode, lambda: 1,
-                                self.record, self.clock, self.clock)
-        self.loop.fc = FlightControl(paper_design)
-        self.mode = "OFFBOARD"
+        self.fc = FlightControl(paper_design, limits=self.opt.limits)
+        self.loop = ControlLoop(self.opt, self.tm, self.sup, self.targets, self.fc, self._send, self.offboard.mode,
+                                lambda: 1, self.record, self.clock, self.clock, PacerStats(), self.count)
+        self.mode = "OFFBOARD" if state is State.MISSION else "POSCTL"
+        self.armed, self.landed_state = True, codec.MAV.MAV_LANDED_STATE_IN_AIR
         self.hear()
-        for state in (State.PRIMING, State.ENTER_OFFBOARD, State.MISSION):
+        if state is State.MISSION:
+            for s in (State.PRIMING, State.ENTER_OFFBOARD, State.MISSION):
+                self.sup._enter(s)
+            self.sup.engaged = True
+            self.sup._take_control((0.0, 0.0))
+        else:
             self.sup._enter(state)
-        self.targets.start(self.clock(), (0.0, 0.0))
 
     def _send(self, msg) -> bool:
         self.sent.append(msg)
@@ -151,8 +159,9 @@ class Flight:
         """The vehicle speaks now (its clock in step with ours)."""
         t, tm = self.clock(), self.tm
         tm.vehicle_time_s = t
-        tm.heartbeat = codec.Heartbeat(1, 12, 13, True, self.mode)
+        tm.heartbeat = codec.Heartbeat(1, 12, 13, self.armed, self.mode)
         tm.heartbeat_wall_s = t
+        tm.landed_state = self.landed_state
         if attitude:
             tm.attitude, tm.attitude_wall_s = codec.Attitude(t, 0.0, 0.0, 0.0), t
         if position:
@@ -179,7 +188,7 @@ def test_lost_position_without_gps_levels_then_the_supervisor_hands_back(paper_d
         if f.sup.state is State.FAILSAFE_LEVEL:
             break
     assert f.sup.state is State.FAILSAFE_LEVEL and 0.98 <= k * 0.02 <= 1.1  # the 1 s velocity-loss limit
-    assert f.sup.exit.status is ExitStatus.POSITION_LOST and f.loop.stats["stale_events"] == 1
+    assert f.sup.exit.status is ExitStatus.POSITION_LOST and f.sup.stale_events == 1
     assert f.loop.velocity.source == "none"
     (msg,) = out
     roll, pitch = codec.euler_from_quaternion(msg.q)[:2]
@@ -189,9 +198,14 @@ def test_lost_position_without_gps_levels_then_the_supervisor_hands_back(paper_d
         (msg,) = f.step(attitude=True, position=False)
     assert codec.euler_from_quaternion(msg.q)[:2] == pytest.approx((0.0, 0.0), abs=1e-6)
     f.clock.t += f.opt.failsafe_level_s  # the supervisor's level phase ends on the wall clock
-    asyncio.run(f.sup._fly_targets())
+    (msg,) = f.step(attitude=True, position=True)
     assert f.sup.state is State.HANDING_BACK
-    assert f.step(attitude=True, position=True) == []  # nothing sent once handed back
+    # the hand-back holds: level until the heartbeat shows the vehicle out of OFFBOARD ...
+    assert codec.euler_from_quaternion(msg.q)[:2] == pytest.approx((0.0, 0.0), abs=1e-6)
+    assert all(len(f.step(attitude=True, position=True)) == 1 for _ in range(20))
+    f.mode = "AUTO.LOITER"
+    assert f.step(attitude=True, position=True) == []  # ... then nothing
+    assert all(f.step(attitude=True, position=True) == [] for _ in range(5))
 
 
 def test_an_rtk_dropout_is_bridged_on_gps_until_the_rtk_limit(paper_design, tmp_path):
@@ -224,8 +238,7 @@ def test_unreachable_target_saturates_the_tilt_and_hands_back(paper_design, tmp_
     from flightctl.runtime.flight_control import Limits
 
     f = Flight(paper_design, tmp_path, limits=Limits(max_tilt_rad=0.05))
-    f.loop.fc = FlightControl(paper_design, limits=Limits(max_tilt_rad=0.05))
-    f.targets = f.loop.targets = MissionTargets(constant_velocity(15.0, 0.0, 60.0))
+    f.targets = f.loop.targets = f.sup.targets = MissionTargets(constant_velocity(15.0, 0.0, 60.0))
     f.targets.start(f.clock(), (0.0, 0.0))
     n = 0
     while f.sup.state is State.MISSION and n < 1000:

@@ -15,8 +15,9 @@ from .stream_relay import StreamRelay
 
 pytestmark = pytest.mark.sitl
 
-# a 2 s mission on the ground: OFFBOARD entered, setpoints streamed, handed back (no take-off)
+# a 2 s hover after a 2 m take-off: armed, OFFBOARD entered, setpoints streamed, handed back to Hold (no landing)
 MISSION = 'name = "link-check"\n[[segment]]\nkind = "hold"\nduration_s = 2\n'
+AIRBORNE = ("--takeoff", "2", "--no-land")
 
 
 def _free_tcp_port() -> int:
@@ -32,7 +33,7 @@ def _free_tcp_port() -> int:
 def _fly_over(sitl, fly, tmp_path, url, *args):
     mission = tmp_path / "mission.toml"
     mission.write_text(MISSION)
-    f = fly(sitl, tmp_path / "run", "--mission", str(mission), *args, url=url)
+    f = fly(sitl, tmp_path / "run", "--mission", str(mission), *AIRBORNE, *args, url=url)
     code = f.wait(90)
     assert code == 0, f.stderr[-3000:]
     assert f.summary["exit_reason"] == "mission complete"
@@ -150,7 +151,8 @@ def test_two_flights_leave_two_run_folders(sitl_factory, tmp_path):
     for _ in range(2):
         sitl = sitl_factory(gcs=False)
         r = subprocess.run([sys.executable, "-m", "flightctl", "fly", "--connect", sitl.pymavlink_url, "--gains",
-                            "sitl_hexa960", "--clock", "lockstep", "--mission", str(mission), "--no-live", "--json"],
+                            "sitl_hexa960", "--clock", "lockstep", "--mission", str(mission), *AIRBORNE, "--no-live",
+                            "--json"],
                            cwd=tmp_path, capture_output=True, text=True, timeout=120)
         assert r.returncode == 0, r.stderr[-2000:]
     folders = sorted((tmp_path / "runs").iterdir())

@@ -232,10 +232,14 @@ def test_missing_velocity_samples_are_predicted_across(paper_design):
 
 
 def test_record_columns_and_flush(tmp_path):
+    import time
+
     rec = FlightRecord(tmp_path / "f.csv", flush_interval_s=0.5)
     rec.write({"t_s": 0.0, "roll_rad": 0.1, "not_a_column": 5}, now_s=0.0)
-    # flushed already (first row): readable by another process before close
-    rows = list(csv.DictReader(open(tmp_path / "f.csv")))
+    # the first row wakes the writer thread: readable by another process before close
+    deadline = time.monotonic() + 10
+    while not (rows := list(csv.DictReader(open(tmp_path / "f.csv")))) and time.monotonic() < deadline:
+        time.sleep(0.01)
     assert rows[0]["roll_rad"] == "0.1" and list(rows[0]) == list(COLUMNS)
     rec.write({"t_s": 0.1}, now_s=0.1)
     rec.close()

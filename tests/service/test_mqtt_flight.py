@@ -62,6 +62,7 @@ def test_telemetry_status_velocity_command_decay_and_land(sitl_factory, fly, tmp
     sitl, f = _start(sitl_factory, fly, tmp_path, broker)
     status = probe.wait_for("flightctl/veh1/status", lambda d: d.get("online"), 30, "online status")
     assert status["controller"] == "rmismc" and status["gains"] == "sitl_hexa960" and status["version"]
+    assert status["commands"] == "unauthenticated"  # no --command-key: the fleet can see it
     _mission_reached(probe, "veh1")
     # 10 +- 1 Hz of telemetry, each with what a fleet dashboard needs
     t0 = time.monotonic()
@@ -203,12 +204,19 @@ def test_authenticated_commands(sitl_factory, fly, tmp_path, broker, probe_facto
     probe = probe_factory("ops")
     probe.wait_connected()
     sitl, f = _start(sitl_factory, fly, tmp_path, broker, "veh1", "--command-key", str(tmp_path / "cmd.key"))
+    status = probe.wait_for("flightctl/veh1/status", lambda d: d.get("online"), 30, "online status")
+    assert status["commands"] == "authenticated", status
     _mission_reached(probe, "veh1")
     t0 = time.monotonic()
     probe.publish("flightctl/veh1/cmd", {"id": 1, "command": "hold"})  # unsigned: its id is not trusted either
     unsigned = probe.wait_for("flightctl/veh1/ack", lambda a: True, 5, "the unsigned command's ack", t0)
     assert unsigned["id"] is None and not unsigned["ok"] and "not authenticated" in unsigned["reason"], unsigned
-    signed = sign_command({"id": 2, "command": "hold"}, key, time.time())
+    other = sign_command({"id": 6, "command": "hold"}, key, time.time(), vehicle_id="veh2")  # right key, not for us
+    t0 = time.monotonic()
+    probe.publish("flightctl/veh1/cmd", other)
+    not_ours = probe.wait_for("flightctl/veh1/ack", lambda a: a["id"] == 6, 5, "another vehicle's ack", t0)
+    assert not not_ours["ok"] and '"veh2"' in not_ours["reason"] and '"veh1"' in not_ours["reason"], not_ours
+    signed = sign_command({"id": 2, "command": "hold"}, key, time.time(), vehicle_id="veh1")
     t0 = time.monotonic()
     probe.publish("flightctl/veh1/cmd", signed)
     assert probe.wait_for("flightctl/veh1/ack", lambda a: a["id"] == 2, 5, "signed ack", t0)["ok"]
@@ -216,15 +224,15 @@ def test_authenticated_commands(sitl_factory, fly, tmp_path, broker, probe_facto
     probe.publish("flightctl/veh1/cmd", signed)  # the same bytes again: a replay
     replay = probe.wait_for("flightctl/veh1/ack", lambda a: a["id"] == 2, 5, "replay ack", t0)
     assert not replay["ok"] and "replay" in replay["reason"].lower()
-    stale = sign_command({"id": 3, "command": "hold"}, key, time.time() - 60)
+    stale = sign_command({"id": 3, "command": "hold"}, key, time.time() - 60, vehicle_id="veh1")
     t0 = time.monotonic()
     probe.publish("flightctl/veh1/cmd", stale)
     assert not probe.wait_for("flightctl/veh1/ack", lambda a: a["id"] == 3, 5, "stale ack", t0)["ok"]
-    wrong = sign_command({"id": 4, "command": "hold"}, os.urandom(32), time.time())
+    wrong = sign_command({"id": 4, "command": "hold"}, os.urandom(32), time.time(), vehicle_id="veh1")
     t0 = time.monotonic()
     probe.publish("flightctl/veh1/cmd", wrong)
     probe.wait_for("flightctl/veh1/ack", lambda a: a["ok"] is False, 5, "wrong-key ack", t0)
-    done = sign_command({"id": 5, "command": "abort"}, key, time.time())
+    done = sign_command({"id": 5, "command": "abort"}, key, time.time(), vehicle_id="veh1")
     t0 = time.monotonic()
     probe.publish("flightctl/veh1/cmd", done)
     assert probe.wait_for("flightctl/veh1/ack", lambda a: a["id"] == 5, 5, "abort ack", t0)["ok"]

@@ -3,21 +3,29 @@ reason that names what was wrong; rate limit, HMAC, replay; never an exception, 
 
 from __future__ import annotations
 
+import asyncio
 import hashlib
 import hmac
+import inspect
 import json
 import math
+import time
 
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from flightctl import __version__
 from flightctl.builtin_missions import NAMES
 from flightctl.control.base import CONTROLLERS
 from flightctl.gains import load_gains
+from flightctl.jsonio import dumps
+from flightctl.leash import Leash, stopping_distance_m, velocity_reach_m
 from flightctl.mission import Mission
+from flightctl.runtime.port import FlightSnapshot
 from flightctl.service.commands import (
     CATEGORIES,
+    DEFAULT_LEASH,
     Command,
     CommandChecker,
     CommandKeyError,
@@ -28,8 +36,11 @@ from flightctl.service.commands import (
     load_command_key,
     sign_command,
 )
+from flightctl.service.live import CommandHandler, LiveService
+from flightctl.service.mqtt import MqttService, MqttUrlError, parse_mqtt_url
 
 KEY = bytes(range(32))
+VEHICLE = "veh1"
 NOW_UNIX_S = 1765790000.0
 DRAG_TILT_RAD_PER_MPS = 0.05  # test envelope: tilt grows linearly with speed
 ENVELOPE = Envelope(max_speed_mps=6.25, max_tilt_rad=0.25, steady_tilt_rad=lambda v: DRAG_TILT_RAD_PER_MPS * v)
@@ -47,7 +58,7 @@ def checker():
 
 @pytest.fixture
 def signed_checker():
-    return CommandChecker(ENVELOPE, key=KEY)
+    return CommandChecker(ENVELOPE, key=KEY, vehicle_id=VEHICLE)
 
 
 def raw(doc) -> bytes:
@@ -355,8 +366,8 @@ def test_without_key_even_schema_failures_take_tokens(checker, flight):
 # ---------------------------------------------------------------- HMAC
 
 
-def signed(doc, key=KEY, ts=NOW_UNIX_S, nonce=None) -> bytes:
-    return sign_command(doc, key, ts, nonce)
+def signed(doc, key=KEY, ts=NOW_UNIX_S, nonce=None, vehicle_id=VEHICLE) -> bytes:
+    return sign_command(doc, key, ts, nonce, vehicle_id=vehicle_id)
 
 
 def rewrap(signed_text: str, key=KEY) -> bytes:
@@ -367,7 +378,8 @@ def rewrap(signed_text: str, key=KEY) -> bytes:
 def test_sign_command_shape():
     payload = json.loads(signed({"id": 7, "command": "hold"}, nonce="5f1c5f1c"))
     assert set(payload) == {"signed", "hmac"} and len(payload["hmac"]) == 64
-    assert json.loads(payload["signed"]) == {"id": 7, "command": "hold", "ts": NOW_UNIX_S, "nonce": "5f1c5f1c"}
+    assert json.loads(payload["signed"]) == {"id": 7, "command": "hold", "ts": NOW_UNIX_S, "nonce": "5f1c5f1c",
+                                             "vehicle_id": VEHICLE}
     other = json.loads(signed({"id": 7, "command": "hold"}))
     assert 8 <= len(json.loads(other["signed"])["nonce"]) <= 64
     assert json.loads(signed({"id": 7, "command": "hold"}))["signed"] != other["signed"]  # fresh nonce each time
@@ -471,7 +483,7 @@ def test_unauthenticated_flood_does_not_use_up_tokens(signed_checker, flight):
 
 
 def test_nonce_store_is_bounded_and_refuses_when_full(flight):
-    c = CommandChecker(ENVELOPE, key=KEY, max_nonces=50, rate_per_s=1000.0, burst=1000)
+    c = CommandChecker(ENVELOPE, key=KEY, max_nonces=50, rate_per_s=1000.0, burst=1000, vehicle_id=VEHICLE)
     payloads = [signed({"id": i, "command": "hold"}) for i in range(50)]
     for p in payloads:
         assert isinstance(check(c, p, flight), Command)
@@ -488,7 +500,7 @@ def test_nonce_store_is_bounded_and_refuses_when_full(flight):
 
 
 def test_replay_of_a_nonce_while_full_is_still_a_replay(flight):
-    c = CommandChecker(ENVELOPE, key=KEY, max_nonces=3)
+    c = CommandChecker(ENVELOPE, key=KEY, max_nonces=3, vehicle_id=VEHICLE)
     payloads = [signed({"id": i, "command": "hold"}) for i in range(3)]
     for p in payloads:
         assert isinstance(check(c, p, flight), Command)
@@ -521,7 +533,7 @@ def test_load_command_key(tmp_path):
 
 def test_checker_refuses_a_short_key():
     with pytest.raises(ValueError, match="at least 32"):
-        CommandChecker(ENVELOPE, key=b"short")
+        CommandChecker(ENVELOPE, key=b"short", vehicle_id=VEHICLE)
 
 
 def test_stats_have_every_category(checker):
@@ -546,7 +558,7 @@ COMMANDISH = st.fixed_dictionaries(
     {"id": SCALARS, "command": st.sampled_from(["velocity", "hold", "land", "mission", "abort", "controller"])},
     optional={k: JSONISH for k in ["vn_mps", "ve_mps", "hold_s", "name", "mission", "controller", "x"]})
 VIEWS = st.builds(FlightView, st.sampled_from(["mission", "priming", "done", "landing"]), st.booleans(),
-                  st.just("rmismc"))
+                  st.just("rmismc"), st.none() | st.tuples(st.floats(-300, 300), st.floats(-300, 300)))
 
 
 def _assert_answer(result):
@@ -563,7 +575,7 @@ FUZZ = settings(max_examples=300, deadline=None, suppress_health_check=[HealthCh
 @FUZZ
 @given(payload=st.binary(max_size=300), view=VIEWS)
 def test_arbitrary_bytes_never_raise(payload, view):
-    for c in (CommandChecker(ENVELOPE), CommandChecker(ENVELOPE, key=KEY)):
+    for c in (CommandChecker(ENVELOPE), CommandChecker(ENVELOPE, key=KEY, vehicle_id=VEHICLE)):
         _assert_answer(c.check(payload, NOW_UNIX_S, 0.0, view))
 
 
@@ -577,13 +589,353 @@ def test_arbitrary_json_never_raises(value, view):
     assert c.stats["internal"] == 0
     if isinstance(result, Command):
         assert math.hypot(result.vn_mps, result.ve_mps) <= ENVELOPE.max_speed_mps
+        if result.command == "velocity":
+            assert velocity_reach_m(view.start_ne_m, result.vn_mps, result.ve_mps, result.hold_s,
+                                    ENVELOPE.max_tilt_rad) <= ENVELOPE.leash.max_distance_m
 
 
 @FUZZ
-@given(value=COMMANDISH | JSONISH, view=VIEWS, skew_s=st.floats(-40, 40))
-def test_arbitrary_signed_json_never_raises(value, view, skew_s):
-    c = CommandChecker(ENVELOPE, key=KEY)
-    inner = dict(value, ts=NOW_UNIX_S + skew_s, nonce="fuzznonce") if isinstance(value, dict) else value
+@given(value=COMMANDISH | JSONISH, view=VIEWS, skew_s=st.floats(-40, 40),
+       vehicle=st.sampled_from([VEHICLE, VEHICLE, "veh2", 1, None]))
+def test_arbitrary_signed_json_never_raises(value, view, skew_s, vehicle):
+    c = CommandChecker(ENVELOPE, key=KEY, vehicle_id=VEHICLE)
+    inner = (dict(value, ts=NOW_UNIX_S + skew_s, nonce="fuzznonce", vehicle_id=vehicle) if isinstance(value, dict)
+             else value)
     result = c.check(rewrap(json.dumps(inner)), NOW_UNIX_S, 0.0, view)
     _assert_answer(result)
     assert c.stats["internal"] == 0
+
+
+# ---------------------------------------------------------------- signed commands name the vehicle
+
+
+def test_signed_command_for_another_vehicle_refused_and_costs_no_nonce(signed_checker, flight):
+    payload = signed({"id": 7, "command": "hold"}, nonce="sharednonce", vehicle_id="veh2")
+    r = refused(check(signed_checker, payload, flight), "vehicle_id", '"veh2"', '"veh1"')
+    assert r.id == 7 and r.command == "hold"  # the MAC held: the sender may match the ack
+    assert signed_checker.stats["auth"] == 1 and len(signed_checker._nonces) == 0
+    # the same nonce for this vehicle still goes through: the refused one was never remembered
+    ok = check(signed_checker, signed({"id": 8, "command": "hold"}, nonce="sharednonce"), flight)
+    assert ok == Command(id=8, command="hold")
+
+
+def test_signed_command_without_vehicle_id_refused(signed_checker, flight):
+    inner = {"id": 1, "command": "hold", "ts": NOW_UNIX_S, "nonce": "abcdefgh"}
+    r = refused(check(signed_checker, rewrap(json.dumps(inner)), flight), "vehicle_id is missing", '"veh1"')
+    assert r.id == 1 and signed_checker.stats["auth"] == 1
+
+
+@pytest.mark.parametrize("vehicle", [1, None, ["veh1"], "VEH1", "veh1 ", 'veh1"\n\u2028x'])
+def test_signed_vehicle_id_must_be_exactly_this_one(signed_checker, flight, vehicle):
+    inner = {"id": 1, "command": "hold", "ts": NOW_UNIX_S, "nonce": "abcdefgh", "vehicle_id": vehicle}
+    r = refused(check(signed_checker, rewrap(json.dumps(inner)), flight), "is not this vehicle's", '"veh1"')
+    assert json.dumps(vehicle, ensure_ascii=True) in r.reason  # escaped: a hostile id cannot break the line
+    assert r.reason.isprintable()
+
+
+def test_signed_command_for_this_vehicle_accepted_without_the_signed_fields(signed_checker, flight):
+    r = check(signed_checker, signed({"id": 2, "command": "velocity", "vn_mps": 1.0, "ve_mps": 0.0}), flight)
+    assert r == Command(id=2, command="velocity", vn_mps=1.0, ve_mps=0.0)
+
+
+def test_a_key_needs_the_vehicle_id():
+    with pytest.raises(ValueError, match="vehicle_id"):
+        CommandChecker(ENVELOPE, key=KEY)
+    with pytest.raises(ValueError, match="vehicle_id"):
+        CommandChecker(ENVELOPE, key=KEY, vehicle_id="")
+    with pytest.raises(TypeError):
+        sign_command({"id": 1, "command": "hold"}, KEY, NOW_UNIX_S)  # a signed command always names its vehicle
+
+
+def test_plain_command_may_name_this_vehicle_and_not_another(flight):
+    c = CommandChecker(ENVELOPE, vehicle_id=VEHICLE)
+    assert check(c, {"id": 1, "command": "hold", "vehicle_id": VEHICLE}, flight) == Command(id=1, command="hold")
+    assert check(c, {"id": 2, "command": "hold"}, flight) == Command(id=2, command="hold")
+    r = refused(check(c, {"id": 3, "command": "hold", "vehicle_id": "veh2"}, flight), '"veh2"', '"veh1"')
+    assert r.id == 3 and c.stats["schema"] == 1
+    # a checker that knows no vehicle cannot vouch for one
+    anonymous = CommandChecker(ENVELOPE)
+    refused(check(anonymous, {"id": 4, "command": "hold", "vehicle_id": VEHICLE}, flight), "cannot be checked")
+
+
+# ---------------------------------------------------------------- every mission segment gets the tilt check
+
+
+@pytest.mark.parametrize("segment, field", [
+    ({"kind": "velocity", "duration_s": 2, "velocity_ned_mps": [3.3, 4.4]}, "velocity_ned_mps"),
+    ({"kind": "sine", "duration_s": 4, "axis": "north", "amplitude_mps": 5.5, "period_s": 4.0}, "amplitude_mps"),
+    ({"kind": "position", "duration_s": 4, "position_ned_m": [5, 0], "max_speed_mps": 5.5}, "max_speed_mps"),
+])
+def test_mission_segment_needing_too_much_tilt_refused(checker, flight, segment, field):
+    # ENVELOPE: 0.05 rad per m/s, tilt limit 0.25 rad: 5.5 m/s is under max_speed_mps 6.25 but needs 0.275 rad
+    mission = {"name": "tilty", "segment": [{"kind": "hold", "duration_s": 1}, segment]}
+    r = refused(check(checker, {"id": 5, "command": "mission", "mission": mission}, flight),
+                '"tilty"', f"segment 2 {field}", "5.5 m/s", "steady tilt of 0.275 rad", "tilt limit 0.25 rad")
+    assert r.id == 5 and checker.stats["envelope"] == 1
+
+
+def test_mission_segment_at_the_tilt_limit_accepted(checker, flight):
+    mission = {"name": "edge", "segment": [{"kind": "velocity", "duration_s": 2, "velocity_ned_mps": [3.0, 4.0]},
+                                           {"kind": "sine", "duration_s": 4, "amplitude_mps": 5.0, "period_s": 4.0}]}
+    assert isinstance(check(checker, {"id": 6, "command": "mission", "mission": mission}, flight), Command)
+
+
+def test_builtin_mission_refused_when_the_tilt_limit_is_tight(flight):
+    tight = CommandChecker(Envelope(max_speed_mps=10.0, max_tilt_rad=0.2, steady_tilt_rad=lambda v: 0.05 * v))
+    refused(check(tight, {"id": 1, "command": "mission", "name": "steps"}, flight),
+            '"steps"', "segment 1", "steady tilt of 0.25 rad", "tilt limit 0.2 rad")
+
+
+# ---------------------------------------------------------------- the leash
+
+
+LEASH = Leash(max_distance_m=100.0, altitude_band_m=(1.0, 120.0))
+LEASHED = Envelope(max_speed_mps=6.25, max_tilt_rad=0.25, steady_tilt_rad=lambda v: 0.0, leash=LEASH)
+STOP_AT_5_MPS_M = stopping_distance_m(5.0, 0.25)  # ~5 m: braking at the tilt limit
+
+
+def at(offset_ne_m):
+    return FlightView("mission", True, "rmismc", offset_ne_m)
+
+
+def velocity(vn_mps, ve_mps=0.0, hold_s=10.0, ident=1):
+    return {"id": ident, "command": "velocity", "vn_mps": vn_mps, "ve_mps": ve_mps, "hold_s": hold_s}
+
+
+def test_velocity_beyond_the_leash_refused_inside_accepted():
+    c = CommandChecker(LEASHED)
+    # 5 m/s for 10 s is 50 m, plus ~5 m to stop: inside 100 m from the engage point, not from 60 m out
+    assert isinstance(check(c, velocity(5.0), at((0.0, 0.0))), Command)
+    assert isinstance(check(c, velocity(5.0), at(None)), Command)  # before the take-over: from the engage point
+    r = refused(check(c, velocity(5.0, ident=2), at((60.0, 0.0))), "velocity", "from 60 m out",
+                f"{60 + 50 + STOP_AT_5_MPS_M:.4g} m from where flightctl took control", "max_distance_m 100")
+    assert r.id == 2 and c.stats["envelope"] == 1
+
+
+def test_near_the_leash_edge_outward_refused_inward_accepted():
+    c = CommandChecker(LEASHED)
+    edge = at((0.0, -90.0))  # 90 m west of the engage point
+    assert isinstance(check(c, velocity(0.0, -1.0, hold_s=4.0), edge), Command)  # 4 m farther west: 94.1 m
+    refused(check(c, velocity(0.0, -1.0, hold_s=10.0), edge), "max_distance_m 100")  # 10 m farther: 100.1 m
+    assert isinstance(check(c, velocity(1.0, 0.0, hold_s=10.0), edge), Command)  # 10 m sideways: 90.6 m out
+    refused(check(c, velocity(5.0, 0.0, hold_s=10.0), edge), "max_distance_m 100")  # 50 m sideways: 103 m out
+    assert isinstance(check(c, velocity(0.0, 2.0, hold_s=10.0), edge), Command)  # back east
+    assert isinstance(check(c, velocity(0.0, 0.0), edge), Command)  # a zero velocity: stay
+    # beyond the leash already (wind): nothing but hold, land, abort is let through
+    out = at((0.0, -101.0))
+    refused(check(c, velocity(0.0, 2.0), out), "max_distance_m 100")
+    assert check(c, {"id": 3, "command": "hold"}, out) == Command(id=3, command="hold")
+
+
+def test_velocity_from_a_non_finite_offset_refused():
+    c = CommandChecker(LEASHED)
+    refused(check(c, velocity(1.0), at((math.nan, 0.0))), "max_distance_m 100")
+
+
+def test_mission_beyond_the_leash_refused_inside_accepted():
+    c = CommandChecker(LEASHED)
+    out_and_back = {"name": "dash", "segment": [
+        {"kind": "velocity", "duration_s": 8, "velocity_ned_mps": [5.0, 0.0]},  # 40 m north
+        {"kind": "velocity", "duration_s": 8, "velocity_ned_mps": [-5.0, 0.0]}]}
+    assert isinstance(check(c, {"id": 1, "command": "mission", "mission": out_and_back}, at(None)), Command)
+    assert isinstance(check(c, {"id": 1, "command": "mission", "mission": out_and_back}, at((-50.0, 0.0))), Command)
+    r = refused(check(c, {"id": 2, "command": "mission", "mission": out_and_back}, at((60.0, 0.0))),
+                'mission "dash"', "from 60 m out", f"{100 + STOP_AT_5_MPS_M:.4g} m", "max_distance_m 100")
+    assert r.id == 2
+    far = {"name": "far", "segment": [{"kind": "velocity", "duration_s": 30, "velocity_ned_mps": [0.0, 4.0]}]}
+    refused(check(c, {"id": 3, "command": "mission", "mission": far}, at(None)), 'mission "far"', "max_distance_m 100")
+    goto = {"name": "goto", "segment": [{"kind": "position", "duration_s": 60, "position_ned_m": [0.0, 120.0]}]}
+    refused(check(c, {"id": 4, "command": "mission", "mission": goto}, at(None)), 'mission "goto"')
+    assert c.stats["envelope"] == 3
+
+
+def test_the_leash_check_follows_speed_and_tilt():
+    c = CommandChecker(Envelope(6.25, 0.25, lambda v: 0.05 * v, leash=LEASH))
+    refused(check(c, velocity(9.0), at((99.0, 0.0))), "max_speed_mps")
+    refused(check(c, velocity(5.5), at((99.0, 0.0))), "tilt limit")
+
+
+def test_envelope_from_gains_carries_its_leash_and_a_hand_built_one_the_default():
+    gains = load_gains("sitl_hexa960")
+    env = Envelope.from_gains(gains, max_tilt_rad=0.5)
+    assert env.leash == Leash.from_gains(gains)
+    assert env.leash.max_distance_m == gains.envelope.max_distance_m
+    assert ENVELOPE.leash == DEFAULT_LEASH and DEFAULT_LEASH.max_distance_m == 200.0  # the gains files' default
+    # the shipped missions start inside the shipped leash
+    flying = at(None)
+    c = CommandChecker(env)
+    for name in NAMES:
+        assert isinstance(check(c, {"id": 1, "command": "mission", "name": name}, flying), Command), name
+
+
+def test_flight_view_stays_positional_with_the_offset_last():
+    v = FlightView("mission", False, "pid")
+    assert (v.state, v.hovering, v.controller, v.offset_ne_m) == ("mission", False, "pid", None)
+    assert v.start_ne_m == (0.0, 0.0)
+    assert FlightView("mission", False, "pid", (3.0, -4.0)).start_ne_m == (3.0, -4.0)
+
+
+# ---------------------------------------------------------------- the split modules
+
+
+def test_split_modules_and_the_re_exports_are_the_same_objects():
+    from flightctl.service import auth, commands, policy, refusal, schema, strict_json
+
+    assert commands.Command is schema.Command and commands.parse_command is schema.parse_command
+    assert commands.Envelope is policy.Envelope and commands.FlightView is policy.FlightView
+    assert commands.sign_command is auth.sign_command and commands.load_command_key is auth.load_command_key
+    assert commands.CommandKeyError is auth.CommandKeyError
+    assert commands.Refusal is refusal.Refusal and commands.strict_json_object is strict_json.strict_json_object
+    assert commands.check_envelope is policy.check_envelope and commands.check_state is policy.check_state
+    for module in (auth, commands, policy, refusal, schema, strict_json):
+        lines = len(inspect.getsource(module).splitlines())
+        assert lines < 300, (module.__name__, lines)
+    with pytest.raises(strict_json._Refused, match="NaN"):
+        strict_json.strict_json_object('{"a": NaN}')
+
+
+# ---------------------------------------------------------------- the service over a FlightPort
+
+
+def snapshot(**overrides):
+    values = dict(t_s=12.5, state="mission", mode="OFFBOARD", armed=True, engage="auto", controller="rmismc",
+                  vn_mps=0.1, ve_mps=-0.1, z_m=-5.0, target_vn_mps=0.0, target_ve_mps=0.0, tilt_rad=0.02,
+                  hovering=True, offset_ne_m=(1.0, 2.0), loop_ticks=500, loop_overruns=1, lateness_p99_ms=0.3)
+    values.update(overrides)
+    return FlightSnapshot(**values)
+
+
+class FakePort:
+    """A FlightPort for tests: a settable snapshot, and every request recorded."""
+
+    def __init__(self, snap=None):
+        self.snap = snap or snapshot()
+        self.requests: list = []
+        self.said: list[str] = []
+
+    def snapshot(self):
+        return self.snap
+
+    def request_controller(self, name):
+        self.requests.append(("controller", name))
+
+    def apply_command(self, cmd):
+        self.requests.append(("command", cmd))
+
+    def say(self, text):
+        self.said.append(text)
+
+
+def live_service(port, key=None, url="mqtt://veh1:pw@127.0.0.1:1883"):
+    checker = CommandChecker(LEASHED, key=key, vehicle_id=VEHICLE)
+    return LiveService(port, parse_mqtt_url(url), VEHICLE, checker, "sitl_hexa960")
+
+
+def test_handler_sends_a_switch_to_request_controller_and_the_rest_to_apply_command():
+    port = FakePort()
+    handler = CommandHandler(port, CommandChecker(LEASHED, vehicle_id=VEHICLE))
+    assert handler(raw({"id": 1, "command": "controller", "controller": "pid"}))["ok"]
+    assert handler(raw(velocity(1.0, hold_s=2.0, ident=2)))["ok"]
+    assert handler(raw({"id": 3, "command": "abort"}))["ok"]
+    assert port.requests == [("controller", "pid"),
+                             ("command", Command(id=2, command="velocity", vn_mps=1.0, hold_s=2.0)),
+                             ("command", Command(id=3, command="abort"))]
+    port.snap = snapshot(state="priming")  # before the take-over only abort reaches the flight
+    a = handler(raw({"id": 4, "command": "hold"}))
+    assert not a["ok"] and "priming" in a["reason"] and len(port.requests) == 3
+    assert handler(raw({"id": 5, "command": "abort"}))["ok"] and port.requests[-1] == ("command", Command(5, "abort"))
+
+
+def test_handler_checks_against_the_snapshot_hovering_and_offset():
+    port = FakePort(snapshot(hovering=False, offset_ne_m=(0.0, 95.0)))
+    handler = CommandHandler(port, CommandChecker(LEASHED, vehicle_id=VEHICLE))
+    assert "hovering" in handler(raw({"id": 1, "command": "controller", "controller": "pid"}))["reason"]
+    assert "max_distance_m 100" in handler(raw(velocity(0.0, 1.0, ident=2)))["reason"]  # outward from 95 m east
+    assert handler(raw(velocity(0.0, -1.0, ident=3)))["ok"]  # back toward the engage point
+    assert handler.view() == FlightView("mission", False, "rmismc", (0.0, 95.0))
+    assert [r[1].id for r in port.requests] == [3]
+
+
+def test_telemetry_from_the_snapshot_keeps_its_keys():
+    port = FakePort(snapshot(vn_mps=None, z_m=math.nan, lateness_p99_ms=None))
+    service = live_service(port)
+    doc = service._snapshot()
+    assert set(doc) == {"vehicle_id", "seq", "t_unix_s", "t_s", "state", "mode", "armed", "controller", "vn_mps",
+                        "ve_mps", "target_vn_mps", "target_ve_mps", "z_m", "tilt_rad", "loop", "mqtt"}
+    assert doc["vehicle_id"] == VEHICLE and doc["seq"] == 1 and doc["t_s"] == 12.5 and doc["mode"] == "OFFBOARD"
+    assert doc["vn_mps"] is None and doc["ve_mps"] == -0.1 and doc["target_vn_mps"] == 0.0
+    assert doc["loop"] == {"ticks": 500, "overruns": 1, "lateness_p99_ms": None}
+    assert set(doc["mqtt"]) == {"telemetry_dropped", "commands", "refused", "reconnects"}
+    assert service._snapshot()["seq"] == 2
+    assert json.loads(dumps(doc, indent=None))["z_m"] is None  # what MQTT publishes: strict JSON, NaN as null
+
+
+def test_status_says_whether_commands_are_authenticated_and_warns_once_without_a_key():
+    plain_port, keyed_port = FakePort(), FakePort(snapshot(controller="pid"))
+    plain, keyed = live_service(plain_port), live_service(keyed_port, key=KEY)
+    assert plain.mqtt.status_doc() == {"vehicle_id": VEHICLE, "version": __version__, "controller": "rmismc",
+                                       "gains": "sitl_hexa960", "commands": "unauthenticated"}
+    assert keyed.mqtt.status_doc()["commands"] == "authenticated" and keyed.mqtt.status_doc()["controller"] == "pid"
+
+    async def no_broker():
+        return None
+
+    async def start(service):
+        service.mqtt.run = no_broker  # only the start of the service: no broker in a unit test
+        await service.run()
+        await service.run()  # a second start does not warn again
+
+    for service in (plain, keyed):
+        asyncio.run(start(service))
+    assert plain_port.said == ["MQTT commands are unauthenticated: anyone who can publish to flightctl/veh1/cmd "
+                               "can command this vehicle (use --command-key)"]
+    assert keyed_port.said == []
+
+
+def test_live_service_refuses_a_checker_for_another_vehicle():
+    with pytest.raises(ValueError, match="veh2"):
+        LiveService(FakePort(), parse_mqtt_url("mqtt://127.0.0.1"), VEHICLE,
+                    CommandChecker(ENVELOPE, vehicle_id="veh2"), "hexa960")
+
+
+def test_mqtt_service_refuses_a_ca_for_a_plain_url():
+    with pytest.raises(MqttUrlError, match="mqtts://"):
+        MqttService(parse_mqtt_url("mqtt://u:secret@127.0.0.1"), VEHICLE, {}, dict, dict, tls_ca="/ca.pem")
+
+
+# ---------------------------------------------------------------- fly --mqtt options
+
+
+def test_mqtt_tls_needs_an_mqtts_url_and_the_error_hides_the_password(tmp_path, capsys):
+    import typer
+
+    from flightctl.commands.fly_cmd import _live_service
+
+    ca = tmp_path / "ca.pem"
+    ca.write_text("not checked here")
+    gains = load_gains("sitl_hexa960")
+    with pytest.raises(typer.Exit) as e:
+        _live_service("mqtt://veh1:s3cret@127.0.0.1:1883", VEHICLE, ca, 10.0, None, gains, None, 0.5)
+    assert e.value.exit_code == 2
+    err = capsys.readouterr().err
+    assert "--mqtt-tls needs an mqtts:// URL (got mqtt://veh1@127.0.0.1:1883)" in err
+    assert "s3cret" not in err and len(err.strip().splitlines()) == 1
+
+
+def test_live_service_factory_takes_a_port(tmp_path):
+    from flightctl.commands.fly_cmd import _live_service
+
+    key_file = tmp_path / "cmd.key"
+    key_file.write_bytes(KEY)
+    gains = load_gains("sitl_hexa960")
+    makers, _targets = _live_service("mqtt://veh1:pw@127.0.0.1:1883", VEHICLE, None, 10.0, key_file, gains, None, 0.5)
+    port = FakePort()
+    service = makers[0](port)
+    assert isinstance(service, LiveService) and service.port is port
+    assert service.checker.vehicle_id == VEHICLE and service.checker.authenticated
+    assert service.checker.envelope.leash == Leash.from_gains(gains)
+    assert service.mqtt.status_doc()["commands"] == "authenticated"
+    assert service.handler(sign_command({"id": 1, "command": "hold"}, KEY, time.time(), vehicle_id=VEHICLE))["ok"]
+    for_veh2 = sign_command({"id": 2, "command": "hold"}, KEY, time.time(), vehicle_id="veh2")
+    assert service.handler(for_veh2)["ok"] is False
+    assert port.requests == [("command", Command(id=1, command="hold"))]
