@@ -295,11 +295,14 @@ class MavlinkLink:
         return self.tx
 
     # -- lifecycle -------------------------------------------------------------------------
-    async def open(self, on_message: MessageCallback | None = None) -> None:
-        """Bind, connect or open the device; ``on_message`` (if given) is the consumer from now on
-        (so a consumer built after the link, e.g. one that also writes to it, is wired here)."""
+    async def open(self, on_message: MessageCallback | None = None, on_error: ErrorCallback | None = None) -> None:
+        """Bind, connect or open the device; ``on_message`` and ``on_error`` (if given) are the
+        consumer from now on (so a consumer built after the link, e.g. one that also writes to it,
+        is wired here, once everything exists)."""
         if on_message is not None:
             self.on_message = on_message
+        if on_error is not None:
+            self.on_error = on_error
         if self.on_message is None:
             raise ValueError("a link needs a consumer for what it receives (on_message)")
         loop = asyncio.get_running_loop()

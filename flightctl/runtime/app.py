@@ -64,8 +64,7 @@ class FlightApp:
         tlog = self.disk.open(opt.record_dir / "flight.tlog") if opt.raw_tlog else None
         # the links get their consumers when opened (run): those are built after them, and write to them
         self.link = MavlinkLink(opt.url, tlog=tlog, clock=clock, system_id=opt.system_id,
-                                component_id=opt.component_id, baud=opt.baud, signing_key=opt.signing_key,
-                                on_error=self._consumer_error)
+                                component_id=opt.component_id, baud=opt.baud, signing_key=opt.signing_key)
         self.offboard = Offboard(self.link.send, self.tm, self._vehicle_system, clock, self.say)
         self.streams = StreamRates(self.offboard)
         self.fc = flight_control(opt, design)
@@ -82,8 +81,7 @@ class FlightApp:
         if opt.gcs_url is not None:
             self.bridge = GcsBridge(self.link.send_raw, lambda: loop.sending)
             self.gcs = MavlinkLink(opt.gcs_url, clock=clock, system_id=opt.system_id, component_id=opt.component_id,
-                                   signing_key=opt.signing_key, link_id=GCS_LINK_ID, reply_to="any",
-                                   on_error=self._consumer_error)
+                                   signing_key=opt.signing_key, link_id=GCS_LINK_ID, reply_to="any")
         self.reader = TelemetryReader(self.tm, self._us, opt.target_system, on_vehicle=self._found_vehicle,
                                       on_attitude=getattr(self.pacer, "on_attitude", None),
                                       on_batch=getattr(self.pacer, "on_batch", None))
@@ -204,9 +202,9 @@ class FlightApp:
                 loop.add_signal_handler(sig, self.supervisor.on_signal)
             except (NotImplementedError, RuntimeError):  # not the main thread (tests)
                 pass
-        await self.link.open(self._from_vehicle)
+        await self.link.open(self._from_vehicle, self._consumer_error)
         if self.gcs is not None:
-            await self.gcs.open(self.bridge.from_gcs)
+            await self.gcs.open(self.bridge.from_gcs, self._consumer_error)
         tasks = [asyncio.create_task(self._guarded("control", self._control()), name="control"),
                  asyncio.create_task(self._guarded("housekeeping", self._housekeeping()), name="housekeeping")]
         services = [asyncio.create_task(self._guarded(type(c).__name__, c.run())) for c in self.companions]

@@ -281,3 +281,19 @@ def test_the_leash_ends_a_mission_carried_out_of_its_band(paper_design, tmp_path
     f.tm.position = codec.LocalPosition(f.clock.t + 0.02, 0.0, 0.0, -0.5, 0.0, 0.0, 0.0)  # 0.5 m: below the band
     f.step(attitude=True, position=False)
     assert f.sup.exit.status is ExitStatus.LEASH and "below the envelope's altitude_band_m" in f.sup.exit.reason
+
+
+@pytest.mark.parametrize("engage,status,land_at_end,signal,lands", [
+    ("auto", ExitStatus.MISSION_COMPLETE, True, False, True),
+    ("auto", ExitStatus.MISSION_COMPLETE, False, False, False),
+    ("auto", ExitStatus.STOPPED_BY_SIGNAL, False, True, True),
+    ("auto", ExitStatus.TILT_SATURATED, True, False, False),
+    ("pilot", ExitStatus.MISSION_COMPLETE, True, False, False),  # the pilot lands it
+    ("pilot", ExitStatus.STOPPED_BY_SIGNAL, True, True, False),  # a service stopped: Hold, the pilot lands
+    ("pilot", ExitStatus.LAND_COMMANDED, True, False, True),  # an operator's explicit land command
+])
+def test_who_lands_after_the_hand_back(paper_design, tmp_path, engage, status, land_at_end, signal, lands):
+    f = Flight(paper_design, tmp_path, engage=engage, land_at_end=land_at_end)
+    if signal:
+        f.sup.on_signal()
+    assert f.sup._lands(status.action) is lands
