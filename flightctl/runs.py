@@ -120,10 +120,15 @@ def fly(options: FlyOptions, gains, targets, console=None, companions=()) -> dic
             raise MissionError(problem)
     app = FlightApp(design(gains), targets, options, console=console)
     app.companions = [make(app.port()) for make in companions]
-    code = asyncio.run(app.run())
-    stats = app.stats
+    asyncio.run(app.run())
+    return flight_summary(app)
+
+
+def flight_summary(app: FlightApp) -> dict:
+    """What one flight of the runtime came to (``run.json``'s core, and ``fly --json``)."""
+    options, stats = app.opt, app.stats
     return {
-        "exit_code": int(code),
+        "exit_code": int(app.exit_code),
         "exit_status": app.exit.status.name,
         "exit_reason": app.exit_reason,
         "out": str(options.record_dir),
@@ -135,9 +140,11 @@ def fly(options: FlyOptions, gains, targets, console=None, companions=()) -> dic
         **{k: stats[k] for k in ("ticks", "sent", "overruns", "recovered_ticks", "skipped_periods",
                                  "dropped_stale_setpoints")},
         "link": vars(app.link.counters),
+        "link_events": [[t, what] for t, what in app.link.events],
         "gcs_link": vars(app.gcs.counters) if app.gcs is not None else None,
         "gcs_bridge": app.bridge.stats if app.bridge is not None else None,
         "engage": options.engage,
+        "engaged": app.supervisor.engaged,
         "streams": app.streams.summary(),
         "disk": dataclasses.asdict(app.disk.stats),
         "out_of_order": app.tm.out_of_order,

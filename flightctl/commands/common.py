@@ -16,6 +16,7 @@ import typer
 from rich.console import Console
 
 from flightctl.exits import ExitCode
+from flightctl.run_dirs import make_run_dir
 from flightctl.jsonio import dumps
 
 # human output: stderr, so that stdout stays machine-readable
@@ -46,16 +47,10 @@ def new_run_dir(out: Path | None, name: str, root: Path = Path("runs")) -> Path:
                 fail(f"--out {out}: already holds an earlier run (choose a new folder)")
             out.mkdir(parents=True, exist_ok=True)
             return out
-        stem = root / f"{time.strftime('%Y%m%d-%H%M%S')}-{name}"
-        stem.parent.mkdir(parents=True, exist_ok=True)
-        for n in range(1, 1000):
-            path = stem if n == 1 else stem.with_name(f"{stem.name}-{n}")
-            try:
-                path.mkdir()  # atomic: two runs started in the same second get two folders
-                return path
-            except FileExistsError:
-                continue
-        fail(f"too many runs named {stem} (choose --out)")
+        path = make_run_dir(root, name)
+        if path is None:
+            fail(f"too many runs named {name} in {root} this second (choose --out)")
+        return path
     except OSError as exc:
         where = out if out is not None else root
         fail(f"cannot create a run folder in {where}: {exc.strerror or exc} (give --out DIR somewhere writable)")

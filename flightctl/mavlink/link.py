@@ -119,6 +119,8 @@ class LinkCounters:
     rx_bad_signature: int = 0  # dropped by a signing link: wrong key, or a replayed (old) timestamp
     last_rx_s: float = field(default=0.0)
     last_error: str = ""
+    lost: int = 0  # serial: the device went away (unplugged), and the link reopens it
+    reopened: int = 0
 
 
 class MavlinkLink:
@@ -141,7 +143,8 @@ class MavlinkLink:
                  clock: Callable[[], float] = time.monotonic, system_id: int | None = None,
                  component_id: int = COMPANION_COMPONENT_ID, baud: int | None = None,
                  signing_key: bytes | None = None, link_id: int = 0, on_error: ErrorCallback | None = None,
-                 reply_to: str = "vehicle", serial_tx_frames: int = 64):
+                 reply_to: str = "vehicle", serial_tx_frames: int = 64, flow_control: str = "none",
+                 wait_for_device: bool = False):
         if reply_to not in ("vehicle", "any"):
             raise ValueError(f"reply_to must be 'vehicle' or 'any', not {reply_to!r}")
         self.endpoint = parse_url(url, baud)
@@ -149,6 +152,11 @@ class MavlinkLink:
         self.on_error = on_error
         self.reply_to = reply_to
         self._serial_tx_frames = serial_tx_frames
+        if flow_control not in ("none", "rtscts"):
+            raise LinkError(f"flow control must be none or rtscts (got {flow_control!r})")
+        self.flow_control = flow_control
+        self.wait_for_device = wait_for_device  # serial: a device not there yet is waited for, not an error
+        self.events: list[tuple[float, str]] = []  # (monotonic s, what): lost and reopened devices, for the record
         self.counters = LinkCounters()
         self._clock = clock
         self._fixed_system_id = system_id is not None
@@ -371,21 +379,36 @@ class MavlinkLink:
             self.feed(data)
 
     def _open_serial(self, loop: asyncio.AbstractEventLoop) -> None:
+        try:
+            self._start_serial(loop)
+        except LinkError as exc:
+            if not self.wait_for_device:
+                raise
+            self._serial_lost(exc)  # not there yet (a USB adapter still enumerating): keep trying
+
+    def _start_serial(self, loop: asyncio.AbstractEventLoop) -> None:
+        """Open the device and start its reader and writer threads (LinkError when it cannot)."""
         import serial  # pyserial, which pymavlink uses for serial ports too
 
         try:
             # write_timeout: a stuck port shows as a tx_error in last_error, and its thread moves on
-            self._serial = serial.Serial(self.endpoint.device, self.endpoint.baud, timeout=0.05, write_timeout=0.5)
+            port = serial.Serial(self.endpoint.device, self.endpoint.baud, timeout=0.05, write_timeout=0.5,
+                                 rtscts=self.flow_control == "rtscts")
         except (OSError, ValueError, serial.SerialException) as exc:
             raise LinkError(f"cannot open {self.endpoint.device}: {exc}") from None
-        port = self._serial
+        self._serial = port
+        reset_parser(self._rx)
         self._serial_tx = SerialSender(port.write, loop, self._serial_tx_frames, self._tx_error, lambda: port.is_open)
 
         def reader():
             while port.is_open:
                 try:
                     data = port.read(4096)
-                except (OSError, TypeError, serial.SerialException):
+                except (OSError, TypeError, serial.SerialException) as exc:
+                    try:  # unplugged (or closed by us): the loop decides which
+                        loop.call_soon_threadsafe(self._serial_lost, exc, port)
+                    except RuntimeError:
+                        pass
                     return
                 if data:
                     try:
@@ -394,6 +417,42 @@ class MavlinkLink:
                         return
 
         threading.Thread(target=reader, name="mavlink-serial", daemon=True).start()
+
+    def _serial_lost(self, exc: BaseException, port=None) -> None:
+        """The device went away: close what is left of it and reopen it once a second."""
+        if self._closed or (port is not None and port is not self._serial):
+            return
+        if port is not None:
+            self.counters.lost += 1
+            self._event(f"serial {self.endpoint.device} lost ({exc.__class__.__name__}: {exc})")
+        self.counters.last_error = f"{self.endpoint.device}: {exc}"
+        if self._serial_tx is not None:
+            self._serial_tx.close(drain_s=0.0)
+            self._serial_tx = None
+        if self._serial is not None:
+            try:
+                self._serial.close()
+            except Exception:  # a vanished device may refuse even that
+                pass
+            self._serial = None
+        self._tasks.append(asyncio.get_running_loop().create_task(self._reopen_serial(), name="mavlink-serial-reopen"))
+
+    async def _reopen_serial(self) -> None:
+        while not self._closed:
+            await asyncio.sleep(1.0)
+            try:
+                self._start_serial(asyncio.get_running_loop())
+            except LinkError as exc:
+                self.counters.last_error = str(exc)
+                continue
+            if self.counters.lost:
+                self.counters.reopened += 1
+            self._event(f"serial {self.endpoint.device} open")
+            return
+
+    def _event(self, text: str) -> None:
+        self.events.append((self._clock(), text))
+        del self.events[:-100]
 
     def flush_log(self) -> None:
         """Harmless at any rate: the tlog's writer thread writes and syncs on its own."""

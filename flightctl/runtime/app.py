@@ -17,12 +17,14 @@ streams back, flushes the record and exits. A crash in any task ends the flight 
 from __future__ import annotations
 
 import asyncio
+import logging
 import os
 import signal
 import time
 import traceback
 from typing import Callable
 
+from flightctl import eventlog
 from flightctl.exits import Exit, ExitCode, ExitStatus
 from flightctl.leash import Leash
 from flightctl.mavlink import codec
@@ -43,12 +45,13 @@ from flightctl.runtime.targets import MissionTargets
 from flightctl.runtime.vehicle_setup import VehicleSetup, flight_control
 
 __all__ = ["FlightApp", "FlyOptions"]
+LOG = eventlog.get("flight")
 GCS_LINK_ID = 1  # signature link id of the ground-station link (the vehicle link is 0)
 
 
 class FlightApp:
     def __init__(self, design, targets, options: FlyOptions, clock: Callable[[], float] = time.monotonic,
-                 console=None):
+                 console=None, on_engaged: Callable[[], None] | None = None):
         opt = self.opt = options
         self.console = console
         self.clock = clock
@@ -64,14 +67,15 @@ class FlightApp:
         tlog = self.disk.open(opt.record_dir / "flight.tlog") if opt.raw_tlog else None
         # the links get their consumers when opened (run): those are built after them, and write to them
         self.link = MavlinkLink(opt.url, tlog=tlog, clock=clock, system_id=opt.system_id,
-                                component_id=opt.component_id, baud=opt.baud, signing_key=opt.signing_key)
+                                component_id=opt.component_id, baud=opt.baud, signing_key=opt.signing_key,
+                                flow_control=opt.flow_control, wait_for_device=opt.wait_for_device)
         self.offboard = Offboard(self.link.send, self.tm, self._vehicle_system, clock, self.say)
         self.streams = StreamRates(self.offboard)
         self.fc = flight_control(opt, design)
         self.setup = VehicleSetup(opt, design, self.tm, self.link, self.offboard, self.streams, self.fc, clock, self.say)
         self.sent = SetpointCount()
         self.supervisor = supervisor = Supervisor(opt, self.tm, self.offboard, self.targets, self.setup, self.leash,
-                                                  self.sent, self.now, clock, self.say)
+                                                  self.sent, self.now, clock, self.say, on_engaged)
         self.pacer = make_pacer(opt.clock, design.dt_s, self.tm, lambda: supervisor.streaming, opt.stale_wall,
                                 clock, opt.precise_wait_s)
         self.loop = loop = ControlLoop(opt, self.tm, supervisor, self.targets, self.fc, self.link.send,
@@ -93,9 +97,10 @@ class FlightApp:
         """Mission/state time: the vehicle's clock when we pace on it, else monotonic."""
         return self.tm.vehicle_time_s if self.opt.clock != "wall" else self.clock()
 
-    def say(self, text: str) -> None:
+    def say(self, text: str, level: int = logging.INFO) -> None:
+        """An event of the flight for its operator (flightctl/eventlog.py); silent without a console."""
         if self.console is not None:
-            self.console.print(f"[bold cyan]flightctl[/bold cyan] {text}")
+            LOG.log(level, text)
 
     def _vehicle_system(self) -> int:
         return self.tm.system_id or 1
@@ -166,10 +171,10 @@ class FlightApp:
         lat = list(self.pacer.stats.lateness_s)[-50:]
         jitter = (max(lat) - min(lat)) * 1000 if lat else 0.0
         tilt = (out.roll_sp_rad ** 2 + out.pitch_sp_rad ** 2) ** 0.5
-        self.console.print(f"{self.supervisor.state.value:>14} {self.offboard.mode():<12} "
-                           f"v_fwd {out.v_fwd_mps:+6.2f}/{out.target_fwd_mps:+6.2f} "
-                           f"v_right {out.v_right_mps:+6.2f}/{out.target_right_mps:+6.2f} m/s "
-                           f"tilt {tilt * 57.2958:5.1f} deg alt {-tm.position.z_m:5.1f} m jitter {jitter:.2f} ms")
+        LOG.info(f"{self.supervisor.state.value:>14} {self.offboard.mode():<12} "
+                 f"v_fwd {out.v_fwd_mps:+6.2f}/{out.target_fwd_mps:+6.2f} "
+                 f"v_right {out.v_right_mps:+6.2f}/{out.target_right_mps:+6.2f} m/s "
+                 f"tilt {tilt * 57.2958:5.1f} deg alt {-tm.position.z_m:5.1f} m jitter {jitter:.2f} ms")
 
     async def _guarded(self, name: str, coro) -> None:
         """Run a task; if it crashes, log it and end the flight the safe way (never silently)."""
@@ -179,8 +184,7 @@ class FlightApp:
             raise
         except Exception as exc:
             self.errors.write_text(f"task {name}:\n{traceback.format_exc()}\n")
-            if self.console is not None:
-                self.console.print(f"[bold red]flightctl[/bold red] task {name} crashed: {exc!r}")
+            self.say(f"task {name} crashed: {exc!r} (traceback in error.log)", logging.ERROR)
             self.supervisor.end(Exit(ExitStatus.INTERNAL_ERROR, f"internal error in {name} ({exc.__class__.__name__}: "
                                                                f"{exc}): handed back to the autopilot's hold"))
 
@@ -194,10 +198,11 @@ class FlightApp:
         except (AttributeError, PermissionError, OSError) as exc:
             self.say(f"real-time scheduling not available ({exc.__class__.__name__}); running at normal priority")
 
-    async def run(self) -> ExitCode:
+    async def run(self, signals: bool = True) -> ExitCode:
+        """Fly once; ``signals``: SIGINT/SIGTERM stop this flight (a service handles them itself)."""
         self._set_realtime()
         loop = asyncio.get_running_loop()
-        for sig in (signal.SIGINT, signal.SIGTERM):
+        for sig in (signal.SIGINT, signal.SIGTERM) if signals else ():
             try:
                 loop.add_signal_handler(sig, self.supervisor.on_signal)
             except (NotImplementedError, RuntimeError):  # not the main thread (tests)

@@ -50,6 +50,10 @@ class FlyOptions:
     engage: str = "auto"  # auto: take OFFBOARD (only with takeoff_alt_m or airborne); pilot: wait for the pilot's
     handback_stream_s: float = 3.0  # hand-back: stream level until the heartbeat leaves OFFBOARD, at most this long
     consumer_error_limit: int = 5  # exceptions in message consumers before the flight ends (INTERNAL_ERROR)
+    silence_s: float | None = None  # waiting for the pilot, the vehicle silent this long ends the flight
+    #                                 (serve reconnects and asks for its streams anew); None: wait on
+    flow_control: str = "none"  # serial: none | rtscts
+    wait_for_device: bool = False  # serial: a device not there (yet) is waited for (serve), not an error (fly)
     system_id: int | None = None  # ours; None: the vehicle's (a component of the vehicle we fly)
     component_id: int = COMPANION_COMPONENT_ID
     target_system: int | None = None  # the vehicle to fly when several share the link; None: the first heard

@@ -96,7 +96,8 @@ class Supervisor:
     leash; ``sent``: the loop's :class:`SetpointCount`."""
 
     def __init__(self, opt, tm, offboard: Offboard, targets, setup, leash, sent: SetpointCount,
-                 now: Callable[[], float], wall: Callable[[], float], say: Callable[[str], None]):
+                 now: Callable[[], float], wall: Callable[[], float], say: Callable[[str], None],
+                 on_engaged: Callable[[], None] | None = None):
         self.opt = opt
         self.tm = tm
         self.offboard = offboard
@@ -107,6 +108,7 @@ class Supervisor:
         self.now = now
         self.wall = wall
         self.say = say
+        self.on_engaged = on_engaged  # flightctl has the vehicle now (serve keeps the run folder)
         self.state = S.CONNECTING
         self.exit: Exit | None = None
         self.stop = asyncio.Event()  # a signal: stop the flight the safe way
@@ -149,6 +151,8 @@ class Supervisor:
         """From here on flightctl flies: the mission's clock and the leash start where the vehicle is."""
         self.engage_point_ne_m = position_ne_m
         self.targets.start(self.now(), position_ne_m)
+        if self.on_engaged is not None:
+            self.on_engaged()
 
     def on_signal(self) -> None:
         """SIGINT/SIGTERM: hand back (and, in auto, land), from wherever the flight is."""
@@ -197,6 +201,10 @@ class Supervisor:
             self.hand_back_streams = self.hand_back_streams and in_offboard and patience
 
     def _review_waiting(self, obs: failsafes.Observation) -> None:
+        if self.opt.silence_s is not None and obs.attitude_age_wall_s > self.opt.silence_s:
+            self.end(Exit(ExitStatus.NOT_FLOWN, f"the vehicle went silent for {self.opt.silence_s:g} s while "
+                                                "flightctl waited for the pilot"))
+            return
         hb = self.tm.heartbeat
         readiness = vehicle_readiness(self.tm.armed, self.tm.airborne if self.tm.landed_state_known else None)
         decision = self.pilot.update(hb.mode if hb is not None else "", readiness)

@@ -1,0 +1,151 @@
+"""``flightctl serve --config`` as systemd runs it, against the SITL over real UDP and a real
+mosquitto: a NOTIFY_SOCKET this test listens on (READY, STATUS, WATCHDOG, STOPPING), a pilot on the
+ground station who engages it twice, the MQTT password only in a file, SIGTERM."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pytest
+
+from flightctl.exits import ExitCode
+
+from ..conftest import REPO, gcs_for
+
+pytestmark = pytest.mark.sitl
+
+
+class NotifySocket:
+    """What a service sends to systemd: every datagram on a unix socket, with its arrival time."""
+
+    def __init__(self, path: Path):
+        self.path = path
+        self.sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+        self.sock.bind(str(path))
+        self.sock.settimeout(0.2)
+        self.messages: list[tuple[float, str]] = []
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            try:
+                data = self.sock.recv(4096)
+            except socket.timeout:
+                continue
+            for line in data.decode().splitlines():
+                self.messages.append((time.monotonic(), line))
+
+    def lines(self, key: str) -> list[tuple[float, str]]:
+        return [(t, line) for t, line in self.messages if line.startswith(key + "=")]
+
+    def wait_for(self, key: str, pred, timeout_s: float, what: str) -> None:
+        t_end = time.monotonic() + timeout_s
+        while time.monotonic() < t_end:
+            if any(pred(line.split("=", 1)[1]) for _, line in self.lines(key)):
+                return
+            time.sleep(0.05)
+        raise AssertionError(f"no {key} {what} in {timeout_s:g} s; got {[m for _, m in self.messages][-10:]}")
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(2)
+        self.sock.close()
+
+
+def _write_config(tmp_path: Path, sitl, broker) -> Path:
+    (tmp_path / "mqtt-password").write_text("veh1-pw\n")
+    cfg = tmp_path / "flightctl.toml"
+    cfg.write_text(f"""
+[vehicle]
+connect = "udpin:127.0.0.1:{sitl.client_port}"
+gains = "sitl_hexa960"
+engage = "pilot"
+clock = "lockstep"
+[mqtt]
+url = "mqtt://veh1@127.0.0.1:{broker.port}"
+password_file = "{tmp_path / 'mqtt-password'}"
+vehicle_id = "veh1"
+[runs]
+dir = "{tmp_path / 'runs'}"
+keep = 10
+""")
+    return cfg
+
+
+def _engage_and_take_back(gcs, runs: Path, n: int, probe) -> None:
+    """The pilot selects OFFBOARD, commands a velocity over MQTT, selects Hold; flight ``n`` ends."""
+    since = time.monotonic()
+    assert gcs.set_mode("OFFBOARD")
+    probe.wait_for("flightctl/veh1/telemetry", lambda d: d["state"] == "mission", 30, "the mission", since_s=since)
+    probe.publish("flightctl/veh1/cmd", {"id": n, "command": "velocity", "vn_mps": 2.0, "ve_mps": 0.0, "hold_s": 5.0})
+    probe.wait_for("flightctl/veh1/ack", lambda d: d["id"] == n, 10, f"the ack of command {n}")
+    ack = [d for _, d in probe.on("flightctl/veh1/ack") if d["id"] == n][-1]
+    assert ack["ok"], ack
+    gcs.wait_until(lambda g: g.tm.position is not None and g.tm.position.vn_mps > 1.5, 30,
+                   f"flight {n} following the MQTT velocity")
+    assert gcs.set_mode("AUTO.LOITER")
+    t_end = time.monotonic() + 30
+    while time.monotonic() < t_end:
+        done = [p for p in runs.iterdir() if (p / "run.json").exists()
+                and json.loads((p / "run.json").read_text()).get("exit_status") == "TAKEN_OVER"]
+        if len(done) == n:
+            return
+        time.sleep(0.1)
+    raise AssertionError(f"flight {n} did not end taken over: {sorted(p.name for p in runs.iterdir())}")
+
+
+def test_serve_waits_for_the_pilot_twice_and_stops_on_sigterm(sitl_factory, broker, probe_factory, tmp_path):
+    sitl = sitl_factory()
+    cfg = _write_config(tmp_path, sitl, broker)
+    notify = NotifySocket(tmp_path / "notify.sock")
+    env = dict(os.environ, NOTIFY_SOCKET=str(notify.path), WATCHDOG_USEC="2000000", PYTHONUNBUFFERED="1")
+    proc = subprocess.Popen([sys.executable, "-m", "flightctl", "serve", "--config", str(cfg)], cwd=REPO, env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    probe = probe_factory("ops")
+    try:
+        cmdline = Path(f"/proc/{proc.pid}/cmdline").read_bytes().decode()
+        assert "veh1-pw" not in cmdline  # the password is only in its file
+        notify.wait_for("READY", lambda v: v == "1", 60, "once the vehicle answered")
+        with gcs_for(sitl) as gcs:
+            probe.wait_for("flightctl/veh1/status", lambda d: d.get("online") and d["commands"] == "unauthenticated",
+                           30, "the service online")
+            gcs.arm()
+            gcs.take_off(5.0)
+            gcs.wait_until(lambda g: g.mode == "AUTO.LOITER" and -g.tm.position.z_m > 4.5, 60, "the pilot's hover")
+            notify.wait_for("STATUS", lambda v: v.startswith("waiting"), 30, "waiting for the pilot")
+            runs = tmp_path / "runs"
+            _engage_and_take_back(gcs, runs, 1, probe)
+            pings_before = len(notify.lines("WATCHDOG"))
+            notify.wait_for("STATUS", lambda v: v.startswith("waiting") and v.endswith("; 1 flight"), 30, "waiting again")
+            _engage_and_take_back(gcs, runs, 2, probe)
+            assert len(notify.lines("WATCHDOG")) > pings_before  # the loop kept pinging through flight 2
+        proc.send_signal(signal.SIGTERM)
+        out, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+        notify.close()
+    assert proc.returncode == ExitCode.OK, err[-3000:]
+    assert notify.lines("STOPPING") and len(notify.lines("READY")) == 1
+    pings = [t for t, _ in notify.lines("WATCHDOG")]
+    assert len(pings) >= 5 and max(b - a for a, b in zip(pings, pings[1:])) < 2.0  # WatchdogSec 2 s: never late
+    folders = sorted(p for p in (tmp_path / "runs").iterdir())
+    assert len(folders) == 2, [p.name for p in folders]  # the sessions that flew nothing left none
+    for folder in folders:
+        summary = json.loads((folder / "run.json").read_text())
+        assert summary["exit_status"] == "TAKEN_OVER" and summary["engaged"] and summary["engage"] == "pilot"
+        assert (folder / "flight.csv").stat().st_size > 10_000 and (folder / "flight.tlog").exists()
+    # journald-ready: plain lines, no colour or boxes when stderr is not a terminal
+    assert "\x1b[" not in err and "veh1-pw" not in err
+    assert "INFO flightctl.serve: " in err and "OFFBOARD selected by the pilot: flying" in err
