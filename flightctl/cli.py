@@ -51,6 +51,7 @@ _COMMAND_MODULES = (
     "flightctl.commands.mission_cmd",
     "flightctl.commands.watch_cmd",
     "flightctl.commands.faults_cmd",
+    "flightctl.commands.logs_cmd",
     "flightctl.px4.command",
     "flightctl.ident.command",
 )

@@ -192,3 +192,23 @@ def load_mission(path: str | Path) -> Mission:
     except RecursionError:  # arrays or inline tables nested hundreds deep
         raise MissionError(f"{path}: not valid TOML (nested too deeply)") from None
     return mission_from_dict(doc, str(path))
+
+
+def resolve_mission(name_or_path: str | Path, also: tuple[str, ...] = ()) -> Path:
+    """The mission file every command that takes a mission flies (``fly --mission``, ``mission
+    run``, ``compare --mission``): a file, read as given, or the name of a shipped mission
+    (``tracking`` or ``tracking.toml``, flightctl/builtin_missions/) from any directory.
+
+    ``also``: names the caller handles itself (``mission run payload``), listed in the error.
+    Raises :class:`MissionError` (one line) naming the shipped missions.
+    """
+    from flightctl.builtin_missions import NAMES, builtin_path
+
+    path = Path(name_or_path)
+    if path.is_file():
+        return path
+    if len(path.parts) == 1:
+        shipped = builtin_path(path.stem if path.suffix == ".toml" else path.name)
+        if shipped is not None:
+            return shipped
+    raise MissionError(f"no mission {str(name_or_path)!r}: give a mission TOML file or one of {', '.join(NAMES + also)}")

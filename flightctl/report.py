@@ -18,7 +18,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from flightctl.run_metrics import load_mission_rows  # noqa: E402
+from flightctl.run_metrics import flight_metrics, load_mission_rows  # noqa: E402
 
 # the paper's Table 4 (flight, Y axis): mean / variance of the tracking error, and changes with payload
 PAPER_TABLE4 = {"A": {"mean": 0.1079, "var": 3.0885, "d_mean": 0.0122, "d_var": 0.5324},
@@ -39,9 +39,26 @@ def load_run(run_dir: Path) -> dict:
         meta = json.loads(meta_path.read_text())
     except json.JSONDecodeError as exc:
         raise ReportError(f"{meta_path}: not valid JSON ({exc.msg})") from None
+    if not isinstance(meta, dict):
+        raise ReportError(f"{meta_path}: not a run summary (a JSON object)")
+    # any run folder: `mission run` and `fly` write every field read here; a `serve` flight has no
+    # label, mission or metrics, and one killed in the air only {"status": "flying"}: the record
+    # has the rest
+    for key, default in (("label", run_dir.name), ("controller", "unknown"), ("mission", "unknown"),
+                         ("exit_reason", meta.get("status", "unknown"))):
+        if not isinstance(meta.get(key), str):
+            meta[key] = default
+    meta.setdefault("exit_code", None)
+    if not isinstance(meta.get("metrics"), dict):
+        meta["metrics"] = flight_metrics(rec)
     meta["dir"] = run_dir
     meta["rows"] = load_mission_rows(rec)
     return meta
+
+
+def _num(x, spec: str) -> str:
+    """A figure of run.json: strict JSON writes NaN (a step too short to reach 90 %) as null."""
+    return "-" if x is None else format(x, spec)
 
 
 def plot_run(run: dict, path: Path) -> None:
@@ -196,8 +213,8 @@ def write_report(run_dirs: list[Path], out_dir: Path, title: str = "flightctl fl
     for run in runs:
         for s in run["metrics"].get("steps", []):
             if s["step_mps"] > 0.5:
-                md.append(f"| {run['label']} | {s['target_ned_mps'][0]:+.2f}, {s['target_ned_mps'][1]:+.2f} | "
-                          f"{s['t90_s']:.2f} | {s['overshoot_mps']:.3f} | {s['steady_rms_mps']:.3f} |")
+                md.append(f"| {run['label']} | {_num(s['target_ned_mps'][0], '+.2f')}, {_num(s['target_ned_mps'][1], '+.2f')} | "
+                          f"{_num(s['t90_s'], '.2f')} | {_num(s['overshoot_mps'], '.3f')} | {_num(s['steady_rms_mps'], '.3f')} |")
     md += ["", "## Figures", ""]
     for i, run in enumerate(runs):
         png = f"run{i}_{run['label'].replace(' ', '_').replace('/', '_')}.png"

@@ -73,7 +73,7 @@ class RunSpec:
     takeoff_alt_m: float | None = 5.0
     velocity_command: bool = False  # PX4's own velocity controller flies the mission
     label: str = ""
-    max_tilt_rad: float | None = None  # the runtime's tilt limit (default: Limits'); PX4 flights use u_max_rad
+    max_tilt_rad: float | None = None  # the runtime's tilt limit; None: the gains file's [ismc] u_max_rad
     observe_s: float = 0.0  # SITL: after flightctl let go, watch the vehicle this long (s of its time) on its GCS link
 
 
@@ -149,12 +149,15 @@ def flight_summary(app: FlightApp) -> dict:
         "disk": dataclasses.asdict(app.disk.stats),
         "out_of_order": app.tm.out_of_order,
         "transitions": [[t, a.value, b.value] for t, a, b in app.supervisor.transitions],
+        "ulog": getattr(app, "ulog_result", None),  # fly --fetch-ulog: the autopilot's log, or why not
         **{getattr(c, "name", type(c).__name__): c.stats for c in app.companions},
     }
 
 
 def _fly(spec: RunSpec, gains, url: str, clock: str, console) -> dict:
-    limits = Limits() if spec.max_tilt_rad is None else Limits(max_tilt_rad=spec.max_tilt_rad)
+    # the controller's own output limit is the vehicle's tilt limit unless the run says otherwise
+    # (px4_sih_hex flies at 0.6 rad, the SITL files at 0.5)
+    limits = Limits(max_tilt_rad=gains.ismc.u_max_rad if spec.max_tilt_rad is None else spec.max_tilt_rad)
     opts = FlyOptions(url=url, controller=spec.controller, takeoff_alt_m=spec.takeoff_alt_m, clock=clock,
                       record_dir=spec.out_dir, velocity_command=spec.velocity_command, limits=limits)
     flown = fly(opts, gains, spec.mission, console)
@@ -169,6 +172,28 @@ def _fly(spec: RunSpec, gains, url: str, clock: str, console) -> dict:
         **{k: flown[k] for k in ("exit_code", "exit_status", "exit_reason", "ticks", "link")},
         "metrics": flight_metrics(spec.out_dir / "flight.csv"),
     }
+    return summary
+
+
+def fly_command_summary(options: FlyOptions, gains_path: Path, mission: Mission | None, flown: dict) -> dict:
+    """``flightctl fly``'s summary (its ``--json`` document), also written to the run folder's
+    ``run.json``: the runtime's summary with what ``flightctl report`` reads of every run (label,
+    controller, mission, gains, metrics), so a fly run is reported like a mission run."""
+    record = options.record_dir / "flight.csv"
+    controller = "px4-velocity" if options.velocity_command else options.controller
+    name = mission.name if mission is not None else "live"  # fly --mqtt without --mission: live commands
+    summary = {
+        "label": f"{controller} {name}",
+        "controller": controller,
+        "mission": name,
+        "gains": str(gains_path),
+        "sitl": None,
+        "connect": options.url,
+        "max_tilt_rad": options.limits.max_tilt_rad,
+        **flown,
+        "metrics": flight_metrics(record) if record.exists() else {"ticks": 0, "error": "no flight record"},
+    }
+    (options.record_dir / "run.json").write_text(dumps(summary), encoding="utf-8")
     return summary
 
 

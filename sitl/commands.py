@@ -1,4 +1,4 @@
-"""COMMAND_LONG / COMMAND_INT and the parameter protocol, as PX4 answers them.
+"""COMMAND_LONG / COMMAND_INT, the parameter protocol and LOG_REQUEST_LIST, as PX4 answers them.
 
 :class:`CommandHandler` turns commands into :class:`~sitl.commander.Autopilot` calls and always
 answers with a COMMAND_ACK (to the sender's address); parameters are exchanged as REAL32
@@ -114,6 +114,12 @@ class CommandHandler:
         if NAMES_BY_ID[msg_id] in self.telemetry.withheld:
             return MAV.MAV_RESULT_TEMPORARILY_REJECTED       # a sensor fault: no valid data
         return MAV.MAV_RESULT_ACCEPTED      # sent right after the ACK by on_command
+
+    # ------------------------------------------------------------------ logs
+    def on_log_request_list(self, link, msg, addr: tuple) -> None:
+        """The SITL keeps no logs: one LOG_ENTRY with num_logs 0, the log protocol's "none" (PX4
+        sends nothing at all then), so that ``flightctl logs list`` says "no logs" at once."""
+        link.send_msg_to(link.mav.log_entry_encode(0, 0, 0, 0, 0), addr)
 
     # ------------------------------------------------------------------ parameters
     def send_param(self, link, addr: tuple, name: str, index: int) -> None:

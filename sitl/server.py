@@ -372,7 +372,7 @@ class SitlServer:
             return
         if t in ("SET_ATTITUDE_TARGET", "SET_POSITION_TARGET_LOCAL_NED", "COMMAND_LONG",
                  "COMMAND_INT", "PARAM_REQUEST_LIST", "PARAM_REQUEST_READ", "PARAM_SET",
-                 "SET_MODE"):
+                 "SET_MODE", "LOG_REQUEST_LIST"):
             if not codec.target_matches(msg, self.system_id, COMPONENT_ID):
                 self.counters["rx_wrong_target"] += 1
                 return
@@ -390,6 +390,8 @@ class SitlServer:
             self.commands.on_param_read(link, msg, addr)
         elif t == "PARAM_SET":
             self.commands.on_param_set(link, msg, addr)
+        elif t == "LOG_REQUEST_LIST":
+            self.commands.on_log_request_list(link, msg, addr)
         elif t == "SET_MODE":
             mode = mode_of_main_sub((msg.custom_mode >> 16) & 0xFF, (msg.custom_mode >> 24) & 0xFF)
             if mode is not None:

@@ -7,15 +7,16 @@ from typing import Optional
 
 import numpy as np
 import typer
-from rich.console import Console
 from rich.table import Table
 
-from flightctl.commands.common import console as err_console
+# tables and markdown are for a human: stderr (stdout holds only --json's document)
+from flightctl.commands.common import console
 from flightctl.commands.common import fail, new_run_dir, print_json
 from flightctl.control.base import CONTROLLERS
-from flightctl.gains import GainsError, load_gains
+from flightctl.gains import GainsError, builtin_gains_names, load_gains
 
-console = Console()  # tables and markdown (stdout, without --json)
+# the shipped gains files, listed from the package (a new file shows up in every help text)
+_GAINS_HELP = "gains file: a path, or a shipped name (" + ", ".join(builtin_gains_names()) + ")"
 
 
 def _load(path: Path):
@@ -36,7 +37,7 @@ def _poles_text(poles) -> str:
 def register(app: typer.Typer) -> None:
     @app.command("design")
     def design_command(
-        gains: Path = typer.Argument(..., help="gains file: a path, or a shipped name (hexa960, sitl_hexa960, px4_sih_hex)"),
+        gains: Path = typer.Argument(..., help=_GAINS_HELP),
         as_json: bool = typer.Option(False, "--json", help="print the design as JSON"),
     ) -> None:
         """Derive K1, K2, G, the Kalman gain M and the ISMC gains from a gains file."""
@@ -85,7 +86,7 @@ def register(app: typer.Typer) -> None:
 
     @app.command("sim")
     def sim_command(
-        gains: Path = typer.Argument(..., help="gains TOML file"),
+        gains: Path = typer.Argument(..., help=_GAINS_HELP),
         controller: str = typer.Option("rmismc", help=f"one of {', '.join(CONTROLLERS)}"),
         target: str = typer.Option("step:5", help="step:AMP[@T0], sine:AMP:PERIOD or square:AMP:PERIOD"),
         duration: float = typer.Option(15.0, help="simulated seconds"),
@@ -148,7 +149,7 @@ def register(app: typer.Typer) -> None:
 
     @app.command("reproduce")
     def reproduce_command(
-        gains: Path = typer.Option(Path("hexa960"), help="the paper's gains file (a path or a shipped name)"),
+        gains: Path = typer.Option(Path("hexa960"), help="the paper's gains file; " + _GAINS_HELP),
         out: Optional[Path] = typer.Option(None, help="output folder for PNG, JSON and markdown (new or empty; "
                                            "default runs/<time>-reproduce)"),
         as_json: bool = typer.Option(False, "--json", help="print the results as JSON on stdout"),
@@ -165,4 +166,4 @@ def register(app: typer.Typer) -> None:
             print_json({"out": str(folder), **rep.results})
         else:
             console.print(Markdown(rep.markdown))
-        err_console.print(f"wrote {folder}/reproduce.md, reproduce.json and the figures")
+        console.print(f"wrote {folder}/reproduce.md, reproduce.json and the figures")

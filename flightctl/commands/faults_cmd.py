@@ -10,9 +10,19 @@ import typer
 from flightctl.commands.common import console, fail, new_run_dir, print_json
 from flightctl.control.base import CONTROLLERS
 from flightctl.exits import ExitCode
+from flightctl.gains import builtin_gains_names
 
 faults_app = typer.Typer(help="Fault scenarios (faults/*.toml): a bad day, replayed on the SITL.", no_args_is_help=True,
                          rich_markup_mode=None)
+
+
+def shipped_scenario_names() -> tuple[str, ...]:
+    """The fault scenarios the package ships (faults/ installs as flightctl.builtin_faults), for
+    help texts: globbed here, not through fault_campaign, which would load the runtime
+    (flightctl.runs) for every command line."""
+    import flightctl.builtin_faults as pkg
+
+    return tuple(sorted(p.stem for p in Path(pkg.__file__).resolve().parent.glob("*.toml")))
 
 
 @faults_app.command("list")
@@ -37,10 +47,15 @@ def faults_list(as_json: bool = typer.Option(False, "--json", help="as JSON on s
 
 @faults_app.command("run")
 def faults_run(
-    scenarios: list[str] = typer.Argument(None, help="scenario files or shipped names (see `flightctl faults list`)"),
+    scenarios: list[str] = typer.Argument(None, help="scenario files or shipped names ("
+                                          + ", ".join(shipped_scenario_names()) + "; `flightctl faults list`)"),
     all_: bool = typer.Option(False, "--all", help="every shipped scenario"),
-    controller: str = typer.Option("rmismc,pid", help="comma list of controllers to fly each scenario with"),
-    gains: Optional[Path] = typer.Option(None, help="gains file or shipped name (default sitl_hexa960)"),
+    controllers: Optional[str] = typer.Option(None, "--controllers", help="comma list of controllers to fly each "
+                                              f"scenario with ({', '.join(CONTROLLERS)}; default rmismc,pid)"),
+    # the old spelling, before `--controllers` meant a comma list in every command (compare's too)
+    controller_alias: Optional[str] = typer.Option(None, "--controller", hidden=True),
+    gains: Optional[Path] = typer.Option(None, help="gains file or shipped name ("
+                                         + ", ".join(builtin_gains_names()) + "; default sitl_hexa960)"),
     jobs: int = typer.Option(2, help="parallel SITL flights"),
     dask: Optional[str] = typer.Option(None, help="fly on a dask.distributed cluster (tcp://HOST:8786)"),
     seed: int = typer.Option(0, help="SITL seed (noise, gusts, the faults' random streams)"),
@@ -55,10 +70,13 @@ def faults_run(
 
     if bool(scenarios) == all_:
         fail("give scenario files or names, or --all")
-    ctls = tuple(c.strip() for c in controller.split(",") if c.strip())
+    if controller_alias is not None and controllers is not None:
+        fail("give --controllers once (--controller is its old spelling)")
+    controllers = next(c for c in (controllers, controller_alias, "rmismc,pid") if c is not None)
+    ctls = tuple(c.strip() for c in controllers.split(",") if c.strip())
     bad = [c for c in ctls if c not in CONTROLLERS]
     if bad or not ctls:
-        fail(f"--controller: unknown {bad[0] if bad else '(empty)'} (choose from {', '.join(CONTROLLERS)})")
+        fail(f"--controllers: unknown {bad[0] if bad else '(empty)'} (choose from {', '.join(CONTROLLERS)})")
     if not 1 <= jobs <= 16:
         fail("--jobs must be in [1, 16]")
     gains_path = _gains_path(gains, True)

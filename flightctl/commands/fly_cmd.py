@@ -10,7 +10,8 @@ import typer
 
 from flightctl.commands.common import console, fail, new_run_dir, print_json
 from flightctl.control.base import CONTROLLERS
-from flightctl.gains import GainsError, load_gains
+from flightctl.builtin_missions import NAMES as MISSION_NAMES
+from flightctl.gains import GainsError, builtin_gains_names, load_gains, resolve_gains
 from flightctl.mavlink.codec import COMPANION_COMPONENT_ID
 
 
@@ -20,9 +21,11 @@ def register(app: typer.Typer) -> None:
         connect: str = typer.Option("udpin://0.0.0.0:14540", help="udp://:14540, udpin://HOST:PORT, udpout://HOST:PORT, "
                                     "tcp://HOST:PORT, tcpin://HOST:PORT, serial:///dev/ttyACM0:921600 or /dev/ttyACM0"),
         baud: Optional[int] = typer.Option(None, help="serial baud rate where the URL gives none (default 115200)"),
-        gains: Path = typer.Option(Path("hexa960"), help="gains file: a path, or a shipped name (hexa960, sitl_hexa960, px4_sih_hex)"),
+        gains: Path = typer.Option(Path("hexa960"), help="gains file: a path, or a shipped name ("
+                                   + ", ".join(builtin_gains_names()) + ")"),
         controller: str = typer.Option("rmismc", help=f"one of {', '.join(CONTROLLERS)}"),
-        mission: Optional[Path] = typer.Option(None, help="mission TOML file"),
+        mission: Optional[str] = typer.Option(None, help="mission TOML file, or a shipped mission ("
+                                              + ", ".join(MISSION_NAMES) + ")"),
         velocity: Optional[str] = typer.Option(None, help="VN,VE: hold this NED velocity (m/s) for --duration"),
         duration: float = typer.Option(10.0, help="seconds of --velocity"),
         engage: str = typer.Option("auto", help="auto: flightctl takes OFFBOARD (with --takeoff, or on an armed, "
@@ -37,7 +40,7 @@ def register(app: typer.Typer) -> None:
         component_id: int = typer.Option(COMPANION_COMPONENT_ID, help="our MAVLink component id (191: onboard computer)"),
         target_system: Optional[int] = typer.Option(None, help="the vehicle's system id when several share the link "
                                                     "(default: the first HEARTBEAT)"),
-        max_tilt: float = typer.Option(0.5, help="tilt limit (rad)"),
+        max_tilt: Optional[float] = typer.Option(None, help="tilt limit (rad; default the gains file's [ismc] u_max_rad)"),
         tilt_rate: float = typer.Option(4.0, help="tilt rate limit (rad/s)"),
         velocity_source: str = typer.Option("local", help="local (LOCAL_POSITION_NED) or gps (GPS_RAW_INT)"),
         hover_thrust: Optional[float] = typer.Option(None, help="initial hover thrust (default: MPC_THR_HOVER or 0.5)"),
@@ -63,13 +66,15 @@ def register(app: typer.Typer) -> None:
         telemetry_hz: float = typer.Option(10.0, help="MQTT telemetry rate (Hz)"),
         command_key: Optional[Path] = typer.Option(None, help="HMAC-SHA256 key file: only authenticated commands "
                                                    "are accepted (docs/mqtt.md)"),
+        fetch_ulog: bool = typer.Option(False, "--fetch-ulog", help="after the flight, once the vehicle is disarmed, "
+                                        "download its newest log (PX4's ULog) into the run folder as autopilot.ulg"),
         as_json: bool = typer.Option(False, "--json", help="print the flight's summary as JSON on stdout"),
     ) -> None:
         """Fly horizontal velocity with RM-ISMC (or a baseline) in OFFBOARD over MAVLink."""
         from flightctl.mavlink.link import LinkError, parse_url
         from flightctl.mavlink.signing import SigningKeyError, load_key
-        from flightctl.mission import MissionError, constant_velocity, load_mission
-        from flightctl.runs import fly
+        from flightctl.mission import MissionError, constant_velocity, load_mission, resolve_mission
+        from flightctl.runs import fly, fly_command_summary
         from flightctl.runtime.app import FlyOptions
         from flightctl.leash import Leash, mission_problem
         from flightctl.runtime.engagement import ENGAGE_MODES
@@ -91,7 +96,7 @@ def register(app: typer.Typer) -> None:
             fail(f"--connect-timeout must be in [0.5, 3600] s (got {connect_timeout:g})")
         if not 1.0 <= arm_timeout <= 600:
             fail(f"--arm-timeout must be in [1, 600] s (got {arm_timeout:g})")
-        if not 0.05 <= max_tilt <= 1.0:
+        if max_tilt is not None and not 0.05 <= max_tilt <= 1.0:
             fail(f"--max-tilt must be in [0.05, 1.0] rad (got {max_tilt:g})")
         for name, value, lo in (("--system-id", system_id, 1), ("--component-id", component_id, 1),
                                 ("--target-system", target_system, 1)):
@@ -103,7 +108,7 @@ def register(app: typer.Typer) -> None:
             if mission and velocity:
                 fail("give --mission or --velocity, not both")
             if mission:
-                m = load_mission(mission)
+                m = load_mission(resolve_mission(mission))
             elif velocity or not mqtt:
                 vn, ve = (float(x) for x in (velocity or "0,0").split(","))
                 m = constant_velocity(vn, ve, duration)
@@ -113,6 +118,8 @@ def register(app: typer.Typer) -> None:
             fail(str(exc))
         except ValueError:
             fail(f"bad --velocity {velocity!r}: use VN,VE in m/s")
+        if max_tilt is None:
+            max_tilt = g.ismc.u_max_rad  # the tilt the controller was designed to command, as `mission run` flies
         if m is not None:
             problem = mission_problem(m, Leash.from_gains(g), max_tilt)
             if problem:
@@ -138,13 +145,15 @@ def register(app: typer.Typer) -> None:
                           velocity_command=px4_velocity, realtime_priority=realtime, system_id=system_id,
                           component_id=component_id, target_system=target_system, baud=baud, gcs_url=gcs,
                           signing_key=signing_key, connect_timeout_s=connect_timeout, arm_timeout_s=arm_timeout, engage=engage,
-                          trim_streams=trim_streams)
+                          trim_streams=trim_streams, fetch_ulog=fetch_ulog)
         try:
             summary = fly(opts, g, targets, console=console, companions=companions)
         except LinkError as exc:
             fail(str(exc))
         except OSError as exc:
             fail(f"link {connect}: {exc.strerror or exc}")
+        # run.json (the same document as --json): `flightctl report` reads a fly run like any other
+        summary = fly_command_summary(opts, resolve_gains(gains), m, summary)
         if as_json:
             print_json(summary)
         console.print(f"flight ended: {summary['exit_reason']} (exit {summary['exit_code']}); record {record}")

@@ -8,12 +8,19 @@ from typing import Optional
 import typer
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
+from flightctl.builtin_missions import NAMES as MISSION_NAMES
 from flightctl.commands.common import console, fail, new_run_dir, print_json
 from flightctl.jsonio import dumps
+from flightctl.commands.faults_cmd import shipped_scenario_names
 from flightctl.control.base import CONTROLLERS
+from flightctl.gains import builtin_gains_names
 
-mission_app = typer.Typer(help="Fly the paper's missions (tracking, hover, payload, steps) or your own.",
-                          no_args_is_help=True, rich_markup_mode=None)
+# the shipped files, listed from the package: a new mission or gains file shows up in every help text
+_MISSIONS = ", ".join(MISSION_NAMES)
+_GAINS = ", ".join(builtin_gains_names())
+
+mission_app = typer.Typer(help=f"Fly the shipped missions ({_MISSIONS}; payload: tracking without and with a payload) "
+                          "or your own.", no_args_is_help=True, rich_markup_mode=None)
 
 
 def _gains_path(path: Optional[Path], sitl: bool) -> Path:
@@ -29,29 +36,25 @@ def _gains_path(path: Optional[Path], sitl: bool) -> Path:
 
 
 def _load_mission(name_or_file: str):
-    from flightctl.builtin_missions import NAMES, builtin_path
-    from flightctl.mission import MissionError, load_mission
+    from flightctl.mission import MissionError, load_mission, resolve_mission
 
-    path = builtin_path(name_or_file) or Path(name_or_file)
-    if not path.exists():
-        fail(f"no mission {name_or_file!r}: give a TOML file or one of {', '.join(NAMES + ('payload',))}")
-    try:
-        return load_mission(path)
+    try:  # the resolver `fly --mission` uses too; `payload` is this command's own
+        return load_mission(resolve_mission(name_or_file, also=("payload",)))
     except MissionError as exc:
         fail(str(exc))
 
 
 def _check_leash(m, gains_path: Path, max_tilt_rad: float | None = None) -> None:
-    """A mission that would carry the vehicle beyond the gains file's leash is refused before it flies."""
+    """A mission that would carry the vehicle beyond the gains file's leash is refused before it flies
+    (at the tilt limit the run flies: the gains file's u_max_rad unless given)."""
     from flightctl.gains import GainsError, load_gains
     from flightctl.leash import Leash, mission_problem
-    from flightctl.runtime.flight_control import Limits
 
     try:
         gains = load_gains(gains_path)
     except GainsError as exc:
         fail(str(exc))
-    problem = mission_problem(m, Leash.from_gains(gains), max_tilt_rad or Limits().max_tilt_rad)
+    problem = mission_problem(m, Leash.from_gains(gains), max_tilt_rad or gains.ismc.u_max_rad)
     if problem:
         fail(f"{problem} (gains {gains_path})")
 
@@ -86,12 +89,17 @@ def _progress() -> Progress:
                     TimeElapsedColumn(), console=console, transient=False)
 
 
-def run_payload_campaign(mission, gains: Path, out: Path, base, payload_kg: float, jobs: int) -> tuple[Path, dict, int]:
-    """Fly the payload pairs; (report path, Table 4, the first non-zero flight exit code or 0)."""
+def run_payload_campaign(mission, gains: Path, out: Path, base, payload_kg: float, jobs: int,
+                         max_tilt_rad: float | None = None) -> tuple[Path, dict, int]:
+    """Fly the payload pairs; (report path, Table 4, the first non-zero flight exit code or 0).
+    ``max_tilt_rad``: the runs' tilt limit (None: the gains file's u_max_rad)."""
+    import dataclasses
+
     from flightctl.campaigns import payload_specs, run_specs
     from flightctl.report import table4, load_run, write_report
 
-    specs = payload_specs(mission, gains, out, base, payload_kg)
+    specs = [dataclasses.replace(s, max_tilt_rad=max_tilt_rad) if max_tilt_rad is not None else s
+             for s in payload_specs(mission, gains, out, base, payload_kg)]
     with _progress() as prog:
         task = prog.add_task(f"flying {mission.name} with and without +{payload_kg:g} kg", total=len(specs))
         results = run_specs(specs, jobs=jobs, on_done=lambda r: prog.advance(task))
@@ -114,7 +122,8 @@ def print_table4(t4: dict) -> None:
 
 @mission_app.command("run")
 def mission_run(
-    mission: str = typer.Argument(..., help="tracking, hover, steps, payload, or a mission TOML file"),
+    mission: str = typer.Argument(..., help=f"a shipped mission ({_MISSIONS}), payload (tracking without and with "
+                                  "--payload, by RM-ISMC and PID), or a mission TOML file"),
     sitl: bool = typer.Option(False, "--sitl", help="start the in-repo SITL (lockstep, fast) and fly it"),
     connect: Optional[str] = typer.Option(None, help="fly a vehicle at this URL instead (e.g. udpin:0.0.0.0:14540)"),
     vehicle: Optional[str] = typer.Option(None, help="SITL vehicle file"),
@@ -122,13 +131,16 @@ def mission_run(
     wind: Optional[str] = typer.Option(None, help="SITL wind MEAN[,GUST] (m/s)"),
     cg_offset: Optional[str] = typer.Option(None, help="SITL CG offset X,Y,Z (m, FRD), e.g. 0,0.04,0"),
     controller: str = typer.Option("rmismc", help=f"one of {', '.join(CONTROLLERS)}"),
-    gains: Optional[Path] = typer.Option(None, help="gains file or shipped name (default: sitl_hexa960 with --sitl, else hexa960)"),
+    gains: Optional[Path] = typer.Option(None, help=f"gains file or shipped name ({_GAINS}; default: sitl_hexa960 with "
+                                         "--sitl, else hexa960)"),
+    max_tilt: Optional[float] = typer.Option(None, help="tilt limit (rad; default the gains file's [ismc] u_max_rad)"),
     out: Optional[Path] = typer.Option(None, help="run folder, new or empty (default runs/<time>-<mission>)"),
     seed: int = typer.Option(0, help="SITL seed"),
     takeoff: float = typer.Option(5.0, help="take-off altitude (m)"),
     jobs: int = typer.Option(1, help="parallel flights for the payload mission"),
-    faults: Optional[str] = typer.Option(None, help="SITL: a fault scenario file or shipped name (faults/*.toml); "
-                                         "the run notes when each fault started and ended"),
+    faults: Optional[str] = typer.Option(None, help="SITL: a fault scenario file or shipped name ("
+                                         + ", ".join(shipped_scenario_names()) + "); the run notes when each fault "
+                                         "started and ended"),
     as_json: bool = typer.Option(False, "--json", help="print the run's summary as JSON on stdout"),
 ) -> None:
     """Fly a mission and leave a run folder (flight record, tlog, report)."""
@@ -140,6 +152,8 @@ def mission_run(
         fail(f"unknown controller {controller!r} (choose from {', '.join(CONTROLLERS)})")
     if sitl == (connect is not None):
         fail("give exactly one of --sitl or --connect URL")
+    if max_tilt is not None and not 0.05 <= max_tilt <= 1.0:
+        fail(f"--max-tilt must be in [0.05, 1.0] rad (got {max_tilt:g})")
     gains_path = _gains_path(gains, sitl)
     base = _sitl_spec(vehicle, None if mission == "payload" else payload, wind, cg_offset, seed)
     if faults is not None:
@@ -159,18 +173,19 @@ def mission_run(
         if not sitl:
             fail("the payload mission adds mass in the SITL: use --sitl")
         m = _load_mission("tracking")
+        _check_leash(m, gains_path, max_tilt)
         out = new_run_dir(out, mission)
-        report, t4, code = run_payload_campaign(m, gains_path, out, base, payload or 4.86, jobs)
+        report, t4, code = run_payload_campaign(m, gains_path, out, base, payload or 4.86, jobs, max_tilt)
         print_table4(t4)
         console.print(f"report: {report}")
         if as_json:
             print_json({"mission": "payload", "out": str(out), "report": str(report), "exit_code": code, "table4": t4})
         raise typer.Exit(code)
     m = _load_mission(mission)
-    _check_leash(m, gains_path)
+    _check_leash(m, gains_path, max_tilt)
     out = new_run_dir(out, m.name)
     spec = RunSpec(m, gains_path, out, controller=controller, connect=connect, sitl=base if sitl else None,
-                   takeoff_alt_m=takeoff, label=f"{controller} {m.name}")
+                   takeoff_alt_m=takeoff, label=f"{controller} {m.name}", max_tilt_rad=max_tilt)
     with _progress() as prog:
         prog.add_task(f"flying {m.name} ({m.duration_s:g} s) with {controller}", total=None)
         summary = fly_run(spec, console=None)
@@ -200,7 +215,7 @@ def mission_sweep(
     jobs: int = typer.Option(2, help="parallel SITL flights (local process pool)"),
     dask: Optional[str] = typer.Option(None, help="fly on a dask.distributed cluster instead, e.g. tcp://HOST:8786 "
                                        "(each worker starts its own SITLs)"),
-    gains: Optional[Path] = typer.Option(None, help="gains file or shipped name (default sitl_hexa960)"),
+    gains: Optional[Path] = typer.Option(None, help=f"gains file or shipped name ({_GAINS}; default sitl_hexa960)"),
     wind: Optional[str] = typer.Option("2,0.5", help="wind MEAN[,GUST] for every flight (the wind sweep varies MEAN)"),
     out: Optional[Path] = typer.Option(None, help="output folder, new or empty (default runs/<time>-sweep)"),
     short: bool = typer.Option(False, "--short", help="a short tracking mission (for quick checks)"),

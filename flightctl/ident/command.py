@@ -16,6 +16,7 @@ from typing import Any, Optional
 import typer
 
 from flightctl.commands.common import fail, print_json
+from flightctl.gains import builtin_gains_names
 
 DEFAULT_GAINS = Path("hexa960")  # a shipped gains file, found from any directory
 
@@ -89,7 +90,8 @@ def _print_table(results: list[Any], source: str) -> None:
             table.add_row("", "t_d", _fmt(v.t_d_s, v.t_d_ci95_s), "s", "")
         else:
             table.add_row("", "C_v, t_d", "not fitted", "", r.velocity_error or "--attitude-only")
-    Console(file=sys.stdout, width=160).print(table)
+    # a human's table: stderr (stdout holds only --json's document)
+    Console(stderr=True, width=160).print(table)
 
 
 def _warn(msg: str) -> None:
@@ -138,12 +140,17 @@ def identify_command(
     axis: str = typer.Option("both", "--axis", help="x (pitch -> forward), y (roll -> right) or both"),
     t_from_s: Optional[float] = typer.Option(None, "--from", help="start of the data to use (s since the log's first sample)"),
     t_to_s: Optional[float] = typer.Option(None, "--to", help="end of the data to use (s since the log's first sample)"),
-    gains: Optional[Path] = typer.Option(None, "--gains", help=f"base gains file (default {DEFAULT_GAINS})"),
+    gains: Optional[Path] = typer.Option(None, "--gains", help="base gains file: a path, or a shipped name ("
+                                         + ", ".join(builtin_gains_names()) + f"; default {DEFAULT_GAINS})"),
     mass_kg: Optional[float] = typer.Option(None, "--mass", help="vehicle mass (kg) for C_v = D m / 2 (default: base file)"),
     out: Optional[Path] = typer.Option(None, "--out", help="write a gains file with the identified model"),
     plot: Optional[Path] = typer.Option(None, "--plot", help="write the Fig. 4 style figure (png, pdf, ...)"),
     as_json: bool = typer.Option(False, "--json", help="print the results as JSON instead of a table"),
-    velocity: str = typer.Option("local", "--velocity", help="ULog velocity: local (vehicle_local_position) or gps"),
+    velocity_source: Optional[str] = typer.Option(None, "--velocity-source", help="ULog velocity: local "
+                                                  "(vehicle_local_position, the default) or gps (as `fly "
+                                                  "--velocity-source`)"),
+    # the old spelling: `--velocity` is a target in `fly`, so here it is only a hidden alias
+    velocity_alias: Optional[str] = typer.Option(None, "--velocity", hidden=True),
     attitude_only: bool = typer.Option(False, "--attitude-only", help="fit K_att, T_att only; keep C_v, t_d of the base file"),
     delay: Optional[bool] = typer.Option(None, "--delay/--no-delay", help="write the attitude loop's dead-time fit "
                                          "(K_att, T_att and t_delay_s) instead of the first-order one "
@@ -151,7 +158,10 @@ def identify_command(
 ) -> None:
     """Fit the velocity model (K_att, T_att, C_v, t_d) from a flight log and write a gains file."""
     try:
-        _run(log, axis, t_from_s, t_to_s, gains, mass_kg, out, plot, as_json, velocity, attitude_only, delay)
+        if velocity_alias is not None and velocity_source is not None:
+            raise _Refused("give --velocity-source once (--velocity is its old spelling)")
+        source = next(v for v in (velocity_source, velocity_alias, "local") if v is not None)
+        _run(log, axis, t_from_s, t_to_s, gains, mass_kg, out, plot, as_json, source, attitude_only, delay)
     except _Refused as exc:
         fail(str(exc))
 
@@ -166,7 +176,7 @@ def _run(log: Path, axis: str, t_from_s: float | None, t_to_s: float | None, gai
     if axis not in ("x", "y", "both"):
         raise _Refused(f"--axis must be x, y or both (got {axis!r})")
     if velocity not in VELOCITY_SOURCES:
-        raise _Refused(f"--velocity must be {' or '.join(VELOCITY_SOURCES)} (got {velocity!r})")
+        raise _Refused(f"--velocity-source must be {' or '.join(VELOCITY_SOURCES)} (got {velocity!r})")
     if t_from_s is not None and t_to_s is not None and t_to_s <= t_from_s:
         raise _Refused(f"--to ({t_to_s:g}) must be after --from ({t_from_s:g})")
     if mass_kg is not None and not (math.isfinite(mass_kg) and mass_kg > 0):
@@ -213,14 +223,14 @@ def _run(log: Path, axis: str, t_from_s: float | None, t_to_s: float | None, gai
         except (OSError, ValueError) as exc:
             raise _Refused(f"{plot}: cannot write the figure ({exc})".splitlines()[0]) from None
         if not as_json:
-            print(f"figure written to {plot}")
+            print(f"figure written to {plot}", file=sys.stderr)
     if out is not None:
         model = combined_model(results, with_delay)
         if not with_delay:
             model["t_delay_s"] = 0.0  # the first-order fit lumps the dead time into T_att
         _write_gains(base, base_path, out, model, mass, results, str(log), notes)
         if not as_json:
-            print(f"gains written to {out}")
+            print(f"gains written to {out}", file=sys.stderr)
 
 
 def register(app: typer.Typer) -> None:

@@ -1,8 +1,9 @@
 """Pure MAVLink 2 codec for the offboard client: no sockets, no clock.
 
-Typed telemetry out of pymavlink messages; the messages flightctl sends (SET_ATTITUDE_TARGET,
-commands, HEARTBEAT) as pymavlink message objects, which the link frames with its own identity
-and sequence number (:func:`frame`); PX4 custom modes (``custom_mode = main << 16 | sub << 24``,
+Typed telemetry (and the log protocol's LOG_ENTRY, LOG_DATA) out of pymavlink messages; the
+messages flightctl sends (SET_ATTITUDE_TARGET, commands, HEARTBEAT, log requests) as pymavlink
+message objects, which the link frames with its own identity and sequence number
+(:func:`frame`); PX4 custom modes (``custom_mode = main << 16 | sub << 24``,
 px4_custom_mode.h) and the attitude quaternion (w, x, y, z; FRD body -> NED world).
 """
 
@@ -167,6 +168,34 @@ class ParamValue:
     value: float
 
 
+# LOG_DATA carries at most this many bytes (its ``data`` field is uint8_t[90])
+LOG_DATA_BYTES = MAV.MAVLink_log_data_message.array_lengths[MAV.MAVLink_log_data_message.fieldnames.index("data")]
+
+
+@dataclass(frozen=True)
+class LogEntry:
+    """LOG_ENTRY: one log on the vehicle, in answer to LOG_REQUEST_LIST (``num_logs`` 0: it has none).
+
+    ``time_utc_s``: Unix seconds (0 when the vehicle had no clock); ``last_log_num``: as sent
+    (PX4 sends ``num_logs`` there, not the last id).
+    """
+
+    log_id: int
+    num_logs: int
+    last_log_num: int
+    time_utc_s: int
+    size_bytes: int
+
+
+@dataclass(frozen=True)
+class LogData:
+    """LOG_DATA: ``data`` (its ``count`` bytes, at most :data:`LOG_DATA_BYTES`) at ``ofs`` of log ``log_id``."""
+
+    log_id: int
+    ofs: int
+    data: bytes
+
+
 def _finite(*values: float) -> bool:
     return all(math.isfinite(v) for v in values)
 
@@ -215,6 +244,12 @@ def decode(msg, vehicle_system_id: int | None = None):
         return StatusText(msg.severity, _text(msg.text))
     if kind == "PARAM_VALUE":
         return ParamValue(_text(msg.param_id), msg.param_value) if math.isfinite(msg.param_value) else None
+    if kind == "LOG_ENTRY":
+        return LogEntry(msg.id, msg.num_logs, msg.last_log_num, msg.time_utc, msg.size)
+    if kind == "LOG_DATA":
+        if msg.count > LOG_DATA_BYTES:
+            return None  # a corrupt count: never trust bytes past the field
+        return LogData(msg.id, msg.ofs, bytes(msg.data[:msg.count]))
     return None
 
 
@@ -332,6 +367,21 @@ def message_interval(target_system: int, message_id: int, rate_hz: float):
 
 def param_request_read(target_system: int, name: str):
     return MAV.MAVLink_param_request_read_message(target_system, AUTOPILOT_COMPONENT_ID, name.encode(), -1)
+
+
+def log_request_list(target_system: int, start: int = 0, end: int = 0xFFFF):
+    """LOG_REQUEST_LIST for logs ``start``..``end`` (0xFFFF: to the last, as the spec says)."""
+    return MAV.MAVLink_log_request_list_message(target_system, AUTOPILOT_COMPONENT_ID, start, end)
+
+
+def log_request_data(target_system: int, log_id: int, ofs: int, count: int):
+    """LOG_REQUEST_DATA: ``count`` bytes of log ``log_id`` from ``ofs`` (answered by LOG_DATA)."""
+    return MAV.MAVLink_log_request_data_message(target_system, AUTOPILOT_COMPONENT_ID, log_id, ofs, count)
+
+
+def log_request_end(target_system: int):
+    """LOG_REQUEST_END: the transfer is over (the vehicle may stop sending and close the file)."""
+    return MAV.MAVLink_log_request_end_message(target_system, AUTOPILOT_COMPONENT_ID)
 
 
 def param_set(target_system: int, name: str, value: float):

@@ -19,6 +19,7 @@ frame: it is counted in ``consumer_errors`` and handed to ``on_error``; the link
 from __future__ import annotations
 
 import asyncio
+import logging
 import socket
 import threading
 import time
@@ -30,6 +31,7 @@ from flightctl.mavlink import signing
 from flightctl.mavlink.codec import COMPANION_COMPONENT_ID, DEFAULT_SYSTEM_ID, new_mavlink, reset_parser
 from flightctl.runtime.link_io import ChunkSink, SerialSender, TlogWriter  # noqa: F401 (TlogWriter: re-exported)
 
+LOG = logging.getLogger("flightctl.link")
 MessageCallback = Callable[[object, float], None]
 ErrorCallback = Callable[[BaseException, object], None]  # (the exception, the message being handled)
 
@@ -447,10 +449,12 @@ class MavlinkLink:
                 continue
             if self.counters.lost:
                 self.counters.reopened += 1
-            self._event(f"serial {self.endpoint.device} open")
+            self._event(f"serial {self.endpoint.device} open again", logging.INFO)
             return
 
-    def _event(self, text: str) -> None:
+    def _event(self, text: str, level: int = logging.WARNING) -> None:
+        """A change of the link worth telling (and keeping, for the flight's summary)."""
+        LOG.log(level, text)
         self.events.append((self._clock(), text))
         del self.events[:-100]
 

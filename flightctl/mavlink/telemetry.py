@@ -5,7 +5,9 @@
 keeps only what comes from the vehicle's autopilot (the system and component of the first
 autopilot HEARTBEAT, or of ``--target-system``), never an older sample than the one it has, and
 only the COMMAND_ACKs addressed to us. Pure bookkeeping: no asyncio, no sockets; pacing hooks
-(``on_attitude``, ``on_batch``) tell the control loop's clock that a tick may be due.
+(``on_attitude``, ``on_batch``) tell the control loop's clock that a tick may be due. The log
+protocol's replies (LOG_ENTRY, LOG_DATA) are a stream, not latest values: they go to the
+``on_log`` hook (the log client, :mod:`flightctl.mavlink.logs`), never into :class:`Telemetry`.
 """
 
 from __future__ import annotations
@@ -64,19 +66,24 @@ class TelemetryReader:
     """``on_message(msg, arrival_s)`` for a :class:`~flightctl.mavlink.link.MavlinkLink`.
 
     ``us()``: our (system, component), for the acks; ``target_system``: the vehicle to follow
-    (None: the first autopilot heard); ``on_vehicle(system_id)``: called once it is found.
+    (None: the first autopilot heard); ``on_vehicle(system_id)``: called once it is found;
+    ``on_log(value, arrival_s)``: each :class:`~flightctl.mavlink.codec.LogEntry` and
+    :class:`~flightctl.mavlink.codec.LogData` from the vehicle's autopilot (settable later: a log
+    client attaches itself to a running reader).
     """
 
     def __init__(self, tm: Telemetry, us: Callable[[], tuple[int, int]], target_system: int | None = None,
                  on_vehicle: Callable[[int], None] | None = None,
                  on_attitude: Callable[[float, float], None] | None = None,
-                 on_batch: Callable[[float, float], None] | None = None):
+                 on_batch: Callable[[float, float], None] | None = None,
+                 on_log: Callable[[object, float], None] | None = None):
         self.tm = tm
         self.us = us
         self.target_system = target_system
         self.on_vehicle = on_vehicle
         self.on_attitude = on_attitude  # (time_boot_s, arrival_s): a new ATTITUDE sample
         self.on_batch = on_batch  # (time_boot_s, arrival_s): SYSTEM_TIME (a lockstep batch ends)
+        self.on_log = on_log  # (LogEntry | LogData, arrival_s): the log protocol's replies
 
     def on_message(self, msg, arrival_s: float) -> None:
         tm = self.tm
@@ -145,6 +152,10 @@ class TelemetryReader:
     def _param(self, value: codec.ParamValue, arrival_s: float) -> None:
         self.tm.params[value.name] = value.value
 
+    def _log(self, value, arrival_s: float) -> None:
+        if self.on_log is not None:
+            self.on_log(value, arrival_s)
+
 
 _HANDLERS = {
     codec.Attitude: TelemetryReader._attitude,
@@ -156,4 +167,6 @@ _HANDLERS = {
     codec.CommandAck: TelemetryReader._ack,
     codec.StatusText: TelemetryReader._text,
     codec.ParamValue: TelemetryReader._param,
+    codec.LogEntry: TelemetryReader._log,
+    codec.LogData: TelemetryReader._log,
 }

@@ -11,17 +11,24 @@ from typing import Optional
 
 import typer
 
+from flightctl.builtin_missions import NAMES as MISSION_NAMES
 from flightctl.commands.common import console, fail as _fail, new_run_dir, print_json
 from flightctl.exits import ExitCode
+from flightctl.gains import builtin_gains_names
+
+_GAINS = ", ".join(builtin_gains_names())  # listed from the package: every shipped file, in every help text
 
 
 def register(app: typer.Typer) -> None:
     @app.command("compare")
     def compare_command(
         px4: bool = typer.Option(False, "--px4", help="fly the comparison on a real PX4 SITL (SIH hexacopter)"),
-        mission: Optional[Path] = typer.Option(None, help="mission TOML (default: 5 m/s steps on each axis, a diagonal, a sine, hover)"),
+        mission: Optional[str] = typer.Option(None, help="mission TOML file or a shipped mission ("
+                                              + ", ".join(MISSION_NAMES) + "; default: 5 m/s steps on each axis, "
+                                              "a diagonal, a sine, hover)"),
         mass: float = typer.Option(1.815, help="payload run: SIH_MASS in kg (nominal 1.0; 1.815 = +81.5 %); 0 skips it"),
-        gains: Path = typer.Option(Path("px4_sih_hex"), help="gains file or shipped name for RM-ISMC and the PID ([pid])"),
+        gains: Path = typer.Option(Path("px4_sih_hex"), help=f"gains file or shipped name ({_GAINS}) for RM-ISMC and "
+                                   "the PID ([pid])"),
         out: Optional[Path] = typer.Option(None, help="folder for the report, plots, JSON and every flight "
                                            "(new or empty; default runs/<time>-px4-compare)"),
         controllers: str = typer.Option("rmismc,pid,px4", help="comma list of rmismc, pid, px4"),
@@ -35,7 +42,7 @@ def register(app: typer.Typer) -> None:
         from rich.console import Console
 
         from flightctl.gains import GainsError, load_gains
-        from flightctl.mission import MissionError, load_mission
+        from flightctl.mission import MissionError, load_mission, resolve_mission
         from flightctl.px4 import compare as cmp
         from flightctl.px4 import missions
         from flightctl.px4.sitl import Px4Error, locate
@@ -55,9 +62,10 @@ def register(app: typer.Typer) -> None:
         try:
             load_gains(gains)
             if mission is not None:
-                load_mission(mission)
-                doc = tomllib.loads(mission.read_text(encoding="utf-8"))
-                doc.setdefault("name", mission.stem)
+                mission_file = resolve_mission(mission)  # a file, or a shipped name as `fly --mission` takes
+                load_mission(mission_file)
+                doc = tomllib.loads(mission_file.read_text(encoding="utf-8"))
+                doc.setdefault("name", mission_file.stem)
             else:
                 doc = missions.COMPARE
         except (GainsError, MissionError) as exc:
@@ -73,11 +81,12 @@ def register(app: typer.Typer) -> None:
             results = cmp.run_comparison(spec, progress=lambda s: console.print(f"[bold cyan]compare[/bold cyan] {s}"))
         except Px4Error as exc:
             _fail(str(exc))
-        out_console = console if as_json else Console(width=180)
+        # the tables are for a human: stderr, as wide as they are (stdout holds only --json's document)
+        wide = Console(stderr=True, width=180)
         for t in cmp.rich_tables(results, spec):
-            out_console.print(t)
+            wide.print(t)
         for v in results["verdict"]:
-            out_console.print(f"- {v}")
+            wide.print(f"- {v}")
         console.print(f"wrote {out}/report.md, compare.json, figures.png, velocity_*.png")
         if as_json:
             print_json({"out": str(out)} | results)
@@ -90,7 +99,8 @@ def register(app: typer.Typer) -> None:
 
     @app.command("px4-identify")
     def px4_identify_command(
-        gains: Path = typer.Option(Path("px4_sih_hex"), help="base gains file or shipped name (tunables; flies the excitation)"),
+        gains: Path = typer.Option(Path("px4_sih_hex"), help=f"base gains file or shipped name ({_GAINS}; tunables; "
+                                   "flies the excitation)"),
         out: Optional[Path] = typer.Option(None, help="folder for the designed gains file, the ULog, figure and JSON "
                                            "(new or empty; default runs/<time>-px4-identify)"),
         mass: float = typer.Option(1.0, help="vehicle mass (kg): SIH_MASS for the flight and C_v = D m / 2"),

@@ -216,6 +216,11 @@ class FlightApp:
         try:
             await self._guarded("supervisor", self.supervisor.fly())
             await self._guarded("hand-back", self.supervisor.finish())  # after a crash of the flight itself
+            if self.opt.fetch_ulog:  # the autopilot's log of the flight, or why not: a note, it never raises
+                from flightctl.mavlink.logs import fetch_flight_ulog
+
+                self.ulog_result = await fetch_flight_ulog(self.link.send, self.tm, self.reader, self.offboard,
+                                                           self.record_dir / "autopilot.ulg", self.say)
         finally:
             # leave the link as found: every stream rate flightctl changed back to its default
             await self._guarded("stream restore", self.streams.restore())

@@ -60,6 +60,7 @@ class FlyOptions:
     baud: int | None = None  # serial links whose URL gives no baud rate
     gcs_url: str | None = None  # a ground station to share the vehicle link with (forwarded both ways)
     signing_key: bytes | None = None  # MAVLink 2 signing: sign ours, require it of everything we hear
+    fetch_ulog: bool = False  # after the hand-back, a disarmed vehicle's newest log into record_dir/autopilot.ulg
 
     @property
     def trims_streams(self) -> bool:

@@ -292,5 +292,5 @@ def load_config(path: str | Path, env: Mapping[str, str] | None = None) -> Serve
         part = getattr(cfg, section)
         file = getattr(part, key, None) if part is not None else None
         if file is not None:
-            read_secret(file, f"[{section}] {key}")
+            read_secret(file, f"{path}: [{section}] {key}")
     return cfg

@@ -43,9 +43,10 @@ class SystemdNotifier:
             return False
         try:
             if self._sock is None:
-                self._sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM | socket.SOCK_CLOEXEC)
+                # non-blocking: a manager slow to read must never stall the event loop the control loop runs on
+                self._sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM | socket.SOCK_CLOEXEC | socket.SOCK_NONBLOCK)
             self._sock.sendto("\n".join(lines).encode("utf-8", "replace"), self.address)
-        except OSError:
+        except OSError:  # (BlockingIOError: its queue is full; the message is dropped, counted)
             self.errors += 1
             return False
         self.sent += 1

@@ -68,12 +68,13 @@ class SessionPort:
 
 
 class Service:
-    def __init__(self, cfg: ServeConfig, notifier: SystemdNotifier | None = None):
+    def __init__(self, cfg: ServeConfig, notifier: SystemdNotifier | None = None, clock=time.monotonic):
         from flightctl.design import design
         from flightctl.gains import load_gains
 
         self.cfg = cfg
         self.notifier = notifier or SystemdNotifier()
+        self.clock = clock
         v = cfg.vehicle
         self.gains = load_gains(v.gains)
         self.design = design(self.gains)
@@ -125,7 +126,7 @@ class Service:
                           wait_for_device=True, system_id=v.system_id, component_id=v.component_id,
                           target_system=v.target_system, gcs_url=v.gcs, signing_key=self.signing_key,
                           realtime_priority=v.realtime_priority, connect_timeout_s=CONNECT_PATIENCE_S,
-                          silence_s=v.silence_s, live=False)
+                          silence_s=v.silence_s, live=False, fetch_ulog=v.fetch_ulog)
 
     # -- the process ------------------------------------------------------------------------
     async def run(self) -> ExitCode:
@@ -229,7 +230,7 @@ class Service:
         last_ticks, last_ping = -1, -math.inf
         while True:
             await asyncio.sleep(step)
-            app, now = self.app, time.monotonic()
+            app, now = self.app, self.clock()
             if app is not None and not self.ready and app.tm.heartbeat is not None:
                 self.ready = True
                 self.notifier.ready(self._status_text(app))
@@ -261,11 +262,10 @@ class Service:
 
 
 def _mission(name_or_file: str):
-    from flightctl.builtin_missions import NAMES, builtin_path
-    from flightctl.mission import MissionError, load_mission
+    from flightctl.mission import MissionError, load_mission, resolve_mission
 
     try:
-        return load_mission(builtin_path(name_or_file) if name_or_file in NAMES else name_or_file)
+        return load_mission(resolve_mission(name_or_file))
     except MissionError as exc:
         raise ConfigError(f"[vehicle] mission: {exc}") from None
 

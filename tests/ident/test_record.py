@@ -84,7 +84,7 @@ def test_cli_writes_gains_and_plot(tmp_path, ident_app):
     out, fig = tmp_path / "new.toml", tmp_path / "fig.png"
     res = CliRunner().invoke(ident_app, ["identify", str(rec), "--gains", str(GAINS), "--axis", "x", "--out", str(out), "--plot", str(fig)])
     assert res.exit_code == 0, res.output
-    assert "K_att" in res.stdout and "t_d" in res.stdout
+    assert "K_att" in res.stderr and "t_d" in res.stderr and res.stdout == ""  # the table is for a human: stderr
     g = load_gains(out)
     base = load_gains(GAINS)
     assert g.model.k_att == pytest.approx(0.93, rel=0.02)

@@ -23,9 +23,11 @@ def _flight(name: str):
 
 def _one_line_error(res, needle: str) -> None:
     assert res.exit_code == 2, res.output
-    # warnings may come first; the error itself is exactly one line
-    errors = [line for line in res.stderr.splitlines() if not line.startswith("warning: ")]
-    assert len(errors) == 1 and errors[0].startswith("flightctl: error: ") and needle in errors[0], res.stderr
+    # warnings (and the table of what was fitted, human output on stderr) may come first; the error
+    # itself is exactly one line, the last
+    lines = res.stderr.splitlines()
+    errors = [line for line in lines if line.startswith("flightctl: error: ")]
+    assert len(errors) == 1 and lines[-1] == errors[0] and needle in errors[0], res.stderr
     assert "Traceback" not in res.output
 
 
@@ -88,7 +90,7 @@ def test_cli_x500_writes_gains_plot_and_json(tmp_path, ident_app):
         ident_app, ["identify", str(log), "--gains", str(GAINS), "--mass", "2.0", "--out", str(out), "--plot", str(fig)]
     )
     assert res.exit_code == 0, res.output
-    assert "K_att" in res.stdout and "corrupt" in res.stderr
+    assert "K_att" in res.stderr and "corrupt" in res.stderr and res.stdout == ""  # the table is for a human: stderr
     g = load_gains(out)
     assert g.model.mass_kg == 2.0 and 0.9 < g.model.k_att < 1.05 and 0.19 < g.model.t_att_s < 0.28
     assert g.name == "x500" and X500 in g.description
@@ -105,7 +107,7 @@ def test_cli_quadx_refuses_velocity_but_attitude_only_works(tmp_path, ident_app)
     out = tmp_path / "q.toml"
     res = CliRunner().invoke(ident_app, ["identify", str(log), "--gains", str(GAINS), "--out", str(out)])
     assert res.exit_code == 2 and not out.exists()
-    assert "K_att" in res.stdout  # the attitude fit is still shown
+    assert "K_att" in res.stderr  # the attitude fit is still shown
     assert "no valid horizontal velocity while airborne" in res.stderr and "v_xy_valid" in res.stderr
     assert "Traceback" not in res.output
     res = CliRunner().invoke(ident_app, ["identify", str(log), "--gains", str(GAINS), "--out", str(out), "--attitude-only"])
@@ -153,7 +155,7 @@ def test_cli_bad_options(tmp_path, ident_app):
 
 def test_cli_gps_velocity_too_sparse_is_named(ident_app):
     # the X500 logged sensor_gps / vehicle_gps_position at 1 Hz only
-    res = CliRunner().invoke(ident_app, ["identify", str(ulog_path(X500)), "--gains", str(GAINS), "--velocity", "gps"])
+    res = CliRunner().invoke(ident_app, ["identify", str(ulog_path(X500)), "--gains", str(GAINS), "--velocity-source", "gps"])
     _one_line_error(res, "logged only every 1.0 s")
 
 

@@ -23,7 +23,7 @@ def test_compare_command_short_profile(px4_source, tmp_path):
                            "--controllers", "rmismc,px4", "--out", str(out), "--instance", str(instance),
                            "--speed", f"{SPEED:g}"], cwd=REPO, capture_output=True, text=True, timeout=240)
     assert proc.returncode == 0, proc.stderr[-3000:]
-    assert "RM-ISMC" in proc.stdout and "PX4 velocity" in proc.stdout
+    assert "RM-ISMC" in proc.stderr and "PX4 velocity" in proc.stderr and proc.stdout == ""  # tables: stderr
     for name in ("report.md", "compare.json", "figures.png", "velocity_m1kg.png", "mission.toml"):
         assert (out / name).stat().st_size > 0, name
     res = json.loads((out / "compare.json").read_text())

@@ -24,7 +24,7 @@ class StreamRelay:
     """``mode``: ``tcp-server`` (flightctl connects to :attr:`tcp_port`), ``tcp-client`` (the relay
     connects to flightctl's tcpin port ``connect_port``), or ``pty`` (flightctl opens :attr:`device`)."""
 
-    def __init__(self, udp_port: int, mode: str, connect_port: int | None = None):
+    def __init__(self, udp_port: int, mode: str, connect_port: int | None = None, link_path=None):
         self.mode = mode
         self.udp = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.udp.bind(("127.0.0.1", udp_port))
@@ -41,15 +41,39 @@ class StreamRelay:
             self.listener.listen(1)
             self.tcp_port = self.listener.getsockname()[1]
         elif mode == "pty":
-            self.master_fd, self.slave_fd = os.openpty()
-            tty.setraw(self.master_fd)
-            self.device = os.ttyname(self.slave_fd)
+            # ``link_path``: a stable name for the device (like /dev/serial/by-id/...), so that a
+            # replugged port (a new pty) is found where the old one was
+            self.link_path = link_path
+            self._lock = threading.Lock()
+            self._plug()
         elif mode != "tcp-client":
             raise ValueError(mode)
         self.frames_to_sitl = self.bytes_to_client = 0
         self._parser = codec.new_mavlink()
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, daemon=True)
+
+    def _plug(self) -> None:
+        self.master_fd, self.slave_fd = os.openpty()
+        tty.setraw(self.master_fd)
+        self.device = os.ttyname(self.slave_fd)
+        if self.link_path is not None:
+            os.symlink(self.device, self.link_path)
+            self.device = str(self.link_path)
+
+    def unplug(self) -> None:
+        """The USB cable pulled: the device is gone (reads fail, the name disappears)."""
+        with self._lock:
+            if self.link_path is not None:
+                os.unlink(self.link_path)
+            for fd in (self.master_fd, self.slave_fd):
+                os.close(fd)
+            self.master_fd = self.slave_fd = None
+
+    def replug(self) -> None:
+        """Plugged back in: a new device under the same name."""
+        with self._lock:
+            self._plug()
 
     def __enter__(self):
         self._thread.start()
@@ -64,6 +88,8 @@ class StreamRelay:
         for fd in (self.master_fd, self.slave_fd):
             if fd is not None:
                 os.close(fd)
+        if self.mode == "pty" and self.link_path is not None and os.path.islink(self.link_path):
+            os.unlink(self.link_path)
 
     # -- the stream side --------------------------------------------------------------------
     def _stream_fd(self):
@@ -74,6 +100,8 @@ class StreamRelay:
     def _write_stream(self, data: bytes) -> None:
         try:
             if self.mode == "pty":
+                if self.master_fd is None:
+                    return  # unplugged: the vehicle's bytes go nowhere
                 os.write(self.master_fd, data)
             elif self.stream is not None:
                 self.stream.sendall(data)
@@ -113,7 +141,15 @@ class StreamRelay:
                 readers.append(self.listener)
             if self._stream_fd() is not None:
                 readers.append(self._stream_fd())
-            r, _, _ = select.select(readers, [], [], 0.05)
+            if self.mode == "pty":
+                self._lock.acquire()
+                if self.master_fd is None:
+                    readers = [self.udp]
+            try:
+                r, _, _ = select.select(readers, [], [], 0.05)
+            finally:
+                if self.mode == "pty":
+                    self._lock.release()
             for src in r:
                 if src is self.udp:
                     try:

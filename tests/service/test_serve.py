@@ -45,13 +45,14 @@ class NotifySocket:
             for line in data.decode().splitlines():
                 self.messages.append((time.monotonic(), line))
 
-    def lines(self, key: str) -> list[tuple[float, str]]:
-        return [(t, line) for t, line in self.messages if line.startswith(key + "=")]
+    def lines(self, key: str, since: int = 0) -> list[tuple[float, str]]:
+        return [(t, line) for t, line in self.messages[since:] if line.startswith(key + "=")]
 
-    def wait_for(self, key: str, pred, timeout_s: float, what: str) -> None:
+    def wait_for(self, key: str, pred, timeout_s: float, what: str, since: int = 0) -> None:
+        """Until a ``key`` line (from message number ``since`` on) satisfies ``pred``."""
         t_end = time.monotonic() + timeout_s
         while time.monotonic() < t_end:
-            if any(pred(line.split("=", 1)[1]) for _, line in self.lines(key)):
+            if any(pred(line.split("=", 1)[1]) for _, line in self.lines(key, since)):
                 return
             time.sleep(0.05)
         raise AssertionError(f"no {key} {what} in {timeout_s:g} s; got {[m for _, m in self.messages][-10:]}")
@@ -149,3 +150,70 @@ def test_serve_waits_for_the_pilot_twice_and_stops_on_sigterm(sitl_factory, brok
     # journald-ready: plain lines, no colour or boxes when stderr is not a terminal
     assert "\x1b[" not in err and "veh1-pw" not in err
     assert "INFO flightctl.serve: " in err and "OFFBOARD selected by the pilot: flying" in err
+
+
+def test_a_serial_link_unplugged_mid_hover_is_reopened_and_the_record_says_when(sitl_factory, tmp_path):
+    """TELEM2 over USB: the cable pulled while flightctl hovers the vehicle. The vehicle's own
+    offboard-loss failsafe holds it; flightctl's flight ends (stale telemetry) with the loss in its
+    record; plugged back in, the service reopens the device and waits for the pilot again."""
+    from ..runtime.stream_relay import StreamRelay
+
+    sitl = sitl_factory(lockstep_timeout_s=0.5)
+    notify = NotifySocket(tmp_path / "notify.sock")
+    with StreamRelay(sitl.client_port, "pty", link_path=tmp_path / "ttyFC") as relay, gcs_for(sitl) as gcs:
+        cfg = tmp_path / "flightctl.toml"
+        cfg.write_text(f"""
+[vehicle]
+connect = "serial://{relay.device}:921600"
+gains = "sitl_hexa960"
+mission = "hover"
+clock = "lockstep"
+[runs]
+dir = "{tmp_path / 'runs'}"
+""")
+        env = dict(os.environ, NOTIFY_SOCKET=str(notify.path), PYTHONUNBUFFERED="1")
+        proc = subprocess.Popen([sys.executable, "-m", "flightctl", "serve", "--config", str(cfg)], cwd=REPO,
+                                env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        try:
+            notify.wait_for("READY", lambda v: v == "1", 60, "once the vehicle answered")
+            gcs.arm()
+            gcs.take_off(5.0)
+            gcs.wait_until(lambda g: g.mode == "AUTO.LOITER" and -g.tm.position.z_m > 4.5, 60, "the pilot's hover")
+            notify.wait_for("STATUS", lambda v: v.startswith("waiting"), 30, "waiting for the pilot")
+            assert gcs.set_mode("OFFBOARD")
+            notify.wait_for("STATUS", lambda v: v.startswith("mission"), 30, "the hover mission")
+            t_flying = gcs.tm.vehicle_time_s
+            gcs.wait_until(lambda g: g.tm.vehicle_time_s > t_flying + 2.0, 30, "2 s of flightctl's hover")
+            relay.unplug()
+            # the vehicle's own failsafe (COM_OF_LOSS_T) covers the gap: Hold, airborne
+            gcs.wait_until(lambda g: g.mode == "AUTO.LOITER", 30, "the vehicle's offboard-loss failsafe")
+            assert gcs.armed and -gcs.tm.position.z_m > 3.0
+            lost_at = len(notify.messages)
+            notify.wait_for("STATUS", lambda v: v.startswith("connecting") or v.startswith("between"), 30,
+                            "the service reconnecting", since=lost_at)
+            replugged_at = len(notify.messages)
+            relay.replug()
+            notify.wait_for("STATUS", lambda v: v.startswith("waiting"), 60, "waiting for the pilot again",
+                            since=replugged_at)
+            proc.send_signal(signal.SIGTERM)
+            out, err = proc.communicate(timeout=60)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+                proc.communicate()
+            notify.close()
+    assert proc.returncode == ExitCode.OK, err[-3000:]
+    (folder,) = sorted((tmp_path / "runs").iterdir())  # the one flight; the sessions after it flew nothing
+    summary = json.loads((folder / "run.json").read_text())
+    assert summary["exit_status"] == "STALE_TELEMETRY", summary["exit_reason"]
+    assert summary["link"]["lost"] == 1
+    lost = [t for t, what in summary["link_events"] if "lost" in what]
+    assert lost and "ttyFC" in [what for _, what in summary["link_events"] if "lost" in what][0]
+    rows = [line.split(",") for line in (folder / "flight.csv").read_text().splitlines()]
+    header, rows = rows[0], rows[1:]
+    wall = header.index("wall_s")
+    states = [r[header.index("state")] for r in rows]
+    # the record says when: its mission rows end at the loss, then the failsafe's rows
+    last_mission = max(float(r[wall]) for r, s in zip(rows, states) if s == "mission")
+    assert abs(last_mission - lost[0]) < 2.0 and "failsafe-level" in states and states[-1] == "done"
+    assert "serial" in err and "lost" in err
