@@ -21,6 +21,8 @@ def register(app: typer.Typer) -> None:
         connect: str = typer.Option("udpin://0.0.0.0:14540", help="udp://:14540, udpin://HOST:PORT, udpout://HOST:PORT, "
                                     "tcp://HOST:PORT, tcpin://HOST:PORT, serial:///dev/ttyACM0:921600 or /dev/ttyACM0"),
         baud: Optional[int] = typer.Option(None, help="serial baud rate where the URL gives none (default 115200)"),
+        flow_control: str = typer.Option("none", help="serial: none, or rtscts (hardware flow control: TELEM ports "
+                                         "wire CTS/RTS)"),
         gains: Path = typer.Option(Path("hexa960"), help="gains file: a path, or a shipped name ("
                                    + ", ".join(builtin_gains_names()) + ")"),
         controller: str = typer.Option("rmismc", help=f"one of {', '.join(CONTROLLERS)}"),
@@ -88,6 +90,8 @@ def register(app: typer.Typer) -> None:
             fail("--takeoff arms and takes off: with --engage pilot the pilot does (give one or the other)")
         if trim_streams and gcs is not None:
             fail("--trim-streams: the link is shared with a ground station (--gcs), which needs those streams")
+        if flow_control not in ("none", "rtscts"):
+            fail(f"--flow-control must be none or rtscts (got {flow_control!r})")
         if clock not in ("wall", "vehicle", "lockstep"):
             fail(f"--clock must be wall, vehicle or lockstep (got {clock!r})")
         if velocity_source not in ("local", "gps"):
@@ -143,7 +147,7 @@ def register(app: typer.Typer) -> None:
                           record_dir=record, limits=Limits(max_tilt_rad=max_tilt, max_tilt_rate_rad_s=tilt_rate),
                           velocity_source=velocity_source, hover_thrust=hover_thrust, live=live,
                           velocity_command=px4_velocity, realtime_priority=realtime, system_id=system_id,
-                          component_id=component_id, target_system=target_system, baud=baud, gcs_url=gcs,
+                          component_id=component_id, target_system=target_system, baud=baud, flow_control=flow_control, gcs_url=gcs,
                           signing_key=signing_key, connect_timeout_s=connect_timeout, arm_timeout_s=arm_timeout, engage=engage,
                           trim_streams=trim_streams, fetch_ulog=fetch_ulog)
         try:

@@ -119,7 +119,7 @@ def test_tcp_server_forms_fly(sitl_factory, fly, tmp_path, form):
         assert relay.frames_to_sitl > 100
 
 
-@pytest.mark.parametrize("form,args", [("serial://{dev}:921600", ()), ("serial:{dev}:57600", ()),
+@pytest.mark.parametrize("form,args", [("serial://{dev}:921600", ()), ("serial:{dev}:57600", ("--flow-control", "rtscts")),
                                        ("{dev}", ("--baud", "921600"))])
 def test_serial_forms_fly_over_a_tty(sitl_factory, fly, tmp_path, form, args):
     """A pseudo-terminal is a real tty: pyserial opens and configures it like /dev/ttyACM0."""
