@@ -347,6 +347,7 @@ class MavlinkLink:
         """tcpin: the newest connection is the link (a router or autopilot that reconnects)."""
         if self._writer is not None:
             self._writer.close()
+        _no_delay(writer)
         self._writer = writer
         reset_parser(self._rx)
         try:
@@ -362,6 +363,7 @@ class MavlinkLink:
         while not self._closed:
             try:
                 reader, self._writer = await asyncio.open_connection(ep.host, ep.port)
+                _no_delay(self._writer)
             except OSError as exc:
                 self.counters.last_error = f"cannot connect to {ep}: {exc.strerror or exc}"
                 await asyncio.sleep(1.0)
@@ -405,7 +407,9 @@ class MavlinkLink:
         def reader():
             while port.is_open:
                 try:
-                    data = port.read(4096)
+                    # what is there, or the first byte to come (within the timeout): read(4096) alone
+                    # would wait the whole timeout (50 ms) for a 4 KiB that a 50 Hz stream rarely fills
+                    data = port.read(max(1, port.in_waiting))
                 except (OSError, TypeError, serial.SerialException) as exc:
                     try:  # unplugged (or closed by us): the loop decides which
                         loop.call_soon_threadsafe(self._serial_lost, exc, port)
@@ -481,3 +485,14 @@ class MavlinkLink:
         if self._tlog:
             self._tlog.close()
             self._tlog = None
+
+
+def _no_delay(writer: asyncio.StreamWriter) -> None:
+    """TCP_NODELAY: a setpoint leaves at once (Nagle's algorithm against the peer's delayed ACK
+    held each small frame up to 40 ms: a lockstep SITL behind a TCP relay ran at 1x instead of 30x)."""
+    sock = writer.get_extra_info("socket")
+    if sock is not None:
+        try:
+            sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        except OSError:
+            pass

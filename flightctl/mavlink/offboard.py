@@ -104,7 +104,9 @@ class Offboard:
             n_text = len(self.tm.statustext)
             result = await self.command(MAV.MAV_CMD_COMPONENT_ARM_DISARM, 1.0)
             if result == MAV.MAV_RESULT_ACCEPTED:
-                await self.wait_for(lambda: self.tm.heartbeat.armed, 3.0, "the armed flag")
+                # PX4 shows it in its next 1 Hz heartbeat; a lockstep SITL on a busy machine stretches
+                # that second of its time over several of ours (seen: > 3 s, two SITLs beside a CI run)
+                await self.wait_for(lambda: self.tm.heartbeat.armed, 10.0, "the armed flag")
                 return
             # PX4 (v1.14+) reports arming-check failures as EVENTs, not STATUSTEXT: name the ACK then
             new_text = self.tm.statustext[n_text:]

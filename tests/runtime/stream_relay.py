@@ -127,6 +127,7 @@ class StreamRelay:
         s = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
         try:
             s.connect(("127.0.0.1", self.connect_port))
+            s.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)  # as mavlink-router: frames leave at once
             self.stream = s
         except OSError:
             s.close()
@@ -159,6 +160,7 @@ class StreamRelay:
                     self._write_stream(data)
                 elif src is self.listener:
                     conn, _ = self.listener.accept()
+                    conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
                     if self.stream is not None:
                         self.stream.close()
                     self.stream = conn
