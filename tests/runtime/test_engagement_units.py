@@ -297,3 +297,17 @@ def test_who_lands_after_the_hand_back(paper_design, tmp_path, engage, status, l
     if signal:
         f.sup.on_signal()
     assert f.sup._lands(status.action) is lands
+
+
+def test_a_vehicle_silent_while_waiting_ends_the_wait_when_asked(paper_design, tmp_path):
+    """serve (silence_s): the autopilot rebooted or the radio dropped; the next session reconnects and
+    asks for its streams anew. fly (silence_s None) waits on."""
+    for silence_s, ends in ((3.0, True), (None, False)):
+        f = Flight(paper_design, tmp_path / str(silence_s), state=State.WAITING, silence_s=silence_s)
+        f.step(attitude=True)
+        f.clock.t += 3.5  # nothing heard since
+        f.step()
+        if ends:
+            assert f.sup.exit.status is ExitStatus.NOT_FLOWN and "went silent for 3 s" in f.sup.exit.reason
+        else:
+            assert f.sup.exit is None and f.sup.state is State.WAITING
