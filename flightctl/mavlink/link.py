@@ -12,7 +12,7 @@ read), written by a disk-writer thread; a tlog is created for one flight and nev
 Nothing here blocks the event loop: UDP and TCP writes go to the kernel or the transport's
 buffer, a serial port is written by a thread of its own from a bounded queue (full: the frame is
 dropped and counted in ``tx_dropped``), the tlog is queued for its writer thread (both threads in
-:mod:`flightctl.runtime.link_io`). An exception in the consumer (``on_message``) is not a bad
+:mod:`flightctl.mavlink.link_io`). An exception in the consumer (``on_message``) is not a bad
 frame: it is counted in ``consumer_errors`` and handed to ``on_error``; the link carries on.
 """
 
@@ -21,7 +21,6 @@ from __future__ import annotations
 import asyncio
 import logging
 import socket
-import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -29,7 +28,8 @@ from typing import Callable
 
 from flightctl.mavlink import signing
 from flightctl.mavlink.codec import COMPANION_COMPONENT_ID, DEFAULT_SYSTEM_ID, new_mavlink, reset_parser
-from flightctl.runtime.link_io import ChunkSink, SerialSender, TlogWriter  # noqa: F401 (TlogWriter: re-exported)
+from flightctl.mavlink.link_io import ChunkSink, TlogWriter  # noqa: F401 (TlogWriter: re-exported)
+from flightctl.mavlink.serial_port import FLOW_CONTROL, SerialError, SerialPort
 
 LOG = logging.getLogger("flightctl.link")
 MessageCallback = Callable[[object, float], None]
@@ -153,10 +153,8 @@ class MavlinkLink:
         self.on_message = on_message
         self.on_error = on_error
         self.reply_to = reply_to
-        self._serial_tx_frames = serial_tx_frames
-        if flow_control not in ("none", "rtscts"):
+        if flow_control not in FLOW_CONTROL:
             raise LinkError(f"flow control must be none or rtscts (got {flow_control!r})")
-        self.flow_control = flow_control
         self.wait_for_device = wait_for_device  # serial: a device not there yet is waited for, not an error
         self.events: list[tuple[float, str]] = []  # (monotonic s, what): lost and reopened devices, for the record
         self.counters = LinkCounters()
@@ -172,8 +170,9 @@ class MavlinkLink:
         self._transport = None
         self._writer: asyncio.StreamWriter | None = None
         self._server: asyncio.AbstractServer | None = None
-        self._serial = None
-        self._serial_tx: SerialSender | None = None
+        self._serial = None if self.endpoint.kind != "serial" else SerialPort(
+            self.endpoint.device, self.endpoint.baud, flow_control, serial_tx_frames, self.feed, self._tx_error,
+            self._event, self.counters)
         self._remote: tuple | None = None  # udpin: where to send (the vehicle's address once known)
         self._address_of: dict[int, tuple] = {}  # udpin: system id -> the address it last spoke from
         self._vehicle: int | None = None
@@ -272,7 +271,7 @@ class MavlinkLink:
     def _can_send(self) -> bool:
         if self._transport is not None:
             return self.endpoint.kind != "udpin" or self._remote is not None
-        return self._writer is not None or self._serial_tx is not None
+        return self._writer is not None or (self._serial is not None and self._serial.ready)
 
     def _write(self, data: bytes) -> bool:
         try:
@@ -283,7 +282,7 @@ class MavlinkLink:
                     self._transport.sendto(data)
             elif self._writer is not None:
                 self._writer.write(data)
-            elif not self._serial_tx.put(data):
+            elif not self._serial.write(data):
                 self.counters.tx_dropped += 1  # the port is not draining: never wait for it
                 return False
         except Exception as exc:  # OSError, a closed transport
@@ -341,7 +340,10 @@ class MavlinkLink:
         elif ep.kind == "tcpout":
             self._tasks.append(asyncio.create_task(self._keep_connected(), name="mavlink-tcp"))
         else:
-            self._open_serial(loop)
+            try:
+                self._serial.open(loop, self.wait_for_device)
+            except SerialError as exc:
+                raise LinkError(str(exc)) from None
 
     async def _serve_client(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
         """tcpin: the newest connection is the link (a router or autopilot that reconnects)."""
@@ -382,80 +384,6 @@ class MavlinkLink:
         while data := await reader.read(4096):
             self.feed(data)
 
-    def _open_serial(self, loop: asyncio.AbstractEventLoop) -> None:
-        try:
-            self._start_serial(loop)
-        except LinkError as exc:
-            if not self.wait_for_device:
-                raise
-            self._serial_lost(exc)  # not there yet (a USB adapter still enumerating): keep trying
-
-    def _start_serial(self, loop: asyncio.AbstractEventLoop) -> None:
-        """Open the device and start its reader and writer threads (LinkError when it cannot)."""
-        import serial  # pyserial, which pymavlink uses for serial ports too
-
-        try:
-            # write_timeout: a stuck port shows as a tx_error in last_error, and its thread moves on
-            port = serial.Serial(self.endpoint.device, self.endpoint.baud, timeout=0.05, write_timeout=0.5,
-                                 rtscts=self.flow_control == "rtscts")
-        except (OSError, ValueError, serial.SerialException) as exc:
-            raise LinkError(f"cannot open {self.endpoint.device}: {exc}") from None
-        self._serial = port
-        reset_parser(self._rx)
-        self._serial_tx = SerialSender(port.write, loop, self._serial_tx_frames, self._tx_error, lambda: port.is_open)
-
-        def reader():
-            while port.is_open:
-                try:
-                    # what is there, or the first byte to come (within the timeout): read(4096) alone
-                    # would wait the whole timeout (50 ms) for a 4 KiB that a 50 Hz stream rarely fills
-                    data = port.read(max(1, port.in_waiting))
-                except (OSError, TypeError, serial.SerialException) as exc:
-                    try:  # unplugged (or closed by us): the loop decides which
-                        loop.call_soon_threadsafe(self._serial_lost, exc, port)
-                    except RuntimeError:
-                        pass
-                    return
-                if data:
-                    try:
-                        loop.call_soon_threadsafe(self.feed, data)
-                    except RuntimeError:  # the loop closed under us
-                        return
-
-        threading.Thread(target=reader, name="mavlink-serial", daemon=True).start()
-
-    def _serial_lost(self, exc: BaseException, port=None) -> None:
-        """The device went away: close what is left of it and reopen it once a second."""
-        if self._closed or (port is not None and port is not self._serial):
-            return
-        if port is not None:
-            self.counters.lost += 1
-            self._event(f"serial {self.endpoint.device} lost ({exc.__class__.__name__}: {exc})")
-        self.counters.last_error = f"{self.endpoint.device}: {exc}"
-        if self._serial_tx is not None:
-            self._serial_tx.close(drain_s=0.0)
-            self._serial_tx = None
-        if self._serial is not None:
-            try:
-                self._serial.close()
-            except Exception:  # a vanished device may refuse even that
-                pass
-            self._serial = None
-        self._tasks.append(asyncio.get_running_loop().create_task(self._reopen_serial(), name="mavlink-serial-reopen"))
-
-    async def _reopen_serial(self) -> None:
-        while not self._closed:
-            await asyncio.sleep(1.0)
-            try:
-                self._start_serial(asyncio.get_running_loop())
-            except LinkError as exc:
-                self.counters.last_error = str(exc)
-                continue
-            if self.counters.lost:
-                self.counters.reopened += 1
-            self._event(f"serial {self.endpoint.device} open again", logging.INFO)
-            return
-
     def _event(self, text: str, level: int = logging.WARNING) -> None:
         """A change of the link worth telling (and keeping, for the flight's summary)."""
         LOG.log(level, text)
@@ -477,9 +405,6 @@ class MavlinkLink:
             self._writer.close()
         if self._server is not None:
             self._server.close()
-        if self._serial_tx is not None:
-            self._serial_tx.close(drain_s=0.5)  # the last frames (a hand-back) still leave
-            self._serial_tx = None
         if self._serial is not None:
             self._serial.close()
         if self._tlog:

@@ -33,7 +33,7 @@ from flightctl.mavlink.offboard import Offboard
 from flightctl.mavlink.telemetry import Telemetry, TelemetryReader
 from flightctl.mission import Mission
 from flightctl.runtime.control_loop import ControlLoop
-from flightctl.runtime.disk import DiskWriter
+from flightctl.disk import DiskWriter
 from flightctl.runtime.gcs_bridge import GcsBridge
 from flightctl.runtime.options import FlyOptions
 from flightctl.runtime.pacing import Tick, make_pacer

@@ -6,7 +6,7 @@ or the newest ATTITUDE) to its setpoint leaving the socket.
 The columns start with the ones ``flightctl identify`` reads (``t_s, roll_rad, pitch_rad,
 yaw_rad, roll_sp_rad, pitch_sp_rad, vn_mps, ve_mps, vd_mps, airborne``), so a flight can be
 identified straight from its record. The tick formats its row (after its setpoint left) and
-queues it as one chunk; a :class:`~flightctl.runtime.disk.DiskWriter` thread writes and syncs
+queues it as one chunk; a :class:`~flightctl.disk.DiskWriter` thread writes and syncs
 the file, so the tick never waits on the disk. A ``kill -9`` loses at most the last fraction of
 a second, a power loss about the last second; the file only holds whole rows but for the very
 end after a kill.
@@ -31,7 +31,7 @@ import weakref
 from pathlib import Path
 from types import SimpleNamespace
 
-from flightctl.runtime.disk import DiskWriter
+from flightctl.disk import DiskWriter
 
 COLUMNS = (
     "t_s", "roll_rad", "pitch_rad", "yaw_rad", "roll_sp_rad", "pitch_sp_rad", "vn_mps", "ve_mps", "vd_mps",

@@ -1,4 +1,4 @@
-"""The run folder's disk-writer thread (flightctl/runtime/disk.py) and the flight record on it.
+"""The run folder's disk-writer thread (flightctl/disk.py) and the flight record on it.
 
 Behaviour, not speed: a write from the event loop never waits on a sync that is stuck (a gate
 holds fdatasync shut while 500 rows are written), a full queue drops and counts, close writes
@@ -19,7 +19,7 @@ import time
 
 import pytest
 
-from flightctl.runtime.disk import DiskWriter
+from flightctl.disk import DiskWriter
 from flightctl.runtime.record import COLUMNS, FlightRecord
 
 from .conftest import REPO

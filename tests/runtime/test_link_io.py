@@ -13,7 +13,7 @@ import pytest
 
 from flightctl.mavlink import codec
 from flightctl.mavlink.link import MavlinkLink
-from flightctl.runtime.disk import DiskWriter
+from flightctl.disk import DiskWriter
 
 TEXT = b"x" * 50  # a 62-byte STATUSTEXT frame: the pty's ~14 kB buffer fills in a few hundred
 

@@ -1,6 +1,6 @@
 """The MAVLink link's blocking I/O, run off the event loop (used by :mod:`flightctl.mavlink.link`).
 
-* :class:`TlogWriter`: the raw ``.tlog`` through a :class:`~flightctl.runtime.disk.DiskWriter`.
+* :class:`TlogWriter`: the raw ``.tlog`` through a :class:`~flightctl.disk.DiskWriter`.
 * :class:`SerialSender`: a serial port's writer thread with a bounded queue.
 """
 
@@ -15,13 +15,13 @@ import time
 from pathlib import Path
 from typing import Callable, Protocol
 
-from flightctl.runtime.disk import DiskWriter
+from flightctl.disk import DiskWriter
 
 _TLOG_STAMP = struct.Struct(">Q")
 
 
 class ChunkSink(Protocol):
-    """Where whole chunks of bytes go without blocking (:class:`~flightctl.runtime.disk.DiskSink`)."""
+    """Where whole chunks of bytes go without blocking (:class:`~flightctl.disk.DiskSink`)."""
 
     def write(self, data: bytes) -> bool: ...
 
