@@ -96,6 +96,7 @@ def test_sim_bad_options(args, message):
 def test_reproduce_writes_everything(tmp_path):
     r = flightctl("reproduce", "--out", tmp_path)
     assert r.returncode == 0, r.stderr
+    assert r.stdout == "" and "Table 3" in r.stderr  # the tables on stderr (--json: the next test)
     res = json.loads((tmp_path / "reproduce.json").read_text())
     assert res["table3_mass_sensitivity_ratio_A_over_C"] >= 10
     md = (tmp_path / "reproduce.md").read_text()
@@ -335,7 +336,8 @@ def _both_ways(run) -> None:
     json.loads(as_json[1])
 
 
-def test_tables_go_to_stderr_design_sim_reproduce(tmp_path):
+def test_tables_go_to_stderr_design_sim(tmp_path):
+    """(reproduce's: test_reproduce_writes_everything and test_json_is_one_document_on_stdout_whatever_the_width)"""
     def sub(*args):
         def run(as_json):
             r = flightctl(*args, *(("--json",) if as_json else ()))
@@ -344,8 +346,6 @@ def test_tables_go_to_stderr_design_sim_reproduce(tmp_path):
 
     _both_ways(sub("design", GAINS))
     _both_ways(sub("sim", GAINS, "--duration", "2", "--plant", "linear"))
-    runs = iter((tmp_path / "a", tmp_path / "b"))
-    _both_ways(lambda as_json: sub("reproduce", "--out", next(runs))(as_json))
 
 
 def test_tables_go_to_stderr_identify(tmp_path):
