@@ -118,8 +118,7 @@ def fly(options: FlyOptions, gains, targets, console=None, companions=()) -> dic
         problem = mission_problem(targets, Leash.from_gains(gains), options.limits.max_tilt_rad)
         if problem:
             raise MissionError(problem)
-    app = FlightApp(design(gains), targets, options, console=console)
-    app.companions = [make(app.port()) for make in companions]
+    app = FlightApp(design(gains), targets, options, console=console, companions=companions)
     asyncio.run(app.run())
     return flight_summary(app)
 

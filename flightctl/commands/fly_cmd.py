@@ -147,8 +147,9 @@ def register(app: typer.Typer) -> None:
                           record_dir=record, limits=Limits(max_tilt_rad=max_tilt, max_tilt_rate_rad_s=tilt_rate),
                           velocity_source=velocity_source, hover_thrust=hover_thrust, live=live,
                           velocity_command=px4_velocity, realtime_priority=realtime, system_id=system_id,
-                          component_id=component_id, target_system=target_system, baud=baud, flow_control=flow_control, gcs_url=gcs,
-                          signing_key=signing_key, connect_timeout_s=connect_timeout, arm_timeout_s=arm_timeout, engage=engage,
+                          component_id=component_id, target_system=target_system, baud=baud,
+                          flow_control=flow_control, gcs_url=gcs, signing_key=signing_key,
+                          connect_timeout_s=connect_timeout, arm_timeout_s=arm_timeout, engage=engage,
                           trim_streams=trim_streams, fetch_ulog=fetch_ulog)
         try:
             summary = fly(opts, g, targets, console=console, companions=companions)

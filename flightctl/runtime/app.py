@@ -25,6 +25,7 @@ import traceback
 from typing import Callable
 
 from flightctl import eventlog
+from flightctl.disk import DiskWriter
 from flightctl.exits import Exit, ExitCode, ExitStatus
 from flightctl.leash import Leash
 from flightctl.mavlink import codec
@@ -33,7 +34,6 @@ from flightctl.mavlink.offboard import Offboard
 from flightctl.mavlink.telemetry import Telemetry, TelemetryReader
 from flightctl.mission import Mission
 from flightctl.runtime.control_loop import ControlLoop
-from flightctl.disk import DiskWriter
 from flightctl.runtime.gcs_bridge import GcsBridge
 from flightctl.runtime.options import FlyOptions
 from flightctl.runtime.pacing import Tick, make_pacer
@@ -51,7 +51,7 @@ GCS_LINK_ID = 1  # signature link id of the ground-station link (the vehicle lin
 
 class FlightApp:
     def __init__(self, design, targets, options: FlyOptions, clock: Callable[[], float] = time.monotonic,
-                 console=None, on_engaged: Callable[[], None] | None = None):
+                 console=None, on_engaged: Callable[[], None] | None = None, companions=()):
         opt = self.opt = options
         self.console = console
         self.clock = clock
@@ -89,8 +89,9 @@ class FlightApp:
         self.reader = TelemetryReader(self.tm, self._us, opt.target_system, on_vehicle=self._found_vehicle,
                                       on_attitude=getattr(self.pacer, "on_attitude", None),
                                       on_batch=getattr(self.pacer, "on_batch", None))
-        # services beside the flight (MQTT): objects with async run() and async close(), added by the caller
-        self.companions: list = []
+        # services beside the flight (MQTT), built last, on the flight's port: ``make(port)`` gives an
+        # object with async run() and async close()
+        self.companions = [make(self.port()) for make in companions]
 
     # -- plumbing ---------------------------------------------------------------------------
     def now(self) -> float:
