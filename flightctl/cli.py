@@ -52,6 +52,7 @@ _COMMAND_MODULES = (
     "flightctl.commands.watch_cmd",
     "flightctl.commands.faults_cmd",
     "flightctl.commands.logs_cmd",
+    "flightctl.commands.tune_cmd",
     "flightctl.px4.command",
     "flightctl.ident.command",
 )

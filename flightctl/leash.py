@@ -20,6 +20,7 @@ import math
 from dataclasses import dataclass
 
 G_MPS2 = 9.80665
+_ATTITUDE_STOP_TILT_RAD = 0.2  # after an open-loop segment the velocity law stops the vehicle at least this hard
 
 
 @dataclass(frozen=True)
@@ -80,7 +81,17 @@ def mission_path_extremes(mission, start_ne_m: tuple[float, float] = (0.0, 0.0))
     p = (float(start_ne_m[0]), float(start_ne_m[1]))
     origin = p
     points = [p]
+    drift_m = drift_mps = 0.0  # a run of open-loop attitude segments: how far and fast it can carry the vehicle
     for seg in mission.segments:
+        if seg.kind == "attitude":
+            # the heading is not known here: the worst direction, every tilt adding to the speed
+            accel = G_MPS2 * math.tan(math.hypot(*seg.tilt_rad))
+            drift_m += drift_mps * seg.duration_s + 0.5 * accel * seg.duration_s ** 2
+            drift_mps += accel * seg.duration_s
+            n = _norm(p)
+            points.append((n + drift_m + stopping_distance_m(drift_mps, _ATTITUDE_STOP_TILT_RAD), 0.0))
+            continue
+        drift_m = drift_mps = 0.0
         if seg.kind == "velocity":
             p = (p[0] + seg.velocity_ned_mps[0] * seg.duration_s, p[1] + seg.velocity_ned_mps[1] * seg.duration_s)
             points.append(p)
@@ -111,6 +122,10 @@ def mission_top_speed_mps(mission) -> float:
             speeds.append(abs(seg.amplitude_mps))
         elif seg.kind == "position":
             speeds.append(seg.max_speed_mps)
+    drift = 0.0
+    for seg in mission.segments:  # a run of attitude segments, each adding to the speed (worst case)
+        drift = drift + G_MPS2 * math.tan(math.hypot(*seg.tilt_rad)) * seg.duration_s if seg.kind == "attitude" else 0.0
+        speeds.append(drift)
     return max(speeds)
 
 

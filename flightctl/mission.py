@@ -18,6 +18,10 @@
     kind = "position"           # hold a point (m, NED, relative to where the mission started)
     duration_s = 180            # with an outer P loop on position -> velocity target
     position_ned_m = [0.0, 0.0]
+    [[segment]]
+    kind = "attitude"           # open loop: this tilt (rad) forward and right of the heading,
+    duration_s = 0.8            # flown by flightctl itself (identification doublets; not with
+    tilt_rad = [0.1, 0.0]       # --px4-velocity); the velocity law takes over again after it
 
 Loading validates every field and refuses a bad file with a one-line :class:`MissionError`.
 """
@@ -27,7 +31,7 @@ from __future__ import annotations
 import math
 import tomllib
 from bisect import bisect_right
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 from flightctl.messages import show_key, show_value
@@ -37,7 +41,8 @@ class MissionError(ValueError):
     """A mission file that cannot be flown (one line, names the segment and field)."""
 
 
-KINDS = ("velocity", "sine", "hold", "position")
+KINDS = ("velocity", "sine", "hold", "position", "attitude")
+MAX_TILT_RAD = 0.6  # an open-loop attitude segment (about 34 deg): beyond it a doublet is no longer small
 AXES = ("north", "east")
 MAX_SPEED_MPS = 20.0
 
@@ -53,6 +58,7 @@ class Segment:
     position_ned_m: tuple[float, float] = (0.0, 0.0)
     kp_per_s: float = 0.95  # PX4's MPC_XY_P
     max_speed_mps: float = 3.0
+    tilt_rad: tuple[float, float] = (0.0, 0.0)  # attitude: (forward, right) tilt of the heading frame (rad)
 
     def target(self, t_in_segment_s: float, position_ned_m: tuple[float, float] | None = None) -> tuple[float, float]:
         if self.kind == "velocity":
@@ -92,13 +98,38 @@ class Mission:
             return (0.0, 0.0)
         return self.segments[i].target(t_s - starts[i], position_ned_m)
 
-    def position_setpoint(self, t_s: float) -> tuple[float, float] | None:
-        """The point a position segment holds at ``t_s`` (relative), or None."""
+    def attitude_target(self, t_s: float) -> tuple[float, float] | None:
+        """The (forward, right) tilt an attitude segment flies at ``t_s`` (rad), or None."""
+        seg = self._segment_at(t_s)
+        return seg.tilt_rad if seg is not None and seg.kind == "attitude" else None
+
+    @property
+    def has_attitude(self) -> bool:
+        """Some segment is flown open loop in attitude (needs flightctl's own setpoints)."""
+        return any(s.kind == "attitude" for s in self.segments)
+
+    def scaled(self, velocity: float = 1.0, tilt: float = 1.0, name: str | None = None) -> "Mission":
+        """The same profile with every velocity (target, amplitude, speed limit) times ``velocity``
+        and every open-loop tilt times ``tilt`` (both > 0): a packaged excitation sized to a vehicle."""
+        for what, f in (("velocity", velocity), ("tilt", tilt)):
+            if not (isinstance(f, (int, float)) and math.isfinite(f) and f > 0):
+                raise MissionError(f"mission {self.name!r}: {what} scale must be > 0 (got {f!r})")
+        segs = tuple(replace(s, velocity_ned_mps=(s.velocity_ned_mps[0] * velocity, s.velocity_ned_mps[1] * velocity),
+                             amplitude_mps=s.amplitude_mps * velocity, max_speed_mps=s.max_speed_mps * velocity,
+                             tilt_rad=(s.tilt_rad[0] * tilt, s.tilt_rad[1] * tilt)) for s in self.segments)
+        return Mission(name or self.name, segs)
+
+    def _segment_at(self, t_s: float) -> Segment | None:
         starts = self._starts()
         i = bisect_right(starts, t_s) - 1
-        if 0 <= i < len(self.segments) and t_s < self.duration_s and self.segments[i].kind == "position":
-            return self.segments[i].position_ned_m
-        return None
+        if i < 0 or t_s >= self.duration_s:
+            return None
+        return self.segments[i]
+
+    def position_setpoint(self, t_s: float) -> tuple[float, float] | None:
+        """The point a position segment holds at ``t_s`` (relative), or None."""
+        seg = self._segment_at(t_s)
+        return seg.position_ned_m if seg is not None and seg.kind == "position" else None
 
     def _starts(self) -> list[float]:
         out, t = [], 0.0
@@ -145,7 +176,7 @@ def mission_from_dict(doc: dict, src: str = "<mission>") -> Mission:
         if kind not in KINDS:
             raise MissionError(f"{src}: {where} kind must be one of {', '.join(KINDS)} (got {show_value(kind)})")
         allowed = {"kind", "duration_s"} | {"velocity": {"velocity_ned_mps"}, "sine": {"axis", "amplitude_mps", "period_s"},
-                                            "hold": set(),
+                                            "hold": set(), "attitude": {"tilt_rad"},
                                             "position": {"position_ned_m", "kp_per_s", "max_speed_mps"}}[kind]
         extra = sorted(set(seg) - allowed)
         if extra:
@@ -174,9 +205,40 @@ def mission_from_dict(doc: dict, src: str = "<mission>") -> Mission:
             kp = _num(src, f"{where} kp_per_s", seg.get("kp_per_s", 0.95), 0.05, 5.0)
             vmax = _num(src, f"{where} max_speed_mps", seg.get("max_speed_mps", 3.0), 0.1, MAX_SPEED_MPS)
             out.append(Segment("position", duration, position_ned_m=pos, kp_per_s=kp, max_speed_mps=vmax))
+        elif kind == "attitude":
+            tilt = seg.get("tilt_rad")
+            if not isinstance(tilt, list) or len(tilt) != 2:
+                raise MissionError(f"{src}: {where} tilt_rad must be [forward, right]")
+            fr = tuple(_num(src, f"{where} tilt_rad", x, -MAX_TILT_RAD, MAX_TILT_RAD) for x in tilt)
+            if math.hypot(*fr) > MAX_TILT_RAD:
+                raise MissionError(f"{src}: {where} tilt_rad must be at most {MAX_TILT_RAD:g} rad in all")
+            duration = _num(src, f"{where} duration_s", seg["duration_s"], 0.02, 5.0)  # open loop: short
+            out.append(Segment("attitude", duration, tilt_rad=fr))
         else:
             out.append(Segment("hold", duration))
     return Mission(name, tuple(out))
+
+
+def velocity_command_problem(mission: Mission, velocity_command: bool) -> str | None:
+    """Why ``mission`` cannot be flown by the autopilot's own velocity loop (None when it can)."""
+    if velocity_command and mission.has_attitude:
+        return (f"mission {mission.name!r}: attitude segments are flown by flightctl's own setpoints, "
+                "not with --px4-velocity")
+    return None
+
+
+def mission_to_dict(mission: Mission) -> dict:
+    """The TOML document of ``mission`` (``mission_from_dict`` reads it back unchanged)."""
+    fields = {"velocity": ("velocity_ned_mps",), "sine": ("axis", "amplitude_mps", "period_s"), "hold": (),
+              "position": ("position_ned_m", "kp_per_s", "max_speed_mps"), "attitude": ("tilt_rad",)}
+    segs = []
+    for seg in mission.segments:
+        doc = {"kind": seg.kind, "duration_s": seg.duration_s}
+        for name in fields[seg.kind]:
+            value = getattr(seg, name)
+            doc[name] = list(value) if isinstance(value, tuple) else value
+        segs.append(doc)
+    return {"name": mission.name, "segment": segs}
 
 
 def load_mission(path: str | Path) -> Mission:

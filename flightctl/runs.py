@@ -18,7 +18,7 @@ from flightctl.design import design
 from flightctl.jsonio import dumps
 from flightctl.gains import load_gains
 from flightctl.leash import Leash, mission_problem
-from flightctl.mission import Mission, MissionError
+from flightctl.mission import Mission, MissionError, velocity_command_problem
 from flightctl.run_metrics import flight_metrics
 from flightctl.runtime.app import FlightApp, FlyOptions
 from flightctl.mavlink.codec import MAV
@@ -115,7 +115,8 @@ def fly(options: FlyOptions, gains, targets, console=None, companions=()) -> dic
     their ``name``.
     """
     if isinstance(targets, Mission):  # (the commands refuse it in one line before they get here)
-        problem = mission_problem(targets, Leash.from_gains(gains), options.limits.max_tilt_rad)
+        problem = (mission_problem(targets, Leash.from_gains(gains), options.limits.max_tilt_rad)
+                   or velocity_command_problem(targets, options.velocity_command))
         if problem:
             raise MissionError(problem)
     app = FlightApp(design(gains), targets, options, console=console, companions=companions)

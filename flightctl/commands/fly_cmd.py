@@ -75,7 +75,8 @@ def register(app: typer.Typer) -> None:
         """Fly horizontal velocity with RM-ISMC (or a baseline) in OFFBOARD over MAVLink."""
         from flightctl.mavlink.link import LinkError, parse_url
         from flightctl.mavlink.signing import SigningKeyError, load_key
-        from flightctl.mission import MissionError, constant_velocity, load_mission, resolve_mission
+        from flightctl.mission import (MissionError, constant_velocity, load_mission, resolve_mission,
+                                       velocity_command_problem)
         from flightctl.runs import fly, fly_command_summary
         from flightctl.runtime.app import FlyOptions
         from flightctl.leash import Leash, mission_problem
@@ -125,7 +126,7 @@ def register(app: typer.Typer) -> None:
         if max_tilt is None:
             max_tilt = g.ismc.u_max_rad  # the tilt the controller was designed to command, as `mission run` flies
         if m is not None:
-            problem = mission_problem(m, Leash.from_gains(g), max_tilt)
+            problem = mission_problem(m, Leash.from_gains(g), max_tilt) or velocity_command_problem(m, px4_velocity)
             if problem:
                 fail(f"{problem} (--gains {gains})")
         signing_key = None

@@ -66,6 +66,7 @@ class ControlLoop:
         self._law_output: TickOutput | None = None  # the control law's output on the previous tick
         self._held_attitude: tuple[float, float] | None = None
         self._last_tick_wall: float | None = None
+        self._last_record_t = -math.inf
 
     def request_controller(self, name: str) -> None:
         """Switch the control law at the next mission tick (bumpless: FlightControl.switched)."""
@@ -110,12 +111,16 @@ class ControlLoop:
                 sent, latency = self._send(state, inp, out, t)
         self.sending = sent
         self.last_output, self.last_input = out, inp
-        if inp is not None:  # nothing to record before the first attitude and position
+        now = self.now()
+        if inp is not None and now > self._last_record_t:  # nothing before the first attitude and position; and
+            # one row per instant of the clock (a lockstep vehicle no longer stepped after the hand-back stands still)
+            self._last_record_t = now
             period = t.wall_s - self._last_tick_wall if self._last_tick_wall is not None else None
             self._last_tick_wall = t.wall_s
-            self.record.write(tick_row(self.now(), t.wall_s, t.deadline_s, self.tm, self.mode(), state.value,
+            self.record.write(tick_row(now, t.wall_s, t.deadline_s, self.tm, self.mode(), state.value,
                                        sent, self.pacer_stats.overruns, inp, out, latency, period,
-                                       self.velocity.source, self.pacer_stats.skipped_periods),
+                                       self.velocity.source, self.pacer_stats.skipped_periods,
+                                       autopilot_flies=sent and self._autopilot_flies(state)),
                               t.wall_s)
 
     # -- what each state streams ----------------------------------------------------------------
@@ -168,6 +173,10 @@ class ControlLoop:
         if self._requested_controller is not None:
             self.fc = self.fc.switched(self._requested_controller, inp)
             self._requested_controller = None
+        tilt = self.targets.attitude(self.now())
+        if tilt is not None:  # an open-loop attitude segment: no law output for the monitors to judge
+            self._law_output = None
+            return self.fc.open_loop(inp, *tilt)
         out = self._law_output = self.fc.tick(inp)
         return out
 
@@ -184,13 +193,17 @@ class ControlLoop:
         self._law_output = None
         return None
 
+    def _autopilot_flies(self, state: State) -> bool:
+        """The autopilot's own velocity loop has the vehicle (--px4-velocity, once it is ours)."""
+        return self.opt.velocity_command and state in (S.MISSION, S.FAILSAFE_LEVEL, S.HANDING_BACK)
+
     # -- out ----------------------------------------------------------------------------------
     def _send(self, state: State, inp: TickInput, out: TickOutput, t: Tick) -> tuple[bool, float | None]:
         if self.wall() - t.wall_s > self.opt.stall_s:
             self.sent.dropped_stale += 1  # never send a setpoint from the past
             return False, None
         ms = round(self.tm.vehicle_time_s * 1000)  # the batch stamp exactly (int() truncates 4.18 s to 4179)
-        if self.opt.velocity_command and state in (S.MISSION, S.FAILSAFE_LEVEL, S.HANDING_BACK):
+        if self._autopilot_flies(state):
             # PX4's own velocity loop flies: the mission's target, or zero velocity to level and stop
             vn, ve = (inp.target_vn_mps, inp.target_ve_mps) if state is S.MISSION else (0.0, 0.0)
             msg = codec.velocity_target(ms, self.target_system(), vn, ve, 0.0, self.fc.yaw_hold_rad,

@@ -232,6 +232,20 @@ class FlightControl:
         thrust = self._thrust(inp, roll_rad, pitch_rad)
         return self._output(roll_rad, pitch_rad, thrust, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, False)
 
+    def open_loop(self, inp: TickInput, fwd_rad: float, right_rad: float) -> TickOutput:
+        """An attitude segment of a mission (identification doublets): this tilt of the held
+        heading, within the tilt and tilt-rate limits, the altitude loop as usual. The law is
+        restarted on every such tick at the vehicle's state and the command just sent, so that
+        when the segment ends it takes over from there without a jolt."""
+        roll, pitch, limited = self._limit_attitude(right_rad, -fwd_rad)
+        thrust = self._thrust(inp, roll, pitch)
+        c, s = math.cos(self.yaw_hold_rad), math.sin(self.yaw_hold_rad)
+        v_fwd, v_right = c * inp.vn_mps + s * inp.ve_mps, -s * inp.vn_mps + c * inp.ve_mps
+        k_att = self.design.gains.model.k_att
+        self.forward.reset(-inp.pitch_rad, v_fwd, k_att, u_now=-pitch)
+        self.right.reset(inp.roll_rad, v_right, k_att, u_now=roll)
+        return self._output(roll, pitch, thrust, v_fwd, v_right, 0.0, 0.0, -pitch, roll, limited)
+
     def level_hold(self, inp: TickInput) -> TickOutput:
         """Failsafe setpoint: wings level (reached within the tilt-rate limit, like any command), held
         yaw, hover thrust with the altitude loop."""

@@ -43,7 +43,7 @@ COLUMNS = (
     "ref_fwd_v_mps", "ref_right_v_mps", "sigma_fwd", "sigma_right", "u_fwd_rad", "u_right_rad",
     "yaw_sp_rad", "thrust_norm", "hover_thrust", "tilt_limited", "sent",
     "tick_lateness_s", "tick_period_s", "overruns", "latency_s", "cpu_s", "velocity_source", "velocity_gated",
-    "skipped_periods",
+    "skipped_periods", "autopilot_roll_sp_rad", "autopilot_pitch_sp_rad", "autopilot_thrust", "autopilot_target_age_s",
 )
 
 
@@ -104,13 +104,19 @@ class FlightRecord:
 
 
 _EST = ("theta_rad", "a_mps2", "v_mps", "vd_mps")
+AUTOPILOT_TARGET_FRESH_S = 0.1  # vehicle time: an ATTITUDE_TARGET older than this is not this tick's
 
 
 def tick_row(t_s: float, wall_s: float, deadline_s: float, tm, mode: str, state: str, sent: bool, overruns: int,
              inp=None, out=None, latency_s: float | None = None, period_s: float | None = None,
-             velocity_source: str = "", skipped_periods: int = 0) -> dict:
+             velocity_source: str = "", skipped_periods: int = 0, autopilot_flies: bool = False) -> dict:
     """One record row: the tick's timing, what the vehicle said (``tm``, ``inp``) and what the
-    control loop did (``out``, a :class:`~flightctl.runtime.flight_control.TickOutput`)."""
+    control loop did (``out``, a :class:`~flightctl.runtime.flight_control.TickOutput`).
+
+    ``autopilot_flies``: the autopilot's own velocity loop has the vehicle (``--px4-velocity``):
+    ``roll_sp_rad, pitch_sp_rad`` are then the attitude target *it* gave its attitude loop (its
+    ATTITUDE_TARGET, when no older than ``AUTOPILOT_TARGET_FRESH_S``), so the record identifies
+    the vehicle like any other (``flightctl identify``, ``flightctl tune``)."""
     row = {"t_s": f"{t_s:.4f}", "wall_s": f"{wall_s:.6f}", "vehicle_time_s": f"{tm.vehicle_time_s:.3f}",
            "mode": mode, "state": state, "sent": int(sent), "tick_lateness_s": f"{wall_s - deadline_s:.6f}",
            "overruns": overruns, "skipped_periods": skipped_periods, "cpu_s": f"{time.process_time():.4f}",  # this process's CPU: the loop's cost
@@ -135,4 +141,13 @@ def tick_row(t_s: float, wall_s: float, deadline_s: float, tm, mode: str, state:
                    sigma_right=out.sigma_right, velocity_gated=int(out.velocity_gated),
                    **{f"est_fwd_{k}": v for k, v in zip(_EST, out.est_fwd)},
                    **{f"est_right_{k}": v for k, v in zip(_EST, out.est_right)})
+    target = tm.autopilot_target
+    if target is not None:
+        age = tm.vehicle_time_s - target.time_boot_s
+        row.update(autopilot_roll_sp_rad=target.roll_rad, autopilot_pitch_sp_rad=target.pitch_rad,
+                   autopilot_thrust=target.thrust_norm, autopilot_target_age_s=f"{age:.3f}")
+    if autopilot_flies:
+        fresh = target is not None and tm.vehicle_time_s - target.time_boot_s <= AUTOPILOT_TARGET_FRESH_S
+        row["roll_sp_rad"] = target.roll_rad if fresh else ""
+        row["pitch_sp_rad"] = target.pitch_rad if fresh else ""
     return row

@@ -23,6 +23,9 @@ class TargetSource(Protocol):
     def target(self, now_s: float, position_ne_m: tuple[float, float]) -> tuple[float, float]:
         """The NED (north, east) velocity target in m/s for this tick."""
 
+    def attitude(self, now_s: float) -> tuple[float, float] | None:
+        """An open-loop (forward, right) tilt to fly instead of the velocity law (rad), or None."""
+
     def finished(self, now_s: float) -> Exit | None:
         """How the flight ends, once it has nothing more to fly; None until then."""
 
@@ -48,6 +51,9 @@ class MissionTargets:
             return 0.0, 0.0
         rel = (position_ne_m[0] - self._origin[0], position_ne_m[1] - self._origin[1])
         return self.mission.target(now_s - self._t0_s, rel)
+
+    def attitude(self, now_s: float) -> tuple[float, float] | None:
+        return None if self._t0_s is None else self.mission.attitude_target(now_s - self._t0_s)
 
     def finished(self, now_s: float) -> Exit | None:
         done = self._t0_s is not None and now_s - self._t0_s >= self.duration_s
@@ -108,6 +114,9 @@ class LiveTargets:
         if now_s <= self._velocity_until_s:
             return self._velocity
         return 0.0, 0.0
+
+    def attitude(self, now_s: float) -> tuple[float, float] | None:
+        return self._mission.attitude(now_s) if self._mission is not None else None
 
     def finished(self, now_s: float) -> Exit | None:
         if self._end is not None:

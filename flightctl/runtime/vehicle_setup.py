@@ -59,10 +59,11 @@ class VehicleSetup:
     async def connected(self, offboard: Offboard, stop: asyncio.Event) -> None:
         target = offboard.target()
         # the streams at the loop rate: PX4 sends LOCAL_POSITION_NED at ~30 Hz on the onboard link;
-        # ATTITUDE_TARGET (what the autopilot holds: the bumpless setpoint, its hover thrust) at 10 Hz
+        # ATTITUDE_TARGET (what the autopilot holds: the bumpless setpoint, its hover thrust) at 10 Hz,
+        # at the loop rate when the autopilot's velocity loop flies (the record's setpoint then)
         rate = 1.0 / self.design.dt_s
         for msg_id, hz in ((MAV.MAVLINK_MSG_ID_LOCAL_POSITION_NED, rate), (MAV.MAVLINK_MSG_ID_ATTITUDE, rate),
-                           (MAV.MAVLINK_MSG_ID_ATTITUDE_TARGET, 10.0)):
+                           (MAV.MAVLINK_MSG_ID_ATTITUDE_TARGET, rate if self.opt.velocity_command else 10.0)):
             self.streams.ask(msg_id, hz)
         if self.opt.trims_streams:
             for msg_id in UNUSED_STREAMS:

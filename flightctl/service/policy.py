@@ -159,6 +159,10 @@ def check_envelope(cmd: Command, envelope: Envelope, start_ne_m: tuple[float, fl
         problem = envelope.leash.distance_problem(reach_m, what)
     elif cmd.command == "mission" and cmd.mission is not None:
         name = show(cmd.mission.name)
+        for i, seg in enumerate(cmd.mission.segments, start=1):
+            if seg.kind == "attitude":  # open-loop tilt: a tune's mission file, not a remote command
+                raise _Refused("envelope", f"mission {name}: segment {i} kind \"attitude\" (open loop) is not "
+                                           "taken over MQTT; fly it from a mission file")
         for i, field, speed_mps in _segment_speeds(cmd.mission):
             _speed_and_tilt(envelope, speed_mps, f"mission {name}: segment {i} {field}")
         reach_m = mission_reach_m(cmd.mission, envelope.max_tilt_rad, start_ne_m=start_ne_m)

@@ -1,0 +1,72 @@
+"""`flightctl tune` on the real PX4 (SIH hexacopter and quadrotor), from `flightctl gains new`.
+
+The hexacopter's tuned gains then fly the sine + step profile (flightctl.px4.missions.COMPARE) on
+the same PX4, against PX4's own velocity controller and the hand-tuned gains/px4_sih_hex.toml,
+flown the same way: no worse than PX4's (RMS |r - v| ratio at most 1.0) and within 15 % of the
+hand-tuned file on steady RMS and t90 (the issue's bounds).
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+from flightctl.mission import mission_from_dict
+from flightctl.px4 import missions
+from flightctl.px4.compare_metrics import summarize
+from flightctl.runs import RunSpec, fly_run
+
+from .conftest import GAINS, REPO
+
+TUNE_FLIGHT_LIMIT_S = 300.0  # the issue: the whole tune in under 5 minutes of flight time
+
+
+def _flightctl(*args: str, timeout_s: float = 400.0) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "flightctl", *args], cwd=REPO, capture_output=True, text=True,
+                          timeout=timeout_s)
+
+
+def _tune(px4, tmp_path: Path, name: str, mass_kg: float = 1.0) -> dict:
+    base = tmp_path / f"{name}_base.toml"
+    r = _flightctl("gains", "new", "--mass", f"{mass_kg:g}", "--max-speed", "5", "--max-tilt", "0.6",
+                   "--payload", f"{0.815 * mass_kg:g}", "--max-distance", "200", "--out", str(base))
+    assert r.returncode == 0, r.stderr
+    out = tmp_path / name
+    r = _flightctl("tune", "--connect", px4.offboard_url, "--clock", "vehicle", "--takeoff", "5", "--mass",
+                   f"{mass_kg:g}", "--base", str(base), "--out", str(out), "--json")
+    assert r.stdout, r.stderr[-3000:]
+    doc = json.loads(r.stdout)
+    assert r.returncode == 0 and doc["verified"], (r.returncode, doc["reason"], r.stderr[-2000:])
+    assert doc["flight_time_s"] < TUNE_FLIGHT_LIMIT_S, doc["flight_time_s"]
+    header = (out / "gains.toml").read_text().splitlines()[0]
+    assert header.startswith("# VERIFIED by flightctl tune"), header
+    for name_ in ("report.md", "report.html", "tune.json", "verification.png"):
+        assert (out / name_).stat().st_size > 0, name_
+    return doc
+
+
+def test_tune_px4_hex_flies_the_profile_as_well_as_pid_and_hand_tuning(px4, tmp_path):
+    doc = _tune(px4, tmp_path, "hex")
+    profile = mission_from_dict(missions.COMPARE, "px4-compare")
+    figures = {}
+    for label, gains, px4_velocity in (("tuned", Path(doc["gains"]), False), ("px4", GAINS, True),
+                                       ("hand", GAINS, False)):
+        run = RunSpec(profile, gains, tmp_path / f"profile_{label}", connect=px4.offboard_url, sitl=None,
+                      clock="vehicle", takeoff_alt_m=5.0, velocity_command=px4_velocity, label=label)
+        summary = fly_run(run)
+        assert summary["exit_code"] == 0, (label, summary["exit_reason"])
+        figures[label] = summarize(summary, run.out_dir / "flight.csv")
+    tuned, pid, hand = figures["tuned"], figures["px4"], figures["hand"]
+    assert tuned["rms_error_mps"] / pid["rms_error_mps"] <= 1.0, (tuned["rms_error_mps"], pid["rms_error_mps"])
+    assert tuned["steady_rms_mps"] <= 1.15 * hand["steady_rms_mps"], (tuned["steady_rms_mps"], hand["steady_rms_mps"])
+    assert tuned["t90_s"] <= 1.15 * hand["t90_s"], (tuned["t90_s"], hand["t90_s"])
+    print(json.dumps({k: {m: v[m] for m in ("rms_error_mps", "steady_rms_mps", "t90_s", "sine_rms_mps")}
+                      for k, v in figures.items()}))
+
+
+def test_tune_px4_quad(px4_factory, tmp_path):
+    px4 = px4_factory(model="sihsim_quadx")
+    doc = _tune(px4, tmp_path, "quad")
+    assert doc["fit"]["model"]["k_att"] > 0.5
