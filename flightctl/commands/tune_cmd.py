@@ -148,7 +148,7 @@ def _tune(connect, sitl, vehicle, seed, mass, takeoff, engage, base_gains, base_
                           connect_timeout_s=connect_timeout,
                           vehicle=f"SITL {vehicle or 'hexa960'} (seed {seed})" if sitl else connect)
         try:
-            res = run_tune(opt, console=console, write=lambda r: write_outputs(opt, r))
+            res = run_tune(opt, console=console, write=lambda r: write_outputs(opt, r, figures=False))
         except MissionError as exc:  # the leash refused a profile: nothing flown beyond it
             fail(str(exc))
     doc = write_outputs(opt, res)

@@ -200,16 +200,24 @@ def fit_phases(phases: list[PhaseFit], hover: HoverCheck | None = None, thrust: 
     velocity bounds; refused (the first reason, one line) when either has none."""
     if hover is not None and not hover.ok:
         raise TuneRefused(hover.problem())
-    att_ok, vel_ok, warnings = [], [], []
+    att_ok, vel_ok, att_bad, vel_bad = [], [], [], []
     for p in phases:
         att, vel = _problems(p)
-        warnings += att + [f"{w} (this phase's velocity fit is not used)" for w in vel if w not in att]
+        att_bad += att
+        vel_bad += [w for w in vel if w not in att]
         if not att:
             att_ok.append(p)
         if not vel:
             vel_ok.append(p)
-    if not att_ok or not vel_ok:
-        raise TuneRefused(warnings[0] if warnings else "no flight to identify from")
+    if not att_ok:
+        raise TuneRefused(att_bad[0] if att_bad else "no flight to identify from")
+    if not vel_ok:
+        raise TuneRefused(vel_bad[0] if vel_bad else "no flight to identify from")
+    # what the other phases make up for is a note, not a reason to fly again
+    warnings = [w.split("; fly")[0] + f" (not used: the attitude loop comes from {', '.join(q.phase for q in att_ok)})"
+                for w in att_bad]
+    warnings += [w.split("; fly")[0] + f" (not used: the drag and lag come from {', '.join(q.phase for q in vel_ok)})"
+                 for w in vel_bad]
     model = combined_model([r for p in vel_ok for r in p.axes], with_delay=True)
     own = [p for p in att_ok if p.phase in OWN_SETPOINT_PHASES] or att_ok
     # the attitude loop as flightctl's own setpoints meet it (the link's delay included), not as the

@@ -109,8 +109,9 @@ def _plot(res: TuneResult, path: Path) -> bool:
     return True
 
 
-def write_outputs(opt: TuneOptions, res: TuneResult) -> dict:
-    """Write the folder as it stands (called after every step; each file replaced whole)."""
+def write_outputs(opt: TuneOptions, res: TuneResult, figures: bool = True) -> dict:
+    """Write the folder as it stands (after every step, each file replaced whole; ``figures``:
+    draw the figures too, a few seconds of matplotlib: at the end only)."""
     out = opt.out_dir
     if res.first is not None:
         dump_gains(res.first.gains, out / "first_gains.toml",
@@ -119,9 +120,9 @@ def write_outputs(opt: TuneOptions, res: TuneResult) -> dict:
     if res.tuned is not None:
         res.gains_path = out / "gains.toml"
         dump_gains(res.tuned.gains, res.gains_path, header=gains_header(opt, res))
-    figure = _plot(res, out / "verification.png")
+    figure = figures and _plot(res, out / "verification.png")
     fits = []
-    if res.fit is not None:
+    if figures and res.fit is not None:
         from flightctl.ident.plot import plot_identification
 
         for p in res.fit.phases:

@@ -55,10 +55,21 @@ def test_tune_on_the_sitl_writes_verified_gains(tmp_path, vehicle, mass_kg):
     assert model["t_d_s"] == pytest.approx(0.2 if vehicle == "hexa680" else 0.25, abs=0.05)
     gains = (out / "gains.toml").read_text()
     assert gains.startswith("# VERIFIED by flightctl tune")
-    assert _flightctl("design", "--gains", str(out / "gains.toml"), "--json").returncode == 0
+    assert _flightctl("design", str(out / "gains.toml"), "--json").returncode == 0
     for name in ("report.md", "report.html", "tune.json", "verification.png", "fit_excitation.png"):
         assert (out / name).stat().st_size > 0, name
     assert "## Verification" in (out / "report.md").read_text()
+
+
+def _buffeting(path: Path) -> Path:
+    """Wind fronts of 7 m/s from alternating sides every 1.5 s from the first OFFBOARD on: a PX4-like
+    velocity loop holds 0.97 m/s RMS there (seeds 4 and 5), against 0.03 in calm air."""
+    lines = ['name = "buffeting"', 'description = "7 m/s wind fronts from alternating sides every 1.5 s"']
+    for i in range(12):
+        lines += ["[[fault]]", 'kind = "gust_front"', f"start_s = {0.5 + 1.5 * i}", "duration_s = 1.5",
+                  "speed_mps = 7.0", f"from_deg = {270 if i % 2 == 0 else 90}"]
+    path.write_text("\n".join(lines) + "\n")
+    return path
 
 
 @pytest.mark.sitl
@@ -66,7 +77,8 @@ def test_tune_refuses_a_vehicle_that_does_not_hold_position(tmp_path):
     from sitl.runner import SitlProcess
 
     out = tmp_path / "tune"
-    with SitlProcess(speed="max", lockstep=True, gcs=False, extra_args=["--wind", "2", "--gust", "3"],
+    faults = _buffeting(tmp_path / "buffeting.toml")
+    with SitlProcess(speed="max", lockstep=True, gcs=False, extra_args=["--faults", str(faults)],
                      lockstep_timeout_s=3.0, seed=4) as sitl:
         r = _flightctl("tune", "--connect", sitl.pymavlink_url, "--clock", "lockstep", "--takeoff", "5",
                        "--mass", "5.96", "--out", str(out), "--json")
@@ -147,7 +159,7 @@ def test_gains_new_writes_a_file_design_accepts(tmp_path):
     r = _flightctl("gains", "new", "--mass", "3.2", "--out", str(out))
     assert r.returncode == 0, r.stderr
     assert "placeholder" in out.read_text()
-    d = json.loads(_flightctl("design", "--gains", str(out), "--json").stdout)
+    d = json.loads(_flightctl("design", str(out), "--json").stdout)
     assert d["authority_check"]["ok"]
     again = _flightctl("gains", "new", "--mass", "3.2", "--out", str(out))
     assert again.returncode == 2 and "already exists" in again.stderr
