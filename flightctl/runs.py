@@ -75,6 +75,7 @@ class RunSpec:
     label: str = ""
     max_tilt_rad: float | None = None  # the runtime's tilt limit; None: the gains file's [ismc] u_max_rad
     observe_s: float = 0.0  # SITL: after flightctl let go, watch the vehicle this long (s of its time) on its GCS link
+    land: bool = True  # land at the end (else hand back to the autopilot's hold, airborne: the next run flies on)
 
 
 def fly_run(spec: RunSpec, console=None) -> dict:
@@ -159,7 +160,8 @@ def _fly(spec: RunSpec, gains, url: str, clock: str, console) -> dict:
     # (px4_sih_hex flies at 0.6 rad, the SITL files at 0.5)
     limits = Limits(max_tilt_rad=gains.ismc.u_max_rad if spec.max_tilt_rad is None else spec.max_tilt_rad)
     opts = FlyOptions(url=url, controller=spec.controller, takeoff_alt_m=spec.takeoff_alt_m, clock=clock,
-                      record_dir=spec.out_dir, velocity_command=spec.velocity_command, limits=limits)
+                      record_dir=spec.out_dir, velocity_command=spec.velocity_command, limits=limits,
+                      land_at_end=spec.land)
     flown = fly(opts, gains, spec.mission, console)
     summary = {
         "label": spec.label or spec.controller,

@@ -59,6 +59,8 @@ def tune_command(
     seed: int = typer.Option(0, help="--sitl: the simulation's seed"),
     mass: float = typer.Option(..., "--mass", help="the vehicle's mass (kg) as flown"),
     takeoff: Optional[float] = typer.Option(None, help="arm, take off to this altitude (m) and land at the end"),
+    land: bool = typer.Option(True, help="--takeoff: land at the end (--no-land: hand back to the autopilot's hold, "
+                              "airborne)"),
     engage: str = typer.Option("auto", help="auto (with --takeoff, or an airborne vehicle) or pilot: each phase "
                                "waits for the pilot to select OFFBOARD; flightctl never arms, never lands"),
     base: Optional[Path] = typer.Option(None, help="starting gains (tunables, envelope): a path or a shipped name ("
@@ -122,12 +124,12 @@ def tune_command(
             fail(f"--vehicle {vehicle}: {str(exc).splitlines()[0] if str(exc) else exc.__class__.__name__}")
     run_dir = new_run_dir(out, "tune")
     code = _tune(connect, sitl, vehicle, seed, mass, takeoff, engage, base_gains, base_source, speed, max_tilt, clock,
-                 connect_timeout, run_dir, as_json)
+                 connect_timeout, run_dir, as_json, land)
     raise typer.Exit(int(code if code is not None else ExitCode.INTERNAL_ERROR))
 
 
 def _tune(connect, sitl, vehicle, seed, mass, takeoff, engage, base_gains, base_source, speed, max_tilt, clock,
-          connect_timeout, run_dir: Path, as_json: bool) -> int:
+          connect_timeout, run_dir: Path, as_json: bool, land: bool = True) -> int:
     from contextlib import nullcontext
 
     from flightctl.mission import MissionError
@@ -145,7 +147,7 @@ def _tune(connect, sitl, vehicle, seed, mass, takeoff, engage, base_gains, base_
         url = proc.pymavlink_url if sitl else connect
         opt = TuneOptions(url=url, out_dir=run_dir, base=base_gains, base_source=base_source, mass_kg=mass,
                           takeoff_alt_m=takeoff, engage=engage, clock=clock, speed_mps=speed, max_tilt_rad=max_tilt,
-                          connect_timeout_s=connect_timeout,
+                          connect_timeout_s=connect_timeout, land=land,
                           vehicle=f"SITL {vehicle or 'hexa960'} (seed {seed})" if sitl else connect)
         try:
             res = run_tune(opt, console=console, write=lambda r: write_outputs(opt, r, figures=False))

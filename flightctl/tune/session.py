@@ -50,6 +50,7 @@ class TuneOptions:
     connect_timeout_s: float = 30.0
     arm_timeout_s: float = 60.0
     vehicle: str = ""  # for the gains header: what was tuned
+    land: bool = True  # with takeoff_alt_m: land after the verification (else hand back to the hold, airborne)
 
 
 @dataclass
@@ -156,7 +157,7 @@ def _phase_failed(run: PhaseRun) -> tuple[int, str]:
 
 def _land(opt: TuneOptions, gains: Gains, res: TuneResult, console) -> None:
     """A tune that took off and stops early brings the vehicle down (with --engage pilot, the pilot does)."""
-    if opt.takeoff_alt_m is None or not res.phases:
+    if opt.takeoff_alt_m is None or not opt.land or not res.phases:
         return
     number = len(res.phases) + 1
     try:
@@ -218,7 +219,8 @@ def run_tune(opt: TuneOptions, console=None, write: Callable[[TuneResult], None]
     save(res)
 
     # 3: the verification with the new gains, compared with the prediction
-    ver = _fly_phase(opt, "verify", 3, res.tuned.gains, verify, False, False, opt.takeoff_alt_m is not None, console)
+    ver = _fly_phase(opt, "verify", 3, res.tuned.gains, verify, False, False,
+                     opt.takeoff_alt_m is not None and opt.land, console)
     res.phases.append(ver)
     flown = load_mission_rows(ver.record_dir / "flight.csv")
     res.verification = compare(flown, res.prediction, ver.ok, str(ver.summary.get("exit_reason", "")))

@@ -28,14 +28,14 @@ def _flightctl(*args: str, timeout_s: float = 400.0) -> subprocess.CompletedProc
                           timeout=timeout_s)
 
 
-def _tune(px4, tmp_path: Path, name: str, mass_kg: float = 1.0, max_tilt_rad: float = 0.6) -> dict:
+def _tune(px4, tmp_path: Path, name: str, mass_kg: float = 1.0, max_tilt_rad: float = 0.6, *extra: str) -> dict:
     base = tmp_path / f"{name}_base.toml"
     r = _flightctl("gains", "new", "--mass", f"{mass_kg:g}", "--max-speed", "5", "--max-tilt", f"{max_tilt_rad:g}",
                    "--payload", f"{0.815 * mass_kg:g}", "--max-distance", "200", "--out", str(base))
     assert r.returncode == 0, r.stderr
     out = tmp_path / name
     r = _flightctl("tune", "--connect", px4.offboard_url, "--clock", "vehicle", "--takeoff", "5", "--mass",
-                   f"{mass_kg:g}", "--base", str(base), "--out", str(out), "--json")
+                   f"{mass_kg:g}", "--base", str(base), "--out", str(out), "--json", *extra)
     assert r.stdout, r.stderr[-3000:]
     doc = json.loads(r.stdout)
     assert r.returncode == 0 and doc["verified"], (r.returncode, doc["reason"], r.stderr[-2000:])
@@ -48,13 +48,14 @@ def _tune(px4, tmp_path: Path, name: str, mass_kg: float = 1.0, max_tilt_rad: fl
 
 
 def test_tune_px4_hex_flies_the_profile_as_well_as_pid_and_hand_tuning(px4, tmp_path):
-    doc = _tune(px4, tmp_path, "hex")
+    doc = _tune(px4, tmp_path, "hex", 1.0, 0.6, "--no-land")  # the profiles fly on from where the tune ends
     profile = mission_from_dict(missions.COMPARE, "px4-compare")
     figures = {}
     for label, gains, px4_velocity in (("tuned", Path(doc["gains"]), False), ("px4", GAINS, True),
                                        ("hand", GAINS, False)):
         run = RunSpec(profile, gains, tmp_path / f"profile_{label}", connect=px4.offboard_url, sitl=None,
-                      clock="vehicle", takeoff_alt_m=5.0, velocity_command=px4_velocity, label=label)
+                      clock="vehicle", takeoff_alt_m=None, velocity_command=px4_velocity, label=label,
+                      land=label == "hand")
         summary = fly_run(run)
         assert summary["exit_code"] == 0, (label, summary["exit_reason"])
         figures[label] = summarize(summary, run.out_dir / "flight.csv")

@@ -283,3 +283,38 @@ def test_changing_the_law_in_flight_is_bumpless(paper_design, to):
     step = math.hypot(nxt.roll_sp_rad - out.roll_sp_rad, nxt.pitch_sp_rad - out.pitch_sp_rad)
     assert new.kind == to and step <= 4.0 * 0.02 + 1e-9, step
     assert new.hover_thrust == pytest.approx(fc.hover_thrust) and new.z_hold_m == fc.z_hold_m
+
+
+def test_attitude_segments_parse_scale_round_trip_and_fly_open_loop(paper_design):
+    from flightctl.leash import mission_reach_m
+    from flightctl.mission import mission_to_dict, velocity_command_problem
+
+    doc = {"name": "doublet", "segment": [{"kind": "attitude", "duration_s": 0.5, "tilt_rad": [0.1, 0.0]},
+                                          {"kind": "attitude", "duration_s": 0.5, "tilt_rad": [-0.1, 0.0]},
+                                          {"kind": "hold", "duration_s": 2.0}]}
+    m = mission_from_dict(doc, "doublet")
+    assert m.attitude_target(0.25) == (0.1, 0.0) and m.attitude_target(0.75) == (-0.1, 0.0)
+    assert m.attitude_target(1.5) is None and m.target(0.25) == (0.0, 0.0)
+    assert mission_from_dict(mission_to_dict(m)) == m
+    assert m.scaled(tilt=2.0).segments[0].tilt_rad == (0.2, 0.0)
+    assert m.scaled(velocity=2.0).segments[0].tilt_rad == (0.1, 0.0)
+    # the leash's worst case: both tilts add speed (g tan 0.1 x 1 s ~ 1 m/s), the vehicle a metre out
+    assert 0.5 < mission_reach_m(m, 0.5) < 3.0
+    assert "not with --px4-velocity" in velocity_command_problem(m, True)
+    assert velocity_command_problem(m, False) is None
+    for bad, why in ((dict(tilt_rad=[0.7, 0.0]), "tilt_rad"), (dict(tilt_rad=[0.5, 0.5]), "at most"),
+                     (dict(tilt_rad=[0.1]), "forward, right"), (dict(duration_s=6.0), "duration_s")):
+        seg = {"kind": "attitude", "duration_s": 0.5, "tilt_rad": [0.1, 0.0], **bad}
+        with pytest.raises(MissionError, match=why):
+            mission_from_dict({"segment": [seg]}, "bad")
+    # flown: the tilt of the held heading (yaw 90 deg: forward is east), within the tilt-rate limit,
+    # and the law restarted on the command just sent, so it takes over from there
+    fc = FlightControl(paper_design, limits=Limits(max_tilt_rad=0.5, max_tilt_rate_rad_s=4.0))
+    inp = _inp(yaw_rad=math.pi / 2)
+    fc.engage(inp)
+    outs = [fc.open_loop(inp, 0.1, 0.0) for _ in range(3)]
+    assert outs[0].pitch_sp_rad == pytest.approx(-0.08) and outs[-1].pitch_sp_rad == pytest.approx(-0.1)
+    assert all(o.roll_sp_rad == 0.0 for o in outs)
+    after = fc.tick(inp)
+    assert abs(after.pitch_sp_rad - (-0.1)) <= 4.0 * fc.dt_s + 1e-9  # no jump when the law takes over
+

@@ -16,12 +16,12 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from flightctl import __version__
-from flightctl.builtin_missions import NAMES
+from flightctl.builtin_missions import NAMES, builtin_path
 from flightctl.control.base import CONTROLLERS
 from flightctl.gains import load_gains
 from flightctl.jsonio import dumps
 from flightctl.leash import Leash, stopping_distance_m, velocity_reach_m
-from flightctl.mission import Mission
+from flightctl.mission import Mission, load_mission
 from flightctl.runtime.port import FlightSnapshot
 from flightctl.service.commands import (
     CATEGORIES,
@@ -106,7 +106,12 @@ def test_plain_commands_accepted(checker, flight, name):
     assert check(checker, {"id": 7, "command": name}, flight) == Command(id=7, command=name)
 
 
-@pytest.mark.parametrize("name", NAMES)
+# the shipped missions a remote command may name: all but the tune's open-loop doublets (refused below)
+REMOTE_NAMES = tuple(n for n in NAMES if not load_mission(builtin_path(n)).has_attitude)
+assert "tune_doublets" in NAMES and "tune_doublets" not in REMOTE_NAMES
+
+
+@pytest.mark.parametrize("name", REMOTE_NAMES)
 def test_builtin_mission_accepted(flight, name):
     r = check(CommandChecker(Envelope(10.0, 1.0, lambda v: 0.0)), {"id": 2, "command": "mission", "name": name}, flight)
     assert isinstance(r, Command) and r.command == "mission"
@@ -286,7 +291,7 @@ def test_envelope_from_the_sitl_gains_file():
     flying = FlightView("mission", True, "rmismc")
     assert isinstance(check(c, {"id": 1, "command": "velocity", "vn_mps": 6.25, "ve_mps": 0}, flying), Command)
     refused(check(c, {"id": 2, "command": "velocity", "vn_mps": 6.3, "ve_mps": 0}, flying), "6.3", "6.25")
-    for name in NAMES:  # the shipped missions fit the shipped envelope
+    for name in REMOTE_NAMES:  # the shipped missions fit the shipped envelope
         assert isinstance(check(c, {"id": 3, "command": "mission", "name": name}, flying), Command)
     tight = CommandChecker(Envelope.from_gains(gains, max_tilt_rad=0.05))
     refused(check(tight, {"id": 4, "command": "velocity", "vn_mps": 6.0, "ve_mps": 0}, flying), "tilt limit 0.05")
@@ -764,7 +769,7 @@ def test_envelope_from_gains_carries_its_leash_and_a_hand_built_one_the_default(
     # the shipped missions start inside the shipped leash
     flying = at(None)
     c = CommandChecker(env)
-    for name in NAMES:
+    for name in REMOTE_NAMES:
         assert isinstance(check(c, {"id": 1, "command": "mission", "name": name}, flying), Command), name
 
 
@@ -939,3 +944,8 @@ def test_live_service_factory_takes_a_port(tmp_path):
     for_veh2 = sign_command({"id": 2, "command": "hold"}, KEY, time.time(), vehicle_id="veh2")
     assert service.handler(for_veh2)["ok"] is False
     assert port.requests == [("command", Command(id=1, command="hold"))]
+
+
+def test_an_open_loop_attitude_segment_is_not_taken_over_mqtt(checker, flight):
+    mission = {"name": "tilt", "segment": [{"kind": "attitude", "duration_s": 0.5, "tilt_rad": [0.1, 0.0]}]}
+    refused(check(checker, {"id": 9, "command": "mission", "mission": mission}, flight), "attitude", "open loop")
