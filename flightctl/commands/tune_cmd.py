@@ -54,6 +54,9 @@ def gains_new_command(
 
 def tune_command(
     connect: Optional[str] = typer.Option(None, help="the vehicle's MAVLink URL (as fly --connect)"),
+    log: Optional[Path] = typer.Option(None, "--log", help="identify from this log (a PX4 ULog or a flight record) "
+                                       "instead of flying the excitation; the verification is flown only with "
+                                       "--connect or --sitl"),
     sitl: bool = typer.Option(False, "--sitl", help="start the project's SITL and tune it (lockstep)"),
     vehicle: Optional[str] = typer.Option(None, help="--sitl: the vehicle file or packaged name (default hexa960)"),
     seed: int = typer.Option(0, help="--sitl: the simulation's seed"),
@@ -82,15 +85,19 @@ def tune_command(
     from flightctl.mavlink.link import LinkError, parse_url
     from flightctl.tune.starting import starting_gains
 
-    if (connect is None) == (not sitl):
-        fail("give --connect URL (a vehicle) or --sitl (the project's SITL), one of them")
+    if connect is not None and sitl:
+        fail("give --connect URL (a vehicle) or --sitl (the project's SITL), not both")
+    if connect is None and not sitl and log is None:
+        fail("give --connect URL (a vehicle), --sitl (the project's SITL) or --log FILE (a flight flown before)")
+    if log is not None and not log.is_file():
+        fail(f"--log {log}: no such file")
     if vehicle is not None and not sitl:
         fail("--vehicle is the SITL's vehicle file: it needs --sitl")
     if engage not in ("auto", "pilot"):
         fail(f"--engage must be auto or pilot (got {engage!r})")
     if engage == "pilot" and takeoff is not None:
         fail("--takeoff arms and takes off: with --engage pilot the pilot does (give one or the other)")
-    if engage == "auto" and takeoff is None and sitl:
+    if sitl and engage == "auto" and takeoff is None:
         fail("--sitl starts on the ground: give --takeoff ALT")
     if takeoff is not None and not 1.0 <= takeoff <= 100.0:
         fail(f"--takeoff must be in [1, 100] m (got {takeoff:g})")
@@ -124,14 +131,15 @@ def tune_command(
             fail(f"--vehicle {vehicle}: {str(exc).splitlines()[0] if str(exc) else exc.__class__.__name__}")
     run_dir = new_run_dir(out, "tune")
     code = _tune(connect, sitl, vehicle, seed, mass, takeoff, engage, base_gains, base_source, speed, max_tilt, clock,
-                 connect_timeout, run_dir, as_json, land)
+                 connect_timeout, run_dir, as_json, land, log)
     raise typer.Exit(int(code if code is not None else ExitCode.INTERNAL_ERROR))
 
 
 def _tune(connect, sitl, vehicle, seed, mass, takeoff, engage, base_gains, base_source, speed, max_tilt, clock,
-          connect_timeout, run_dir: Path, as_json: bool, land: bool = True) -> int:
+          connect_timeout, run_dir: Path, as_json: bool, land: bool = True, log: Path | None = None) -> int:
     from contextlib import nullcontext
 
+    from flightctl.exits import ExitCode
     from flightctl.mission import MissionError
     from flightctl.tune.report import write_outputs
     from flightctl.tune.session import TuneOptions, run_tune
@@ -144,11 +152,11 @@ def _tune(connect, sitl, vehicle, seed, mass, takeoff, engage, base_gains, base_
     else:
         ctx = nullcontext()
     with ctx as proc:
-        url = proc.pymavlink_url if sitl else connect
+        url = proc.pymavlink_url if sitl else (connect or "")
         opt = TuneOptions(url=url, out_dir=run_dir, base=base_gains, base_source=base_source, mass_kg=mass,
                           takeoff_alt_m=takeoff, engage=engage, clock=clock, speed_mps=speed, max_tilt_rad=max_tilt,
-                          connect_timeout_s=connect_timeout, land=land,
-                          vehicle=f"SITL {vehicle or 'hexa960'} (seed {seed})" if sitl else connect)
+                          connect_timeout_s=connect_timeout, land=land, log=log,
+                          vehicle=f"SITL {vehicle or 'hexa960'} (seed {seed})" if sitl else (connect or f"log {log}"))
         try:
             res = run_tune(opt, console=console, write=lambda r: write_outputs(opt, r, figures=False))
         except MissionError as exc:  # the leash refused a profile: nothing flown beyond it
@@ -157,6 +165,8 @@ def _tune(connect, sitl, vehicle, seed, mass, takeoff, engage, base_gains, base_
     if as_json:
         print_json(doc)
     verdict = "verified" if doc["verified"] else "NOT verified"
+    if res.exit_code == ExitCode.USAGE:  # a log that cannot be tuned on: bad input, one line
+        fail(res.reason)
     console.print(f"tune: {verdict} (exit {res.exit_code}): {res.reason}; flight time {doc['flight_time_s']:.0f} s; "
                   f"{run_dir}")
     return res.exit_code

@@ -78,12 +78,13 @@ class TuneFit:
     hover: HoverCheck | None
     hover_thrust: float | None
     warnings: tuple[str, ...] = field(default=())
+    link_delay_s: float | None = None  # how much later flightctl's own setpoints meet the attitude loop
 
     def summary(self) -> dict:
         """JSON-ready: the model and every axis' figures (no arrays)."""
         return {"model": dict(self.model), "hover_check": None if self.hover is None else {
                     "speed_rms_mps": self.hover.speed_rms_mps, "drift_m": self.hover.drift_m, "ok": self.hover.ok},
-                "hover_thrust": self.hover_thrust, "warnings": list(self.warnings),
+                "hover_thrust": self.hover_thrust, "link_delay_s": self.link_delay_s, "warnings": list(self.warnings),
                 "phases": [{"phase": p.phase, "record": p.record, "window_s": list(p.window_s),
                             "axes": [axis_summary(a) for a in p.axes]} for p in self.phases]}
 
@@ -150,10 +151,29 @@ def identify_phase(phase: str, record: Path, mass_kg: float, gravity_mps2: float
     t_from, t_to = mission_window_s(record)
     try:
         data = read_flight(record, rate_hz)
-        axes = tuple(identify_axis(data, a, mass_kg, gravity_mps2, t_from, t_to) for a in ("x", "y"))
+        with np.errstate(all="ignore"):  # a flat signal's intervals are inf/nan: reported, not warned about
+            axes = tuple(identify_axis(data, a, mass_kg, gravity_mps2, t_from, t_to) for a in ("x", "y"))
     except (LogError, IdentError) as exc:
         raise TuneRefused(f"{phase}: {exc}") from None
     return PhaseFit(phase, str(record), (t_from, t_to), axes)
+
+
+def identify_log(path: Path, mass_kg: float, gravity_mps2: float, rate_hz: float) -> PhaseFit:
+    """Both axes of a log flown before (a PX4 ULog or a flight record): the whole airborne part
+    (a flightctl record's OFFBOARD mission window when it has one)."""
+    window: tuple[float | None, float | None] = (None, None)
+    if Path(path).suffix.lower() == ".csv":
+        try:
+            window = mission_window_s(Path(path))
+        except (TuneRefused, KeyError, ValueError, OSError):
+            window = (None, None)  # not a record of flightctl's (or no mission in it): every airborne sample
+    try:
+        data = read_flight(path, rate_hz)
+        with np.errstate(all="ignore"):  # a flat signal's intervals are inf/nan: reported, not warned about
+            axes = tuple(identify_axis(data, a, mass_kg, gravity_mps2, *window) for a in ("x", "y"))
+    except (LogError, IdentError) as exc:
+        raise TuneRefused(str(exc)) from None
+    return PhaseFit("log", str(path), (window[0] or 0.0, window[1] or float(data.t_s[-1])), axes)
 
 
 def _problems(p: PhaseFit) -> tuple[list[str], list[str]]:
@@ -194,6 +214,26 @@ def _ci_problems(phase: str, axis: str, items) -> list[str]:
     return out
 
 
+def _attitude_loop(att_ok: list[PhaseFit]) -> tuple[dict[str, float], float | None]:
+    """K_att, T_att and the dead time flightctl's own setpoints meet.
+
+    The autopilot's excitation (long, large) determines the loop's shape best; the doublets
+    flightctl flew itself see it through the link, one or two ticks later. The dead time is the
+    excitation's plus what the doublets' response lags behind it, measured on ``T_att + tau``
+    (the response's mean delay, which the fits determine far better than ``T_att`` and ``tau``
+    apart: PX4 SIH hexacopter, 0.245 s from the excitation, 0.261-0.263 s from the doublets)."""
+    own = [p for p in att_ok if p.phase in OWN_SETPOINT_PHASES]
+    other = [p for p in att_ok if p.phase not in OWN_SETPOINT_PHASES]
+    keys = ("k_att", "t_att_s", "t_delay_s")
+    if not own or not other:
+        loop = combined_model([r for p in own or other for r in p.axes], with_delay=True)
+        return {k: loop[k] for k in keys}, None
+    base = combined_model([r for p in other for r in p.axes], with_delay=True)
+    seen = combined_model([r for p in own for r in p.axes], with_delay=True)
+    link_s = max(0.0, (seen["t_att_s"] + seen["t_delay_s"]) - (base["t_att_s"] + base["t_delay_s"]))
+    return {"k_att": base["k_att"], "t_att_s": base["t_att_s"], "t_delay_s": base["t_delay_s"] + link_s}, link_s
+
+
 def fit_phases(phases: list[PhaseFit], hover: HoverCheck | None = None, thrust: float | None = None) -> TuneFit:
     """The model from the phases whose fits pass the bounds: the attitude loop from those that
     pass its bounds (flightctl's own doublets first), the drag and lag from those that pass the
@@ -219,11 +259,8 @@ def fit_phases(phases: list[PhaseFit], hover: HoverCheck | None = None, thrust: 
     warnings += [w.split("; fly")[0] + f" (not used: the drag and lag come from {', '.join(q.phase for q in vel_ok)})"
                  for w in vel_bad]
     model = combined_model([r for p in vel_ok for r in p.axes], with_delay=True)
-    own = [p for p in att_ok if p.phase in OWN_SETPOINT_PHASES] or att_ok
-    # the attitude loop as flightctl's own setpoints meet it (the link's delay included), not as the
-    # autopilot's internal setpoint does: that is the path the controller's commands take
-    attitude = combined_model([r for p in own for r in p.axes], with_delay=True)
-    model.update({k: attitude[k] for k in ("k_att", "t_att_s", "t_delay_s")})
+    loop, link_s = _attitude_loop(att_ok)
+    model.update(loop)
     model["t_d_s"] = max(model["t_d_s"], 0.001)  # the gains file's lower bound: PX4's EKF velocity has no lag
     used = [p for p in phases if p in att_ok or p in vel_ok]
-    return TuneFit(model, tuple(used), hover, thrust, tuple(warnings))
+    return TuneFit(model, tuple(used), hover, thrust, tuple(warnings), link_s)

@@ -45,6 +45,9 @@ def gains_header(opt: TuneOptions, res: TuneResult) -> str:
         if res.fit.hover is not None:
             lines.append(f"Hover check: {res.fit.hover.speed_rms_mps:.3f} m/s RMS, drift {res.fit.hover.drift_m:.2f} m; "
                          f"hover thrust {_f(res.fit.hover_thrust, '.3f')} (the runtime learns it at every engagement)")
+        if res.fit.link_delay_s is not None:
+            lines.append(f"Dead time {res.fit.model['t_delay_s']:.3f} s: the excitation's plus {res.fit.link_delay_s:.3f} s "
+                         "by which flightctl's own doublets lag it (the link)")
     if res.tuned is not None:
         lines += [f"design: {n}" for n in res.tuned.notes]
     if ver is not None:

@@ -51,6 +51,7 @@ class TuneOptions:
     arm_timeout_s: float = 60.0
     vehicle: str = ""  # for the gains header: what was tuned
     land: bool = True  # with takeoff_alt_m: land after the verification (else hand back to the hold, airborne)
+    log: Path | None = None  # identify from this log instead of flying phases 1 and 2
 
 
 @dataclass
@@ -175,6 +176,8 @@ def run_tune(opt: TuneOptions, console=None, write: Callable[[TuneResult], None]
     g = opt.base.model.gravity_mps2
     rate = opt.base.loop_rate_hz
     save = write or (lambda r: None)
+    if opt.log is not None:
+        return _from_log(opt, res, save, console)
 
     # 1: excitation by the autopilot's own velocity loop, the first hold is the hover check
     exc = _fly_phase(opt, "excitation", 1, opt.base, excitation_mission(opt), True, True, False, console)
@@ -214,12 +217,34 @@ def run_tune(opt: TuneOptions, console=None, write: Callable[[TuneResult], None]
         _land(opt, res.first.gains, res, console)
         save(res)
         return res
+    return _verify(opt, res, save, console, number=3, takeoff=False)
+
+
+def _from_log(opt: TuneOptions, res: TuneResult, save, console) -> TuneResult:
+    """``--log``: identify and design from a log flown before; verify only with a vehicle to fly."""
+    g, rate = opt.base.model.gravity_mps2, opt.base.loop_rate_hz
+    try:
+        res.fit = tfit.fit_phases([tfit.identify_log(opt.log, opt.mass_kg, g, rate)])
+        res.tuned = tuned_gains(opt.base, res.fit.model, opt.mass_kg, opt.out_dir.name or "tuned", speed_mps(opt))
+    except (tfit.TuneRefused, TuneDesignError) as e:
+        res.exit_code, res.reason = int(ExitCode.USAGE), f"{opt.log}: {e}"
+        save(res)
+        return res
+    if not opt.url:
+        res.prediction = predict(res.tuned.design, verify_mission(opt))
+        res.reason = "no verification flight (give --connect or --sitl to fly it)"
+        save(res)
+        return res
+    return _verify(opt, res, save, console, number=1, takeoff=True)
+
+
+def _verify(opt: TuneOptions, res: TuneResult, save, console, number: int, takeoff: bool) -> TuneResult:
     verify = verify_mission(opt)
     res.prediction = predict(res.tuned.design, verify)
     save(res)
 
     # 3: the verification with the new gains, compared with the prediction
-    ver = _fly_phase(opt, "verify", 3, res.tuned.gains, verify, False, False,
+    ver = _fly_phase(opt, "verify", number, res.tuned.gains, verify, False, takeoff,
                      opt.takeoff_alt_m is not None and opt.land, console)
     res.phases.append(ver)
     flown = load_mission_rows(ver.record_dir / "flight.csv")

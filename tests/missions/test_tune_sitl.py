@@ -136,6 +136,18 @@ def test_a_flight_with_no_excitation_is_refused(excitation_record, tmp_path):
     with pytest.raises(tfit.TuneRefused, match="no excitation to identify from") as exc:
         tfit.fit_phases([tfit.identify_phase("excitation", record, 5.96, 9.81, 50.0)])
     assert "\n" not in str(exc.value)
+    # the same through `tune --log`: one line, exit 2, no gains
+    r = _flightctl("tune", "--log", str(record), "--mass", "5.96", "--out", str(tmp_path / "t"))
+    assert r.returncode == 2 and "no excitation to identify from" in r.stderr and r.stderr.count("\n") == 1, r.stderr
+    assert not (tmp_path / "t" / "gains.toml").exists()
+
+
+@pytest.mark.sitl
+def test_tune_from_a_log_designs_but_does_not_call_it_verified(excitation_record, tmp_path):
+    r = _flightctl("tune", "--log", str(excitation_record), "--mass", "5.96", "--out", str(tmp_path / "t"), "--json")
+    doc = json.loads(r.stdout)
+    assert r.returncode == 0 and not doc["verified"] and doc["reason"].startswith("no verification flight")
+    assert (tmp_path / "t" / "gains.toml").read_text().startswith("# UNVERIFIED by flightctl tune")
 
 
 @pytest.mark.sitl
