@@ -71,7 +71,8 @@ def document(opt: TuneOptions, res: TuneResult) -> dict:
         "flight_time_s": flight_time_s(res),
         "phases": [{"phase": p.phase, "record": str(p.record_dir / "flight.csv"), "exit_code": p.summary.get("exit_code"),
                     "exit_reason": p.summary.get("exit_reason"), "mission": p.mission.name,
-                    "mission_s": p.mission.duration_s, "airborne_span_s": p.summary.get("airborne_span_s")}
+                    "mission_s": p.mission.duration_s, "airborne_span_s": p.summary.get("airborne_span_s"),
+                    "peak_tilt_rad": p.summary.get("peak_tilt_rad")}
                    for p in res.phases],
         "fit": res.fit.summary() if res.fit is not None else None,
         "design": None if res.tuned is None else {
@@ -152,9 +153,10 @@ def markdown(opt: TuneOptions, res: TuneResult, doc: dict, figure: bool, fits: l
              f"**Result: {'verified' if doc['verified'] else 'not verified'}** (exit {res.exit_code}): {res.reason}", "",
              f"Flight time (first airborne tick to last, phases and the holds between them): "
              f"{doc['flight_time_s']:.0f} s", "",
-             "| phase | mission | s | ended |", "|---|---|---|---|"]
+             "| phase | mission | s | peak tilt (rad) | ended |", "|---|---|---|---|---|"]
     for p in doc["phases"]:
-        lines.append(f"| {p['phase']} | {p['mission']} | {p['mission_s']:.0f} | {p['exit_reason']} |")
+        lines.append(f"| {p['phase']} | {p['mission']} | {p['mission_s']:.0f} | {_f(p.get('peak_tilt_rad'), '.2f')} | "
+                     f"{p['exit_reason']} |")
     if res.fit is not None:
         lines += ["", "## Fits", "",
                   "| phase | axis | K_att | T_att (s) | dead time (s) | R2 att | 2Cv/m (1/s) | t_d (s) | R2 vel |",

@@ -126,6 +126,11 @@ def _fly_phase(opt: TuneOptions, phase: str, number: int, gains: Gains, mission:
         console.print(f"tune phase {number} ({phase}, {mission.duration_s:.0f} s, flown by {how}){wait}")
     summary = fly(fo, gains, mission, console=None)
     summary["airborne_span_s"] = _airborne_span_s(record_dir / "flight.csv")
+    if (record_dir / "flight.csv").exists():
+        from flightctl.run_metrics import flight_metrics
+
+        # the autopilot's velocity loop tilts as far as its own limit (MPC_TILTMAX_AIR): what it took is reported
+        summary["peak_tilt_rad"] = flight_metrics(record_dir / "flight.csv").get("peak_tilt_rad")
     from flightctl.jsonio import dumps
 
     (record_dir / "run.json").write_text(dumps(summary), encoding="utf-8")
