@@ -49,7 +49,7 @@ def _tune(px4, tmp_path: Path, name: str, mass_kg: float = 1.0, max_tilt_rad: fl
 
 def test_tune_px4_hex_flies_the_profile_as_well_as_pid_and_hand_tuning(px4, tmp_path):
     doc = _tune(px4, tmp_path, "hex", 1.0, 0.6, "--no-land")  # the profiles fly on from where the tune ends
-    profile = mission_from_dict(missions.COMPARE, "px4-compare")
+    profile = missions.mission(missions.COMPARE)
     figures = {}
     for label, gains, px4_velocity in (("tuned", Path(doc["gains"]), False), ("px4", GAINS, True),
                                        ("hand", GAINS, False)):

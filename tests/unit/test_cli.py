@@ -133,15 +133,19 @@ def test_json_is_one_document_on_stdout_whatever_the_width(tmp_path):
 
 
 def test_runs_never_overwrite_an_earlier_run(tmp_path):
-    """Two runs without --out get two folders; --out naming a folder with files is refused."""
+    """Two runs without --out get two folders; --out naming a folder with files is refused (every
+    command makes its run folder the same way, commands/common.py's new_run_dir: `fly` at a port
+    nobody speaks on is the quickest to leave one, a record of no flight and its run.json)."""
+    nobody = ("fly", "--connect", f"udpin://127.0.0.1:{_free_udp_port()}", "--connect-timeout", "0.5", "--no-live")
     for _ in range(2):
-        r = flightctl("reproduce", cwd=tmp_path)
-        assert r.returncode == 0, r.stderr
+        r = flightctl(*nobody, cwd=tmp_path)
+        assert r.returncode == 4, r.stderr
     folders = sorted(p.name for p in (tmp_path / "runs").iterdir())
-    assert len(folders) == 2 and all(f.endswith("reproduce") or f.endswith("reproduce-2") for f in folders), folders
+    assert len(folders) == 2 and all(f.endswith("fly") or f.endswith("fly-2") for f in folders), folders
     earlier = tmp_path / "runs" / folders[0]
     before = {p.name: p.stat().st_mtime_ns for p in earlier.iterdir()}
-    r = flightctl("reproduce", "--out", earlier)
+    assert before  # the earlier run left files
+    r = flightctl(*nobody, "--out", earlier)
     assert r.returncode == 2 and "already holds an earlier run" in r.stderr
     assert {p.name: p.stat().st_mtime_ns for p in earlier.iterdir()} == before
 

@@ -212,7 +212,7 @@ def test_bad_id_refused_without_id(checker, flight, doc, words):
     ({"id": 1, "command": "controller", "controller": "mpc"}, ['"mpc"', "rmismc, pid, lqr-ismc"]),
     ({"id": 1, "command": "mission"}, ["exactly one of name", "neither"]),
     ({"id": 1, "command": "mission", "name": "hover", "mission": inline_mission()}, ["exactly one", "both"]),
-    ({"id": 1, "command": "mission", "name": "loop"}, ["built-in", "hover, steps, tracking", '"loop"']),
+    ({"id": 1, "command": "mission", "name": "loop"}, ["built-in", "hover, px4_compare", '"loop"']),
     ({"id": 1, "command": "mission", "mission": []}, ["mission must be an object"]),
     ({"id": 1, "command": "mission", "mission": {"segment": [], "x": 1}}, ["unknown field", '"x"']),
 ])
