@@ -10,8 +10,10 @@ Contract (one header line, then one row per 50 Hz control tick)::
 - ``t_s``: time of the tick (s), strictly increasing; any origin (e.g. the vehicle's boot time).
 - ``roll_rad, pitch_rad, yaw_rad``: measured attitude, PX4 Euler angles (Z-Y-X order) of the
   body FRD frame in NED (rad). Positive pitch is nose-up, positive roll is right wing down.
-- ``roll_sp_rad, pitch_sp_rad``: the attitude target the controller sent on that tick (rad),
-  same convention (the paper's ``theta_r``, before any conversion to a quaternion).
+- ``roll_sp_rad, pitch_sp_rad``: the attitude target the vehicle's attitude loop was given on that
+  tick (rad), same convention (the paper's ``theta_r``, before any conversion to a quaternion):
+  the one flightctl sent, or, while the autopilot's own velocity loop flies (``--px4-velocity``),
+  the autopilot's (its ATTITUDE_TARGET; empty when none arrived in the last 0.1 s).
 - ``vn_mps, ve_mps``: horizontal velocity in NED (m/s) as the controller received it (so the
   measurement latency is what the identification sees); empty or ``nan`` when invalid.
 - ``vd_mps`` (optional): down velocity (m/s).

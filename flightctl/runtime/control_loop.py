@@ -120,7 +120,7 @@ class ControlLoop:
             self.record.write(tick_row(now, t.wall_s, t.deadline_s, self.tm, self.mode(), state.value,
                                        sent, self.pacer_stats.overruns, inp, out, latency, period,
                                        self.velocity.source, self.pacer_stats.skipped_periods,
-                                       autopilot_flies=sent and self._autopilot_flies(state)),
+                                       autopilot_flies=self._autopilot_flies(state)),
                               t.wall_s)
 
     # -- what each state streams ----------------------------------------------------------------
