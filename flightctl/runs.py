@@ -149,6 +149,8 @@ def flight_summary(app: FlightApp) -> dict:
         "out_of_order": app.tm.out_of_order,
         "transitions": [[t, a.value, b.value] for t, a, b in app.supervisor.transitions],
         "ulog": getattr(app, "ulog_result", None),  # fly --fetch-ulog: the autopilot's log, or why not
+        "mcap": str(options.record_dir / "flight.mcap") if options.mcap else None,
+        "viewer": app.view.stats if app.view is not None else None,  # flight.mcap and Foxglove: rows, drops
         **{getattr(c, "name", type(c).__name__): c.stats for c in app.companions},
     }
 

@@ -36,7 +36,7 @@ def register(app: typer.Typer) -> None:
         takeoff: Optional[float] = typer.Option(None, help="arm and take off to this altitude (m) first (--engage auto)"),
         land: bool = typer.Option(True, help="land when the mission ends (--engage auto; a pilot lands it)"),
         clock: str = typer.Option("wall", help="wall (50 Hz real time), vehicle (pace on time_boot_ms), lockstep (our SITL)"),
-        out: Optional[Path] = typer.Option(None, "--out", help="run folder for flight.csv and flight.tlog "
+        out: Optional[Path] = typer.Option(None, "--out", help="run folder for flight.csv, flight.mcap and flight.tlog "
                                            "(new or empty; default runs/<time>-fly)"),
         system_id: Optional[int] = typer.Option(None, help="our MAVLink system id (default: the vehicle's)"),
         component_id: int = typer.Option(COMPANION_COMPONENT_ID, help="our MAVLink component id (191: onboard computer)"),
@@ -68,6 +68,11 @@ def register(app: typer.Typer) -> None:
         telemetry_hz: float = typer.Option(10.0, help="MQTT telemetry rate (Hz)"),
         command_key: Optional[Path] = typer.Option(None, help="HMAC-SHA256 key file: only authenticated commands "
                                                    "are accepted (docs/mqtt.md)"),
+        foxglove: Optional[str] = typer.Option(None, "--foxglove", help="[HOST:]PORT: a Foxglove WebSocket server "
+                                               "with the flight's topics live (PORT alone: 127.0.0.1; "
+                                               "docs/foxglove.md)"),
+        mcap: bool = typer.Option(True, "--mcap/--no-mcap", help="write flight.mcap beside flight.csv (the same "
+                                  "topics, for Foxglove afterwards)"),
         fetch_ulog: bool = typer.Option(False, "--fetch-ulog", help="after the flight, once the vehicle is disarmed, "
                                         "download its newest log (PX4's ULog) into the run folder as autopilot.ulg"),
         as_json: bool = typer.Option(False, "--json", help="print the flight's summary as JSON on stdout"),
@@ -139,6 +144,14 @@ def register(app: typer.Typer) -> None:
                 parse_url(gcs)
             except LinkError as exc:
                 fail(f"--gcs: {exc}")
+        listen = None
+        if foxglove is not None:
+            from flightctl.viewer.listen import ListenError, parse_listen
+
+            try:
+                listen = parse_listen(foxglove)
+            except ListenError as exc:
+                fail(str(exc))
         companions, targets = [], m
         if mqtt is not None:
             companions, targets = _live_service(mqtt, vehicle_id, mqtt_tls, telemetry_hz, command_key, g, m, max_tilt)
@@ -150,10 +163,12 @@ def register(app: typer.Typer) -> None:
                           component_id=component_id, target_system=target_system, baud=baud,
                           flow_control=flow_control, gcs_url=gcs, signing_key=signing_key,
                           connect_timeout_s=connect_timeout, arm_timeout_s=arm_timeout, engage=engage,
-                          trim_streams=trim_streams, fetch_ulog=fetch_ulog)
+                          trim_streams=trim_streams, fetch_ulog=fetch_ulog, mcap=mcap, foxglove=listen)
+        from flightctl.viewer.hub import FoxgloveServerError
+
         try:
             summary = fly(opts, g, targets, console=console, companions=companions)
-        except LinkError as exc:
+        except (LinkError, FoxgloveServerError) as exc:
             fail(str(exc))
         except OSError as exc:
             fail(f"link {connect}: {exc.strerror or exc}")

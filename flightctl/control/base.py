@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Protocol
 
@@ -18,7 +19,8 @@ class AxisCommand:
     ``u_rad`` is the limited attitude target; ``u_unlimited_rad`` what the law asked for;
     ``v_ref_mps`` the velocity the controller tracks this tick (reference-model velocity for
     RM-ISMC, the raw target for the baselines); ``x_ref`` the reference state [theta, a, v];
-    ``sigma`` the sliding variable (0 for PID).
+    ``sigma`` the sliding variable (0 for PID); ``u_eq_rad`` the sliding-mode laws' equivalent
+    control (the part of ``u`` without the switching term; NaN for PID).
     """
 
     u_rad: float
@@ -26,6 +28,7 @@ class AxisCommand:
     v_ref_mps: float
     x_ref: np.ndarray
     sigma: float
+    u_eq_rad: float = math.nan
 
     @property
     def saturated(self) -> bool:

@@ -29,12 +29,12 @@ class RmIsmcAxisTick:
     reference is denied what the vehicle was). ``v_valid=False`` (no new velocity sample this
     tick) updates on the attitude alone: the filter predicts across the missing sample.
     Diagnostics of the last tick are kept in attributes (``x_post`` the posterior estimate,
-    ``x`` the prior for the next tick, ``x_m``, ``sigma``, ``u_unlimited_rad``, ``e_i``, ``ub``
+    ``x`` the prior for the next tick, ``x_m``, ``sigma``, ``u_eq_rad``, ``u_unlimited_rad``, ``e_i``, ``ub``
     the commands in flight, newest first) for the flight record.
     """
 
     __slots__ = ("_k", "_t", "_p", "_design", "_delay", "_ff", "_hedge", "_n", "x", "x_post", "x_m", "e_i", "sigma",
-                 "u_unlimited_rad", "v_ref_mps", "ub", "_pending_r", "limited")
+                 "u_eq_rad", "u_unlimited_rad", "v_ref_mps", "ub", "_pending_r", "limited")
 
     def __init__(self, design):
         self._design = design
@@ -72,6 +72,7 @@ class RmIsmcAxisTick:
         self.x_m = [0.0, 0.0, 0.0]
         self.e_i = 0.0
         self.sigma = 0.0
+        self.u_eq_rad = 0.0
         self.u_unlimited_rad = 0.0
         self.v_ref_mps = 0.0
         self.ub = [0.0] * (self._n + 1)
@@ -163,6 +164,7 @@ class RmIsmcAxisTick:
                         p20 * xm0 + p21 * xm1 + p22 * xm2 + h2 * target_mps]
         self.x_post = [x0, x1, x2, x3]
         self.sigma = sigma
+        self.u_eq_rad = u_eq
         self.u_unlimited_rad = u
         self.v_ref_mps = xm2
         if predict:

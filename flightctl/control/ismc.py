@@ -132,7 +132,7 @@ class RmIsmc:
         self._pending = (target_mps, u)
         if not (self.hedge and defer_reference):
             self.advance_reference(u_lim)
-        return AxisCommand(u_lim, u, float(x_m[2]), x_m, sigma)
+        return AxisCommand(u_lim, u, float(x_m[2]), x_m, sigma, u_eq)
 
     def advance_reference(self, u_sent_rad: float) -> None:
         """The reference's step for this tick (once per :meth:`step`; a second call does nothing):

@@ -48,4 +48,4 @@ class LqrIsmc:
         u_lim = clip(u, self.u_max_rad)
         # the manifold integrates the nominal closed loop with the command actually applied
         self._g_integral += self.dt_s * float(self.g @ (self.a3 @ e + self.b3 * (u_lim - (u - u_o))))
-        return AxisCommand(u_lim, u, target_mps, x_bar, sigma)
+        return AxisCommand(u_lim, u, target_mps, x_bar, sigma, u_o)

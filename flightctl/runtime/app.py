@@ -7,6 +7,8 @@
     StreamRates: the vehicle's streams, asked for at connect and put back at exit
     optional: a ground station on the same link (GcsBridge: it may change the mode, not steer)
     services beside the flight (MQTT) see it through a FlightPort (flightctl/runtime/port.py)
+    the operator's view: each record row also to a ViewHub thread (flightctl/viewer/hub.py), which
+    writes flight.mcap and feeds a Foxglove WebSocket server (fly --foxglove; serve keeps one)
 
 Signals become an event; shutdown hands control back to the autopilot, puts the vehicle's
 streams back, flushes the record and exits. A crash in any task ends the flight the safe way
@@ -51,7 +53,7 @@ GCS_LINK_ID = 1  # signature link id of the ground-station link (the vehicle lin
 
 class FlightApp:
     def __init__(self, design, targets, options: FlyOptions, clock: Callable[[], float] = time.monotonic,
-                 console=None, on_engaged: Callable[[], None] | None = None, companions=()):
+                 console=None, on_engaged: Callable[[], None] | None = None, companions=(), view=None):
         opt = self.opt = options
         self.console = console
         self.clock = clock
@@ -62,7 +64,22 @@ class FlightApp:
         self.tm = Telemetry()
         # every file of the run folder through one writer thread: nothing slow on the 50 Hz path
         self.disk = DiskWriter()
-        self.record = FlightRecord(opt.record_dir / "flight.csv", writer=self.disk)
+        # the operator's view (flight.mcap, Foxglove) on its own thread: ``view`` a hub that outlives the
+        # flight (serve's, with its server), else one of this flight's own when anything is to be shown
+        self.view, self._own_view = view, False
+        if view is None and (opt.mcap or opt.foxglove is not None):
+            from flightctl.viewer.hub import ViewHub
+
+            self.view, self._own_view = ViewHub(), True
+            if opt.foxglove is not None:
+                try:
+                    self.view.start_server(*opt.foxglove)
+                except OSError:
+                    self.view.close()
+                    raise
+        if self.view is not None and opt.mcap:
+            self.view.open_record(opt.record_dir / "flight.mcap")
+        self.record = FlightRecord(opt.record_dir / "flight.csv", writer=self.disk, view=self.view)
         self.errors = self.disk.open(opt.record_dir / "error.log", lazy=True)  # created on the first traceback
         tlog = self.disk.open(opt.record_dir / "flight.tlog") if opt.raw_tlog else None
         # the links get their consumers when opened (run): those are built after them, and write to them
@@ -242,7 +259,15 @@ class FlightApp:
                 self.gcs.close()
             # last: every row, frame and traceback written and synced (off the event loop's thread)
             await asyncio.to_thread(self.disk.close)
+            if self.view is not None:  # flight.mcap finished (summary, footer); a flight's own server stops
+                await asyncio.to_thread(self._close_view)
         return self.exit_code
+
+    def _close_view(self) -> None:
+        if self.opt.mcap:
+            self.view.close_record()
+        if self._own_view:
+            self.view.close()
 
     def request_stop(self) -> None:
         self.supervisor.on_signal()

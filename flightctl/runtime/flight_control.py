@@ -63,6 +63,7 @@ class AxisLoop:
             self._ctl = make_controller(kind, design)
             self._h_theta = design.kalman_m[:, 0].copy()
         self.sigma = 0.0
+        self.u_eq_rad = math.nan  # the sliding-mode laws' equivalent control (NaN for PID)
         self.v_ref_mps = 0.0
         self.estimate = (0.0, 0.0, 0.0, 0.0)
 
@@ -87,7 +88,7 @@ class AxisLoop:
     def tick(self, theta_rad: float, v_meas_mps: float, v_valid: bool, target_mps: float) -> float:
         if self._fast:
             u = self._fast.tick(theta_rad, v_meas_mps, target_mps, v_valid=v_valid, predict=False)
-            self.sigma, self.v_ref_mps = self._fast.sigma, self._fast.v_ref_mps
+            self.sigma, self.v_ref_mps, self.u_eq_rad = self._fast.sigma, self._fast.v_ref_mps, self._fast.u_eq_rad
             self.estimate = tuple(self._fast.x_post)
             return u
         if v_valid:
@@ -96,7 +97,7 @@ class AxisLoop:
             x = self._kf.x + self._h_theta * (theta_rad - self._kf.x[0])
             self._kf.reset(x)
         cmd = self._ctl.step(x, target_mps, v_meas_mps if v_valid else None)
-        self.sigma, self.v_ref_mps, self.estimate = cmd.sigma, cmd.v_ref_mps, tuple(x)
+        self.sigma, self.v_ref_mps, self.estimate, self.u_eq_rad = cmd.sigma, cmd.v_ref_mps, tuple(x), cmd.u_eq_rad
         return cmd.u_rad
 
     def prior(self) -> list[float]:
@@ -151,6 +152,8 @@ class TickOutput:
     ref_right_v_mps: float = 0.0
     sigma_fwd: float = 0.0  # sliding variable
     sigma_right: float = 0.0
+    u_eq_fwd_rad: float = math.nan  # equivalent control of the sliding-mode laws (NaN for PID)
+    u_eq_right_rad: float = math.nan
     hover_thrust: float = 0.0  # the altitude loop's hover-thrust estimate
     velocity_gated: bool = False  # a velocity sample arrived but the innovation gate refused it (a jump)
 
@@ -272,7 +275,7 @@ class FlightControl:
         f, r = self.forward, self.right
         return TickOutput(roll_sp, pitch_sp, self.yaw_hold_rad, thrust, v_fwd, v_right, r_fwd, r_right, u_fwd, u_right,
                           limited, f.estimate, r.estimate, f.v_ref_mps, r.v_ref_mps, f.sigma, r.sigma, self.hover_thrust,
-                          gated)
+                          gated, f.u_eq_rad, r.u_eq_rad)
 
     def _limit_attitude(self, roll: float, pitch: float) -> tuple[float, float, bool]:
         lim = self.limits

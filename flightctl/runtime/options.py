@@ -61,6 +61,8 @@ class FlyOptions:
     gcs_url: str | None = None  # a ground station to share the vehicle link with (forwarded both ways)
     signing_key: bytes | None = None  # MAVLink 2 signing: sign ours, require it of everything we hear
     fetch_ulog: bool = False  # after the hand-back, a disarmed vehicle's newest log into record_dir/autopilot.ulg
+    mcap: bool = True  # the record's topics also in record_dir/flight.mcap (flightctl/viewer)
+    foxglove: tuple[str, int] | None = None  # (host, port): a Foxglove WebSocket server for this flight
 
     @property
     def trims_streams(self) -> bool:

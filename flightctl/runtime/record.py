@@ -43,7 +43,7 @@ COLUMNS = (
     "ref_fwd_v_mps", "ref_right_v_mps", "sigma_fwd", "sigma_right", "u_fwd_rad", "u_right_rad",
     "yaw_sp_rad", "thrust_norm", "hover_thrust", "tilt_limited", "sent",
     "tick_lateness_s", "tick_period_s", "overruns", "latency_s", "cpu_s", "velocity_source", "velocity_gated",
-    "skipped_periods",
+    "skipped_periods", "u_eq_fwd_rad", "u_eq_right_rad",
 )
 
 
@@ -54,10 +54,12 @@ class FlightRecord:
     :meth:`close`; the writer is closed by its owner); None makes one this record owns and closes.
     ``flush_interval_s``: the writer is woken at least this often of ``now_s`` (and on the first
     row), so rows reach the kernel (survive a kill -9) within it. The file is created here with
-    ``O_EXCL`` (FileExistsError: one flight per file, never overwritten).
+    ``O_EXCL`` (FileExistsError: one flight per file, never overwritten). ``view``: gets each row's
+    text too (``view.put(tick, text)``, a queue put: :class:`flightctl.viewer.hub.ViewHub`, which
+    makes the Foxglove topics and ``flight.mcap`` from it on its own thread).
     """
 
-    def __init__(self, path: Path, flush_interval_s: float = 0.5, writer: DiskWriter | None = None):
+    def __init__(self, path: Path, flush_interval_s: float = 0.5, writer: DiskWriter | None = None, view=None):
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._own_writer = writer is None
@@ -78,12 +80,18 @@ class FlightRecord:
         self._flush_interval_s = flush_interval_s
         self._last_flush_s = -math.inf
         self.rows = 0  # rows handed to the writer (``dropped_rows`` more were refused: queue full)
+        self.ticks = 0  # rows formatted: the next row's ``tick`` on the viewer's topics
+        self.view = view
 
     def write(self, row: dict, now_s: float) -> None:
         """Format ``row`` and queue it; never blocks (a full queue drops the row and counts it)."""
         self._csv.writerow([row.get(k, "") for k in COLUMNS])
-        if self._sink.write(self._lines.pop().encode("utf-8")):
+        text = self._lines.pop()
+        if self._sink.write(text.encode("utf-8")):
             self.rows += 1
+        if self.view is not None:
+            self.view.put(self.ticks, text)
+        self.ticks += 1
         if now_s - self._last_flush_s >= self._flush_interval_s:
             self._last_flush_s = now_s
             self.writer.wake()
@@ -133,6 +141,7 @@ def tick_row(t_s: float, wall_s: float, deadline_s: float, tm, mode: str, state:
                    u_right_rad=out.u_right_rad, tilt_limited=int(out.tilt_limited),
                    ref_fwd_v_mps=out.ref_fwd_v_mps, ref_right_v_mps=out.ref_right_v_mps, sigma_fwd=out.sigma_fwd,
                    sigma_right=out.sigma_right, velocity_gated=int(out.velocity_gated),
+                   u_eq_fwd_rad=out.u_eq_fwd_rad, u_eq_right_rad=out.u_eq_right_rad,
                    **{f"est_fwd_{k}": v for k, v in zip(_EST, out.est_fwd)},
                    **{f"est_right_{k}": v for k, v in zip(_EST, out.est_right)})
     return row
