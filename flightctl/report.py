@@ -1,6 +1,7 @@
 """Reports of flown runs: plots (PNG), a markdown and an HTML page, Table 4 for payload runs.
 
-``write_report(run_dirs, out_dir)`` reads each run folder (``run.json`` + ``flight.csv``),
+``write_report(run_dirs, out_dir)`` reads each run folder (``run.json`` + ``flight.csv``, or
+``flight.mcap`` where the CSV is not there),
 draws the paper's views (target / reference / velocity, acceleration, controller output and
 sliding variable, position track) and writes ``report.md`` and ``report.html``.
 """
@@ -33,8 +34,10 @@ class ReportError(ValueError):
 def load_run(run_dir: Path) -> dict:
     run_dir = Path(run_dir)
     meta_path, rec = run_dir / "run.json", run_dir / "flight.csv"
+    if not rec.exists() and (run_dir / "flight.mcap").exists():
+        rec = run_dir / "flight.mcap"  # the same record, from its topics (flightctl/viewer/mcap_record.py)
     if not meta_path.exists() or not rec.exists():
-        raise ReportError(f"{run_dir}: not a run folder (needs run.json and flight.csv)")
+        raise ReportError(f"{run_dir}: not a run folder (needs run.json and flight.csv or flight.mcap)")
     try:
         meta = json.loads(meta_path.read_text())
     except json.JSONDecodeError as exc:
@@ -49,10 +52,15 @@ def load_run(run_dir: Path) -> dict:
         if not isinstance(meta.get(key), str):
             meta[key] = default
     meta.setdefault("exit_code", None)
-    if not isinstance(meta.get("metrics"), dict):
-        meta["metrics"] = flight_metrics(rec)
+    from flightctl.viewer.mcap_record import McapRecordError
+
+    try:
+        if not isinstance(meta.get("metrics"), dict):
+            meta["metrics"] = flight_metrics(rec)
+        meta["rows"] = load_mission_rows(rec)
+    except McapRecordError as exc:
+        raise ReportError(str(exc)) from None
     meta["dir"] = run_dir
-    meta["rows"] = load_mission_rows(rec)
     return meta
 
 

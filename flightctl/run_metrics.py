@@ -15,12 +15,15 @@ import numpy as np
 
 
 def load_mission_rows(path: Path) -> dict[str, np.ndarray]:
-    """The OFFBOARD mission ticks of a flight record as float arrays (t from mission start)."""
+    """The OFFBOARD mission ticks of a flight record (``flight.csv``, or the rows ``flight.mcap``
+    holds) as float arrays (t from mission start)."""
+    from flightctl.viewer.mcap_record import open_record
+
     cols = ("t_s", "vn_mps", "ve_mps", "target_vn_mps", "target_ve_mps", "roll_rad", "pitch_rad", "z_m",
             "x_m", "y_m", "u_fwd_rad", "u_right_rad", "sigma_fwd", "sigma_right", "ref_fwd_v_mps", "ref_right_v_mps",
             "roll_sp_rad", "pitch_sp_rad", "thrust_norm", "est_fwd_a_mps2", "est_right_a_mps2", "yaw_rad")
     out: dict[str, list] = {c: [] for c in cols}
-    with open(path, newline="") as f:
+    with open_record(path) as f:
         for row in csv.DictReader(f):
             if row["state"] != "mission" or row["mode"] != "OFFBOARD" or not row["vn_mps"] or not row["sent"] == "1":
                 continue

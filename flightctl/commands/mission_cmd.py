@@ -275,7 +275,7 @@ def register(app: typer.Typer) -> None:
 
     @app.command("report")
     def report_command(
-        run_dirs: list[Path] = typer.Argument(..., help="run folders (each with run.json and flight.csv)"),
+        run_dirs: list[Path] = typer.Argument(..., help="run folders (each with run.json and flight.csv or flight.mcap)"),
         out: Optional[Path] = typer.Option(None, help="output folder, new or empty (default runs/<time>-report)"),
         as_json: bool = typer.Option(False, "--json", help="print the report's paths and Table 4 as JSON on stdout"),
     ) -> None:

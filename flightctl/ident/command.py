@@ -136,7 +136,7 @@ def _write_gains(base: Any, base_path: Path, out: Path, model: dict[str, float],
 
 
 def identify_command(
-    log: Path = typer.Argument(..., help="PX4 ULog (.ulg) or flightctl flight record (.csv)", show_default=False),
+    log: Path = typer.Argument(..., help="PX4 ULog (.ulg) or flightctl flight record (flight.csv or flight.mcap)", show_default=False),
     axis: str = typer.Option("both", "--axis", help="x (pitch -> forward), y (roll -> right) or both"),
     t_from_s: Optional[float] = typer.Option(None, "--from", help="start of the data to use (s since the log's first sample)"),
     t_to_s: Optional[float] = typer.Option(None, "--to", help="end of the data to use (s since the log's first sample)"),

@@ -75,6 +75,12 @@ def read_flight(path: str | Path, rate_hz: float = CONTROL_RATE_HZ, velocity: st
         raise LogError(f"{path}: cannot read ({exc.strerror or exc.__class__.__name__})") from None
     if head == ULOG_MAGIC:
         return read_ulog(path, rate_hz, velocity)
+    from flightctl.viewer.mcap_record import is_mcap
+
+    if is_mcap(path):  # flight.mcap: the same record, rebuilt from its topics
+        if velocity != "local":
+            raise LogError(f"{path}: a flight record has only the controller's velocity (no --velocity {velocity})")
+        return read_record_csv(path, rate_hz)
     if _looks_like_record(path):
         if velocity != "local":
             raise LogError(f"{path}: a flight record has only the controller's velocity (no --velocity {velocity})")
@@ -300,10 +306,14 @@ def read_record_csv(path: str | Path, rate_hz: float = CONTROL_RATE_HZ) -> Fligh
     Rows are resampled onto an exact ``rate_hz`` grid (a no-op for a clean 50 Hz record);
     empty or ``nan`` velocity cells mean invalid; ``airborne`` defaults to all rows.
     """
+    from flightctl.viewer.mcap_record import McapRecordError, open_record
+
     path = Path(path)
     try:
-        with path.open("r", encoding="utf-8", newline="") as fh:
+        with open_record(path) as fh:
             rows = list(csv.reader(fh))
+    except McapRecordError as exc:
+        raise LogError(str(exc)) from None
     except (OSError, UnicodeDecodeError) as exc:
         raise LogError(f"{path}: cannot read flight record ({exc.__class__.__name__})") from None
     except csv.Error as exc:  # e.g. a cell past the csv module's field size limit

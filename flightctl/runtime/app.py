@@ -219,6 +219,9 @@ class FlightApp:
     async def run(self, signals: bool = True) -> ExitCode:
         """Fly once; ``signals``: SIGINT/SIGTERM stop this flight (a service handles them itself)."""
         self._set_realtime()
+        if self._own_view and self.view.server is not None:
+            self.say(f"Foxglove: {self.view.stats['foxglove_server']['url']} (open it in the Foxglove app; "
+                     "layout docs/foxglove-layout.json)")
         loop = asyncio.get_running_loop()
         for sig in (signal.SIGINT, signal.SIGTERM) if signals else ():
             try:

@@ -152,10 +152,10 @@ class TickOutput:
     ref_right_v_mps: float = 0.0
     sigma_fwd: float = 0.0  # sliding variable
     sigma_right: float = 0.0
-    u_eq_fwd_rad: float = math.nan  # equivalent control of the sliding-mode laws (NaN for PID)
-    u_eq_right_rad: float = math.nan
     hover_thrust: float = 0.0  # the altitude loop's hover-thrust estimate
     velocity_gated: bool = False  # a velocity sample arrived but the innovation gate refused it (a jump)
+    u_eq_fwd_rad: float = math.nan  # equivalent control of the sliding-mode laws (NaN for PID)
+    u_eq_right_rad: float = math.nan
 
 
 def velocity_gate_mps(design, sigmas: float = 6.0, floor_mps: float = 1.0) -> float:

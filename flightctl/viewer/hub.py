@@ -37,6 +37,7 @@ from flightctl.viewer import topics
 DEFAULT_MAX_ROWS = 2048  # ~40 s of the loop behind a stalled viewer thread
 CHUNK_ROWS = 50  # one MCAP chunk per second of a 50 Hz flight: what a kill -9 may take
 CLOSE_TIMEOUT_S = 10.0
+SERVER_BACKLOG_MESSAGES = 4096
 
 
 @dataclass(frozen=True)
@@ -120,8 +121,10 @@ class ViewHub:
         import foxglove
 
         try:
+            # a viewer's backlog (the SDK drops its oldest past it): ~9 s of every topic at 50 Hz
             self.server = foxglove.start_server(name="flightctl", host=host, port=port, context=self.context,
-                                                server_listener=_Listener(self.server_stats))
+                                                server_listener=_Listener(self.server_stats),
+                                                message_backlog_size=SERVER_BACKLOG_MESSAGES)
         except (RuntimeError, OSError, ValueError) as exc:  # the SDK's bind errors
             raise FoxgloveServerError(f"--foxglove {host}:{port}: cannot listen ({exc})") from None
         self.server_stats.update(host=host, port=self.server.port)
