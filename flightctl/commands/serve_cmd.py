@@ -25,6 +25,7 @@ def register(app: typer.Typer) -> None:
         from flightctl.service.config import ConfigError, load_config
         from flightctl.service.mqtt import MqttUrlError
         from flightctl.service.serve import Service
+        from flightctl.viewer.hub import FoxgloveServerError
 
         try:
             cfg = load_config(config)
@@ -35,6 +36,6 @@ def register(app: typer.Typer) -> None:
                 problem = mission_problem(service.mission, Leash.from_gains(service.gains), service.max_tilt_rad)
                 if problem:
                     raise ConfigError(f"{config}: [vehicle] mission: {problem}")
-        except (ConfigError, GainsError, CommandKeyError, MqttUrlError, ValueError) as exc:
+        except (ConfigError, GainsError, CommandKeyError, MqttUrlError, ValueError, FoxgloveServerError) as exc:
             fail(str(exc))
         raise typer.Exit(int(asyncio.run(service.run())))

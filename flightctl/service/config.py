@@ -19,6 +19,9 @@ from ``password_file``, the command key from ``command_key_file``, the MAVLink s
     [runs]
     dir = "/var/lib/flightctl/runs"
     keep = 100                 # newest runs kept; older ones deleted
+    mcap = true                # each flight's topics also in flight.mcap
+    [foxglove]                 # optional
+    listen = "0.0.0.0:8765"    # the Foxglove WebSocket server, across flights
 
 An unknown section or key, a wrong type or value, an unreadable file: one line
 (:class:`ConfigError`), and ``serve`` exits 2 before it touches anything.
@@ -78,7 +81,13 @@ class MqttConfig:
 @dataclass(frozen=True)
 class RunsConfig:
     dir: str = "runs"  # default: $STATE_DIRECTORY/runs under systemd (/var/lib/flightctl/runs), else ./runs
-    keep: int = 100  # newest run folders kept (about 140 MB per hour of flight)
+    keep: int = 100  # newest run folders kept (about 140 MB per hour of flight, 230 MB with flight.mcap)
+    mcap: bool = True  # each flight's topics also in its flight.mcap
+
+
+@dataclass(frozen=True)
+class FoxgloveConfig:
+    listen: str  # [HOST:]PORT of the Foxglove WebSocket server (PORT alone: 127.0.0.1)
 
 
 @dataclass(frozen=True)
@@ -92,6 +101,7 @@ class ServeConfig:
     mqtt: MqttConfig | None = None
     runs: RunsConfig = field(default_factory=RunsConfig)
     log: LogConfig = field(default_factory=LogConfig)
+    foxglove: FoxgloveConfig | None = None
     source: str = "<config>"
 
 
@@ -113,7 +123,8 @@ _SECTIONS: dict[str, tuple[type, list[tuple[str, type, bool, Any]]]] = {
         ("command_key_file", str, False, None), ("tls_ca_file", str, False, None),
         ("telemetry_hz", float, False, (0.2, 50.0)),
     ]),
-    "runs": (RunsConfig, [("dir", str, False, None), ("keep", int, False, (1, 100_000))]),
+    "runs": (RunsConfig, [("dir", str, False, None), ("keep", int, False, (1, 100_000)), ("mcap", bool, False, None)]),
+    "foxglove": (FoxgloveConfig, [("listen", str, True, None)]),
     "log": (LogConfig, [("level", str, False, ("debug", "info", "warning", "error"))]),
 }
 _SECRET_FILES = {("vehicle", "signing_key_file"), ("mqtt", "password_file"), ("mqtt", "command_key_file"),
@@ -210,7 +221,7 @@ def parse_config(doc: Mapping[str, Any], env: Mapping[str, str], source: str = "
                 continue
             values[key] = _value(where, raw, kind, rule)
         present = section in doc or bool(values)
-        if section == "mqtt" and not present:
+        if section in ("mqtt", "foxglove") and not present:
             continue
         if not present and section == "vehicle":
             raise ConfigError(f"{source}: [vehicle] is missing (connect and gains at least)")
@@ -242,6 +253,13 @@ def _check(cfg: ServeConfig) -> None:
         raise ConfigError(f"{src}: [vehicle] controller must be one of {', '.join(CONTROLLERS)} (got {v.controller!r})")
     if v.takeoff_alt_m is not None and v.engage != "auto":
         raise ConfigError(f"{src}: [vehicle] takeoff_alt_m arms and takes off: only with engage = \"auto\"")
+    if cfg.foxglove is not None:
+        from flightctl.viewer.listen import ListenError, parse_listen
+
+        try:
+            parse_listen(cfg.foxglove.listen)
+        except ListenError as exc:
+            raise ConfigError(f"{src}: [foxglove] listen: {str(exc).replace('bad --foxglove ', '')}") from None
     if cfg.mqtt is not None:
         from flightctl.service.mqtt import MqttUrlError, check_vehicle_id, parse_mqtt_url
 

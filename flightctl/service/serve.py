@@ -12,9 +12,11 @@ while waiting ends the session too, so the next one reconnects and asks for its 
 rebooted autopilot forgot them).
 
 Beside the sessions, for the whole process: the MQTT side (status, telemetry, live commands to
-whichever flight is on, through :class:`SessionPort`), and systemd's notify protocol (READY once
-the vehicle answers, STATUS lines, WATCHDOG from the control loop's ticks). SIGTERM hands back
-and exits 0.
+whichever flight is on, through :class:`SessionPort`), the operator's view (one
+:class:`~flightctl.viewer.hub.ViewHub`: the Foxglove WebSocket server of ``[foxglove] listen``
+stays up across flights, each flight writes its own ``flight.mcap``), and systemd's notify
+protocol (READY once the vehicle answers, STATUS lines, WATCHDOG from the control loop's ticks).
+SIGTERM hands back and exits 0.
 """
 
 from __future__ import annotations
@@ -84,6 +86,8 @@ class Service:
         self.signing_key = _signing_key(v.signing_key_file) if v.signing_key_file else None
         self.port = SessionPort(v.controller, v.engage)
         self.live = self._live_service() if cfg.mqtt is not None else None
+        self.view = None  # the ViewHub, with its server bound now: a port in use fails before anything flies
+        self._open_view()
         self.stopping = asyncio.Event()
         self.app = None  # the session's FlightApp
         self.sessions = 0
@@ -126,7 +130,7 @@ class Service:
                           wait_for_device=True, system_id=v.system_id, component_id=v.component_id,
                           target_system=v.target_system, gcs_url=v.gcs, signing_key=self.signing_key,
                           realtime_priority=v.realtime_priority, connect_timeout_s=CONNECT_PATIENCE_S,
-                          silence_s=v.silence_s, live=False, fetch_ulog=v.fetch_ulog)
+                          silence_s=v.silence_s, live=False, fetch_ulog=v.fetch_ulog, mcap=self.cfg.runs.mcap)
 
     # -- the process ------------------------------------------------------------------------
     async def run(self) -> ExitCode:
@@ -160,9 +164,28 @@ class Service:
             for t in side:
                 t.cancel()
             await asyncio.gather(*side, return_exceptions=True)
+            if self.view is not None:
+                await asyncio.to_thread(self.view.close)
             self.notifier.close()
         LOG.info(f"stopped after {len(self.flights)} flights")
         return ExitCode.OK
+
+    def _open_view(self) -> None:
+        """The hub every flight's rows go to: flight.mcap per flight, the Foxglove server for the process."""
+        if not self.cfg.runs.mcap and self.cfg.foxglove is None:
+            return
+        from flightctl.viewer.hub import ViewHub
+        from flightctl.viewer.listen import parse_listen
+
+        self.view = ViewHub()
+        if self.cfg.foxglove is not None:
+            try:
+                self.view.start_server(*parse_listen(self.cfg.foxglove.listen))
+            except OSError:
+                self.view.close()
+                self.view = None
+                raise
+            LOG.info(f"Foxglove: {self.view.stats['foxglove_server']['url']}")
 
     def stop(self) -> None:
         """SIGTERM/SIGINT: the flight on (if any) hands back, then the service exits."""
@@ -187,7 +210,7 @@ class Service:
             raise OSError(f"cannot make a run folder in {self.runs_dir}")
         self.sessions += 1
         app = FlightApp(self.design, self._targets(), self._options(record_dir), console=True,
-                        on_engaged=lambda: self._engaged(record_dir))
+                        on_engaged=lambda: self._engaged(record_dir), view=self.view)
         self.app, self.port.current = app, app.port()
         try:
             await app.run(signals=False)

@@ -1,6 +1,7 @@
 """``flightctl serve --config`` as systemd runs it, against the SITL over real UDP and a real
 mosquitto: a NOTIFY_SOCKET this test listens on (READY, STATUS, WATCHDOG, STOPPING), a pilot on the
-ground station who engages it twice, the MQTT password only in a file, SIGTERM."""
+ground station who engages it twice, the MQTT password only in a file, SIGTERM; a Foxglove client
+connected to serve's WebSocket server across both flights, and each flight's flight.mcap."""
 
 from __future__ import annotations
 
@@ -17,8 +18,10 @@ from pathlib import Path
 import pytest
 
 from flightctl.exits import ExitCode
+from flightctl.viewer.topics import VELOCITY_TOPIC
 
 from ..conftest import REPO, gcs_for
+from ..viewer import foxglove_client
 
 pytestmark = pytest.mark.sitl
 
@@ -63,7 +66,31 @@ class NotifySocket:
         self.sock.close()
 
 
-def _write_config(tmp_path: Path, sitl, broker) -> Path:
+def _free_port() -> int:
+    s = socket.socket()
+    s.bind(("127.0.0.1", 0))
+    port = s.getsockname()[1]
+    s.close()
+    return port
+
+
+class _Viewer(threading.Thread):
+    """A Foxglove client on serve's server from start to SIGTERM (one connection, every session)."""
+
+    def __init__(self, port: int):
+        super().__init__(daemon=True)
+        self.port, self.got, self.error = port, None, None
+
+    def run(self) -> None:
+        import asyncio
+
+        try:
+            self.got = asyncio.run(foxglove_client.watch(f"ws://127.0.0.1:{self.port}", [VELOCITY_TOPIC], 300))
+        except BaseException as exc:  # noqa: BLE001 - the test reports it
+            self.error = exc
+
+
+def _write_config(tmp_path: Path, sitl, broker, foxglove_port: int | None = None) -> Path:
     (tmp_path / "mqtt-password").write_text("veh1-pw\n")
     cfg = tmp_path / "flightctl.toml"
     cfg.write_text(f"""
@@ -79,7 +106,7 @@ vehicle_id = "veh1"
 [runs]
 dir = "{tmp_path / 'runs'}"
 keep = 10
-""")
+""" + (f'[foxglove]\nlisten = "127.0.0.1:{foxglove_port}"\n' if foxglove_port else ""))
     return cfg
 
 
@@ -107,11 +134,14 @@ def _engage_and_take_back(gcs, runs: Path, n: int, probe) -> None:
 
 def test_serve_waits_for_the_pilot_twice_and_stops_on_sigterm(sitl_factory, broker, probe_factory, tmp_path):
     sitl = sitl_factory()
-    cfg = _write_config(tmp_path, sitl, broker)
+    port = _free_port()
+    cfg = _write_config(tmp_path, sitl, broker, foxglove_port=port)
     notify = NotifySocket(tmp_path / "notify.sock")
     env = dict(os.environ, NOTIFY_SOCKET=str(notify.path), WATCHDOG_USEC="2000000", PYTHONUNBUFFERED="1")
     proc = subprocess.Popen([sys.executable, "-m", "flightctl", "serve", "--config", str(cfg)], cwd=REPO, env=env,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    viewer = _Viewer(port)
+    viewer.start()
     probe = probe_factory("ops")
     try:
         cmdline = Path(f"/proc/{proc.pid}/cmdline").read_bytes().decode()
@@ -147,6 +177,18 @@ def test_serve_waits_for_the_pilot_twice_and_stops_on_sigterm(sitl_factory, brok
         summary = json.loads((folder / "run.json").read_text())
         assert summary["exit_status"] == "TAKEN_OVER" and summary["engaged"] and summary["engage"] == "pilot"
         assert (folder / "flight.csv").stat().st_size > 10_000 and (folder / "flight.tlog").exists()
+        # each flight its own flight.mcap, every row of its record in it
+        from flightctl.viewer.mcap_record import read_mcap
+
+        mcap = read_mcap(folder / "flight.mcap")
+        rows = (folder / "flight.csv").read_text().count("\n") - 1
+        assert mcap.finished and len(mcap.rows) == rows and summary["viewer"]["mcap"]["rows"] == rows
+    # the Foxglove server stayed up across the sessions: one connection saw both flights fly
+    viewer.join(30)
+    assert viewer.error is None and viewer.got is not None, repr(viewer.error)
+    docs = [doc for _, doc in viewer.got.messages[VELOCITY_TOPIC]]
+    sessions = 1 + sum(b["tick"] < a["tick"] for a, b in zip(docs, docs[1:]))  # each session's ticks from 0
+    assert sessions >= 2 and max(abs(d["target_fwd_mps"] or 0.0) for d in docs) == pytest.approx(2.0, abs=0.05)
     # journald-ready: plain lines, no colour or boxes when stderr is not a terminal
     assert "\x1b[" not in err and "veh1-pw" not in err
     assert "INFO flightctl.serve: " in err and "OFFBOARD selected by the pilot: flying" in err

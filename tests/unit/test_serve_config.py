@@ -54,6 +54,11 @@ def test_every_key_also_from_the_environment():
     only_env = parse_config({"vehicle": MINIMAL["vehicle"]}, {"FLIGHTCTL_MQTT_URL": "mqtt://a@b:1883",
                                                               "FLIGHTCTL_MQTT_VEHICLE_ID": "a"})
     assert only_env.mqtt.url == "mqtt://a@b:1883"
+    # the operator's view: flight.mcap by default, the Foxglove server only when asked (file or environment)
+    assert cfg.runs.mcap is True and cfg.foxglove is None
+    view = parse_config(_doc(foxglove={"listen": "0.0.0.0:8765"}), {"FLIGHTCTL_RUNS_MCAP": "false"})
+    assert view.foxglove.listen == "0.0.0.0:8765" and view.runs.mcap is False
+    assert parse_config(MINIMAL, {"FLIGHTCTL_FOXGLOVE_LISTEN": "8766"}).foxglove.listen == "8766"
 
 
 @pytest.mark.parametrize("doc,env,words", [
@@ -73,6 +78,10 @@ def test_every_key_also_from_the_environment():
     (MINIMAL, {"FLIGHTCTL_MQTT_PASSWORD": "hunter2"}, ["FLIGHTCTL_MQTT_PASSWORD is not a known key",
                                                        "FLIGHTCTL_MQTT_PASSWORD_FILE"]),
     (MINIMAL, {"FLIGHTCTL_VEHICLE_FETCH_ULOG": "maybe"}, ["must be true or false"]),
+    (_doc(foxglove={"listen": "0.0.0.0:http"}), {}, ["[foxglove] listen", "the port must be a number"]),
+    (_doc(foxglove={"port": 8765}), {}, ["[foxglove] port is not a known key"]),
+    (MINIMAL, {"FLIGHTCTL_FOXGLOVE_LISTEN": "99999"}, ["[foxglove] listen", "0-65535"]),
+    (_doc(runs={"mcap": "yes"}), {}, ["[runs] mcap must be true or false"]),
 ])
 def test_a_bad_config_is_one_line(doc, env, words):
     with pytest.raises(ConfigError) as err:
