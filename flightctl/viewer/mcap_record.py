@@ -103,6 +103,8 @@ def read_mcap(path: str | Path, times: bool = False) -> McapContents:
         except Exception:  # noqa: BLE001 - zstd/lz4 raise their own errors on a torn chunk
             out.truncated = True
     if not channels:
+        if out.truncated:  # a kill -9 before the first chunk closed (the flight's first second)
+            raise McapRecordError(f"{path}: no complete chunk (the file ends before its first one)")
         raise McapRecordError(f"{path}: no flightctl topics (not a flightctl flight.mcap)")
     for tick in sorted(parts):
         by_topic = parts[tick]
