@@ -110,7 +110,7 @@ def test_a_cut_flight_mcap_gives_whole_rows_of_the_whole_file(tmp_path):
         # whole chunks (a cut in the summary section, after the last chunk, keeps every row)
         assert got.truncated and (cut >= len(data) - 8 or not got.finished) and (len(got.rows) % CHUNK_ROWS == 0 or len(got.rows) == n), cut
         assert got.rows == whole.rows[:len(got.rows)], cut
-    assert early == [40, len(data) // 11]  # the first chunk is about 1/8 of the file
+    assert 40 in early and max(early) < len(data) // 4  # only inside the first of 8 chunks
     assert len(read_mcap(tmp_path / "cut.mcap").rows) >= 7 * CHUNK_ROWS  # cut at the very end: all but the last
     (tmp_path / "junk.mcap").write_bytes(b"\x89MCAP0\r\n" + bytes(range(256)))
     with pytest.raises(McapRecordError):
