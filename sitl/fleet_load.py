@@ -14,7 +14,7 @@ payload is a pre-built template with a few fields formatted in. It reports the r
 achieved (and how far it fell behind its deadlines): on a small machine beside a broker and a
 flight, ten thousand messages a second is near what one Python process can publish.
 
-Usage: python scripts/fleet_load.py --mqtt mqtt://127.0.0.1:1883 --vehicles 999 --hz 10 --seconds 60 [--json]
+Usage: python -m sitl.fleet_load --mqtt mqtt://127.0.0.1:1883 --vehicles 999 --hz 10 --seconds 60 [--json]
 As a library: ``FleetLoad(url, vehicles, hz).start()`` ... ``.stop() -> dict``.
 """
 
