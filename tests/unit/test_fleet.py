@@ -19,7 +19,7 @@ def _seen() -> FleetSeen:
         if arrived is not None:
             seen.take(f"flightctl/{vid}/telemetry", json.dumps(
                 {"state": state, "t_unix_s": 1000.0 - i, "loop": {"lateness_p99_ms": p99}}).encode(), arrived)
-    seen.take("flightctl/v9/telemetry", b"{not json", 99.0)  # garbage: a row without telemetry, stale never
+    seen.take("flightctl/v9/telemetry", b"{not json", 99.0)  # garbage, and no status: stale (not online)
     seen.take("other/v1/telemetry", b"{}", 99.0)  # not ours
     seen.take("flightctl/v1/extra/deep", b"{}", 99.0)
     return seen
@@ -39,7 +39,7 @@ def test_sorted_filtered_and_paged():
     ids = lambda shown: [r["vehicle_id"] for r in shown]  # noqa: E731
     assert ids(select(all_rows)[0]) == ["v0", "v1", "v2", "v3", "v9"]
     assert ids(select(all_rows, sort="lateness")[0]) == ["v1", "v0", "v2", "v3", "v9"]  # unknown last
-    assert ids(select(all_rows, sort="age")[0]) == ["v3", "v9", "v1", "v0", "v2"]  # never heard first
+    assert ids(select(all_rows, sort="age")[0]) == ["v3", "v1", "v9", "v0", "v2"]  # never heard first
     assert ids(select(all_rows, sort="state")[0]) == ["v3", "v0", "v2", "v1", "v9"]
     assert ids(select(all_rows, state="mission")[0]) == ["v0", "v2"]
     assert ids(select(all_rows, state="offline")[0]) == ["v3", "v9"]
