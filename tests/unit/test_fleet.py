@@ -40,7 +40,7 @@ def test_sorted_filtered_and_paged():
     assert ids(select(all_rows)[0]) == ["v0", "v1", "v2", "v3", "v9"]
     assert ids(select(all_rows, sort="lateness")[0]) == ["v1", "v0", "v2", "v3", "v9"]  # unknown last
     assert ids(select(all_rows, sort="age")[0]) == ["v3", "v1", "v9", "v0", "v2"]  # never heard first
-    assert ids(select(all_rows, sort="state")[0]) == ["v3", "v0", "v2", "v1", "v9"]
+    assert ids(select(all_rows, sort="state")[0]) == ["v0", "v2", "v1", "v3", "v9"]  # no state last
     assert ids(select(all_rows, state="mission")[0]) == ["v0", "v2"]
     assert ids(select(all_rows, state="offline")[0]) == ["v3", "v9"]
     assert ids(select(all_rows, stale=True)[0]) == ["v1", "v3", "v9"]
