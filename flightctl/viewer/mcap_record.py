@@ -118,6 +118,28 @@ def read_mcap(path: str | Path, times: bool = False) -> McapContents:
     return out
 
 
+def read_mcap_series(path: str | Path) -> dict[str, tuple[list[int], list[dict]]]:
+    """Each flightctl topic's messages in file order: (log times in ns, the JSON documents), as a
+    viewer plots them (scripts/foxglove_panels.py). A torn end is left out as in :func:`read_mcap`."""
+    from mcap.records import Channel, Message
+    from mcap.stream_reader import StreamReader
+
+    channels: dict[int, str] = {}
+    out: dict[str, tuple[list[int], list[dict]]] = {t: ([], []) for t in TOPICS}
+    with open(path, "rb") as fh:
+        try:
+            for rec in StreamReader(fh, validate_crcs=True).records:
+                if isinstance(rec, Channel) and rec.topic in TOPICS:
+                    channels[rec.id] = rec.topic
+                elif isinstance(rec, Message) and rec.channel_id in channels:
+                    times, docs = out[channels[rec.channel_id]]
+                    times.append(rec.log_time)
+                    docs.append(json.loads(rec.data))
+        except Exception:  # noqa: BLE001 - the torn end of a killed flight's file
+            pass
+    return out
+
+
 def record_text(path: str | Path) -> str:
     """The flight record that ``path`` holds, as the CSV text ``flight.csv`` would have."""
     contents = read_mcap(path)

@@ -137,3 +137,23 @@ def test_fly_refuses_a_bad_or_busy_foxglove_address_in_one_line(tmp_path):
             assert r.stdout == "" and (not out.exists() or not any(out.iterdir()))
     finally:
         busy.close()
+
+
+def test_the_shipped_foxglove_layout_is_the_panels_and_names_real_fields():
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("foxglove_panels", REPO / "scripts" / "foxglove_panels.py")
+    panels = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(panels)
+    shipped = json.loads((REPO / "docs" / "foxglove-layout.json").read_text())
+    assert shipped == panels.layout()  # regenerate: python scripts/foxglove_panels.py --layout docs/foxglove-layout.json
+    paths = [p["value"] for cfg in shipped["configById"].values() for p in cfg["paths"]]
+    assert len(paths) >= 25
+    for path in paths:
+        topic, field = path.rsplit(".", 1)
+        assert field in topics.TOPICS[topic], path
+
+    def leaves(node):
+        return [node] if isinstance(node, str) else leaves(node["first"]) + leaves(node["second"])
+
+    assert sorted(leaves(shipped["layout"])) == sorted(shipped["configById"])  # every panel placed once
