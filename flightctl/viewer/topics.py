@@ -14,7 +14,7 @@ in the CSV, text is quoted, an empty cell or a non-finite number is ``null``.
 from __future__ import annotations
 
 import json
-import re
+import operator
 
 from flightctl.runtime.record import COLUMNS
 
@@ -66,31 +66,28 @@ def schema_name(topic: str) -> str:
     return schema(topic)["title"]
 
 
-_NUMBER = re.compile(r"-?(?:0|[1-9][0-9]*)(?:\.[0-9]+)?(?:[eE][+-]?[0-9]+)?")
-_TEXT_CACHE: dict[str, str] = {}
+_NUMBER_START = frozenset("-0123456789")
+_DIGITS = frozenset("0123456789")
 
 
-def _json_cell(field: str, cell: str) -> str:
-    """A record cell (its CSV text) as JSON text: a number as written (the CSV writes floats with
-    repr, which is JSON's syntax for every finite float), text quoted, anything else null (an empty
-    cell, ``nan``, ``inf``)."""
-    if field in TEXT_FIELDS:
-        quoted = _TEXT_CACHE.get(cell)
-        if quoted is None:
-            quoted = json.dumps(cell) if cell else "null"
-            if len(_TEXT_CACHE) < 256:  # a handful of modes and states
-                _TEXT_CACHE[cell] = quoted
-        return quoted
-    return cell if _NUMBER.fullmatch(cell) else "null"
+def _quote(cell: str) -> str:
+    return json.dumps(cell) if cell else "null"
 
 
 def messages(tick: int, cells: list[str]) -> list[tuple[str, bytes]]:
     """One tick's record row (its cells in :data:`COLUMNS` order, as the CSV has them) as (topic,
-    JSON bytes) for every topic. No float is formatted again: the cells are the CSV's text."""
-    values = {f: _json_cell(f, c) for f, c in zip(COLUMNS, cells)}
-    values["tick"] = str(tick)
-    return [(topic, ("{" + ",".join([f'"{f}":{values.get(f, "null")}' for f in fields]) + "}").encode())
-            for topic, fields in _FIELDS_WITH_TICK]
+    JSON bytes) for every topic. No float is formatted again: the cells are the CSV's text.
+
+    A numeric cell goes into the JSON as written: the record's writer writes floats with repr
+    (JSON's syntax for every finite float), ints, and fixed-point formats; what it writes that JSON
+    has no number for (``nan``, ``inf``, ``-inf``, an empty cell, ``True``) starts or ends with
+    something other than a digit, and becomes null."""
+    start, digits = _NUMBER_START, _DIGITS
+    json_cells = [c if c and c[0] in start and c[-1] in digits else "null" for c in cells]
+    for i in _TEXT_INDEXES:
+        json_cells[i] = _quote(cells[i]) if i < len(cells) else "null"
+    json_cells.append(str(tick))
+    return [(topic, (template % pick(json_cells)).encode()) for topic, template, pick in _TEMPLATES]
 
 
 def log_time_ns(cells: list[str]) -> int:
@@ -108,7 +105,19 @@ def log_time_ns(cells: list[str]) -> int:
 
 _ALL_FIELDS = tuple(dict.fromkeys(f for fields in TOPICS.values() for f in fields))
 _VEHICLE_TIME, _T = COLUMNS.index("vehicle_time_s"), COLUMNS.index("t_s")
-_FIELDS_WITH_TICK = tuple((topic, ("tick", *fields)) for topic, fields in TOPICS.items())
+_TEXT_INDEXES = tuple(i for i, c in enumerate(COLUMNS) if c in TEXT_FIELDS)
+
+
+def _template(fields: tuple[str, ...]) -> tuple[str, operator.itemgetter]:
+    """The topic's JSON with a %s per field, and what picks its fields' JSON text out of a row's
+    (the tick's text last, after the columns)."""
+    names = ("tick", *fields)
+    text = "{" + ",".join(f'"{f}":%s' for f in names) + "}"
+    index = [len(COLUMNS) if f == "tick" else COLUMNS.index(f) for f in names]
+    return text, operator.itemgetter(*index)
+
+
+_TEMPLATES = tuple((topic, *_template(fields)) for topic, fields in TOPICS.items())
 _missing = set(COLUMNS) - set(_ALL_FIELDS)
 if _missing:  # every record column on some topic: flight.mcap alone rebuilds the record
     raise AssertionError(f"record columns on no topic: {sorted(_missing)}")

@@ -47,7 +47,7 @@ def test_messages_are_json_with_the_cells_values():
     cells[put["ref_fwd_v_mps"]] = "inf"
     cells[put["mode"]] = 'OFF"BOARD, \\ odd'
     cells[put["overruns"]] = "3"
-    cells[put["sigma_fwd"]] = "1_000"  # Python's float() takes it; JSON does not: null
+    cells[put["sigma_fwd"]] = "True"  # not a JSON number: null
     msgs = dict(topics.messages(7, cells))
     assert set(msgs) == set(topics.TOPICS)
     docs = {t: json.loads(m) for t, m in msgs.items()}
