@@ -81,7 +81,7 @@ class MqttConfig:
 @dataclass(frozen=True)
 class RunsConfig:
     dir: str = "runs"  # default: $STATE_DIRECTORY/runs under systemd (/var/lib/flightctl/runs), else ./runs
-    keep: int = 100  # newest run folders kept (about 140 MB per hour of flight, 230 MB with flight.mcap)
+    keep: int = 100  # newest run folders kept (about 140 MB per hour of flight, 210 MB with flight.mcap)
     mcap: bool = True  # each flight's topics also in its flight.mcap
 
 
