@@ -81,14 +81,22 @@ def pct(values) -> dict:
             "n": int(a.size)}
 
 
-def mission_lateness(record: Path) -> dict:
-    """The loop's tick lateness (ms) over the mission's ticks, its overruns and period jitter."""
+def mission_lateness(record: Path, window_s: tuple[float, float] | None = None) -> dict:
+    """The loop's tick lateness (ms) over the mission's ticks, its overruns and period jitter;
+    ``window_s`` (monotonic, the record's ``wall_s`` clock: the same system-wide clock) also splits
+    the lateness into the ticks inside and outside that window."""
     rows = list(csv.DictReader(open(record, newline="")))
     mission = [r for r in rows if r["state"] == "mission" and r["tick_period_s"]]
     lateness = [float(r["tick_lateness_s"]) * 1e3 for r in mission]
     jitter = [float(r["tick_period_s"]) * 1e3 - 20.0 for r in mission]
-    return {"tick_lateness_ms": pct(lateness), "period_jitter_ms": pct(jitter), "mission_ticks": len(mission),
-            "overruns": int(mission[-1]["overruns"]) if mission else None}
+    out = {"tick_lateness_ms": pct(lateness), "period_jitter_ms": pct(jitter), "mission_ticks": len(mission),
+           "overruns": int(mission[-1]["overruns"]) if mission else None}
+    if window_s is not None:
+        inside = [x for x, r in zip(lateness, mission) if window_s[0] <= float(r["wall_s"]) <= window_s[1]]
+        outside = [x for x, r in zip(lateness, mission) if not window_s[0] <= float(r["wall_s"]) <= window_s[1]]
+        out["tick_lateness_ms_inside_window"] = pct(inside)
+        out["tick_lateness_ms_outside_window"] = pct(outside)
+    return out
 
 
 class WallFlight:
@@ -120,7 +128,7 @@ class WallFlight:
             time.sleep(0.1)
         raise RuntimeError("the flight never reached its mission")
 
-    def finish(self) -> dict:
+    def finish(self, window_s: tuple[float, float] | None = None) -> dict:
         import json
 
         try:
@@ -128,7 +136,7 @@ class WallFlight:
         finally:
             self._sitl_cm.__exit__(None, None, None)
         summary = json.loads(out) if out.strip() else {}
-        result = {"exit_code": self.proc.returncode, **mission_lateness(self.out / "flight.csv"),
+        result = {"exit_code": self.proc.returncode, **mission_lateness(self.out / "flight.csv", window_s),
                   "viewer": summary.get("viewer"), "mqtt": summary.get("mqtt")}
         if self.proc.returncode != 0:
             result["stderr"] = err[-1500:]

@@ -15,7 +15,9 @@ The runs alternate (``BENCH_FLEET_SIZES``, default ``0,99,0,999``, repeated ``BE
 times, default 1), so each fleet run has a baseline run beside it; each waits for a quiet machine
 (1-minute load < ``BENCH_MAX_LOAD``, 0.7). Everything shares the 2 cores here: the broker, the
 generator and the watcher, which on a real deployment run elsewhere than the companion.
-``BENCH_FLEET_REALTIME`` (default 0) gives the real loop SCHED_FIFO at that priority.
+``BENCH_FLEET_REALTIME`` (default 0) gives the real loop SCHED_FIFO at that priority. The
+lateness is also split into the ticks during the ``watch`` (it parses the whole fleet's traffic for
+~3 s on the same cores) and the others.
 """
 
 from __future__ import annotations
@@ -106,12 +108,14 @@ def _run(n: int) -> dict:
             probe.recording = True
             cpu0, t0 = lib.cpu_s(broker_pid), time.monotonic()
             time.sleep(max(0.0, t_mission + DURATION_S / 2 - time.monotonic()))
+            w0 = time.monotonic()
             watch = _watch(url)
+            window = (w0, time.monotonic())
             time.sleep(max(0.0, t_mission + 0.9 * DURATION_S - time.monotonic()))
             cpu1, t1 = lib.cpu_s(broker_pid), time.monotonic()
             probe.recording = False
         finally:
-            result = flight.finish()
+            result = flight.finish(locals().get("window"))
             latency = probe.close()
             generated = fleet.stop() if fleet else None
     return {"fleet": n, "load_at_start": load, **result, "watch": watch,
@@ -134,6 +138,10 @@ def run() -> dict:
         out[f"fleet_{n}"] = [{
             "load_at_start": round(r["load_at_start"], 2), "exit_code": r["exit_code"],
             "tick_lateness_ms": r["tick_lateness_ms"], "overruns": r["overruns"],
+            # the watcher parses the whole fleet's traffic for ~3 s on these same 2 cores: the ticks
+            # during it and the others apart
+            "tick_lateness_ms_during_watch": r.get("tick_lateness_ms_inside_window"),
+            "tick_lateness_ms_without_watch": r.get("tick_lateness_ms_outside_window"),
             "broker_cpu_pct_of_one_core": round(r["broker_cpu_pct_of_one_core"], 1),
             "e2e_latency_ms": r["e2e_latency_ms"], "watch": r["watch"],
             "generator": r["generator"], "mqtt_dropped": (r.get("mqtt") or {}).get("telemetry_dropped"),
