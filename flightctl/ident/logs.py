@@ -344,8 +344,16 @@ def read_record_csv(path: str | Path, rate_hz: float = CONTROL_RATE_HZ) -> Fligh
         return out
 
     t = column("t_s")
-    if not np.all(np.isfinite(t)) or np.any(np.diff(t) <= 0):
-        raise LogError(f"{path}: column t_s must be finite and strictly increasing")
+    if not np.all(np.isfinite(t)) or np.any(np.diff(t) < 0):
+        raise LogError(f"{path}: column t_s must be finite and increasing")
+    if np.any(np.diff(t) == 0):
+        # the runtime's clock stood still (telemetry cut, a lockstep vehicle no longer stepped): the
+        # rows of one instant say nothing more in time; the first of them is kept
+        keep = np.concatenate([[True], np.diff(t) > 0])
+        body = [r for r, k in zip(body, keep) if k]
+        if len(body) < 2:
+            raise LogError(f"{path}: flight record has fewer than 2 rows at distinct times")
+        t = column("t_s")
     with np.errstate(over="ignore"):  # a span past 1e308 s overflows to inf, refused below
         t = t - t[0]
     if not t[-1] <= MAX_RECORD_SPAN_S:  # the grid below would not fit in memory (or overflow)

@@ -7,7 +7,9 @@ Contract (one header line, then one row per 50 Hz control tick)::
 
     t_s,roll_rad,pitch_rad,yaw_rad,roll_sp_rad,pitch_sp_rad,vn_mps,ve_mps[,vd_mps][,airborne]
 
-- ``t_s``: time of the tick (s), strictly increasing; any origin (e.g. the vehicle's boot time).
+- ``t_s``: time of the tick (s), increasing; any origin (e.g. the vehicle's boot time). Rows of
+  one instant (the clock stood still: a telemetry cut, a lockstep vehicle no longer stepped) are
+  kept in the record; a reader takes the first of them.
 - ``roll_rad, pitch_rad, yaw_rad``: measured attitude, PX4 Euler angles (Z-Y-X order) of the
   body FRD frame in NED (rad). Positive pitch is nose-up, positive roll is right wing down.
 - ``roll_sp_rad, pitch_sp_rad``: the attitude target the vehicle's attitude loop was given on that

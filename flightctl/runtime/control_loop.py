@@ -66,7 +66,6 @@ class ControlLoop:
         self._law_output: TickOutput | None = None  # the control law's output on the previous tick
         self._held_attitude: tuple[float, float] | None = None
         self._last_tick_wall: float | None = None
-        self._last_record_t = -math.inf
 
     def request_controller(self, name: str) -> None:
         """Switch the control law at the next mission tick (bumpless: FlightControl.switched)."""
@@ -112,9 +111,7 @@ class ControlLoop:
         self.sending = sent
         self.last_output, self.last_input = out, inp
         now = self.now()
-        if inp is not None and now > self._last_record_t:  # nothing before the first attitude and position; and
-            # one row per instant of the clock (a lockstep vehicle no longer stepped after the hand-back stands still)
-            self._last_record_t = now
+        if inp is not None:  # nothing to record before the first attitude and position
             period = t.wall_s - self._last_tick_wall if self._last_tick_wall is not None else None
             self._last_tick_wall = t.wall_s
             self.record.write(tick_row(now, t.wall_s, t.deadline_s, self.tm, self.mode(), state.value,

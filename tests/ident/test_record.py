@@ -115,7 +115,8 @@ def test_cli_json_and_mass_option(tmp_path, ident_app):
         ("t_s,roll_rad\n0,0\n0.02,0\n", "no column pitch_rad"),
         (RECORD_HEADER + "\n", "fewer than 2 rows"),
         (RECORD_HEADER + "\n0,0,0,0,0,0,0,0,,0\n0.02,0,0,0,0,0,0,0,,0\n", "no flight in this record"),
-        (RECORD_HEADER + "\n0,0,0,0,0,0,0,0,,1\n0.0,0,0,0,0,0,0,0,,1\n", "strictly increasing"),
+        (RECORD_HEADER + "\n0,0,0,0,0,0,0,0,,1\n0.0,0,0,0,0,0,0,0,,1\n", "fewer than 2 rows at distinct times"),
+        (RECORD_HEADER + "\n0.02,0,0,0,0,0,0,0,,1\n0.0,0,0,0,0,0,0,0,,1\n", "finite and increasing"),
         (RECORD_HEADER + "\n0,x,0,0,0,0,0,0,,1\n0.02,0,0,0,0,0,0,0,,1\n", "row 2 column roll_rad"),
     ],
 )
