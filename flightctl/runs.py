@@ -207,6 +207,9 @@ def _ground_station(sitl):
     return GroundStation(f"udpin://127.0.0.1:{sitl.gcs_client_port}", sitl.system_id)
 
 
+TOUCHDOWN_DISARM_WAIT_S = 5.0  # more than PX4's COM_DISARM_LAND default (2 s)
+
+
 def watch_after(gcs, seconds: float) -> dict:
     """What the vehicle did on its own after flightctl let go: ``seconds`` of its time watched on
     the GCS link (a lockstep SITL free-runs once nobody steps it). Safe means airborne in a hold,
@@ -219,7 +222,15 @@ def watch_after(gcs, seconds: float) -> dict:
     max_tilt = 0.0
     min_alt = max_alt = None
     wall_end = time.monotonic() + max(10.0, seconds)  # a free-running SITL is faster than real time
-    while tm.vehicle_time_s - t_start < seconds and time.monotonic() < wall_end:
+
+    def touching_down() -> bool:
+        # on the ground in the landing mode, still armed: the autopilot disarms after COM_DISARM_LAND
+        # (2 s on PX4); a watch that ends in that moment waits for the disarm it would miss
+        return tm.landed_state == MAV_LANDED_ON_GROUND and gcs.armed and gcs.mode == "AUTO.LAND"
+
+    while ((tm.vehicle_time_s - t_start < seconds
+            or (touching_down() and tm.vehicle_time_s - t_start < seconds + TOUCHDOWN_DISARM_WAIT_S))
+           and time.monotonic() < wall_end + TOUCHDOWN_DISARM_WAIT_S):
         if tm.attitude is not None:
             max_tilt = max(max_tilt, math.hypot(tm.attitude.roll_rad, tm.attitude.pitch_rad))
         if tm.position is not None:

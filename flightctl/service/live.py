@@ -71,7 +71,7 @@ def telemetry(snap: FlightSnapshot, vehicle_id: str, seq: int, mqtt_stats: dict,
         "tilt_rad": snap.tilt_rad,
         "loop": {"ticks": snap.loop_ticks, "overruns": snap.loop_overruns, "lateness_p99_ms": snap.lateness_p99_ms},
         "mqtt": {"telemetry_dropped": mqtt_stats["telemetry_dropped"], "commands": mqtt_stats["commands"],
-                 "refused": checker.stats.get("refused", 0), "reconnects": mqtt_stats["reconnects"]},
+                 "commands_dropped": mqtt_stats["commands_dropped"], "refused": checker.stats.get("refused", 0), "reconnects": mqtt_stats["reconnects"]},
     }
 
 

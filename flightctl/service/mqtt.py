@@ -23,6 +23,24 @@ import aiomqtt
 from flightctl.jsonio import dumps
 
 TOPIC_ROOT = "flightctl"
+# commands waiting for the handler: a second of a 1000/s flood (the rate limit answers them in
+# microseconds each); beyond it aiomqtt discards, and ``commands_dropped`` counts what it discarded
+INCOMING_QUEUE = 1024
+
+
+class _CountingQueue(asyncio.Queue):
+    """aiomqtt's incoming queue, bounded, counting in ``stats`` what a full queue makes it discard."""
+
+    def __init__(self, maxsize: int, stats: dict):
+        super().__init__(maxsize)
+        self.stats = stats
+
+    def put_nowait(self, item) -> None:
+        try:
+            super().put_nowait(item)
+        except asyncio.QueueFull:
+            self.stats["commands_dropped"] += 1
+            raise
 
 
 class MqttUrlError(ValueError):
@@ -92,11 +110,11 @@ class MqttService:
         self.tls_ca = tls_ca
         self.say = say
         self._telemetry: collections.deque = collections.deque(maxlen=queue_size)
-        self._acks: collections.deque = collections.deque(maxlen=4 * queue_size)
+        self._acks: collections.deque = collections.deque(maxlen=INCOMING_QUEUE)  # an ack for each waiting command
         self._wake = asyncio.Event()
         self._closing = asyncio.Event()
         self.stats = {"connected": False, "reconnects": 0, "telemetry_sent": 0, "telemetry_dropped": 0,
-                      "commands": 0, "acks_sent": 0, "acks_dropped": 0, "last_error": ""}
+                      "commands": 0, "commands_dropped": 0, "acks_sent": 0, "acks_dropped": 0, "last_error": ""}
 
     # -- the connection ------------------------------------------------------------------------
     def _client(self) -> aiomqtt.Client:
@@ -107,7 +125,11 @@ class MqttService:
         return aiomqtt.Client(self.url.host, self.url.port, username=self.url.username, password=self.url.password,
                               identifier=f"flightctl-{self.vehicle_id}", keepalive=10, timeout=5.0,
                               will=aiomqtt.Will(topic(self.vehicle_id, "status"), offline, qos=1, retain=True),
-                              tls_context=tls_context, max_queued_incoming_messages=256)
+                              tls_context=tls_context, max_queued_incoming_messages=INCOMING_QUEUE,
+                              queue_type=self._incoming_queue)
+
+    def _incoming_queue(self, maxsize: int = 0) -> _CountingQueue:
+        return _CountingQueue(maxsize, self.stats)
 
     async def run(self) -> None:
         """Until cancelled or :meth:`close`: connect, serve, and reconnect with back-off (0.5 s to 8 s)."""

@@ -157,14 +157,23 @@ def test_a_flood_of_commands_is_answered_and_leaves_the_loop_on_time(sitl_factor
         if k % 10 == 9:
             time.sleep(0.01)
     t_end = time.monotonic()
-    probe.wait_for("flightctl/veh1/ack", lambda a: a["id"] == 999, 20, "the last ack", t_flood)
+    try:
+        probe.wait_for("flightctl/veh1/ack", lambda a: a["id"] == 999, 20, "the last ack", t_flood)
+    except AssertionError:
+        pass  # the counts below say what went missing, and where
     acks = [a for _, a in probe.on("flightctl/veh1/ack", t_flood)]
     ok = [a for a in acks if a["ok"]]
     limited = [a for a in acks if not a["ok"]]
-    assert len(acks) == 1000 and len({a["id"] for a in acks}) == 1000
-    assert 20 <= len(ok) <= 60 and all("rate limit" in a["reason"] for a in limited), (len(ok), limited[:2])
     assert _command(probe, "veh1", {"id": "end", "command": "abort"})["ok"]
     assert f.wait(60) == 0
+    stats = f.summary["mqtt"]
+    broker_log = [line for line in (tmp_path / "mosquitto.log").read_text().splitlines() if "drop" in line.lower()]
+    assert len(acks) == 1000 and len({a["id"] for a in acks}) == 1000, (len(acks), stats, broker_log[:3])
+    # the token bucket (20/s, bursts of 20) over the time the handler took to answer the flood
+    # (1-1.5 s on a quiet machine; longer when the cores are shared): no more than it refills
+    handled_s = max(a["t_unix_s"] for a in acks) - min(a["t_unix_s"] for a in acks)
+    assert 20 <= len(ok) <= 20 + 20 * handled_s + 1, (len(ok), handled_s)
+    assert all("rate limit" in a["reason"] for a in limited), limited[:2]
     rows = [r for r in read_record(tmp_path / "run-veh1" / "flight.csv") if r["state"] == "mission"]
     wall = np.array([r["wall_s"] for r in rows])  # flightctl's monotonic clock: the same clock as ours
     late = np.abs(np.array([r["tick_lateness_s"] for r in rows])) * 1e3

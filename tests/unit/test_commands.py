@@ -870,9 +870,21 @@ def test_telemetry_from_the_snapshot_keeps_its_keys():
     assert doc["vehicle_id"] == VEHICLE and doc["seq"] == 1 and doc["t_s"] == 12.5 and doc["mode"] == "OFFBOARD"
     assert doc["vn_mps"] is None and doc["ve_mps"] == -0.1 and doc["target_vn_mps"] == 0.0
     assert doc["loop"] == {"ticks": 500, "overruns": 1, "lateness_p99_ms": None}
-    assert set(doc["mqtt"]) == {"telemetry_dropped", "commands", "refused", "reconnects"}
+    assert set(doc["mqtt"]) == {"telemetry_dropped", "commands", "commands_dropped", "refused", "reconnects"}
     assert service._snapshot()["seq"] == 2
     assert json.loads(dumps(doc, indent=None))["z_m"] is None  # what MQTT publishes: strict JSON, NaN as null
+
+
+def test_a_full_incoming_queue_counts_what_aiomqtt_discards():
+    from flightctl.service.mqtt import MqttService, parse_mqtt_url
+
+    service = MqttService(parse_mqtt_url("mqtt://127.0.0.1:1"), VEHICLE, {}, dict, lambda payload: {})
+    queue = service._incoming_queue(2)
+    queue.put_nowait("a")
+    queue.put_nowait("b")
+    with pytest.raises(asyncio.QueueFull):  # aiomqtt catches it, logs and discards the message
+        queue.put_nowait("c")
+    assert service.stats["commands_dropped"] == 1 and queue.qsize() == 2
 
 
 def test_status_says_whether_commands_are_authenticated_and_warns_once_without_a_key():
