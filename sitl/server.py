@@ -399,6 +399,8 @@ class SitlServer:
         elif t == "TIMESYNC":
             if msg.tc1 == 0:
                 link.send_msg_to(link.mav.timesync_encode(int(self.t_s * 1e9), msg.ts1), addr)
+                if paced and link is self.offboard:
+                    self._release_step(_timesync_stamp_ms(msg))
         else:
             self.counters["rx_ignored"] += 1
 
@@ -412,7 +414,7 @@ class SitlServer:
             self._log_setpoint(msg, sp)
         self.ap.offboard_setpoint(sp)
         if paced:
-            self._release_step(msg)
+            self._release_step(msg.time_boot_ms)
 
     def _log_setpoint(self, msg, sp: tuple) -> None:
         """One JSON line per setpoint received: what the vehicle was told, and in which mode."""
@@ -425,8 +427,8 @@ class SitlServer:
             entry["velocity_ned_mps"] = [float(x) for x in sp[1]]
         self.setpoint_log.write(json.dumps(entry) + "\n")
 
-    def _release_step(self, msg) -> None:
-        if self._is_stale_reply(msg.time_boot_ms):
+    def _release_step(self, stamp_ms: int) -> None:
+        if self._is_stale_reply(stamp_ms):
             self.counters["lockstep_stale"] += 1     # a 2nd reply to an earlier batch
         else:
             self._sp_since_step = True
@@ -435,6 +437,9 @@ class SitlServer:
         """With link faults: a valid setpoint releases its lockstep step when it arrives,
         whatever the faults then do with it (sitl/link_faults.py)."""
         t = msg.get_type()
+        if t == "TIMESYNC" and msg.tc1 == 0:
+            self._release_step(_timesync_stamp_ms(msg))
+            return
         if t not in ("SET_ATTITUDE_TARGET", "SET_POSITION_TARGET_LOCAL_NED"):
             return
         if not codec.target_matches(msg, self.system_id, COMPONENT_ID):
@@ -446,7 +451,7 @@ class SitlServer:
                 codec.decode_position_target(msg, self.v.euler_est_rad[2])
         except (codec.SetpointError, TypeError, ValueError):
             return
-        self._release_step(msg)
+        self._release_step(msg.time_boot_ms)
 
     def _is_stale_reply(self, stamp_ms: int) -> bool:
         """Lockstep: a setpoint stamped with an earlier batch's time does not release a step.
@@ -461,3 +466,8 @@ class SitlServer:
         # an older batch is at least one period back; half a period of slack absorbs clients
         # that truncate (int(4.18 * 1000) == 4179)
         return self._batch_ms - 3.0 * period_ms <= stamp_ms <= self._batch_ms - 0.5 * period_ms
+
+
+def _timesync_stamp_ms(msg) -> int:
+    """A TIMESYNC request's ``ts1`` (ns) as a lockstep stamp (ms): a client stamps it with the batch."""
+    return round(msg.ts1 / 1e6) if 0 <= msg.ts1 < 2**62 else 0

@@ -336,6 +336,13 @@ def velocity_target(time_boot_ms: int, target_system: int, vn_mps: float, ve_mps
         0.0, 0.0, z, vn_mps, ve_mps, vd_mps, 0.0, 0.0, 0.0, yaw_rad, 0.0)
 
 
+def timesync_request(time_boot_ms: int):
+    """TIMESYNC request (tc1 = 0) stamped ``ts1`` = ``time_boot_ms`` in ns: every PX4 answers it and
+    none acts on it. In lockstep with the in-repo SITL (sitl/README.md) it is how a tick that
+    streams no setpoint (before OFFBOARD, after the hand-back) releases the next step."""
+    return MAV.MAVLink_timesync_message(0, int(time_boot_ms) * 1_000_000)
+
+
 def command_long(target_system: int, command: int, *params: float, confirmation: int = 0):
     p = [float(v) for v in params] + [0.0] * (7 - len(params))
     return MAV.MAVLink_command_long_message(target_system, AUTOPILOT_COMPONENT_ID, command, confirmation, *p)

@@ -109,6 +109,9 @@ class ControlLoop:
             if out is not None:
                 sent, latency = self._send(state, inp, out, t)
         self.sending = sent
+        if not sent and self.opt.clock == "lockstep":
+            # the batch still wants its answer: simulated time goes on, the flight record with it
+            self.send(codec.timesync_request(round(self.tm.vehicle_time_s * 1000)))
         self.last_output, self.last_input = out, inp
         now = self.now()
         if inp is not None:  # nothing to record before the first attitude and position

@@ -69,6 +69,10 @@ def test_steps_on_each_axis_and_diagonal(sitl_factory, fly, tmp_path, controller
             assert steady < 0.1, (name, steady)
             if name != "hold":
                 assert reached <= settle + 1.0, (name, reached)
-    # the vehicle landed and disarmed at the end
+    # the vehicle landed and disarmed at the end, flown in lockstep to the last row: after the
+    # hand-back flightctl answers each batch with a TIMESYNC (no setpoint), never leaving the
+    # SITL to wait out its lockstep timeout (3 s of wall time per flight before)
     assert rows[-1]["state"] == "done"
+    after = np.array([r["vehicle_time_s"] for r in rows if r["state"] in ("handing-back", "landing", "done")])
+    assert after.size > 100 and np.allclose(np.diff(after), 0.02, atol=1e-3), np.diff(after).max()
     assert f.summary["exit_reason"] == "mission complete"

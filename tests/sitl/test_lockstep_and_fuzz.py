@@ -85,6 +85,32 @@ def test_lockstep_extra_replies_to_a_batch_do_not_advance_time(lockstep_sitl):
 
 
 @pytest.mark.sitl
+def test_a_timesync_stamped_with_the_batch_releases_a_step_without_a_setpoint(lockstep_sitl):
+    """A client with nothing to command (before OFFBOARD, after the hand-back) answers each batch
+    with a TIMESYNC request stamped with its time: one period per answer, none for a stale one,
+    and the vehicle's own TIMESYNC reply echoes the stamp."""
+    sitl, c = lockstep_sitl
+    c.run_for(0.1)
+    c.streaming = False
+    t = c.step()
+    stamps = [t]
+    for _ in range(20):
+        c.send(c.mav.timesync_encode(0, t * 1_000_000))
+        t = c.step()
+        stamps.append(t)
+    assert {b - a for a, b in zip(stamps, stamps[1:])} == {20}, stamps
+    assert c.last["TIMESYNC"].ts1 == stamps[-2] * 1_000_000 and c.last["TIMESYNC"].tc1 > 0
+    c.send(c.mav.timesync_encode(0, (t - 20) * 1_000_000))  # a stale answer: the batch before
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < 0.1:  # (wall) well inside the 0.2 s lockstep timeout
+        for m in c._recv(0.02):
+            c._on(m)
+    assert c.time_boot_ms == t, "a stale TIMESYNC advanced time"
+    c.send(c.mav.timesync_encode(0, t * 1_000_000))
+    assert c.step() == t + 20
+
+
+@pytest.mark.sitl
 def test_plain_pymavlink_mavutil_client_flies_in_lockstep(sitl_factory):
     """The pymavlink way users write it: mavutil connection, recv_match, *_send helpers."""
     os.environ.setdefault("MAVLINK20", "1")
