@@ -20,6 +20,7 @@ from flightctl.runtime.streams import UNUSED_STREAMS, StreamRates
 UNLAGGED_VELOCITY_S = 0.05
 UNLAGGED_VERTICAL = VerticalGains(kp_z=1.0, kp_vz=4.0, ki_vz=2.0)
 LANDED_STATE_WAIT_S = 2.0  # EXTENDED_SYS_STATE comes at 5 Hz on PX4's onboard link
+SETUP_PARAMS = ("MPC_THR_HOVER", "COM_OF_LOSS_T")  # the hover thrust, and the offboard-loss timeout
 DEFAULT_OFFBOARD_LOSS_S = 1.0  # PX4's COM_OF_LOSS_T default, until the vehicle says otherwise
 
 
@@ -68,22 +69,32 @@ class VehicleSetup:
         if self.opt.trims_streams:
             for msg_id in UNUSED_STREAMS:
                 self.streams.ask(msg_id, 0.0)
-        for name in ("MPC_THR_HOVER", "COM_OF_LOSS_T"):
+        for name in SETUP_PARAMS:
             offboard.send(codec.param_request_read(target, name))
         await offboard.wait_for(lambda: self.tm.attitude is not None and self.tm.position is not None,
                                 self.opt.connect_timeout_s, "attitude and local position (a valid estimate)", stop)
-        wall0, vehicle0 = self.wall(), self.tm.vehicle_time_s
-        await asyncio.sleep(0.3)
-        speed = (self.tm.vehicle_time_s - vehicle0) / max(self.wall() - wall0, 1e-3)
-        if self.opt.clock == "wall" and speed > 1.5:
-            # PX4 SITL in lockstep with PX4_SIM_SPEED_FACTOR > 1: 50 Hz of wall time would be a
-            # fraction of the loop rate on the vehicle, and its timeouts would not be ours
-            raise CommandRefused(f"the vehicle's clock runs {speed:.1f}x faster than wall time (a sped-up SITL): "
-                                 "use --clock vehicle")
+        if self.opt.clock == "wall":  # (paced on the vehicle's clock, its speed is whatever it is)
+            await self._refuse_a_sped_up_vehicle()
+        # the landed state (engagement needs it) and the two parameters: a vehicle that never answers
+        # a parameter read is flown on the defaults, and says so below
         t_end = self.wall() + LANDED_STATE_WAIT_S
-        while not self.tm.landed_state_known and self.wall() < t_end and not stop.is_set():
-            await asyncio.sleep(0.02)
+        while (not (self.tm.landed_state_known and all(n in self.tm.params for n in SETUP_PARAMS))
+               and self.wall() < t_end and not stop.is_set()):
+            await asyncio.sleep(0.01)
+        missing = [n for n in SETUP_PARAMS if n not in self.tm.params]
+        if missing:
+            self.say(f"no answer for {', '.join(missing)} within {LANDED_STATE_WAIT_S:g} s: flying on the defaults")
         hover = self.opt.hover_thrust or float(self.tm.params.get("MPC_THR_HOVER", 0.5))
         self.fc.set_hover_thrust(hover)
         self.say(f"hover thrust {hover:.3f}, controller {self.opt.controller}, offboard loss after "
                  f"{self.offboard_loss_s:g} s (COM_OF_LOSS_T)")
+
+    async def _refuse_a_sped_up_vehicle(self) -> None:
+        wall0, vehicle0 = self.wall(), self.tm.vehicle_time_s
+        await asyncio.sleep(0.3)
+        speed = (self.tm.vehicle_time_s - vehicle0) / max(self.wall() - wall0, 1e-3)
+        if speed > 1.5:
+            # PX4 SITL in lockstep with PX4_SIM_SPEED_FACTOR > 1: 50 Hz of wall time would be a
+            # fraction of the loop rate on the vehicle, and its timeouts would not be ours
+            raise CommandRefused(f"the vehicle's clock runs {speed:.1f}x faster than wall time (a sped-up SITL): "
+                                 "use --clock vehicle")
