@@ -123,10 +123,11 @@ class GroundStation:
         """Arm as a pilot would from the ground station (PX4's refusals right after boot retried)."""
         asyncio.run_coroutine_threadsafe(self.offboard.arm(timeout_s), self._loop).result(timeout_s + 5.0)
 
-    def take_off(self, altitude_m: float) -> None:
-        """MIS_TAKEOFF_ALT, then MAV_CMD_NAV_TAKEOFF (raises CommandRefused when refused)."""
+    def take_off(self, altitude_m: float, timeout_s: float = 20.0) -> None:
+        """MIS_TAKEOFF_ALT, then MAV_CMD_NAV_TAKEOFF, refusals retried for ``timeout_s`` (raises
+        CommandRefused after)."""
         self._call(self.link.send, codec.param_set(self.tm.system_id, "MIS_TAKEOFF_ALT", altitude_m))
-        asyncio.run_coroutine_threadsafe(self.offboard.take_off(), self._loop).result(30.0)
+        asyncio.run_coroutine_threadsafe(self.offboard.take_off(timeout_s), self._loop).result(timeout_s + 5.0)
 
     def send(self, msg) -> None:
         """Send any message as the ground station (from its own thread)."""

@@ -20,8 +20,12 @@ import math
 import time
 from typing import Callable
 
+from flightctl.flight_clock import FlightClock, WallClock
 from flightctl.mavlink import codec
 from flightctl.mavlink.codec import MAV
+
+
+MODE_SHOWN_S = 0.5  # after an accepted mode change, how long to wait for the heartbeat to show it
 
 
 class CommandRefused(RuntimeError):
@@ -38,15 +42,19 @@ def result_text(result: int | None) -> str:
 
 class Offboard:
     """``send(msg)``: frame and send a message; ``tm``: the telemetry (``acks``, ``heartbeat``,
-    ``heartbeat_wall_s``, ``statustext``); ``target()``: the vehicle's system id."""
+    ``heartbeat_wall_s``, ``statustext``); ``target()``: the vehicle's system id; ``clock``: the
+    clock of the arrival times (``heartbeat_wall_s``); ``flight_clock``: what time-outs, back-offs
+    and polls run on (:mod:`flightctl.flight_clock`; the wall clock by default)."""
 
     def __init__(self, send: Callable[[object], object], tm, target: Callable[[], int],
-                 clock: Callable[[], float] = time.monotonic, say: Callable[[str], None] = lambda text: None):
+                 clock: Callable[[], float] = time.monotonic, say: Callable[[str], None] = lambda text: None,
+                 flight_clock: FlightClock | None = None):
         self.send = send
         self.tm = tm
         self.target = target
         self.clock = clock
         self.say = say
+        self.flight_clock = flight_clock or WallClock(clock)
         # the last accepted change: (mode, clock time, the mode before it, heartbeats heard by then)
         self._mode_accepted: tuple[str, float, str, int] | None = None
 
@@ -69,37 +77,38 @@ class Offboard:
         for attempt in range(retries):
             self.tm.acks.pop(command, None)
             self.send(codec.command_long(self.target(), command, *params, confirmation=attempt))
-            t_end = self.clock() + timeout_s
-            while self.clock() < t_end:
+            t_end = self.flight_clock.now() + timeout_s
+            while self.flight_clock.now() < t_end:
                 result = self.tm.acks.pop(command, None)
                 if result is not None and result != MAV.MAV_RESULT_IN_PROGRESS:
                     return result
-                await asyncio.sleep(0.01)
+                await self.flight_clock.pause()
         return None
 
     async def set_mode(self, mode: str, timeout_s: float = 3.0, trust_ack: bool = False) -> bool:
         """Ask for a PX4 mode; True once the heartbeat shows it (or, with ``trust_ack``, once the
         autopilot accepted it)."""
         custom = codec.px4_custom_mode(mode)
-        t_end = self.clock() + timeout_s
-        while self.clock() < t_end:
+        t_end = self.flight_clock.now() + timeout_s
+        while self.flight_clock.now() < t_end:
             result = await self.command(MAV.MAV_CMD_DO_SET_MODE, MAV.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
                                         (custom >> 16) & 0xFF, (custom >> 24) & 0xFF, timeout_s=0.5, retries=1)
             if trust_ack and result == MAV.MAV_RESULT_ACCEPTED:
                 before = self.tm.heartbeat.mode if self.tm.heartbeat else ""
                 self._mode_accepted = (mode, self.clock(), before, self.tm.heartbeats)
                 return True
-            for _ in range(50):  # the heartbeat, not the ack, is the truth about the mode
+            shown_by = self.flight_clock.now() + MODE_SHOWN_S  # the heartbeat, not the ack, is the truth
+            while self.flight_clock.now() < shown_by:
                 if self.mode() == mode:
                     return True
-                await asyncio.sleep(0.01)
+                await self.flight_clock.pause()
             if result not in (None, MAV.MAV_RESULT_ACCEPTED, MAV.MAV_RESULT_TEMPORARILY_REJECTED):
                 return False
         return self.mode() == mode
 
     async def arm(self, timeout_s: float) -> None:
         """Arm, retrying refusals with back-off (0.5 s doubling to 4 s) for ``timeout_s``."""
-        backoff, t_end = 0.5, self.clock() + timeout_s
+        backoff, t_end = 0.5, self.flight_clock.now() + timeout_s
         while not (self.tm.heartbeat and self.tm.heartbeat.armed):
             n_text = len(self.tm.statustext)
             result = await self.command(MAV.MAV_CMD_COMPONENT_ARM_DISARM, 1.0)
@@ -111,31 +120,40 @@ class Offboard:
             # PX4 (v1.14+) reports arming-check failures as EVENTs, not STATUSTEXT: name the ACK then
             new_text = self.tm.statustext[n_text:]
             reason = new_text[-1] if new_text else result_text(result)
-            if self.clock() + backoff > t_end:
+            if self.flight_clock.now() + backoff > t_end:
                 raise CommandRefused(f"arming refused for {timeout_s:g} s: {reason}")
             self.say(f"arming refused ({reason}); retrying in {backoff:g} s")
-            await asyncio.sleep(backoff)
+            await self.flight_clock.sleep(backoff)
             backoff = min(backoff * 2, 4.0)
 
-    async def take_off(self, attempts: int = 5) -> None:
-        """MAV_CMD_NAV_TAKEOFF to MIS_TAKEOFF_ALT; PX4 may refuse for a moment right after boot."""
-        for attempt in range(attempts):
+    async def take_off(self, timeout_s: float = 30.0) -> None:
+        """MAV_CMD_NAV_TAKEOFF to MIS_TAKEOFF_ALT, retrying refusals with back-off (0.5 s doubling to
+        4 s) for ``timeout_s`` the way arming is: PX4 denies a take-off for a moment right after boot
+        (and a SITL that auto-disarmed before it, COM_DISARM_PRFLT, is armed again first)."""
+        backoff, t_end = 0.5, self.flight_clock.now() + timeout_s
+        while True:
+            if not (self.tm.heartbeat and self.tm.heartbeat.armed):
+                await self.arm(max(0.0, t_end - self.flight_clock.now()))
+            n_text = len(self.tm.statustext)
             result = await self.command(MAV.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, math.nan, math.nan, math.nan, math.nan)
             if result == MAV.MAV_RESULT_ACCEPTED:
                 return
-            if result not in (None, MAV.MAV_RESULT_TEMPORARILY_REJECTED) or attempt == attempts - 1:
-                raise CommandRefused(f"takeoff refused ({result_text(result)})")
-            self.say(f"takeoff refused ({result_text(result)}); retrying in {0.5 * 2 ** attempt:g} s")
-            await asyncio.sleep(0.5 * 2 ** attempt)
+            new_text = self.tm.statustext[n_text:]
+            reason = new_text[-1] if new_text else result_text(result)
+            if self.flight_clock.now() + backoff > t_end:
+                raise CommandRefused(f"takeoff refused for {timeout_s:g} s ({reason})")
+            self.say(f"takeoff refused ({reason}); retrying in {backoff:g} s")
+            await self.flight_clock.sleep(backoff)
+            backoff = min(backoff * 2, 4.0)
 
     async def wait_for(self, cond: Callable[[], bool], timeout_s: float, what: str | Callable[[], str],
                        stop: asyncio.Event | None = None) -> None:
         """Wait (this clock) for ``cond``; a time-out names ``what`` (or what it returns then)."""
-        t_end = self.clock() + timeout_s
+        t_end = self.flight_clock.now() + timeout_s
         while not cond():
             if stop is not None and stop.is_set():
                 raise CommandRefused("stopped")
-            if self.clock() > t_end:
+            if self.flight_clock.now() > t_end:
                 text = what() if callable(what) else what
                 raise CommandRefused(f"timed out after {timeout_s:g} s waiting for {text}")
-            await asyncio.sleep(0.01)
+            await self.flight_clock.pause()

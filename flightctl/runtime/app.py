@@ -29,6 +29,7 @@ from typing import Callable
 from flightctl import eventlog
 from flightctl.disk import DiskWriter
 from flightctl.exits import Exit, ExitCode, ExitStatus
+from flightctl.flight_clock import LockstepClock, flight_clock
 from flightctl.leash import Leash
 from flightctl.mavlink import codec
 from flightctl.mavlink.link import MavlinkLink
@@ -86,13 +87,16 @@ class FlightApp:
         self.link = MavlinkLink(opt.url, tlog=tlog, clock=clock, system_id=opt.system_id,
                                 component_id=opt.component_id, baud=opt.baud, signing_key=opt.signing_key,
                                 flow_control=opt.flow_control, wait_for_device=opt.wait_for_device)
-        self.offboard = Offboard(self.link.send, self.tm, self._vehicle_system, clock, self.say)
+        # the set-up's and the hand-back's waits: in lockstep on the vehicle's clock, batch by batch
+        self.flight_clock = flight_clock(opt.clock, lambda: self.tm.vehicle_time_s, clock)
+        self._last_batch_s = -1.0
+        self.offboard = Offboard(self.link.send, self.tm, self._vehicle_system, clock, self.say, self.flight_clock)
         self.streams = StreamRates(self.offboard)
         self.fc = flight_control(opt, design)
         self.setup = VehicleSetup(opt, design, self.tm, self.link, self.offboard, self.streams, self.fc, clock, self.say)
         self.sent = SetpointCount()
         self.supervisor = supervisor = Supervisor(opt, self.tm, self.offboard, self.targets, self.setup, self.leash,
-                                                  self.sent, self.now, clock, self.say, on_engaged)
+                                                  self.sent, self.now, self.flight_clock, self.say, on_engaged)
         self.pacer = make_pacer(opt.clock, design.dt_s, self.tm, lambda: supervisor.streaming, opt.stale_wall,
                                 clock, opt.precise_wait_s)
         self.loop = loop = ControlLoop(opt, self.tm, supervisor, self.targets, self.fc, self.link.send,
@@ -105,7 +109,7 @@ class FlightApp:
                                    signing_key=opt.signing_key, link_id=GCS_LINK_ID, reply_to="any")
         self.reader = TelemetryReader(self.tm, self._us, opt.target_system, on_vehicle=self._found_vehicle,
                                       on_attitude=getattr(self.pacer, "on_attitude", None),
-                                      on_batch=getattr(self.pacer, "on_batch", None))
+                                      on_batch=self._on_batch)
         # services beside the flight (MQTT), built last, on the flight's port: ``make(port)`` gives an
         # object with async run() and async close()
         self.companions = [make(self.port()) for make in companions]
@@ -125,6 +129,15 @@ class FlightApp:
 
     def _us(self) -> tuple[int, int]:
         return self.link.system_id, self.link.component_id
+
+    def _on_batch(self, time_boot_s: float, arrival_s: float) -> None:
+        """A lockstep batch ended: the waits of the flight see it first, then its tick answers it."""
+        if isinstance(self.flight_clock, LockstepClock) and time_boot_s > self._last_batch_s:
+            self._last_batch_s = time_boot_s  # (a terminator repeated while the SITL waits is no new batch)
+            self.flight_clock.on_batch()
+        on_batch = getattr(self.pacer, "on_batch", None)
+        if on_batch is not None:
+            on_batch(time_boot_s, arrival_s)
 
     def _found_vehicle(self, system_id: int) -> None:
         self.link.follow_vehicle(system_id)
@@ -180,7 +193,7 @@ class FlightApp:
                 self.gcs.send(codec.heartbeat())
             if self.console is not None and self.opt.live:
                 self._live()
-            await asyncio.sleep(1.0)
+            await self.flight_clock.sleep(1.0)
 
     def _live(self) -> None:
         out, tm = self.loop.last_output, self.tm

@@ -180,6 +180,8 @@ class VehicleClockPacer:
             self._event.clear()
             if self._stopped:
                 return
+            if self.mode == "lockstep":
+                await asyncio.sleep(0)  # the flight's waits woken by this batch act before its tick answers it
             if self.mode == "vehicle":
                 t = self.vehicle_time()
                 if t <= self._last_tick_vehicle_s:

@@ -26,6 +26,7 @@ import math
 from typing import Callable
 
 from flightctl.exits import Exit, ExitStatus
+from flightctl.flight_clock import WallClock
 from flightctl.mavlink import codec
 from flightctl.mavlink.codec import MAV
 from flightctl.mavlink.offboard import CommandRefused, Offboard
@@ -92,11 +93,13 @@ class SetpointCount:
 
 class Supervisor:
     """``setup``: the connection phase (streams, hover thrust, clock check), run after the first
-    HEARTBEAT; ``now()``: mission time; ``wall()``: the monotonic clock; ``leash``: the envelope's
+    HEARTBEAT; ``now()``: mission time; ``flight_clock``: what its timers and waits run on (the
+    wall clock on a vehicle, the vehicle's in lockstep: :mod:`flightctl.flight_clock`; ``now()`` of
+    it where a plain callable is given); ``leash``: the envelope's
     leash; ``sent``: the loop's :class:`SetpointCount`."""
 
     def __init__(self, opt, tm, offboard: Offboard, targets, setup, leash, sent: SetpointCount,
-                 now: Callable[[], float], wall: Callable[[], float], say: Callable[[str], None],
+                 now: Callable[[], float], flight_clock, say: Callable[[str], None],
                  on_engaged: Callable[[], None] | None = None):
         self.opt = opt
         self.tm = tm
@@ -106,7 +109,7 @@ class Supervisor:
         self.leash = leash
         self.sent = sent
         self.now = now
-        self.wall = wall
+        self.flight_clock = flight_clock if hasattr(flight_clock, "pause") else WallClock(flight_clock)
         self.say = say
         self.on_engaged = on_engaged  # flightctl has the vehicle now (serve keeps the run folder)
         self.state = S.CONNECTING
@@ -123,8 +126,8 @@ class Supervisor:
         self.engage_point_ne_m: tuple[float, float] | None = None
         self.stale_events = 0
         self.hand_back_streams = False  # HANDING_BACK: still stream level (the vehicle is still in OFFBOARD)
-        self._failsafe_since_wall_s: float | None = None
-        self._handing_back_since_wall_s: float | None = None
+        self._failsafe_since_s: float | None = None  # (flight clock)
+        self._handing_back_since_s: float | None = None
 
     # -- the only writers of the state -------------------------------------------------------
     def _enter(self, state: State) -> None:
@@ -136,9 +139,10 @@ class Supervisor:
         self.transitions.append((self.now(), self.state, state))
         self.state = state
         if state is S.FAILSAFE_LEVEL:
-            self._failsafe_since_wall_s = self.wall()  # wall time: the vehicle's clock is what went silent
+            # the flight clock: a silent vehicle's clock stands still, the flight clock then goes on
+            self._failsafe_since_s = self.flight_clock.now()
         elif state is S.HANDING_BACK:
-            self._handing_back_since_wall_s = self.wall()
+            self._handing_back_since_s = self.flight_clock.now()
             self.hand_back_streams = self.engaged and self.offboard.mode() == "OFFBOARD"
 
     def _advance(self, state: State) -> None:
@@ -192,12 +196,12 @@ class Supervisor:
             if ended is not None:
                 self.end(ended)
         elif self.state is S.FAILSAFE_LEVEL:
-            if self.wall() - self._failsafe_since_wall_s >= self.opt.failsafe_level_s:
+            if self.flight_clock.now() - self._failsafe_since_s >= self.opt.failsafe_level_s:
                 self._enter(S.HANDING_BACK)
         if self.state is S.HANDING_BACK:
             # never leave the last setpoint in force: level until the heartbeat shows another mode
             in_offboard = self.offboard.mode() == "OFFBOARD"
-            patience = self.wall() - self._handing_back_since_wall_s < self.opt.handback_stream_s
+            patience = self.flight_clock.now() - self._handing_back_since_s < self.opt.handback_stream_s
             self.hand_back_streams = self.hand_back_streams and in_offboard and patience
 
     def _review_waiting(self, obs: failsafes.Observation) -> None:
@@ -240,7 +244,7 @@ class Supervisor:
         while not done():
             if self.stop.is_set():
                 self.end(Exit(ExitStatus.STOPPED_BY_SIGNAL))
-            await asyncio.sleep(0.005)
+            await self.flight_clock.pause()
 
     async def _connect(self) -> None:
         await self.offboard.wait_for(lambda: self.tm.heartbeat is not None, self.opt.connect_timeout_s,
@@ -265,7 +269,7 @@ class Supervisor:
         self.took_off = True
         await self.offboard.arm(self.opt.arm_timeout_s)
         self._advance(S.TAKEOFF)
-        await self.offboard.take_off()
+        await self.offboard.take_off(self.opt.arm_timeout_s)
         # PX4's take-off altitude is over home; right after boot the estimator's z origin can sit
         # off the ground (seen: 0.8 m), so accept the height over where we armed as well
         z_armed = self.tm.position.z_m if self.tm.position is not None else 0.0
@@ -293,7 +297,7 @@ class Supervisor:
             settled_since = (settled_since if settled_since is not None else self.now()) if calm else None
             if settled_since is not None and self.now() - settled_since >= 1.0:
                 break
-            await asyncio.sleep(0.01)
+            await self.flight_clock.pause()
         p = self.tm.position
         problem = self.leash.altitude_problem(-p.z_m)
         if problem is not None:
@@ -340,11 +344,11 @@ class Supervisor:
         self._enter(S.DONE)
 
     async def _wait_landed(self) -> None:
-        t_end = self.wall() + self.opt.land_timeout_s
-        while self.wall() < t_end:
+        t_end = self.flight_clock.now() + self.opt.land_timeout_s
+        while self.flight_clock.now() < t_end:
             hb = self.tm.heartbeat
             if (hb and not hb.armed) or self.tm.landed_state == MAV.MAV_LANDED_STATE_ON_GROUND:
                 return
             if self.offboard.mode() not in ("AUTO.LAND", "AUTO.LOITER"):
                 return  # someone else is flying it now
-            await asyncio.sleep(0.05)
+            await self.flight_clock.pause()

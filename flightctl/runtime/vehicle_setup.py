@@ -77,10 +77,11 @@ class VehicleSetup:
             await self._refuse_a_sped_up_vehicle()
         # the landed state (engagement needs it) and the two parameters: a vehicle that never answers
         # a parameter read is flown on the defaults, and says so below
-        t_end = self.wall() + LANDED_STATE_WAIT_S
+        clock = offboard.flight_clock
+        t_end = clock.now() + LANDED_STATE_WAIT_S
         while (not (self.tm.landed_state_known and all(n in self.tm.params for n in SETUP_PARAMS))
-               and self.wall() < t_end and not stop.is_set()):
-            await asyncio.sleep(0.01)
+               and clock.now() < t_end and not stop.is_set()):
+            await clock.pause()
         missing = [n for n in SETUP_PARAMS if n not in self.tm.params]
         if missing:
             self.say(f"no answer for {', '.join(missing)} within {LANDED_STATE_WAIT_S:g} s: flying on the defaults")

@@ -1,0 +1,99 @@
+"""The clock a flight's waits run on: time-outs, back-offs and polls of the set-up, the mode changes
+and the hand-back (one place for it).
+
+* :class:`WallClock` (a vehicle, or PX4 paced on its own clock): the monotonic clock; a poll is 10 ms.
+* :class:`LockstepClock` (``--clock lockstep`` with the in-repo SITL): the vehicle's clock. A poll
+  ends at the next lockstep batch, woken before that batch's tick answers it, so every decision of
+  the set-up (arm, take-off, OFFBOARD, their time-outs and back-offs) falls on a batch and is sent
+  before the step it acts in: one seed, one flight, row for row. When the batches stop (a dead
+  SITL) the wall clock counts after ``grace_wall_s``, so no wait hangs on a clock that stands still.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import time
+from typing import Callable, Protocol
+
+WALL_POLL_S = 0.01
+
+
+class FlightClock(Protocol):
+    def now(self) -> float:
+        """Seconds on this clock."""
+
+    async def pause(self) -> None:
+        """Until there may be something new to look at."""
+
+    async def sleep(self, duration_s: float) -> None:
+        """``duration_s`` on this clock."""
+
+
+class WallClock:
+    def __init__(self, wall: Callable[[], float] = time.monotonic):
+        self.wall = wall
+
+    def now(self) -> float:
+        return self.wall()
+
+    async def pause(self) -> None:
+        await asyncio.sleep(WALL_POLL_S)
+
+    async def sleep(self, duration_s: float) -> None:
+        await asyncio.sleep(duration_s)
+
+
+class LockstepClock:
+    """``vehicle_time()``: the vehicle's clock (s); :meth:`on_batch` is called as each lockstep
+    batch ends (its SYSTEM_TIME), before the batch's tick."""
+
+    def __init__(self, vehicle_time: Callable[[], float], wall: Callable[[], float] = time.monotonic,
+                 grace_wall_s: float = 1.0, poll_wall_s: float = 0.05):
+        self.vehicle_time = vehicle_time
+        self.wall = wall
+        self.grace_wall_s = grace_wall_s
+        self.poll_wall_s = poll_wall_s  # a poll's wall time-out: stop flags are seen without batches
+        self._waiters: list[asyncio.Future] = []
+        self._last_batch_wall = wall()
+        self._silent_s = 0.0  # wall time counted so far while the batches had stopped
+
+    def on_batch(self) -> None:
+        now = self.wall()
+        self._silent_s += max(0.0, now - self._last_batch_wall - self.grace_wall_s)
+        self._last_batch_wall = now
+        waiters, self._waiters = self._waiters, []
+        for f in waiters:
+            _resolve(f)
+
+    def now(self) -> float:
+        silent = max(0.0, self.wall() - self._last_batch_wall - self.grace_wall_s)
+        return self.vehicle_time() + self._silent_s + silent
+
+    async def pause(self) -> None:
+        # awaited directly, the future wakes its task in the loop turn after on_batch, ahead of the
+        # tick (which waits on an event through wait_for: a turn later); a time-out only when no
+        # batch comes, and the state looked at is then unchanged
+        loop = asyncio.get_running_loop()
+        f = loop.create_future()
+        self._waiters.append(f)
+        timer = loop.call_later(self.poll_wall_s, _resolve, f)
+        try:
+            await f
+        finally:
+            timer.cancel()
+
+    async def sleep(self, duration_s: float) -> None:
+        t_end = self.now() + duration_s
+        while self.now() < t_end:
+            await self.pause()
+
+
+def _resolve(f: asyncio.Future) -> None:
+    if not f.done():
+        f.set_result(None)
+
+
+def flight_clock(clock_mode: str, vehicle_time: Callable[[], float],
+                 wall: Callable[[], float] = time.monotonic) -> WallClock | LockstepClock:
+    """The flight clock for ``--clock wall|vehicle|lockstep``."""
+    return LockstepClock(vehicle_time, wall) if clock_mode == "lockstep" else WallClock(wall)
