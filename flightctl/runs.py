@@ -83,13 +83,13 @@ def fly_run(spec: RunSpec, console=None) -> dict:
     spec.out_dir.mkdir(parents=True, exist_ok=True)
     gains = load_gains(spec.gains)
     if spec.connect is None and spec.sitl is not None:
-        from sitl.runner import SitlProcess
+        from sitl.runner import FLIGHT_LOCKSTEP_TIMEOUT_S, SitlProcess
 
         extra = spec.sitl.args()
         if spec.sitl.faults:  # when each fault started and ended, in the vehicle's time
             extra += ["--fault-log", str(spec.out_dir / "faults.jsonl")]
         with SitlProcess(speed="max", lockstep=True, gcs=spec.observe_s > 0, extra_args=extra,
-                         lockstep_timeout_s=3.0, seed=spec.sitl.seed) as sitl:
+                         lockstep_timeout_s=FLIGHT_LOCKSTEP_TIMEOUT_S, seed=spec.sitl.seed) as sitl:
             gcs = _ground_station(sitl) if spec.observe_s > 0 else None
             try:
                 summary = _fly(spec, gains, sitl.pymavlink_url, spec.clock or "lockstep", console)

@@ -180,7 +180,7 @@ def check_flight(summary: dict) -> list[str]:
 def soak(minutes: float, seed: int, out_dir: Path, gains_name: str = "sitl_hexa960", controller: str = "rmismc",
          say=lambda text: None) -> dict:
     """Fly ``minutes`` of simulated mission (in as many flights as failsafes make it take) and check them."""
-    from sitl.runner import SitlProcess
+    from sitl.runner import FLIGHT_LOCKSTEP_TIMEOUT_S, SitlProcess
 
     from flightctl.gains import load_gains
     from flightctl.runs import fly
@@ -200,7 +200,7 @@ def soak(minutes: float, seed: int, out_dir: Path, gains_name: str = "sitl_hexa9
         extra = ["--faults", str(folder / "faults.toml"), "--fault-log", str(folder / "faults.jsonl")]
         opts = FlyOptions(url="", controller=controller, clock="lockstep", takeoff_alt_m=5.0, record_dir=folder / "run")
         checker = CommandChecker(Envelope.from_gains(gains, opts.limits.max_tilt_rad), rate_per_s=100.0, burst=100)
-        with SitlProcess(speed="max", lockstep=True, gcs=False, extra_args=extra, lockstep_timeout_s=3.0,
+        with SitlProcess(speed="max", lockstep=True, gcs=False, extra_args=extra, lockstep_timeout_s=FLIGHT_LOCKSTEP_TIMEOUT_S,
                          seed=seed + k) as sitl:
             opts.url = sitl.pymavlink_url
             summary = fly(opts, gains, LiveTargets(None),

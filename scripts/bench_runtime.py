@@ -18,15 +18,12 @@ path means the two are alike.
 
 from __future__ import annotations
 
-import contextlib
 import csv
-import getpass
 import json
 import multiprocessing
 import os
 import resource
 import shutil
-import socket
 import subprocess
 import sys
 import tempfile
@@ -37,6 +34,8 @@ import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
+sys.path.insert(0, str(REPO / "scripts"))
+import _benchlib as lib  # noqa: E402
 DURATION_S = float(os.environ.get("BENCH_RUNTIME_S", "60"))
 CASES = {c for c in os.environ.get("BENCH_RUNTIME_CASES", "").split(",") if c}
 SLOW_SYNC_S = 0.050
@@ -63,30 +62,6 @@ app()
 def _spin(stop):
     while not stop.is_set():
         pass
-
-
-@contextlib.contextmanager
-def _mosquitto():
-    """A throwaway broker on a free port (anonymous, loopback): the URL to publish to."""
-    with tempfile.TemporaryDirectory() as tmp:
-        s = socket.socket()
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
-        s.close()
-        conf = Path(tmp) / "mosquitto.conf"
-        conf.write_text(f"user {getpass.getuser()}\nlistener {port} 127.0.0.1\nallow_anonymous true\npersistence false\n")
-        proc = subprocess.Popen(["mosquitto", "-c", str(conf)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-        try:
-            for _ in range(100):
-                try:
-                    socket.create_connection(("127.0.0.1", port), timeout=0.2).close()
-                    break
-                except OSError:
-                    time.sleep(0.05)
-            yield f"mqtt://127.0.0.1:{port}"
-        finally:
-            proc.terminate()
-            proc.wait(5)
 
 
 def _fly(clock: str, speed: str, lockstep: bool, duration_s: float, busy: bool, realtime: int = 0,
@@ -171,7 +146,7 @@ def run() -> dict:
         slow = _fly("wall", "1", False, DURATION_S, busy=False, slow_sync_s=SLOW_SYNC_S)
         out["slow_disk"] = _side_by_side(idle, slow)
     if wanted("realtime_idle_mqtt_telemetry") and shutil.which("mosquitto"):
-        with _mosquitto() as url:  # the same idle flight, publishing MQTT telemetry at 10 Hz to a local broker
+        with lib.mosquitto() as (url, _pid):  # the same idle flight, publishing MQTT telemetry at 10 Hz to a local broker
             out["realtime_idle_mqtt_telemetry"] = _fly("wall", "1", False, DURATION_S, busy=False, mqtt=url)
     if wanted("realtime_busy_neighbour"):
         out["realtime_busy_neighbour"] = _fly("wall", "1", False, DURATION_S, busy=True)

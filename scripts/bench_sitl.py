@@ -9,6 +9,10 @@
 * ``server_offboard_only_x_realtime``: the same with ``--no-gcs`` (the flightctl setup).
 * ``lockstep_x_realtime``: a subprocess SITL in --lockstep with a pymavlink-codec client
   answering every 20 ms batch with one SET_ATTITUDE_TARGET (the flightctl runtime's pattern).
+* ``closed_loop_*``: ``flightctl mission run steps --sitl --seed 3`` (the flightctl runtime and
+  a SITL subprocess in lockstep, the flight record and tlog and flight.mcap written): simulated
+  over wall time in the mission phase and over the whole flight (connect to landed), and the
+  CPU seconds both processes spent per simulated second.
 * ``*_cpu``: the same divided by this process's CPU time (robust to other load on the box).
 * ``peak_rss_mb``: peak resident memory of this process (the in-process parts).
 """
@@ -24,7 +28,8 @@ import sys
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+REPO = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(REPO))
 
 from sitl.client import LockstepClient  # noqa: E402
 from sitl.runner import SitlProcess, free_udp_ports  # noqa: E402
@@ -85,6 +90,33 @@ def bench_lockstep(sim_s: float = 20.0) -> dict:
                 "lockstep_steps_per_s": (c.batches - n0) / wall}
 
 
+def bench_closed_loop(repeats: int = 3) -> dict:
+    """The best of ``repeats`` steps missions (the fastest is the least disturbed by the box)."""
+    import csv
+    import subprocess
+    import tempfile
+
+    best = None
+    for _ in range(repeats):
+        with tempfile.TemporaryDirectory() as tmp:
+            before = resource.getrusage(resource.RUSAGE_CHILDREN)
+            subprocess.run([sys.executable, "-m", "flightctl", "mission", "run", "steps", "--sitl", "--seed", "3",
+                            "--out", f"{tmp}/run", "--json"], check=True, capture_output=True, cwd=REPO)
+            after = resource.getrusage(resource.RUSAGE_CHILDREN)
+            with open(f"{tmp}/run/flight.csv", newline="") as f:
+                rows = list(csv.DictReader(f))
+        mission = [r for r in rows if r["state"] == "mission"]
+
+        def speed(rs):
+            return ((float(rs[-1]["vehicle_time_s"]) - float(rs[0]["vehicle_time_s"]))
+                    / (float(rs[-1]["wall_s"]) - float(rs[0]["wall_s"])))
+        sim_s = float(rows[-1]["vehicle_time_s"]) - float(rows[0]["vehicle_time_s"])
+        cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
+        r = {"mission": speed(mission), "flight": speed(rows), "cpu_s_per_sim_s": cpu / sim_s}
+        best = r if best is None or r["mission"] > best["mission"] else best
+    return best
+
+
 def run() -> dict:
     ph = bench_physics()
     out = {"sitl_physics_x_realtime": round(ph["wall"], 1),
@@ -99,6 +131,10 @@ def run() -> dict:
     ls = bench_lockstep()
     out["sitl_lockstep_x_realtime"] = round(ls["lockstep_x_realtime"], 1)
     out["sitl_lockstep_steps_per_s"] = round(ls["lockstep_steps_per_s"], 1)
+    cl = bench_closed_loop()
+    out["closed_loop_mission_x_realtime"] = round(cl["mission"], 1)
+    out["closed_loop_flight_x_realtime"] = round(cl["flight"], 1)
+    out["closed_loop_cpu_s_per_sim_s"] = round(cl["cpu_s_per_sim_s"], 4)
     out["sitl_peak_rss_mb"] = round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)
     out["sitl_target_x_realtime"] = 50.0
     # wall figures suffer when other jobs share the 2 cores; *_cpu divides by this process's

@@ -47,6 +47,13 @@ def _speed_arg(speed) -> str:
     return str(float(speed))
 
 
+# how long (wall s) a lockstep SITL run for a flightctl flight waits for an answer before it free-runs:
+# flightctl answers every batch (a TIMESYNC when it sends no setpoint), so only a stall or the
+# client's end waits it out; a loaded machine's stalls are far shorter, and after the flight (a
+# watch of what the vehicle does alone, the next phase of a tune) no more is lost than this
+FLIGHT_LOCKSTEP_TIMEOUT_S = 1.0
+
+
 class _Base:
     def __init__(self, speed="max", lockstep: bool = False, gcs: bool = True,
                  extra_args: list[str] | None = None, instance: int = 0, seed: int = 0,

@@ -145,10 +145,10 @@ def _tune(connect, sitl, vehicle, seed, mass, takeoff, engage, base_gains, base_
     from flightctl.tune.session import TuneOptions, run_tune
 
     if sitl:
-        from sitl.runner import SitlProcess
+        from sitl.runner import FLIGHT_LOCKSTEP_TIMEOUT_S, SitlProcess
 
         extra = ["--vehicle", vehicle] if vehicle else []
-        ctx = SitlProcess(speed="max", lockstep=True, gcs=False, extra_args=extra, lockstep_timeout_s=3.0, seed=seed)
+        ctx = SitlProcess(speed="max", lockstep=True, gcs=False, extra_args=extra, lockstep_timeout_s=FLIGHT_LOCKSTEP_TIMEOUT_S, seed=seed)
     else:
         ctx = nullcontext()
     with ctx as proc:
