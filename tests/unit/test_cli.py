@@ -304,12 +304,16 @@ def test_identify_velocity_source_is_the_name_fly_uses(tmp_path):
     assert "--velocity-source" in fly_help
 
 
-def _help(*cmd: str) -> str:
-    """A command's help, whitespace and click's wrapping at hyphens undone."""
-    r = subprocess.run([sys.executable, "-m", "flightctl", *cmd, "--help"], cwd=REPO, capture_output=True, text=True,
-                       timeout=60)
-    assert r.returncode == 0, r.stderr
-    return re.sub(r"-\s+", "-", " ".join(r.stdout.split()))
+def _helps(*cmds: tuple[str, ...]) -> dict[tuple[str, ...], str]:
+    """Each command's help (the processes side by side), whitespace and click's wrapping at hyphens undone."""
+    procs = {cmd: subprocess.Popen([sys.executable, "-m", "flightctl", *cmd, "--help"], cwd=REPO, text=True,
+                                   stdout=subprocess.PIPE, stderr=subprocess.PIPE) for cmd in cmds}
+    texts = {}
+    for cmd, proc in procs.items():
+        out, err = proc.communicate(timeout=120)
+        assert proc.returncode == 0, (cmd, err)
+        texts[cmd] = re.sub(r"-\s+", "-", " ".join(out.split()))
+    return texts
 
 
 def test_help_lists_every_shipped_file():
@@ -317,18 +321,18 @@ def test_help_lists_every_shipped_file():
     from flightctl.builtin_missions import NAMES
     from flightctl.gains import builtin_gains_names
 
+    helps = _helps(("fly",), ("design",), ("sim",), ("reproduce",), ("mission", "run"), ("mission", "sweep"),
+                   ("faults", "run"), ("compare",), ("px4-identify",), ("identify",))
     gains = builtin_gains_names()
     assert len(gains) >= 4
-    for cmd in (("fly",), ("design",), ("sim",), ("reproduce",), ("mission", "run"), ("mission", "sweep"),
-                ("faults", "run"), ("compare",), ("px4-identify",), ("identify",)):
-        text = _help(*cmd)
+    for cmd, text in helps.items():
         assert all(g in text for g in gains), (cmd, [g for g in gains if g not in text])
     for cmd in (("fly",), ("mission", "run"), ("compare",)):
-        text = _help(*cmd)
+        text = helps[cmd]
         assert all(n in text for n in NAMES), (cmd, [n for n in NAMES if n not in text])
     faults = sorted(p.stem for p in (REPO / "faults").glob("*.toml"))
     for cmd in (("faults", "run"), ("mission", "run")):
-        text = _help(*cmd)
+        text = helps[cmd]
         assert all(f in text for f in faults), (cmd, [f for f in faults if f not in text])
 
 
