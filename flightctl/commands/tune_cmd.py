@@ -148,7 +148,8 @@ def _tune(connect, sitl, vehicle, seed, mass, takeoff, engage, base_gains, base_
         from sitl.runner import FLIGHT_LOCKSTEP_TIMEOUT_S, SitlProcess
 
         extra = ["--vehicle", vehicle] if vehicle else []
-        ctx = SitlProcess(speed="max", lockstep=True, gcs=False, extra_args=extra, lockstep_timeout_s=FLIGHT_LOCKSTEP_TIMEOUT_S, seed=seed)
+        ctx = SitlProcess(speed="max", lockstep=True, gcs=False, extra_args=extra,
+                          lockstep_timeout_s=FLIGHT_LOCKSTEP_TIMEOUT_S, seed=seed)
     else:
         ctx = nullcontext()
     with ctx as proc:
