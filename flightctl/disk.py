@@ -238,7 +238,7 @@ class DiskWriter:
     def _sync(self, sink: DiskSink) -> None:
         t0 = time.monotonic()
         try:
-            _datasync(sink._fd)
+            datasync(sink._fd)
         except OSError as exc:
             self._errors += 1
             self._last_error = f"cannot sync {sink.path}: {exc}"
@@ -277,7 +277,7 @@ def _create(path: Path) -> int:
     return os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_CLOEXEC", 0), 0o644)
 
 
-def _datasync(fd: int) -> None:
+def datasync(fd: int) -> None:
     """fdatasync where there is one (Linux), else fsync (macOS); looked up per call."""
     (getattr(os, "fdatasync", None) or os.fsync)(fd)
 

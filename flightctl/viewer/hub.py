@@ -15,7 +15,10 @@ server threads; an exception in this thread is counted and kept in ``last_error`
 ``flight.mcap``: chunked (zstd), one chunk per ``chunk_rows`` rows, each flushed to the kernel
 when it closes, so after a ``kill -9`` the file holds every chunk closed before it (about the
 last second of flight is lost, like the CSV's queue); the reader needs no summary or footer
-(:mod:`flightctl.viewer.mcap_record`). A clean end writes the summary and footer.
+(:mod:`flightctl.viewer.mcap_record`). A clean end writes the summary and footer. Like the CSV
+(:mod:`flightctl.disk`), the file is ``fdatasync``-ed after a chunk about once every
+``sync_interval_s`` and at its end, so a power loss takes about that much (on this thread: the
+tick never waits for it).
 
 One hub serves one flight (``fly``) or a whole ``serve`` process (the WebSocket server lives
 across flights; each flight opens and closes its own ``flight.mcap`` on it). Threads: the event
@@ -26,12 +29,14 @@ is written by one thread only.
 from __future__ import annotations
 
 import csv
+import os
 import queue
 import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
 
+from flightctl.disk import DEFAULT_SYNC_INTERVAL_S, datasync
 from flightctl.viewer import topics
 
 DEFAULT_MAX_ROWS = 2048  # ~40 s of the loop behind a stalled viewer thread
@@ -74,11 +79,13 @@ class ViewHub:
     """``put(tick, row_text)`` from the tick; a thread publishes the topics to the MCAP file and the
     WebSocket server. ``max_rows``: queue bound; ``chunk_rows``: rows per MCAP chunk."""
 
-    def __init__(self, max_rows: int = DEFAULT_MAX_ROWS, chunk_rows: int = CHUNK_ROWS, name: str = "viewer"):
+    def __init__(self, max_rows: int = DEFAULT_MAX_ROWS, chunk_rows: int = CHUNK_ROWS, name: str = "viewer",
+                 sync_interval_s: float = DEFAULT_SYNC_INTERVAL_S):
         import foxglove
 
         self.max_rows = max_rows
         self.chunk_rows = chunk_rows
+        self.sync_interval_s = sync_interval_s
         self.context = foxglove.Context()
         self.channels = {t: foxglove.Channel(t, schema=topics.schema(t), context=self.context) for t in topics.TOPICS}
         self.server = None
@@ -97,6 +104,8 @@ class ViewHub:
         self.errors = 0
         self.last_error = ""
         self._writer = None
+        self._sync_fd: int | None = None  # flight.mcap opened again to fdatasync it (the SDK holds its own)
+        self._synced_wall_s = 0.0
         self.record: dict | None = None  # the open (or last) flight.mcap's figures
         self._thread = threading.Thread(target=self._run, name=name, daemon=True)
         self._thread.start()
@@ -207,6 +216,8 @@ class ViewHub:
             if rec["rows"] % self.chunk_rows == 0:
                 self._writer.flush()  # the chunk ends and reaches the kernel: a kill -9 keeps it
                 rec["chunks"] += 1
+                if time.monotonic() - self._synced_wall_s >= self.sync_interval_s:
+                    self._datasync()
 
     def _open(self, path: Path) -> None:
         import foxglove
@@ -217,11 +228,28 @@ class ViewHub:
         options = MCAPWriteOptions(compression=MCAPCompression.Zstd, chunk_size=None, profile="",
                                    compression_threads=0)
         self._writer = foxglove.open_mcap(path, allow_overwrite=False, context=self.context, writer_options=options)
+        self.record["syncs"] = 0
+        self._sync_fd = os.open(path, os.O_RDONLY | getattr(os, "O_CLOEXEC", 0))
+        self._synced_wall_s = time.monotonic()
+
+    def _datasync(self) -> None:
+        """The data written to the kernel so far on the disk (an fd of the same file syncs it)."""
+        if self._sync_fd is not None:
+            datasync(self._sync_fd)
+            self._synced_wall_s = time.monotonic()
+            self.record["syncs"] += 1
 
     def _finish(self) -> None:
         writer, self._writer = self._writer, None
         if writer is not None:
             writer.close()
+            fd, self._sync_fd = self._sync_fd, None
+            if fd is not None:
+                try:
+                    datasync(fd)
+                    self.record["syncs"] += 1
+                finally:
+                    os.close(fd)
             if self.record is not None:
                 self.record["chunks"] += 1 if self.record["rows"] % self.chunk_rows else 0
                 self.record["finished"] = True

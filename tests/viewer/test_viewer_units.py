@@ -81,6 +81,30 @@ def test_the_hub_drops_and_counts_past_its_bound_and_after_close():
     assert not full.put(0, "x") and full.rows_dropped == 1 and full.rows_queued == 0
 
 
+def test_flight_mcap_is_synced_to_disk_about_once_a_second_and_at_its_end(tmp_path, monkeypatch):
+    """As the CSV: what a power loss may take is bounded by the sync interval, not by the OS."""
+    import os
+
+    synced: list[int] = []
+    real = os.fdatasync
+    monkeypatch.setattr(os, "fdatasync", lambda fd: (synced.append(os.fstat(fd).st_ino), real(fd))[1])
+    hub = ViewHub(sync_interval_s=0.0)  # (every chunk)
+    hub.open_record(tmp_path / "flight.mcap")
+    record = FlightRecord(tmp_path / "flight.csv", view=hub)
+    for i in range(3 * CHUNK_ROWS):
+        record.write(_row(i), time.monotonic())
+    record.close()
+    assert hub.close_record()
+    hub.close()
+    mcap_inode = (tmp_path / "flight.mcap").stat().st_ino
+    assert synced.count(mcap_inode) == hub.stats["mcap"]["syncs"] == 4  # three chunks and the end
+    lazy = ViewHub()  # the default interval (1 s): a short flight is synced at its end at least
+    lazy.open_record(tmp_path / "lazy.mcap")
+    lazy.close_record()
+    lazy.close()
+    assert lazy.stats["mcap"]["syncs"] >= 1 and (tmp_path / "lazy.mcap").stat().st_ino in synced
+
+
 def test_a_cut_flight_mcap_gives_whole_rows_of_the_whole_file(tmp_path):
     hub = ViewHub()
     hub.open_record(tmp_path / "flight.mcap")
