@@ -58,7 +58,13 @@ class UdpLink:
         return dests
 
     def send(self, data: bytes, bypass_faults: bool = False) -> None:
-        """Send one datagram to every destination (through the link faults, if any)."""
+        """Send one datagram to every destination (through the link faults, if any), after what is
+        queued: frames leave in the order they were framed (sequence numbers, signing time stamps)."""
+        if self._out:
+            self.flush()
+        self._send(data, bypass_faults)
+
+    def _send(self, data: bytes, bypass_faults: bool = False) -> None:
         if self.faults is not None and not bypass_faults:
             self.faults.down(data, None)
             return
@@ -87,8 +93,9 @@ class UdpLink:
 
     def flush(self) -> None:
         if self._out:
-            self.send(bytes(self._out))
+            data = bytes(self._out)
             self._out.clear()
+            self._send(data)
 
     def send_msg(self, msg, bypass_faults: bool = False) -> None:
         """Frame a pymavlink message with this link's sequence number and send it."""
@@ -98,7 +105,9 @@ class UdpLink:
         self.send_to(codec.pack(self.mav, msg), addr)
 
     def send_to(self, data: bytes, addr: tuple) -> None:
-        """A reply to one address (through the link faults, if any)."""
+        """A reply to one address (through the link faults, if any), after what is queued."""
+        if self._out:
+            self.flush()
         if self.faults is not None:
             self.faults.down(data, addr)
             return

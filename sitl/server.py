@@ -336,8 +336,10 @@ class SitlServer:
         the whole step's share one, sent with its terminator)."""
         for link, name in self.scheduler.pop_due(self.t_s):
             self._send_stream(link, name)
-        if not self.lockstep_engaged:
-            for link in self.links:
+        for link in self.links:
+            # locked, a link without faults sends the whole step with its terminator; a link with
+            # faults keeps a datagram per physics step (the faults act per datagram)
+            if not self.lockstep_engaged or link.faults is not None:
                 link.flush()
 
     def _send_stream(self, link: UdpLink, name: str) -> None:

@@ -121,10 +121,10 @@ def test_a_ground_station_on_udpin_sees_the_vehicle_and_cannot_steer_it(sitl_fac
     log = tmp_path / "setpoints.jsonl"
     sitl = sitl_factory(gcs=False, extra_args=["--setpoint-log", str(log)])  # its only link goes through flightctl
     (port,) = free_udp_ports(1)
-    f = fly(sitl, tmp_path / "run", "--takeoff", "5", "--velocity", "0,3", "--duration", "12", "--no-land",
+    # 30 s of mission: in lockstep ~1.5 s of wall time, for the ground station to see it and try
+    f = fly(sitl, tmp_path / "run", "--takeoff", "5", "--velocity", "0,3", "--duration", "30", "--no-land",
             "--gcs", f"udpin://127.0.0.1:{port}")
-    f.wait_for_state("connecting", 30)
-    # a QGroundControl (system 255) that connects later, to flightctl's port
+    # a QGroundControl (system 255) that connects to flightctl's port (its heartbeats find it once it listens)
     with GroundStation(f"udpout://127.0.0.1:{port}", sitl.system_id, timeout_s=30) as gcs:
         gcs.wait_until(lambda g: g.mode == "OFFBOARD" and g.tm.position is not None, 60, "the flight, as QGC sees it")
         for _ in range(60):  # it tries to steer: 45 degrees of roll, at 10 Hz of the vehicle's time

@@ -131,10 +131,13 @@ class Client(LockstepClient):
         a batch: what arrives around it belongs to the next batch, as without the repeat."""
         out, pending = [], []
         for data, msgs in self.rx:
-            if len(msgs) == 1 and msgs[0].get_type() == "SYSTEM_TIME":
-                if out and msgs[0].time_boot_ms == out[-1][0]:
+            if msgs and msgs[-1].get_type() == "SYSTEM_TIME":
+                # (without link faults the step's streams share the terminator's datagram)
+                if len(msgs) > 1:
+                    pending.append((data, msgs[:-1]))
+                elif out and msgs[0].time_boot_ms == out[-1][0]:
                     continue
-                out.append((msgs[0].time_boot_ms, pending))
+                out.append((msgs[-1].time_boot_ms, pending))
                 pending = []
             else:
                 pending.append((data, msgs))
