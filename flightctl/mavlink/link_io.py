@@ -94,7 +94,22 @@ class SerialSender:
                 except RuntimeError:  # the loop closed
                     return
                 if not self._port_open():
+                    self._count_left_unwritten(exc)
                     return
+
+    def _count_left_unwritten(self, exc: BaseException) -> None:
+        """The port is gone: each frame still queued is a failed write too (never lost uncounted)."""
+        while True:
+            try:
+                data = self._queue.get_nowait()
+            except queue.Empty:
+                return
+            if data is None:
+                return
+            try:
+                self._loop.call_soon_threadsafe(self._on_error, exc)
+            except RuntimeError:  # the loop closed
+                return
 
     def close(self, drain_s: float) -> None:
         """Let it write what is queued (a last hand-back command) for up to ``drain_s``, then stop."""

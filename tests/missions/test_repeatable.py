@@ -38,6 +38,4 @@ def test_two_runs_of_a_seed_leave_identical_records(tmp_path):
     for k, (x, y) in enumerate(zip(a, b)):
         differ = [c for c in columns if x[c] != y[c]]
         assert not differ, f"row {k} ({x['state']}, t {x['vehicle_time_s']}): {[(c, x[c], y[c]) for c in differ[:4]]}"
-    # and the seed matters: another one flies another flight
-    c = _fly(tmp_path / "c", 4)
-    assert any(x["vn_mps"] != z["vn_mps"] for x, z in zip(a, c))
+    # (that another seed flies another flight: tests/sitl/test_lockstep_and_fuzz.py)
