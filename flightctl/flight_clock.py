@@ -53,7 +53,8 @@ class LockstepClock:
         self.wall = wall
         self.grace_wall_s = grace_wall_s
         self.poll_wall_s = poll_wall_s  # a poll's wall time-out: stop flags are seen without batches
-        self._waiters: list[asyncio.Future] = []
+        self._waiters: list[asyncio.Future] = []  # pause(): the next batch
+        self._sleepers: list[tuple[float, asyncio.Future]] = []  # sleep(): the batch that reaches a time
         self._last_batch_wall = wall()
         self._silent_s = 0.0  # wall time counted so far while the batches had stopped
 
@@ -61,9 +62,17 @@ class LockstepClock:
         now = self.wall()
         self._silent_s += max(0.0, now - self._last_batch_wall - self.grace_wall_s)
         self._last_batch_wall = now
-        waiters, self._waiters = self._waiters, []
-        for f in waiters:
-            _resolve(f)
+        if self._waiters:
+            waiters, self._waiters = self._waiters, []
+            for f in waiters:
+                _resolve(f)
+        if self._sleepers:
+            t = self.now()
+            due = [e for e in self._sleepers if e[0] <= t]
+            if due:
+                self._sleepers = [e for e in self._sleepers if e[0] > t]
+                for _, f in due:
+                    _resolve(f)
 
     def now(self) -> float:
         silent = max(0.0, self.wall() - self._last_batch_wall - self.grace_wall_s)
@@ -83,9 +92,18 @@ class LockstepClock:
             timer.cancel()
 
     async def sleep(self, duration_s: float) -> None:
+        # woken by the batch that reaches t_end (not by every batch before it), or by the wall
+        # clock's poll when no batch comes
         t_end = self.now() + duration_s
+        loop = asyncio.get_running_loop()
         while self.now() < t_end:
-            await self.pause()
+            f = loop.create_future()
+            self._sleepers.append((t_end, f))
+            timer = loop.call_later(max(self.poll_wall_s, duration_s), _resolve, f)
+            try:
+                await f
+            finally:
+                timer.cancel()
 
 
 def _resolve(f: asyncio.Future) -> None:

@@ -286,23 +286,13 @@ class SitlServer:
         self._report_drops()
 
     def _end_batch(self, with_heartbeat: bool = False) -> None:
-        """Lockstep batch terminator: SYSTEM_TIME with time_boot_ms = the step's end.
-
-        On a link without faults it ends the batch's one datagram (the step's streams were
-        queued, :meth:`_emit_due`): one wake-up and one read for the client per step. The
-        lockstep clock is never delayed or dropped by a link fault (sitl/link_faults.py): with
-        faults the step's streams go through them and the terminator goes alone, past them."""
+        """Lockstep batch terminator: SYSTEM_TIME with time_boot_ms = the step's end, a datagram
+        of its own, never delayed or dropped by a link fault (sitl/link_faults.py)."""
         self._batch_ms = self._boot_ms()
         for link in self.links:
             if with_heartbeat:         # waiting at t = 0: let a late client discover us
                 link.send(self.encode(link.mav, "HEARTBEAT"), bypass_faults=True)
-            terminator = codec.pack(link.mav, link.mav.system_time_encode(0, self._boot_ms()))
-            if link.faults is None:
-                link.queue(terminator)
-                link.flush()
-            else:
-                link.flush()
-                link.send(terminator, bypass_faults=True)
+            link.send_msg(link.mav.system_time_encode(0, self._boot_ms()), bypass_faults=True)
 
     def _service(self) -> None:
         for link in self.links:
@@ -332,15 +322,14 @@ class SitlServer:
         return self.telemetry.boot_ms()
 
     def _emit_due(self) -> None:
-        """Send every stream whose sim-time deadline has passed (they share a datagram; locked,
-        the whole step's share one, sent with its terminator)."""
+        """Send every stream whose sim-time deadline has passed (they share a datagram)."""
         for link, name in self.scheduler.pop_due(self.t_s):
             self._send_stream(link, name)
         for link in self.links:
-            # locked, a link without faults sends the whole step with its terminator; a link with
-            # faults keeps a datagram per physics step (the faults act per datagram)
-            if not self.lockstep_engaged or link.faults is not None:
-                link.flush()
+            # each physics step's frames leave at once: the client parses them on its core while
+            # this one computes the rest of the lockstep step (bundling a whole step in one
+            # datagram with its terminator cost that overlap: 22 -> 18x closed loop)
+            link.flush()
 
     def _send_stream(self, link: UdpLink, name: str) -> None:
         if name == "SYSTEM_TIME" and self.lockstep_engaged:

@@ -132,7 +132,7 @@ class Client(LockstepClient):
         out, pending = [], []
         for data, msgs in self.rx:
             if msgs and msgs[-1].get_type() == "SYSTEM_TIME":
-                # (without link faults the step's streams share the terminator's datagram)
+                # (a terminator that ends a datagram of other frames ends their batch too)
                 if len(msgs) > 1:
                     pending.append((data, msgs[:-1]))
                 elif out and msgs[0].time_boot_ms == out[-1][0]:
