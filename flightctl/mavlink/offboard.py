@@ -18,7 +18,7 @@ from __future__ import annotations
 import asyncio
 import math
 import time
-from typing import Callable
+from typing import Awaitable, Callable
 
 from flightctl.flight_clock import FlightClock, WallClock
 from flightctl.mavlink import codec
@@ -108,41 +108,45 @@ class Offboard:
 
     async def arm(self, timeout_s: float) -> None:
         """Arm, retrying refusals with back-off (0.5 s doubling to 4 s) for ``timeout_s``."""
-        backoff, t_end = 0.5, self.flight_clock.now() + timeout_s
-        while not (self.tm.heartbeat and self.tm.heartbeat.armed):
-            n_text = len(self.tm.statustext)
-            result = await self.command(MAV.MAV_CMD_COMPONENT_ARM_DISARM, 1.0)
-            if result == MAV.MAV_RESULT_ACCEPTED:
-                # PX4 shows it in its next 1 Hz heartbeat; a lockstep SITL on a busy machine stretches
-                # that second of its time over several of ours (seen: > 3 s, two SITLs beside a CI run)
-                await self.wait_for(lambda: self.tm.heartbeat.armed, 10.0, "the armed flag")
-                return
-            # PX4 (v1.14+) reports arming-check failures as EVENTs, not STATUSTEXT: name the ACK then
-            new_text = self.tm.statustext[n_text:]
-            reason = new_text[-1] if new_text else result_text(result)
-            if self.flight_clock.now() + backoff > t_end:
-                raise CommandRefused(f"arming refused for {timeout_s:g} s: {reason}")
-            self.say(f"arming refused ({reason}); retrying in {backoff:g} s")
-            await self.flight_clock.sleep(backoff)
-            backoff = min(backoff * 2, 4.0)
+        async def attempt(t_end: float) -> int | None:
+            if self.tm.heartbeat and self.tm.heartbeat.armed:
+                return MAV.MAV_RESULT_ACCEPTED
+            return await self.command(MAV.MAV_CMD_COMPONENT_ARM_DISARM, 1.0)
+
+        await self._until_accepted(attempt, timeout_s, "arming",
+                                   lambda reason: f"arming refused for {timeout_s:g} s: {reason}")
+        # PX4 shows it in its next 1 Hz heartbeat; a lockstep SITL on a busy machine stretches
+        # that second of its time over several of ours (seen: > 3 s, two SITLs beside a CI run)
+        await self.wait_for(lambda: self.tm.heartbeat.armed, 10.0, "the armed flag")
 
     async def take_off(self, timeout_s: float = 30.0) -> None:
         """MAV_CMD_NAV_TAKEOFF to MIS_TAKEOFF_ALT, retrying refusals with back-off (0.5 s doubling to
         4 s) for ``timeout_s`` the way arming is: PX4 denies a take-off for a moment right after boot
         (and a SITL that auto-disarmed before it, COM_DISARM_PRFLT, is armed again first)."""
-        backoff, t_end = 0.5, self.flight_clock.now() + timeout_s
-        while True:
+        async def attempt(t_end: float) -> int | None:
             if not (self.tm.heartbeat and self.tm.heartbeat.armed):
                 await self.arm(max(0.0, t_end - self.flight_clock.now()))
+            return await self.command(MAV.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, math.nan, math.nan, math.nan, math.nan)
+
+        await self._until_accepted(attempt, timeout_s, "takeoff",
+                                   lambda reason: f"takeoff refused for {timeout_s:g} s ({reason})")
+
+    async def _until_accepted(self, attempt: Callable[[float], Awaitable[int | None]], timeout_s: float, what: str,
+                              refused: Callable[[str], str]) -> None:
+        """``attempt(t_end)`` (a MAV_RESULT) until accepted, refusals retried with back-off (0.5 s
+        doubling to 4 s) for ``timeout_s``; then :class:`CommandRefused` with ``refused(reason)``."""
+        backoff, t_end = 0.5, self.flight_clock.now() + timeout_s
+        while True:
             n_text = len(self.tm.statustext)
-            result = await self.command(MAV.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, math.nan, math.nan, math.nan, math.nan)
+            result = await attempt(t_end)
             if result == MAV.MAV_RESULT_ACCEPTED:
                 return
+            # PX4 (v1.14+) reports arming-check failures as EVENTs, not STATUSTEXT: name the ACK then
             new_text = self.tm.statustext[n_text:]
             reason = new_text[-1] if new_text else result_text(result)
             if self.flight_clock.now() + backoff > t_end:
-                raise CommandRefused(f"takeoff refused for {timeout_s:g} s ({reason})")
-            self.say(f"takeoff refused ({reason}); retrying in {backoff:g} s")
+                raise CommandRefused(refused(reason))
+            self.say(f"{what} refused ({reason}); retrying in {backoff:g} s")
             await self.flight_clock.sleep(backoff)
             backoff = min(backoff * 2, 4.0)
 
