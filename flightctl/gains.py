@@ -131,6 +131,40 @@ class EnvelopeParams:
 
 
 @dataclass(frozen=True)
+class VerticalParams:
+    """The vertical axis (optional ``[vertical]``; without it the altitude PI flies).
+
+    ``controller``: ``"pi"`` (altitude P around a climb-rate PI, the runtime's default gains) or
+    ``"rmismc"``: altitude P (``kp_z``, 1/s) around RM-ISMC on the climb rate. For RM-ISMC the
+    collective is eq. (5)'s input: ``u = thrust / hover_thrust - 1`` (dimensionless, the vertical
+    acceleration it asks is ``g u``), its realised value the first-order lag ``k_thrust``,
+    ``t_thrust_s`` (the motors' spin-up and the autopilot's thrust path), ``c_v`` the vertical
+    drag (as eq. 5's ``2 C_v / m``), ``t_d_s`` the climb-rate measurement's lag, ``t_delay_s``
+    a dead time; ``u_max`` the authority (a fraction of the hover thrust), ``c``/``delta`` the
+    switching law, ``r_vz`` the climb rate's noise variance ((m/s)^2) and ``disturbance_q`` the
+    filter's force state; ``tune_step_mps`` the climb-rate step the reference is tuned on. The
+    surface ``s`` and the reference shape are the horizontal ones (design checks stability).
+    """
+
+    controller: str = "pi"
+    kp_z: float = 0.8
+    k_thrust: float = 1.0
+    t_thrust_s: float = 0.08
+    c_v: float = 0.25
+    t_d_s: float = 0.2
+    t_delay_s: float = 0.0
+    u_max: float = 0.4
+    c: float = 1.5
+    delta: float = 0.2
+    r_vz: float = 0.02
+    disturbance_q: float = 0.002
+    tune_step_mps: float = 0.5
+
+
+VERTICAL_CONTROLLERS = ("pi", "rmismc")
+
+
+@dataclass(frozen=True)
 class Gains:
     """Everything a gains file holds."""
 
@@ -144,6 +178,7 @@ class Gains:
     pid: PidParams
     lqr_ismc: LqrIsmcParams
     envelope: EnvelopeParams
+    vertical: VerticalParams | None = None  # no [vertical]: the altitude PI
 
     @property
     def dt_s(self) -> float:
@@ -157,8 +192,9 @@ class Gains:
 
 # Field rules: (name, kind, check[, default]) with kind "float", "bool", "str" or "floatN" for a
 # list of N floats, and check one of "pos" (> 0), "nonneg" (>= 0), "neg" (< 0), "line" (a string
-# without line breaks), "any". A field with a default may be left out of a file (the options
-# added after the paper: the default is the paper's behaviour); every other field is required.
+# without line breaks), "choice" (a string of _CHOICES), "any". A field with a default may be left out
+# of a file (the options added after the paper: the default is the paper's behaviour); every other
+# field is required, and every section but _OPTIONAL_SECTIONS.
 _SCHEMA: dict[str, tuple[type, list[tuple]]] = {
     "meta": (
         dict,
@@ -218,7 +254,27 @@ _SCHEMA: dict[str, tuple[type, list[tuple]]] = {
         [("max_speed_mps", "float", "pos"), ("mass_range_kg", "float2", "pos"),
          ("max_distance_m", "float", "pos", 200.0), ("altitude_band_m", "float2", "any", (1.0, 120.0))],
     ),
+    "vertical": (
+        VerticalParams,
+        [
+            ("controller", "str", "choice", "pi"),
+            ("kp_z", "float", "pos", 0.8),
+            ("k_thrust", "float", "pos", 1.0),
+            ("t_thrust_s", "float", "pos", 0.08),
+            ("c_v", "float", "nonneg", 0.25),
+            ("t_d_s", "float", "pos", 0.2),
+            ("t_delay_s", "float", "nonneg", 0.0),
+            ("u_max", "float", "pos", 0.4),
+            ("c", "float", "pos", 1.5),
+            ("delta", "float", "pos", 0.2),
+            ("r_vz", "float", "pos", 0.02),
+            ("disturbance_q", "float", "nonneg", 0.002),
+            ("tune_step_mps", "float", "pos", 0.5),
+        ],
+    ),
 }
+_OPTIONAL_SECTIONS = ("vertical",)
+_CHOICES = {("vertical", "controller"): VERTICAL_CONTROLLERS}
 
 # Physically sensible ranges: values outside are typos, not airframes.
 _RANGES: dict[tuple[str, str], tuple[float, float]] = {
@@ -236,6 +292,13 @@ _RANGES: dict[tuple[str, str], tuple[float, float]] = {
     ("envelope", "max_speed_mps"): (0.1, 50.0),
     ("envelope", "max_distance_m"): (1.0, 100_000.0),
     ("envelope", "altitude_band_m"): (-1000.0, 10_000.0),
+    ("vertical", "kp_z"): (0.05, 10.0),
+    ("vertical", "k_thrust"): (0.1, 10.0),
+    ("vertical", "t_thrust_s"): (0.005, 5.0),
+    ("vertical", "t_d_s"): (0.001, 2.0),
+    ("vertical", "t_delay_s"): (0.0, 1.0),
+    ("vertical", "u_max"): (0.05, 1.0),
+    ("vertical", "tune_step_mps"): (0.05, 10.0),
 }
 
 _CHECK_TEXT = {"pos": "> 0", "nonneg": ">= 0", "neg": "< 0"}
@@ -264,6 +327,9 @@ def _field(src: str, section: str, field: str, kind: str, check: str, value: Any
             raise _fail(src, section, field, f"must be a string (got {show_value(value)})")
         if check == "line" and "".join(value.splitlines()) != value:  # no line break of any kind
             raise _fail(src, section, field, f"must be one line (got {show_value(value)})")
+        choices = _CHOICES.get((section, field))
+        if check == "choice" and value not in choices:
+            raise _fail(src, section, field, f"must be one of {', '.join(choices)} (got {show_value(value)})")
         return value
     if kind == "bool":
         if not isinstance(value, bool):
@@ -301,6 +367,8 @@ def gains_from_dict(doc: dict[str, Any], src: str = "<gains>") -> Gains:
     parts: dict[str, Any] = {}
     for section, (cls, fields) in _SCHEMA.items():
         table = doc.get(section)
+        if table is None and section in _OPTIONAL_SECTIONS:
+            continue
         if not isinstance(table, dict):
             raise GainsError(f"{src}: missing section [{section}]")
         names = {rule[0] for rule in fields}
@@ -390,7 +458,7 @@ def gains_to_dict(gains: Gains) -> dict[str, Any]:
     def table(obj: Any) -> dict[str, Any]:
         return {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(obj).items()}
 
-    return {
+    doc = {
         "meta": {"name": gains.name, "description": gains.description, "loop_rate_hz": gains.loop_rate_hz},
         "model": table(gains.model),
         "reference_model": table(gains.reference_model),
@@ -400,6 +468,9 @@ def gains_to_dict(gains: Gains) -> dict[str, Any]:
         "lqr_ismc": table(gains.lqr_ismc),
         "envelope": table(gains.envelope),
     }
+    if gains.vertical is not None:
+        doc["vertical"] = table(gains.vertical)
+    return doc
 
 
 def dump_gains(gains: Gains, path: str | Path, header: str = "") -> None:

@@ -11,6 +11,7 @@ matrices collected in :class:`Design`.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -25,6 +26,7 @@ from flightctl.design.reference import (REFERENCE_OUTPUT, ReferenceModel, build_
 from flightctl.design.surface import (SlidingSurface, TrackingLaw, build_surface, feedforward_law, law_output,
                                       paper_law, sliding_poles, sliding_system)
 from flightctl.design.tuning import ReferenceTuning, reference_demand, scaled_k_m, tune_reference
+from flightctl.design.vertical import flies_vertical_rmismc, vertical_axis_gains
 from flightctl.gains import Gains
 from flightctl.model import DelayedInput, DiscreteModel, LinearModel, delayed_input, discretise, input_invariant, velocity_model
 
@@ -80,6 +82,7 @@ class Design:
     law: TrackingLaw | None = None
     delay: DelayedInput | None = None
     tuning: ReferenceTuning | None = None
+    vertical: "Design | None" = None  # the vertical RM-ISMC's design ([vertical] controller = "rmismc")
 
     def __post_init__(self):
         if self.law is None:  # a Design built by hand (tests): the paper's law
@@ -110,10 +113,18 @@ def design(gains: Gains) -> Design:
     Beyond the paper (each off unless the gains file asks): the reference tuned from the limits
     (``[reference_model] tune``), the feed-forward law and hedging, the attitude dead time
     (``[model] t_delay_s``: the filter predicts with the delayed input, the law acts on the
-    state predicted over the delay).
+    state predicted over the delay); the vertical axis as RM-ISMC (``[vertical] controller =
+    "rmismc"``, :mod:`flightctl.design.vertical`), designed alongside as ``Design.vertical``.
     """
     try:
-        return _design(gains)
+        d = _design(gains)
+        if flies_vertical_rmismc(gains):
+            try:
+                vertical = _design(vertical_axis_gains(gains))
+            except DesignError as exc:  # "<name> [vertical]: why"
+                raise DesignError(str(exc)) from None
+            d = dataclasses.replace(d, vertical=vertical)
+        return d
     except (np.linalg.LinAlgError, ValueError, ZeroDivisionError, OverflowError, FloatingPointError) as exc:
         if isinstance(exc, DesignError):
             raise

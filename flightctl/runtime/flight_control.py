@@ -1,5 +1,6 @@
 """One 50 Hz tick of the whole vehicle: horizontal RM-ISMC (or a baseline), yaw hold and a
-vertical loop, to a roll/pitch/yaw/thrust setpoint. Pure: floats in, floats out, no I/O.
+vertical loop (:mod:`flightctl.runtime.vertical`), to a roll/pitch/yaw/thrust setpoint. Pure:
+floats in, floats out, no I/O.
 
 Frames: the horizontal velocity is rotated from NED into the heading frame (forward, right).
 Forward velocity is driven by pitch (nose down, negative pitch, accelerates forward: the
@@ -9,14 +10,16 @@ axis' attitude is ``theta = -pitch``); right velocity by roll (``theta = roll``)
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from collections import deque
+import dataclasses
+from dataclasses import dataclass, field
 
 import numpy as np
 
 from flightctl.control.base import make_controller
 from flightctl.control.fast import RmIsmcAxisTick
-
-G_MPS2 = 9.80665
+from flightctl.gains import VerticalParams
+from flightctl.runtime.vertical import VerticalGains, VerticalState, make_vertical_loop
 
 
 @dataclass(frozen=True)
@@ -28,19 +31,6 @@ class Limits:
     thrust_min: float = 0.08
     thrust_max: float = 0.95
     max_climb_mps: float = 1.5
-
-
-@dataclass(frozen=True)
-class VerticalGains:
-    """Altitude P -> climb-rate PI -> collective thrust, scaled by the hover thrust.
-
-    Softer than PX4's MPC_Z_VEL_P_ACC 4 / I 2 because RTK velocity arrives ~0.2 s late here,
-    while PX4 closes its loop on the EKF's unlagged estimate.
-    """
-
-    kp_z: float = 0.8
-    kp_vz: float = 2.0
-    ki_vz: float = 0.6
 
 
 class AxisLoop:
@@ -156,6 +146,7 @@ class TickOutput:
     velocity_gated: bool = False  # a velocity sample arrived but the innovation gate refused it (a jump)
     u_eq_fwd_rad: float = math.nan  # equivalent control of the sliding-mode laws (NaN for PID)
     u_eq_right_rad: float = math.nan
+    vertical: VerticalState = field(default_factory=VerticalState)  # the vertical law's climb-rate target, reference, sigma, collective
 
 
 def velocity_gate_mps(design, sigmas: float = 6.0, floor_mps: float = 1.0) -> float:
@@ -172,6 +163,8 @@ class FlightControl:
 
     def __init__(self, design, kind: str = "rmismc", limits: Limits = Limits(),
                  vertical: VerticalGains = VerticalGains(), hover_thrust: float = 0.5):
+        """``vertical``: the altitude PI's gains; with a vertical design (``design.vertical``, the gains
+        file's ``[vertical] controller = "rmismc"``) RM-ISMC flies the vertical axis instead."""
         self.design = design
         self.kind = kind
         self.dt_s = design.dt_s
@@ -179,27 +172,38 @@ class FlightControl:
         self.vertical = vertical
         self.forward = AxisLoop(design, kind)
         self.right = AxisLoop(design, kind)
-        self.hover_thrust_initial = hover_thrust
+        kp_z = design.gains.vertical.kp_z if design.gains.vertical is not None else vertical.kp_z
+        self.altitude = make_vertical_loop(design.vertical, kp_z, vertical, limits, self.dt_s, hover_thrust)
+        self._tilt_lead, lag_ticks = self.tilt_lead(design.gains)
+        self._sent_attitude: deque[tuple[float, float]] = deque([(0.0, 0.0)], maxlen=lag_ticks + 1)
         self.yaw_hold_rad = 0.0
         self.z_hold_m = 0.0
-        self._vz_integral = 0.0
         self._last_roll_sp = 0.0
         self._last_pitch_sp = 0.0
         self.gate_mps = velocity_gate_mps(design)
         self.gated_samples = 0
 
+    @staticmethod
+    def tilt_lead(gains) -> tuple[float, int]:
+        """How far the attitude moves toward its setpoint while the collective acts, ``1 - exp(-t_thrust
+        / T_att)`` (the first-order attitude loop of eq. 3 over the collective's lag: ``[vertical]
+        t_thrust_s``, the default's without the section), and the attitude's dead time in ticks."""
+        t_thrust = (gains.vertical or VerticalParams()).t_thrust_s
+        m = gains.model
+        return 1.0 - math.exp(-t_thrust / m.t_att_s), int(round(m.t_delay_s * gains.loop_rate_hz))
+
     @property
     def hover_thrust(self) -> float:
-        """Hover-thrust estimate: the initial guess corrected by the climb-rate integrator.
+        """The vertical loop's hover-thrust estimate (a payload raises it until the altitude holds)."""
+        return self.altitude.hover_thrust
 
-        In steady hover the integral is exactly what the guess missed: a heavier vehicle
-        (payload) raises it until the altitude holds again.
-        """
-        return self.hover_thrust_initial * (1.0 - self.vertical.ki_vz * self._vz_integral / G_MPS2)
+    @property
+    def hover_thrust_initial(self) -> float:
+        return self.altitude.hover_thrust_initial
 
     def set_hover_thrust(self, hover_thrust: float) -> None:
         """New initial guess (e.g. the autopilot's own hover thrust seen while it holds)."""
-        self.hover_thrust_initial = min(max(hover_thrust, 0.05), 0.95)
+        self.altitude.hover_thrust_initial = min(max(hover_thrust, 0.05), 0.95)
 
     def engage(self, inp: TickInput) -> None:
         """Take over at the current state: hold this yaw and altitude, start the filters here."""
@@ -211,14 +215,16 @@ class FlightControl:
         self.right.reset(inp.roll_rad, v_right, k_att)
         self.yaw_hold_rad = inp.yaw_rad
         self.z_hold_m = inp.z_m
-        self._vz_integral = 0.0
+        self.altitude.engage(inp.vd_mps)
         self._last_roll_sp, self._last_pitch_sp = inp.roll_rad, inp.pitch_rad
 
     def switched(self, kind: str, inp: TickInput) -> "FlightControl":
         """The same vehicle loop with another control law, taking over bumplessly: the same yaw and
         altitude hold and hover thrust, the filter's estimate carried over, the new law's integral
-        preloaded to continue the command last sent, and the tilt-rate limit from that command."""
+        preloaded to continue the command last sent, and the tilt-rate limit from that command. The
+        vertical loop is not the horizontal law's: it carries on as it was."""
         fc = FlightControl(self.design, kind, self.limits, self.vertical, self.hover_thrust)
+        fc.altitude, fc._sent_attitude = self.altitude, self._sent_attitude
         c, s = math.cos(self.yaw_hold_rad), math.sin(self.yaw_hold_rad)
         v_fwd, v_right = c * inp.vn_mps + s * inp.ve_mps, -s * inp.vn_mps + c * inp.ve_mps
         k_att = self.design.gains.model.k_att
@@ -289,7 +295,7 @@ class FlightControl:
         f, r = self.forward, self.right
         return TickOutput(roll_sp, pitch_sp, self.yaw_hold_rad, thrust, v_fwd, v_right, r_fwd, r_right, u_fwd, u_right,
                           limited, f.estimate, r.estimate, f.v_ref_mps, r.v_ref_mps, f.sigma, r.sigma, self.hover_thrust,
-                          gated, f.u_eq_rad, r.u_eq_rad)
+                          gated, f.u_eq_rad, r.u_eq_rad, dataclasses.replace(self.altitude.state))
 
     def _limit_attitude(self, roll: float, pitch: float) -> tuple[float, float, bool]:
         lim = self.limits
@@ -308,17 +314,17 @@ class FlightControl:
         return roll, pitch, limited
 
     def _thrust(self, inp: TickInput, roll_sp: float, pitch_sp: float) -> float:
-        lim, vg, dt = self.limits, self.vertical, self.dt_s
-        if inp.vertical_valid:
-            vz_sp = min(max(vg.kp_z * (self.z_hold_m - inp.z_m), -lim.max_climb_mps), lim.max_climb_mps)
-            vz_err = vz_sp - inp.vd_mps
-        else:
-            vz_err = 0.0  # no altitude while RTK is out: hold the learnt collective (the integral), tilt-compensated
-        accel_down_sp = vg.kp_vz * vz_err + vg.ki_vz * self._vz_integral
-        # collective for the wanted vertical acceleration, tilted by the setpoint attitude
-        sp_cos = max(0.5, math.cos(roll_sp) * math.cos(pitch_sp))
-        thrust = self.hover_thrust_initial * (1.0 - accel_down_sp / G_MPS2) / sp_cos
-        clipped = min(max(thrust, lim.thrust_min), lim.thrust_max)
-        if clipped == thrust or (thrust > clipped) != (vz_err < 0):  # conditional integration
-            self._vz_integral += vz_err * dt
-        return clipped
+        """The collective for the vertical loop's acceleration, divided by ``cos(roll) cos(pitch)``
+        of the attitude the vehicle will have when that collective acts: the measured attitude moved
+        toward the setpoint that acts on it by then (sent a dead time ago) over the collective's lag
+        (:meth:`_tilt_lead`). Dividing by the setpoint's tilt instead climbs while the vehicle is
+        still tilting up and sinks while it levels: 0.21 m against 0.07 m worst on the SITL's
+        tracking mission."""
+        self._sent_attitude.append((roll_sp, pitch_sp))
+        acting_roll, acting_pitch = self._sent_attitude[0]
+        lead = self._tilt_lead
+        roll = inp.roll_rad + lead * (acting_roll - inp.roll_rad)
+        pitch = inp.pitch_rad + lead * (acting_pitch - inp.pitch_rad)
+        tilt_cos = max(0.5, math.cos(roll) * math.cos(pitch))
+        return self.altitude.thrust(self.z_hold_m, inp.z_m, inp.vd_mps, inp.vertical_valid, inp.velocity_fresh,
+                                    tilt_cos)

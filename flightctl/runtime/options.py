@@ -6,7 +6,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from flightctl.mavlink.codec import COMPANION_COMPONENT_ID
-from flightctl.runtime.flight_control import Limits, VerticalGains
+from flightctl.runtime.flight_control import Limits
+from flightctl.runtime.vertical import VerticalGains
 
 
 @dataclass

@@ -45,6 +45,7 @@ COLUMNS = (
     "tick_lateness_s", "tick_period_s", "overruns", "latency_s", "cpu_s", "velocity_source", "velocity_gated",
     "skipped_periods", "u_eq_fwd_rad", "u_eq_right_rad",
     "autopilot_roll_sp_rad", "autopilot_pitch_sp_rad", "autopilot_thrust", "autopilot_target_age_s",
+    "target_vu_mps", "ref_vu_mps", "sigma_z", "u_z",
 )
 
 
@@ -149,6 +150,8 @@ def tick_row(t_s: float, wall_s: float, deadline_s: float, tm, mode: str, state:
                    ref_fwd_v_mps=out.ref_fwd_v_mps, ref_right_v_mps=out.ref_right_v_mps, sigma_fwd=out.sigma_fwd,
                    sigma_right=out.sigma_right, velocity_gated=int(out.velocity_gated),
                    u_eq_fwd_rad=out.u_eq_fwd_rad, u_eq_right_rad=out.u_eq_right_rad,
+                   target_vu_mps=out.vertical.target_vu_mps, ref_vu_mps=out.vertical.ref_vu_mps,
+                   sigma_z=out.vertical.sigma, u_z=out.vertical.u,
                    **{f"est_fwd_{k}": v for k, v in zip(_EST, out.est_fwd)},
                    **{f"est_right_{k}": v for k, v in zip(_EST, out.est_right)})
     target = tm.autopilot_target

@@ -10,7 +10,8 @@ from typing import Callable
 from flightctl.mavlink import codec
 from flightctl.mavlink.codec import MAV
 from flightctl.mavlink.offboard import CommandRefused, Offboard
-from flightctl.runtime.flight_control import FlightControl, VerticalGains
+from flightctl.runtime.flight_control import FlightControl
+from flightctl.runtime.vertical import VerticalGains
 from flightctl.runtime.streams import UNUSED_STREAMS, StreamRates
 
 # The vertical loop's defaults are soft because RTK velocity arrives ~0.2 s late (VerticalGains).

@@ -37,7 +37,8 @@ TOPICS: dict[str, tuple[str, ...]] = {
                           "u_eq_right_rad"),
     f"{PREFIX}/estimate": ("t_s", "est_fwd_theta_rad", "est_fwd_a_mps2", "est_fwd_v_mps", "est_fwd_vd_mps",
                            "est_right_theta_rad", "est_right_a_mps2", "est_right_v_mps", "est_right_vd_mps"),
-    f"{PREFIX}/altitude": ("t_s", "z_m", "x_m", "y_m", "thrust_norm", "hover_thrust"),
+    f"{PREFIX}/altitude": ("t_s", "z_m", "x_m", "y_m", "thrust_norm", "hover_thrust", "target_vu_mps", "ref_vu_mps",
+                           "sigma_z", "u_z"),
     f"{PREFIX}/state": ("t_s", "state", "mode", "airborne", "sent", "vehicle_time_s", "wall_s"),
     f"{PREFIX}/loop": ("t_s", "tick_lateness_s", "tick_period_s", "overruns", "skipped_periods", "latency_s",
                        "cpu_s"),
@@ -49,6 +50,10 @@ _DESCRIPTIONS = {
     "tick": "the row's index in the flight record (0-based): joins the topics into rows",
     "u_eq_fwd_rad": "equivalent control of the sliding-mode law, forward axis (rad); null for PID",
     "u_eq_right_rad": "equivalent control of the sliding-mode law, right axis (rad); null for PID",
+    "ref_vu_mps": "the vertical RM-ISMC's reference climb rate (m/s, up); null for the altitude PI",
+    "sigma_z": "the vertical RM-ISMC's sliding variable; null for the altitude PI",
+    "u_z": "the collective sent relative to the hover thrust (thrust / hover - 1)",
+    "target_vu_mps": "the altitude hold's climb-rate target (m/s, up)",
     "autopilot_target_age_s": "age of the autopilot's ATTITUDE_TARGET on this tick (s, the vehicle's clock)",
 }
 

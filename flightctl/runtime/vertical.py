@@ -1,0 +1,125 @@
+"""The vertical loop of one 50 Hz tick: altitude hold to a collective thrust. Pure, no I/O.
+
+Two laws behind the gains file's ``[vertical] controller``: :class:`AltitudePi` (altitude P, a
+climb-rate PI; the default) and :class:`AltitudeRmIsmc` (altitude P around RM-ISMC on the climb
+rate, :mod:`flightctl.design.vertical`). Both scale the collective by the hover thrust and
+divide it by the setpoint's ``cos(roll) cos(pitch)`` (a tilted vehicle needs more to hold height).
+Up is positive here (``v_up = -vd``); the altitude hold keeps NED ``z_hold_m``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from flightctl.control.fast import RmIsmcAxisTick
+
+G_MPS2 = 9.80665
+
+
+@dataclass(frozen=True)
+class VerticalGains:
+    """Altitude P -> climb-rate PI -> collective thrust, scaled by the hover thrust.
+
+    Softer than PX4's MPC_Z_VEL_P_ACC 4 / I 2 because RTK velocity arrives ~0.2 s late here,
+    while PX4 closes its loop on the EKF's unlagged estimate.
+    """
+
+    kp_z: float = 0.8
+    kp_vz: float = 2.0
+    ki_vz: float = 0.6
+
+
+@dataclass
+class VerticalState:
+    """What the record shows of the vertical law's last tick (NaN where the law has none)."""
+
+    target_vu_mps: float = 0.0  # the altitude P's climb-rate target
+    ref_vu_mps: float = math.nan  # RM-ISMC's reference-model climb rate
+    sigma: float = math.nan  # RM-ISMC's sliding variable
+    u: float = 0.0  # the collective sent, relative to the hover thrust (T / T_hover - 1)
+
+
+def climb_target_mps(kp_z: float, z_hold_m: float, z_m: float, max_climb_mps: float) -> float:
+    """Altitude P: the climb rate (up, m/s) back to ``z_hold_m`` (NED), within ``max_climb_mps``."""
+    return min(max(kp_z * (z_m - z_hold_m), -max_climb_mps), max_climb_mps)
+
+
+class AltitudePi:
+    """Altitude P -> climb-rate PI (conditional integration) -> collective."""
+
+    def __init__(self, gains: VerticalGains, limits, dt_s: float, hover_thrust: float):
+        self.gains, self.limits, self.dt_s = gains, limits, dt_s
+        self.hover_thrust_initial = hover_thrust
+        self._integral = 0.0
+        self.state = VerticalState()
+
+    @property
+    def hover_thrust(self) -> float:
+        """The initial guess corrected by the climb-rate integrator: in steady hover the integral
+        is exactly what the guess missed (a payload raises it until the altitude holds again)."""
+        return self.hover_thrust_initial * (1.0 + self.gains.ki_vz * self._integral / G_MPS2)
+
+    def engage(self, vd_mps: float) -> None:
+        self._integral = 0.0
+
+    def thrust(self, z_hold_m: float, z_m: float, vd_mps: float, valid: bool, fresh: bool, tilt_cos: float) -> float:
+        lim, g, dt = self.limits, self.gains, self.dt_s
+        if valid:
+            self.state.target_vu_mps = climb_target_mps(g.kp_z, z_hold_m, z_m, lim.max_climb_mps)
+            err_up = self.state.target_vu_mps + vd_mps
+        else:
+            err_up = 0.0  # no altitude while RTK is out: hold the learnt collective (the integral)
+        accel_up = g.kp_vz * err_up + g.ki_vz * self._integral
+        thrust = self.hover_thrust_initial * (1.0 + accel_up / G_MPS2) / tilt_cos
+        clipped = min(max(thrust, lim.thrust_min), lim.thrust_max)
+        if clipped == thrust or (thrust > clipped) != (err_up > 0):  # conditional integration
+            self._integral += err_up * dt
+        self.state.u = clipped * tilt_cos / self.hover_thrust_initial - 1.0
+        return clipped
+
+
+class AltitudeRmIsmc:
+    """Altitude P -> RM-ISMC on the climb rate (the vertical design) -> collective.
+
+    The filter is told the collective actually sent (after the thrust limits) and updates on the
+    climb rate alone (the realised collective is not measured). While the altitude is not valid
+    (an RTK outage) the last collective is held, as the PI holds its integral."""
+
+    def __init__(self, design, kp_z: float, limits, hover_thrust: float):
+        self.design, self.kp_z, self.limits = design, kp_z, limits
+        self.hover_thrust_initial = hover_thrust
+        self._axis = RmIsmcAxisTick(design)
+        self.state = VerticalState()
+
+    @property
+    def hover_thrust(self) -> float:
+        """The collective the filter estimates the vehicle flies: the hover thrust in a steady hover."""
+        return self.hover_thrust_initial * (1.0 + self._axis.x_post[0])
+
+    def engage(self, vd_mps: float) -> None:
+        v_up = -vd_mps
+        self._axis.start([0.0, 0.0, v_up, v_up], v_up, 0.0)
+        self.state = VerticalState(ref_vu_mps=v_up, sigma=0.0)
+
+    def thrust(self, z_hold_m: float, z_m: float, vd_mps: float, valid: bool, fresh: bool, tilt_cos: float) -> float:
+        lim, ax, st = self.limits, self._axis, self.state
+        target = climb_target_mps(self.kp_z, z_hold_m, z_m, lim.max_climb_mps) if valid else 0.0
+        # the collective's own measurement is its prediction: a nil innovation (it is not measured)
+        u = ax.tick(ax.x[0], -vd_mps if valid else 0.0, target, v_valid=valid and fresh, predict=False)
+        if not valid:
+            u = st.u
+        thrust = self.hover_thrust_initial * (1.0 + u) / tilt_cos
+        clipped = min(max(thrust, lim.thrust_min), lim.thrust_max)
+        st.u = clipped * tilt_cos / self.hover_thrust_initial - 1.0
+        ax.predict(st.u)
+        st.target_vu_mps, st.ref_vu_mps, st.sigma = target, ax.v_ref_mps, ax.sigma
+        return clipped
+
+
+def make_vertical_loop(vertical_design, kp_z: float | None, pi_gains: VerticalGains, limits, dt_s: float,
+                       hover_thrust: float):
+    """RM-ISMC when there is a vertical design, else the PI."""
+    if vertical_design is not None:
+        return AltitudeRmIsmc(vertical_design, kp_z, limits, hover_thrust)
+    return AltitudePi(pi_gains, limits, dt_s, hover_thrust)
