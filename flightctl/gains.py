@@ -135,30 +135,37 @@ class VerticalParams:
     """The vertical axis (optional ``[vertical]``; without it the altitude PI flies).
 
     ``controller``: ``"pi"`` (altitude P around a climb-rate PI, the runtime's default gains) or
-    ``"rmismc"``: altitude P (``kp_z``, 1/s) around RM-ISMC on the climb rate. For RM-ISMC the
+    ``"rmismc"``: altitude P (``kp_z``, 1/s; ``ki_z`` 1/s^2 an integral, for a climb rate that
+    disagrees with the altitude: PX4's EKF's drifts from its own altitude at speed) around RM-ISMC
+    on the climb rate. For RM-ISMC the
     collective is eq. (5)'s input: ``u = thrust / hover_thrust - 1`` (dimensionless, the vertical
     acceleration it asks is ``g u``), its realised value the first-order lag ``k_thrust``,
     ``t_thrust_s`` (the motors' spin-up and the autopilot's thrust path), ``c_v`` the vertical
     drag (as eq. 5's ``2 C_v / m``), ``t_d_s`` the climb-rate measurement's lag, ``t_delay_s``
-    a dead time; ``u_max`` the authority (a fraction of the hover thrust), ``c``/``delta`` the
+    a dead time; ``u_max`` the authority (a fraction of the hover thrust: 1.0, twice the hover
+    thrust, so that a payload the hover thrust does not know of is still held; 0.4 fell with the
+    +81.5 % payload unlearnt), ``c``/``delta`` the
     switching law, ``r_vz`` the climb rate's noise variance ((m/s)^2) and ``disturbance_q`` the
-    filter's force state; ``tune_step_mps`` the climb-rate step the reference is tuned on. The
+    filter's force state (c 4 and 0.02: a hover thrust 45 % short is caught within 3.6 m, the PI's
+    5.4 m; c 1.5 and 0.002 sank 15 m; tests/unit/test_vertical.py); ``tune_step_mps`` the climb-rate step the reference is tuned on (shaped to
+    0.9 ``u_max``: 1.25 m/s at 1.0 is the speed of 0.5 m/s at 0.4). The
     surface ``s`` and the reference shape are the horizontal ones (design checks stability).
     """
 
     controller: str = "pi"
     kp_z: float = 0.8
+    ki_z: float = 0.0
     k_thrust: float = 1.0
     t_thrust_s: float = 0.08
     c_v: float = 0.25
     t_d_s: float = 0.2
     t_delay_s: float = 0.0
-    u_max: float = 0.4
-    c: float = 1.5
+    u_max: float = 1.0
+    c: float = 4.0
     delta: float = 0.2
     r_vz: float = 0.02
-    disturbance_q: float = 0.002
-    tune_step_mps: float = 0.5
+    disturbance_q: float = 0.02
+    tune_step_mps: float = 1.25
 
 
 VERTICAL_CONTROLLERS = ("pi", "rmismc")
@@ -259,17 +266,18 @@ _SCHEMA: dict[str, tuple[type, list[tuple]]] = {
         [
             ("controller", "str", "choice", "pi"),
             ("kp_z", "float", "pos", 0.8),
+            ("ki_z", "float", "nonneg", 0.0),
             ("k_thrust", "float", "pos", 1.0),
             ("t_thrust_s", "float", "pos", 0.08),
             ("c_v", "float", "nonneg", 0.25),
             ("t_d_s", "float", "pos", 0.2),
             ("t_delay_s", "float", "nonneg", 0.0),
-            ("u_max", "float", "pos", 0.4),
-            ("c", "float", "pos", 1.5),
+            ("u_max", "float", "pos", 1.0),
+            ("c", "float", "pos", 4.0),
             ("delta", "float", "pos", 0.2),
             ("r_vz", "float", "pos", 0.02),
-            ("disturbance_q", "float", "nonneg", 0.002),
-            ("tune_step_mps", "float", "pos", 0.5),
+            ("disturbance_q", "float", "nonneg", 0.02),
+            ("tune_step_mps", "float", "pos", 1.25),
         ],
     ),
 }
@@ -293,6 +301,7 @@ _RANGES: dict[tuple[str, str], tuple[float, float]] = {
     ("envelope", "max_distance_m"): (1.0, 100_000.0),
     ("envelope", "altitude_band_m"): (-1000.0, 10_000.0),
     ("vertical", "kp_z"): (0.05, 10.0),
+    ("vertical", "ki_z"): (0.0, 5.0),
     ("vertical", "k_thrust"): (0.1, 10.0),
     ("vertical", "t_thrust_s"): (0.005, 5.0),
     ("vertical", "t_d_s"): (0.001, 2.0),

@@ -13,6 +13,7 @@ import sys
 from pathlib import Path
 from typing import Any, Optional
 
+import numpy as np
 import typer
 
 from flightctl.commands.common import fail, print_json
@@ -137,7 +138,8 @@ def _write_gains(base: Any, base_path: Path, out: Path, model: dict[str, float],
 
 def identify_command(
     log: Path = typer.Argument(..., help="PX4 ULog (.ulg) or flightctl flight record (flight.csv or flight.mcap)", show_default=False),
-    axis: str = typer.Option("both", "--axis", help="x (pitch -> forward), y (roll -> right) or both"),
+    axis: str = typer.Option("both", "--axis", help="x (pitch -> forward), y (roll -> right), both, or z (the "
+                             "collective -> climb rate: writes [vertical])"),
     t_from_s: Optional[float] = typer.Option(None, "--from", help="start of the data to use (s since the log's first sample)"),
     t_to_s: Optional[float] = typer.Option(None, "--to", help="end of the data to use (s since the log's first sample)"),
     gains: Optional[Path] = typer.Option(None, "--gains", help="base gains file: a path, or a shipped name ("
@@ -173,8 +175,8 @@ def _run(log: Path, axis: str, t_from_s: float | None, t_to_s: float | None, gai
     from flightctl.ident.identify import IdentError, combined_model, identify_axis
     from flightctl.ident.logs import VELOCITY_SOURCES, LogError, read_flight
 
-    if axis not in ("x", "y", "both"):
-        raise _Refused(f"--axis must be x, y or both (got {axis!r})")
+    if axis not in ("x", "y", "both", "z"):
+        raise _Refused(f"--axis must be x, y, both or z (got {axis!r})")
     if velocity not in VELOCITY_SOURCES:
         raise _Refused(f"--velocity-source must be {' or '.join(VELOCITY_SOURCES)} (got {velocity!r})")
     if t_from_s is not None and t_to_s is not None and t_to_s <= t_from_s:
@@ -195,6 +197,9 @@ def _run(log: Path, axis: str, t_from_s: float | None, t_to_s: float | None, gai
         data = read_flight(log, base.loop_rate_hz, velocity)
     except LogError as exc:
         raise _Refused(str(exc)) from None
+    if axis == "z":
+        _run_vertical(log, data, base, base_path, mass, t_from_s, t_to_s, out, plot, as_json)
+        return
     axes = ["x", "y"] if axis == "both" else [axis]
     try:
         results = [identify_axis(data, a, mass, g, t_from_s, t_to_s, not attitude_only) for a in axes]
@@ -231,6 +236,87 @@ def _run(log: Path, axis: str, t_from_s: float | None, t_to_s: float | None, gai
         _write_gains(base, base_path, out, model, mass, results, str(log), notes)
         if not as_json:
             print(f"gains written to {out}", file=sys.stderr)
+
+
+def _run_vertical(log: Path, data: Any, base: Any, base_path: Path, mass: float, t_from_s: float | None,
+                  t_to_s: float | None, out: Path | None, plot: Path | None, as_json: bool) -> None:
+    """``--axis z``: the collective-to-climb-rate model (:mod:`flightctl.ident.vertical`) into ``[vertical]``."""
+    from flightctl.gains import GainsError, VerticalParams, dump_gains, gains_from_dict, gains_to_dict
+    from flightctl.ident.identify import time_mask
+    from flightctl.ident.vertical import VerticalIdentError, collective, fit_vertical
+
+    if data.vd_mps is None or data.thrust_norm is None or data.hover_thrust is None:
+        raise _Refused(f"{log}: no vertical signals (a record's vd_mps, thrust_norm and hover_thrust; a ULog's "
+                       "vehicle_local_position.vz and vehicle_thrust_setpoint)")
+    mask = data.airborne & time_mask(data.t_s, t_from_s, t_to_s)
+    # one hover thrust for the flight (the runtime's and PX4's estimates move while they learn it):
+    # what it misses, k_thrust and u0 take up
+    hover = float(np.nanmedian(data.hover_thrust[mask])) if np.any(np.isfinite(data.hover_thrust[mask])) else math.nan
+    if not 0.0 < hover < 1.0:
+        raise _Refused(f"{log}: no hover thrust in the log's airborne part")
+    u = collective(data.thrust_norm, data.roll_rad, data.pitch_rad, hover)
+    try:
+        fit = fit_vertical(data.t_s, u, -data.vd_mps, mask, base.model.t_d_s, data.dt_s, base.model.gravity_mps2)
+    except VerticalIdentError as exc:
+        raise _Refused(f"{log}: {exc}") from None
+    ci = fit.ci95
+    doc = {"log": str(log), "axis": "z", "mass_kg": mass, "hover_thrust": hover,
+           "vertical": {"k_thrust": fit.k_thrust, "t_thrust_s": fit.t_thrust_s, "drag_per_s": fit.drag_per_s,
+                        "c_v": fit.c_v(mass), "t_delay_s": fit.delay_s, "u0": fit.u0, "t_d_s": fit.t_d_s,
+                        "ci95": ci, "r2": fit.quality.r2, "rmse_mps": fit.quality.rmse, "stretches": fit.stretches,
+                        "samples": fit.quality.n_samples}}
+    if as_json:
+        print_json(doc)
+    else:
+        print(f"axis z ({fit.stretches} airborne stretches, {fit.quality.n_samples} samples): "
+              f"k_thrust {_fmt(fit.k_thrust, ci['k_thrust'])}, t_thrust {_fmt(fit.t_thrust_s, ci['t_thrust_s'])} s, "
+              f"2Cv/m {_fmt(fit.drag_per_s, ci['drag_per_s'])} 1/s, dead time {_fmt(fit.delay_s, ci['delay_s'])} s, "
+              f"hover-thrust miss u0 {_fmt(fit.u0, ci['u0'])}; R2 {fit.quality.r2:.3f} "
+              f"(climb-rate lag t_d {fit.t_d_s:g} s from {base_path.name})")
+    if plot is not None:
+        _plot_vertical(fit, plot, log)
+    if out is not None:
+        vertical = dataclasses.replace(base.vertical or VerticalParams(), controller="rmismc", k_thrust=fit.k_thrust,
+                                       t_thrust_s=fit.t_thrust_s, c_v=fit.c_v(mass), t_d_s=fit.t_d_s,
+                                       t_delay_s=fit.delay_s)
+        new = dataclasses.replace(base, name=out.stem, vertical=vertical,
+                                  description=f"{base.description}; [vertical] identified by flightctl identify --axis z "
+                                              f"from {Path(str(log)).name}")
+        try:
+            gains_from_dict(gains_to_dict(new), str(out))
+        except GainsError as exc:
+            raise _Refused(f"fitted model not usable: {exc}") from None
+        header = [f"[vertical] identified by `flightctl identify --axis z` from {log}; every other section from "
+                  f"{base_path}.", f"{doc['vertical']}"]
+        try:
+            out.parent.mkdir(parents=True, exist_ok=True)
+            dump_gains(new, out, header="\n".join(header))
+        except OSError as exc:
+            raise _Refused(f"{out}: cannot write ({exc.strerror or exc.__class__.__name__})") from None
+        if not as_json:
+            print(f"gains written to {out}", file=sys.stderr)
+
+
+def _plot_vertical(fit: Any, plot: Path, log: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(10, 4))
+    for i, (t, v, sim) in enumerate(fit.windows):
+        ax.plot(t, v, color="tab:blue", lw=0.8, label="measured" if i == 0 else None)
+        ax.plot(t, sim, color="tab:orange", lw=0.8, label="model" if i == 0 else None)
+    ax.set_xlabel("t (s)")
+    ax.set_ylabel("climb rate (m/s)")
+    ax.set_title(f"flightctl identify --axis z: {Path(str(log)).name} (R2 {fit.quality.r2:.3f})")
+    ax.legend()
+    try:
+        fig.savefig(plot)
+    except (OSError, ValueError) as exc:
+        raise _Refused(f"{plot}: cannot write the figure ({exc})".splitlines()[0]) from None
+    finally:
+        plt.close(fig)
 
 
 def register(app: typer.Typer) -> None:

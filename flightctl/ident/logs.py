@@ -46,6 +46,7 @@ MAX_RECORD_SPAN_S = 24 * 3600.0  # a log's or record's time range: longer is a c
 MAX_RECORD_VALUE = 1e6  # |cell| above this (rad, m/s) is not a measurement: invalid, like an empty cell
 ARMING_STATE_ARMED = 2  # vehicle_status.arming_state (same value in old and new PX4)
 VELOCITY_SOURCES = ("local", "gps")
+AUTOPILOT_THRUST_MAX_AGE_S = 0.1  # a record's autopilot_thrust older than this is not the tick's collective
 
 _ULOG_TOPICS = [
     "vehicle_attitude",
@@ -56,6 +57,8 @@ _ULOG_TOPICS = [
     "vehicle_status",
     "actuator_armed",
     "vehicle_land_detected",
+    "vehicle_thrust_setpoint",
+    "hover_thrust_estimate",
 ]
 
 
@@ -269,10 +272,14 @@ def read_ulog(path: str | Path, rate_hz: float = CONTROL_RATE_HZ, velocity: str 
     def on_grid(t: np.ndarray, x: np.ndarray) -> np.ndarray:
         return resample_linear(t, x, grid_s, MAX_GAP_S)
 
+    vd, thrust, hover = _vertical_ulog(ulog, t0_us, grid_s)
     return FlightData(
         source=str(path),
         rate_hz=rate_hz,
         t_s=grid_s,
+        vd_mps=vd,
+        thrust_norm=thrust,
+        hover_thrust=hover,
         roll_rad=on_grid(t_a, roll),
         pitch_rad=on_grid(t_a, pitch),
         # unwrap before interpolating so +pi/-pi does not average to 0
@@ -285,6 +292,30 @@ def read_ulog(path: str | Path, rate_hz: float = CONTROL_RATE_HZ, velocity: str 
         velocity_source=vsrc,
         notes=tuple(notes),
     )
+
+
+def _vertical_ulog(ulog: Any, t0_us: int, grid_s: np.ndarray) -> tuple[np.ndarray | None, ...]:
+    """The vertical axis' signals on the grid, None where the log lacks them: ``vehicle_local_position.vz``
+    (where ``v_z_valid``), the collective ``|vehicle_thrust_setpoint.xyz[2]|`` and the hover thrust
+    (``hover_thrust_estimate.hover_thrust``, else the MPC_THR_HOVER parameter)."""
+    lp = _topic(ulog, "vehicle_local_position", ("vz",))
+    ts = _topic(ulog, "vehicle_thrust_setpoint", ("xyz[2]",))
+    if lp is None or ts is None:
+        return None, None, None
+    keep, t = _times_s(lp, t0_us, True)
+    vz = lp["vz"][keep].astype(float)
+    if "v_z_valid" in lp:
+        vz = np.where(lp["v_z_valid"][keep] > 0, vz, np.nan)
+    keep_t, t_t = _times_s(ts, t0_us, False)
+    thrust = -ts["xyz[2]"][keep_t].astype(float)  # FRD: the collective pushes along -z
+    hte = _topic(ulog, "hover_thrust_estimate", ("hover_thrust",))
+    if hte is not None:
+        keep_h, t_h = _times_s(hte, t0_us, False)
+        hover = resample_hold(t_h, hte["hover_thrust"][keep_h].astype(float), grid_s, before=np.nan)
+    else:
+        param = ulog.initial_parameters.get("MPC_THR_HOVER")
+        hover = np.full(grid_s.shape, float(param) if param is not None else np.nan)
+    return (resample_linear(t, vz, grid_s, MAX_GAP_S), resample_linear(t_t, thrust, grid_s, MAX_GAP_S), hover)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -379,6 +410,17 @@ def read_record_csv(path: str | Path, rate_hz: float = CONTROL_RATE_HZ) -> Fligh
     yaw = column("yaw_rad")
     finite = np.isfinite(yaw)
     yaw[finite] = np.unwrap(yaw[finite])
+    vertical = {k: on_grid(k) if k in header else None for k in ("vd_mps", "thrust_norm", "hover_thrust")}
+    if vertical["thrust_norm"] is not None and "sent" in header and "mode" in header:
+        # the collective the vehicle flew: flightctl's, sent in OFFBOARD (before, it only streams),
+        # else the autopilot's own (its ATTITUDE_TARGET, when current: the take-off's climb, the landing)
+        j = header.index("mode")
+        flown = np.array([j < len(r) and r[j].strip() == "OFFBOARD" for r in body]) & (column("sent") > 0)
+        thrust = np.where(flown, column("thrust_norm"), np.nan)
+        if "autopilot_thrust" in header and "autopilot_target_age_s" in header:
+            current = ~flown & (column("autopilot_target_age_s") <= AUTOPILOT_THRUST_MAX_AGE_S)
+            thrust = np.where(current, column("autopilot_thrust"), thrust)
+        vertical["thrust_norm"] = resample_linear(t, thrust, grid_s, gap_s)
     return FlightData(
         source=str(path),
         rate_hz=rate_hz,
@@ -392,4 +434,5 @@ def read_record_csv(path: str | Path, rate_hz: float = CONTROL_RATE_HZ) -> Fligh
         ve_mps=on_grid("ve_mps"),
         airborne=airborne,
         velocity_source="flight record (vn_mps, ve_mps)",
+        **vertical,
     )

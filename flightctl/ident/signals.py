@@ -189,6 +189,11 @@ class FlightData:
     airborne: np.ndarray
     velocity_source: str
     notes: tuple[str, ...] = ()
+    # the vertical axis (``identify --axis z``), None when the log lacks them: climb rate NED down
+    # (m/s), the collective sent (0..1) and the hover thrust it is relative to
+    vd_mps: np.ndarray | None = None
+    thrust_norm: np.ndarray | None = None
+    hover_thrust: np.ndarray | None = None
 
     @property
     def dt_s(self) -> float:

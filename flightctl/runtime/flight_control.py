@@ -172,8 +172,9 @@ class FlightControl:
         self.vertical = vertical
         self.forward = AxisLoop(design, kind)
         self.right = AxisLoop(design, kind)
-        kp_z = design.gains.vertical.kp_z if design.gains.vertical is not None else vertical.kp_z
-        self.altitude = make_vertical_loop(design.vertical, kp_z, vertical, limits, self.dt_s, hover_thrust)
+        gv = design.gains.vertical
+        kp_z, ki_z = (gv.kp_z, gv.ki_z) if gv is not None else (vertical.kp_z, 0.0)
+        self.altitude = make_vertical_loop(design.vertical, kp_z, ki_z, vertical, limits, self.dt_s, hover_thrust)
         self._tilt_lead, lag_ticks = self.tilt_lead(design.gains)
         self._sent_attitude: deque[tuple[float, float]] = deque([(0.0, 0.0)], maxlen=lag_ticks + 1)
         self.yaw_hold_rad = 0.0
@@ -186,9 +187,11 @@ class FlightControl:
     @staticmethod
     def tilt_lead(gains) -> tuple[float, int]:
         """How far the attitude moves toward its setpoint while the collective acts, ``1 - exp(-t_thrust
-        / T_att)`` (the first-order attitude loop of eq. 3 over the collective's lag: ``[vertical]
-        t_thrust_s``, the default's without the section), and the attitude's dead time in ticks."""
-        t_thrust = (gains.vertical or VerticalParams()).t_thrust_s
+        / T_att)`` (the first-order attitude loop of eq. 3 over the collective's lag and dead time:
+        ``[vertical] t_thrust_s + t_delay_s``, the defaults without the section; an identification
+        determines their sum far better than the split), and the attitude's dead time in ticks."""
+        vp = gains.vertical or VerticalParams()
+        t_thrust = vp.t_thrust_s + vp.t_delay_s
         m = gains.model
         return 1.0 - math.exp(-t_thrust / m.t_att_s), int(round(m.t_delay_s * gains.loop_rate_hz))
 

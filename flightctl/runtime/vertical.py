@@ -40,16 +40,35 @@ class VerticalState:
     u: float = 0.0  # the collective sent, relative to the hover thrust (T / T_hover - 1)
 
 
-def climb_target_mps(kp_z: float, z_hold_m: float, z_m: float, max_climb_mps: float) -> float:
-    """Altitude P: the climb rate (up, m/s) back to ``z_hold_m`` (NED), within ``max_climb_mps``."""
-    return min(max(kp_z * (z_m - z_hold_m), -max_climb_mps), max_climb_mps)
+class AltitudeHold:
+    """Altitude P (and I): the climb rate (up, m/s) back to ``z_hold_m`` (NED), within ``max_climb_mps``.
+
+    The integral (``ki_z``, 1/s^2; 0: a P alone) is for a climb rate that disagrees with the altitude:
+    PX4's EKF reports a vertical velocity whose integral drifts from its own altitude (3.5 m over the
+    72 s compare profile on SIH, up to 0.3 m/s at 5 m/s), and a P alone leaves bias / kp_z of altitude
+    error. Its share of the target is bounded to half the climb limit (anti-windup)."""
+
+    def __init__(self, kp_z: float, ki_z: float, max_climb_mps: float, dt_s: float):
+        self.kp_z, self.ki_z, self.max_climb_mps, self.dt_s = kp_z, ki_z, max_climb_mps, dt_s
+        self.integral_mps = 0.0
+
+    def reset(self) -> None:
+        self.integral_mps = 0.0
+
+    def target(self, z_hold_m: float, z_m: float) -> float:
+        err_up = z_m - z_hold_m
+        if self.ki_z > 0.0:
+            bound = 0.5 * self.max_climb_mps
+            self.integral_mps = min(max(self.integral_mps + self.ki_z * err_up * self.dt_s, -bound), bound)
+        v = self.kp_z * err_up + self.integral_mps
+        return min(max(v, -self.max_climb_mps), self.max_climb_mps)
 
 
 class AltitudePi:
     """Altitude P -> climb-rate PI (conditional integration) -> collective."""
 
-    def __init__(self, gains: VerticalGains, limits, dt_s: float, hover_thrust: float):
-        self.gains, self.limits, self.dt_s = gains, limits, dt_s
+    def __init__(self, gains: VerticalGains, limits, dt_s: float, hover_thrust: float, hold: AltitudeHold):
+        self.gains, self.limits, self.dt_s, self.hold = gains, limits, dt_s, hold
         self.hover_thrust_initial = hover_thrust
         self._integral = 0.0
         self.state = VerticalState()
@@ -62,11 +81,12 @@ class AltitudePi:
 
     def engage(self, vd_mps: float) -> None:
         self._integral = 0.0
+        self.hold.reset()
 
     def thrust(self, z_hold_m: float, z_m: float, vd_mps: float, valid: bool, fresh: bool, tilt_cos: float) -> float:
         lim, g, dt = self.limits, self.gains, self.dt_s
         if valid:
-            self.state.target_vu_mps = climb_target_mps(g.kp_z, z_hold_m, z_m, lim.max_climb_mps)
+            self.state.target_vu_mps = self.hold.target(z_hold_m, z_m)
             err_up = self.state.target_vu_mps + vd_mps
         else:
             err_up = 0.0  # no altitude while RTK is out: hold the learnt collective (the integral)
@@ -86,8 +106,8 @@ class AltitudeRmIsmc:
     climb rate alone (the realised collective is not measured). While the altitude is not valid
     (an RTK outage) the last collective is held, as the PI holds its integral."""
 
-    def __init__(self, design, kp_z: float, limits, hover_thrust: float):
-        self.design, self.kp_z, self.limits = design, kp_z, limits
+    def __init__(self, design, limits, hover_thrust: float, hold: AltitudeHold):
+        self.design, self.limits, self.hold = design, limits, hold
         self.hover_thrust_initial = hover_thrust
         self._axis = RmIsmcAxisTick(design)
         self.state = VerticalState()
@@ -100,11 +120,12 @@ class AltitudeRmIsmc:
     def engage(self, vd_mps: float) -> None:
         v_up = -vd_mps
         self._axis.start([0.0, 0.0, v_up, v_up], v_up, 0.0)
+        self.hold.reset()
         self.state = VerticalState(ref_vu_mps=v_up, sigma=0.0)
 
     def thrust(self, z_hold_m: float, z_m: float, vd_mps: float, valid: bool, fresh: bool, tilt_cos: float) -> float:
         lim, ax, st = self.limits, self._axis, self.state
-        target = climb_target_mps(self.kp_z, z_hold_m, z_m, lim.max_climb_mps) if valid else 0.0
+        target = self.hold.target(z_hold_m, z_m) if valid else 0.0
         # the collective's own measurement is its prediction: a nil innovation (it is not measured)
         u = ax.tick(ax.x[0], -vd_mps if valid else 0.0, target, v_valid=valid and fresh, predict=False)
         if not valid:
@@ -117,9 +138,10 @@ class AltitudeRmIsmc:
         return clipped
 
 
-def make_vertical_loop(vertical_design, kp_z: float | None, pi_gains: VerticalGains, limits, dt_s: float,
+def make_vertical_loop(vertical_design, kp_z: float, ki_z: float, pi_gains: VerticalGains, limits, dt_s: float,
                        hover_thrust: float):
-    """RM-ISMC when there is a vertical design, else the PI."""
+    """RM-ISMC when there is a vertical design, else the PI; either with the altitude hold ``kp_z, ki_z``."""
+    hold = AltitudeHold(kp_z, ki_z, limits.max_climb_mps, dt_s)
     if vertical_design is not None:
-        return AltitudeRmIsmc(vertical_design, kp_z, limits, hover_thrust)
-    return AltitudePi(pi_gains, limits, dt_s, hover_thrust)
+        return AltitudeRmIsmc(vertical_design, limits, hover_thrust, hold)
+    return AltitudePi(pi_gains, limits, dt_s, hover_thrust, hold)
