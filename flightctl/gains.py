@@ -137,7 +137,9 @@ class VerticalParams:
     ``controller``: ``"pi"`` (altitude P around a climb-rate PI, the runtime's default gains) or
     ``"rmismc"``: altitude P (``kp_z``, 1/s; ``ki_z`` 1/s^2 an integral, for a climb rate that
     disagrees with the altitude: PX4's EKF's drifts from its own altitude at speed) around RM-ISMC
-    on the climb rate. For RM-ISMC the
+    on the climb rate; either closes on the reported climb rate less its drift from the altitude's
+    derivative, learnt over ``climb_blend_s`` (0: as reported; :class:`flightctl.runtime.vertical.ClimbRate`).
+    For RM-ISMC the
     collective is eq. (5)'s input: ``u = thrust / hover_thrust - 1`` (dimensionless, the vertical
     acceleration it asks is ``g u``), its realised value the first-order lag ``k_thrust``,
     ``t_thrust_s`` (the motors' spin-up and the autopilot's thrust path), ``c_v`` the vertical
@@ -155,6 +157,7 @@ class VerticalParams:
     controller: str = "pi"
     kp_z: float = 0.8
     ki_z: float = 0.0
+    climb_blend_s: float = 0.0
     k_thrust: float = 1.0
     t_thrust_s: float = 0.08
     c_v: float = 0.25
@@ -267,6 +270,7 @@ _SCHEMA: dict[str, tuple[type, list[tuple]]] = {
             ("controller", "str", "choice", "pi"),
             ("kp_z", "float", "pos", 0.8),
             ("ki_z", "float", "nonneg", 0.0),
+            ("climb_blend_s", "float", "nonneg", 0.0),
             ("k_thrust", "float", "pos", 1.0),
             ("t_thrust_s", "float", "pos", 0.08),
             ("c_v", "float", "nonneg", 0.25),
@@ -302,6 +306,7 @@ _RANGES: dict[tuple[str, str], tuple[float, float]] = {
     ("envelope", "altitude_band_m"): (-1000.0, 10_000.0),
     ("vertical", "kp_z"): (0.05, 10.0),
     ("vertical", "ki_z"): (0.0, 5.0),
+    ("vertical", "climb_blend_s"): (0.0, 60.0),
     ("vertical", "k_thrust"): (0.1, 10.0),
     ("vertical", "t_thrust_s"): (0.005, 5.0),
     ("vertical", "t_d_s"): (0.001, 2.0),

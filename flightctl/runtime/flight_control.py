@@ -172,9 +172,8 @@ class FlightControl:
         self.vertical = vertical
         self.forward = AxisLoop(design, kind)
         self.right = AxisLoop(design, kind)
-        gv = design.gains.vertical
-        kp_z, ki_z = (gv.kp_z, gv.ki_z) if gv is not None else (vertical.kp_z, 0.0)
-        self.altitude = make_vertical_loop(design.vertical, kp_z, ki_z, vertical, limits, self.dt_s, hover_thrust)
+        self.altitude = make_vertical_loop(design.vertical, design.gains.vertical, vertical, limits, self.dt_s,
+                                           hover_thrust)
         self._tilt_lead, lag_ticks = self.tilt_lead(design.gains)
         self._sent_attitude: deque[tuple[float, float]] = deque([(0.0, 0.0)], maxlen=lag_ticks + 1)
         self.yaw_hold_rad = 0.0

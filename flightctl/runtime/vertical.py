@@ -64,11 +64,40 @@ class AltitudeHold:
         return min(max(v, -self.max_climb_mps), self.max_climb_mps)
 
 
+class ClimbRate:
+    """The climb rate the loop closes on (up, m/s): the reported one, less its drift from the
+    altitude's own derivative, learnt over ``blend_s`` (0: the reported one as it is).
+
+    A complementary filter: the reported climb rate above ``1 / (2 pi blend_s)``, the altitude's
+    derivative below. PX4's EKF reports a vertical velocity whose integral departs from its own
+    altitude (3.5 m over the 72 s compare profile on SIH, up to 0.3 m/s at 5 m/s; PX4 publishes
+    ``z_deriv`` beside ``vz`` for this); a loop on the climb rate alone holds the wrong altitude.
+    Not reset when a law engages: it describes the sensor, not the law."""
+
+    def __init__(self, blend_s: float, dt_s: float):
+        self.dt_s = dt_s
+        self.alpha = dt_s / blend_s if blend_s > 0.0 else 0.0
+        self.drift_mps = 0.0
+        self._z_prev: float | None = None
+
+    def update(self, z_m: float, vd_mps: float, valid: bool) -> float:
+        v_up = -vd_mps
+        if not valid:
+            self._z_prev = None
+            return v_up + self.drift_mps
+        if self.alpha > 0.0 and self._z_prev is not None:
+            dz_up = (self._z_prev - z_m) / self.dt_s
+            self.drift_mps += self.alpha * (dz_up - v_up - self.drift_mps)
+        self._z_prev = z_m
+        return v_up + self.drift_mps
+
+
 class AltitudePi:
     """Altitude P -> climb-rate PI (conditional integration) -> collective."""
 
-    def __init__(self, gains: VerticalGains, limits, dt_s: float, hover_thrust: float, hold: AltitudeHold):
-        self.gains, self.limits, self.dt_s, self.hold = gains, limits, dt_s, hold
+    def __init__(self, gains: VerticalGains, limits, dt_s: float, hover_thrust: float, hold: AltitudeHold,
+                 climb: ClimbRate):
+        self.gains, self.limits, self.dt_s, self.hold, self.climb = gains, limits, dt_s, hold, climb
         self.hover_thrust_initial = hover_thrust
         self._integral = 0.0
         self.state = VerticalState()
@@ -85,9 +114,10 @@ class AltitudePi:
 
     def thrust(self, z_hold_m: float, z_m: float, vd_mps: float, valid: bool, fresh: bool, tilt_cos: float) -> float:
         lim, g, dt = self.limits, self.gains, self.dt_s
+        v_up = self.climb.update(z_m, vd_mps, valid)
         if valid:
             self.state.target_vu_mps = self.hold.target(z_hold_m, z_m)
-            err_up = self.state.target_vu_mps + vd_mps
+            err_up = self.state.target_vu_mps - v_up
         else:
             err_up = 0.0  # no altitude while RTK is out: hold the learnt collective (the integral)
         accel_up = g.kp_vz * err_up + g.ki_vz * self._integral
@@ -106,8 +136,8 @@ class AltitudeRmIsmc:
     climb rate alone (the realised collective is not measured). While the altitude is not valid
     (an RTK outage) the last collective is held, as the PI holds its integral."""
 
-    def __init__(self, design, limits, hover_thrust: float, hold: AltitudeHold):
-        self.design, self.limits, self.hold = design, limits, hold
+    def __init__(self, design, limits, hover_thrust: float, hold: AltitudeHold, climb: ClimbRate):
+        self.design, self.limits, self.hold, self.climb = design, limits, hold, climb
         self.hover_thrust_initial = hover_thrust
         self._axis = RmIsmcAxisTick(design)
         self.state = VerticalState()
@@ -118,16 +148,17 @@ class AltitudeRmIsmc:
         return self.hover_thrust_initial * (1.0 + self._axis.x_post[0])
 
     def engage(self, vd_mps: float) -> None:
-        v_up = -vd_mps
+        v_up = -vd_mps + self.climb.drift_mps
         self._axis.start([0.0, 0.0, v_up, v_up], v_up, 0.0)
         self.hold.reset()
         self.state = VerticalState(ref_vu_mps=v_up, sigma=0.0)
 
     def thrust(self, z_hold_m: float, z_m: float, vd_mps: float, valid: bool, fresh: bool, tilt_cos: float) -> float:
         lim, ax, st = self.limits, self._axis, self.state
+        v_up = self.climb.update(z_m, vd_mps, valid)
         target = self.hold.target(z_hold_m, z_m) if valid else 0.0
         # the collective's own measurement is its prediction: a nil innovation (it is not measured)
-        u = ax.tick(ax.x[0], -vd_mps if valid else 0.0, target, v_valid=valid and fresh, predict=False)
+        u = ax.tick(ax.x[0], v_up if valid else 0.0, target, v_valid=valid and fresh, predict=False)
         if not valid:
             u = st.u
         thrust = self.hover_thrust_initial * (1.0 + u) / tilt_cos
@@ -138,10 +169,13 @@ class AltitudeRmIsmc:
         return clipped
 
 
-def make_vertical_loop(vertical_design, kp_z: float, ki_z: float, pi_gains: VerticalGains, limits, dt_s: float,
-                       hover_thrust: float):
-    """RM-ISMC when there is a vertical design, else the PI; either with the altitude hold ``kp_z, ki_z``."""
-    hold = AltitudeHold(kp_z, ki_z, limits.max_climb_mps, dt_s)
+def make_vertical_loop(vertical_design, params, pi_gains: VerticalGains, limits, dt_s: float, hover_thrust: float):
+    """RM-ISMC when there is a vertical design, else the PI; either with the altitude hold ``kp_z, ki_z``
+    and the climb rate blended over ``climb_blend_s`` (``params``: the gains file's ``[vertical]``;
+    None: the PI's ``kp_z`` alone, the climb rate as reported)."""
+    kp_z, ki_z, blend_s = ((params.kp_z, params.ki_z, params.climb_blend_s) if params is not None
+                           else (pi_gains.kp_z, 0.0, 0.0))
+    hold, climb = AltitudeHold(kp_z, ki_z, limits.max_climb_mps, dt_s), ClimbRate(blend_s, dt_s)
     if vertical_design is not None:
-        return AltitudeRmIsmc(vertical_design, limits, hover_thrust, hold)
-    return AltitudePi(pi_gains, limits, dt_s, hover_thrust, hold)
+        return AltitudeRmIsmc(vertical_design, limits, hover_thrust, hold, climb)
+    return AltitudePi(pi_gains, limits, dt_s, hover_thrust, hold, climb)

@@ -111,15 +111,21 @@ def test_either_loop_holds_height_with_a_payload_it_was_not_told_of(sitl_gains):
     assert 0.5 < sink["rmismc"] < 0.8 * sink["pi"], sink
 
 
-def test_the_altitude_integral_removes_a_climb_rate_bias(sitl_gains):
+def test_the_altitude_integral_or_the_climb_blend_removes_a_climb_rate_bias(sitl_gains):
     """A climb rate reported 0.2 m/s off (PX4's EKF at speed): the P alone holds bias / kp_z off
-    the altitude, with ki_z the hold returns to it."""
+    the altitude; with ki_z, or with the climb rate blended with the altitude's derivative, the hold
+    returns to it."""
     p_only = with_vertical(sitl_gains, controller="rmismc", kp_z=1.0)
     _, dz = fly_hold(p_only, VerticalPlant(0.30, vd_bias_mps=0.2), 30.0, hover_guess=0.30)
     assert np.mean(dz[-250:]) == pytest.approx(-0.2, abs=0.03)  # 0.2 m above (NED z negative)
     with_i = with_vertical(sitl_gains, controller="rmismc", kp_z=1.0, ki_z=0.5)
     _, dz = fly_hold(with_i, VerticalPlant(0.30, vd_bias_mps=0.2), 30.0, hover_guess=0.30)
     assert abs(np.mean(dz[-250:])) < 0.02
+    for law in ("pi", "rmismc"):  # or the climb rate's drift from the altitude's derivative learnt
+        blended = with_vertical(sitl_gains, controller=law, kp_z=1.0, climb_blend_s=1.0)
+        fc, dz = fly_hold(blended, VerticalPlant(0.30, vd_bias_mps=0.2), 30.0, hover_guess=0.30)
+        assert abs(np.mean(dz[-250:])) < 0.02, law
+        assert fc.altitude.climb.drift_mps == pytest.approx(0.2, abs=0.01), law  # reported 0.2 m/s too low
 
 
 def test_the_collective_is_compensated_for_the_tilt_the_vehicle_will_have(sitl_gains):
