@@ -93,6 +93,16 @@ class RmIsmcAxisTick:
             self.x_m = [0.0, 0.0, float(v_mps)]
         self.hold_output(u_now)
 
+    def carry_from(self, other: "RmIsmcAxisTick") -> None:
+        """Continue ``other``'s flight on this design (the same law with another dead time): the estimate,
+        the reference, the integral and the commands in flight carried over (a longer buffer holds the
+        oldest command further back, a shorter one drops the oldest)."""
+        self.x, self.x_post, self.x_m = list(other.x), list(other.x_post), list(other.x_m)
+        self.e_i, self.sigma, self.u_eq_rad, self.u_unlimited_rad = other.e_i, other.sigma, other.u_eq_rad, other.u_unlimited_rad
+        self.v_ref_mps, self._pending_r, self.limited = other.v_ref_mps, other._pending_r, other.limited
+        ub, n = list(other.ub), self._n + 1
+        self.ub = (ub + [ub[-1]] * n)[:n]
+
     def _predicted(self, x) -> list[float]:
         """[theta, a, v] when the next command acts: the estimate ``x`` pushed over the dead time."""
         if not self._delay:

@@ -48,6 +48,7 @@ __all__ = [
     "dare_doubling",
     "design",
     "design_summary",
+    "with_link_delay",
     "equivalent_control_at_rest",
     "feedforward_law",
     "kalman_gain",
@@ -184,6 +185,21 @@ def _design(gains: Gains) -> Design:
             f"beyond the {gains.ismc.u_max_rad:g} rad limit"
         )
     return Design(gains, model, dm, reference, surface, kalman, lqr, check, tuple(warnings), law, delay, tuning)
+
+
+def with_link_delay(d: Design, extra_s: float) -> Design:
+    """``d`` with ``extra_s`` more dead time in its filter's prediction and its law's predictor (both
+    axes' designs, the vertical one too): the link's delay beyond what the identification saw, as
+    :class:`~flightctl.mavlink.round_trip.RoundTrip` measures it. The reference, the surface and the
+    gains stay as designed (none depends on the dead time), so it costs a predictor, not a design:
+    fit for a flight in progress."""
+    def delayed(x: Design) -> Design:
+        m = x.gains.model
+        gains = dataclasses.replace(x.gains, model=dataclasses.replace(m, t_delay_s=m.t_delay_s + extra_s))
+        return dataclasses.replace(x, gains=gains, delay=delayed_input(x.model, x.dt_s, m.t_delay_s + extra_s))
+
+    out = delayed(d)
+    return dataclasses.replace(out, vertical=delayed(d.vertical)) if d.vertical is not None else out
 
 
 def _poles(p: np.ndarray) -> list[list[float]]:

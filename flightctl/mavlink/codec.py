@@ -115,6 +115,14 @@ class GpsVelocity:
 
 
 @dataclass(frozen=True)
+class TimesyncAnswer:
+    """TIMESYNC with tc1 != 0: the vehicle's clock (ns) and our request's stamp echoed (ns)."""
+
+    tc1_ns: int
+    ts1_ns: int
+
+
+@dataclass(frozen=True)
 class SystemTime:
     """SYSTEM_TIME: the vehicle's clock (our SITL ends each lockstep batch with one)."""
 
@@ -236,6 +244,9 @@ def decode(msg, vehicle_system_id: int | None = None):
         if not (_finite(msg.thrust, *q) and 0.0 < msg.thrust < 1.0 and abs(sum(c * c for c in q) - 1.0) < 0.01):
             return None  # no setpoint (idle on the ground: thrust 0, or a zero quaternion)
         return AutopilotTarget(msg.time_boot_ms / 1000.0, msg.thrust, *euler_from_quaternion(q))
+    if kind == "TIMESYNC":
+        # an answer (tc1, the vehicle's clock) to a request of ours; its own requests (tc1 = 0) are not
+        return TimesyncAnswer(msg.tc1, msg.ts1) if msg.tc1 != 0 else None
     if kind == "EXTENDED_SYS_STATE":
         return LandedState(msg.landed_state)
     if kind == "COMMAND_ACK":
@@ -341,6 +352,11 @@ def timesync_request(time_boot_ms: int):
     none acts on it. In lockstep with the in-repo SITL (sitl/README.md) it is how a tick that
     streams no setpoint (before OFFBOARD, after the hand-back) releases the next step."""
     return MAV.MAVLink_timesync_message(0, int(time_boot_ms) * 1_000_000)
+
+
+def timesync_request_ns(ts1_ns: int):
+    """TIMESYNC request (tc1 = 0) stamped ``ts1`` = ``ts1_ns``: the answer echoes it (the round trip)."""
+    return MAV.MAVLink_timesync_message(0, int(ts1_ns))
 
 
 def command_long(target_system: int, command: int, *params: float, confirmation: int = 0):

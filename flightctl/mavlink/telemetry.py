@@ -76,7 +76,8 @@ class TelemetryReader:
                  on_vehicle: Callable[[int], None] | None = None,
                  on_attitude: Callable[[float, float], None] | None = None,
                  on_batch: Callable[[float, float], None] | None = None,
-                 on_log: Callable[[object, float], None] | None = None):
+                 on_log: Callable[[object, float], None] | None = None,
+                 on_timesync: Callable[[int, float], None] | None = None):
         self.tm = tm
         self.us = us
         self.target_system = target_system
@@ -84,6 +85,7 @@ class TelemetryReader:
         self.on_attitude = on_attitude  # (time_boot_s, arrival_s): a new ATTITUDE sample
         self.on_batch = on_batch  # (time_boot_s, arrival_s): SYSTEM_TIME (a lockstep batch ends)
         self.on_log = on_log  # (LogEntry | LogData, arrival_s): the log protocol's replies
+        self.on_timesync = on_timesync  # (ts1_ns, arrival_s): an answer to a TIMESYNC request (the round trip)
 
     def on_message(self, msg, arrival_s: float) -> None:
         tm = self.tm
@@ -152,6 +154,10 @@ class TelemetryReader:
     def _param(self, value: codec.ParamValue, arrival_s: float) -> None:
         self.tm.params[value.name] = value.value
 
+    def _timesync(self, value: codec.TimesyncAnswer, arrival_s: float) -> None:
+        if self.on_timesync is not None:
+            self.on_timesync(value.ts1_ns, arrival_s)
+
     def _log(self, value, arrival_s: float) -> None:
         if self.on_log is not None:
             self.on_log(value, arrival_s)
@@ -169,4 +175,5 @@ _HANDLERS = {
     codec.ParamValue: TelemetryReader._param,
     codec.LogEntry: TelemetryReader._log,
     codec.LogData: TelemetryReader._log,
+    codec.TimesyncAnswer: TelemetryReader._timesync,
 }

@@ -109,7 +109,7 @@ class FlightApp:
                                    signing_key=opt.signing_key, link_id=GCS_LINK_ID, reply_to="any")
         self.reader = TelemetryReader(self.tm, self._us, opt.target_system, on_vehicle=self._found_vehicle,
                                       on_attitude=getattr(self.pacer, "on_attitude", None),
-                                      on_batch=self._on_batch)
+                                      on_batch=self._on_batch, on_timesync=loop.on_timesync)
         # services beside the flight (MQTT), built last, on the flight's port: ``make(port)`` gives an
         # object with async run() and async close()
         self.companions = [make(self.port()) for make in companions]

@@ -21,7 +21,9 @@ from __future__ import annotations
 import math
 from typing import Callable
 
+from flightctl.design import with_link_delay
 from flightctl.mavlink import codec
+from flightctl.mavlink.round_trip import RoundTrip
 from flightctl.runtime import failsafes
 from flightctl.runtime.flight_control import FlightControl, TickInput, TickOutput
 from flightctl.runtime.pacing import Tick
@@ -32,6 +34,9 @@ from flightctl.runtime.velocity import VelocitySelector
 S = State
 AUTOPILOT_TARGET_MAX_AGE_S = 0.3  # an ATTITUDE_TARGET this fresh is what the autopilot holds now
 HOVER_LEARN_MAX_VD_MPS = 0.3  # the autopilot's collective is its hover thrust only while it holds height
+ROUND_TRIP_PERIOD_S = 1.0  # a TIMESYNC request this often (MAVSDK's rate)
+LINK_DELAY_STEP_S = 0.04  # the predictor is re-made when the link's excess delay moved this much (two ticks)
+LINK_DELAY_MAX_S = 0.5  # beyond this the link is not a delay to predict over but a failing link
 
 
 class ControlLoop:
@@ -52,7 +57,11 @@ class ControlLoop:
         self.wall = wall
         self.pacer_stats = pacer_stats
         self.sent = sent
+        self.say = say
         self.selector = VelocitySelector(opt.velocity_source, opt.rtk_bridge_s, say=say)
+        self.round_trip = RoundTrip()
+        self._round_trip_sent_s = -math.inf
+        self.link_delay_s = 0.0  # the dead time the law's predictor carries beyond its design's
         self.velocity = None
         self.policies: dict[State, Callable[[TickInput], TickOutput | None]] = {
             S.CONNECTING: self._bumpless, S.ARMING: self._bumpless, S.TAKEOFF: self._bumpless,
@@ -66,6 +75,7 @@ class ControlLoop:
         self._law_output: TickOutput | None = None  # the control law's output on the previous tick
         self._held_attitude: tuple[float, float] | None = None
         self._last_tick_wall: float | None = None
+        self._base_design = None  # the design before the link's delay was carried into it
 
     def request_controller(self, name: str) -> None:
         """Switch the control law at the next mission tick (bumpless: FlightControl.switched)."""
@@ -109,19 +119,26 @@ class ControlLoop:
             if out is not None:
                 sent, latency = self._send(state, inp, out, t)
         self.sending = sent
-        if not sent and self.opt.clock == "lockstep":
+        lockstep = self.opt.clock == "lockstep"
+        if not sent and lockstep:
             # the batch still wants its answer: simulated time goes on, the flight record with it
-            self.send(codec.timesync_request(round(self.tm.vehicle_time_s * 1000)))
+            msg = codec.timesync_request(round(self.tm.vehicle_time_s * 1000))
+            self.round_trip.stamp(msg.ts1)
+            self.send(msg)
+        elif self.tm.system_id is not None and self._round_trip_clock() - self._round_trip_sent_s >= ROUND_TRIP_PERIOD_S:
+            self._round_trip_sent_s = self._round_trip_clock()
+            self.send(self.round_trip.request(self._round_trip_sent_s, lockstep))
         self.last_output, self.last_input = out, inp
         now = self.now()
         if inp is not None:  # nothing to record before the first attitude and position
             period = t.wall_s - self._last_tick_wall if self._last_tick_wall is not None else None
             self._last_tick_wall = t.wall_s
-            self.record.write(tick_row(now, t.wall_s, t.deadline_s, self.tm, self.mode(), state.value,
-                                       sent, self.pacer_stats.overruns, inp, out, latency, period,
-                                       self.velocity.source, self.pacer_stats.skipped_periods,
-                                       autopilot_flies=self._autopilot_flies(state)),
-                              t.wall_s)
+            row = tick_row(now, t.wall_s, t.deadline_s, self.tm, self.mode(), state.value, sent,
+                           self.pacer_stats.overruns, inp, out, latency, period, self.velocity.source,
+                           self.pacer_stats.skipped_periods, autopilot_flies=self._autopilot_flies(state))
+            rtt = self.round_trip.rtt_s
+            row.update(link_rtt_s="" if rtt is None else f"{rtt:.3f}", link_delay_s=f"{self.link_delay_s:.3f}")
+            self.record.write(row, t.wall_s)
 
     # -- what each state streams ----------------------------------------------------------------
     def _bumpless(self, inp: TickInput) -> TickOutput | None:
@@ -167,12 +184,39 @@ class ControlLoop:
         self.fc.engage(inp)
         return self.fc.hold_attitude(inp, *self._held_attitude)
 
+    # -- the link's round trip ------------------------------------------------------------------
+    def _round_trip_clock(self) -> float:
+        """The clock TIMESYNC requests are stamped on: the vehicle's in lockstep, the wall's otherwise."""
+        return self.tm.vehicle_time_s if self.opt.clock == "lockstep" else self.wall()
+
+    def on_timesync(self, ts1_ns: int, arrival_s: float) -> None:
+        """An answer to a TIMESYNC request (the telemetry reader's hook)."""
+        self.round_trip.answered(ts1_ns, self._round_trip_clock())
+
+    def _follow_link_delay(self, inp: TickInput) -> None:
+        """The link slower than at its best this flight: the law's predictor (and filter) carry the
+        excess as dead time (:func:`flightctl.design.with_link_delay`), re-made bumplessly when it
+        moves by :data:`LINK_DELAY_STEP_S`; RM-ISMC only (the PID and Method B have no predictor)."""
+        if not self.opt.follow_link_delay or self.fc.kind != "rmismc":
+            return
+        dt = self.fc.dt_s
+        want = round(min(max(self.round_trip.excess_s, 0.0), LINK_DELAY_MAX_S) / dt) * dt
+        if abs(want - self.link_delay_s) < LINK_DELAY_STEP_S - 1e-9:
+            return
+        base = self._base_design or self.fc.design
+        self._base_design = base
+        self.fc = self.fc.with_design(with_link_delay(base, want) if want > 0 else base)
+        self.say(f"link round trip {self.round_trip.rtt_s:.3f} s ({want:.2f} s over its best this flight): "
+                 f"the predictor now covers {base.gains.model.t_delay_s + want:.2f} s of dead time")
+        self.link_delay_s = want
+
     def _mission(self, inp: TickInput) -> TickOutput:
         p = self.tm.position
         inp.target_vn_mps, inp.target_ve_mps = self.targets.target(self.now(), (p.x_m, p.y_m))
         if self._requested_controller is not None:
             self.fc = self.fc.switched(self._requested_controller, inp)
             self._requested_controller = None
+        self._follow_link_delay(inp)
         tilt = self.targets.attitude(self.now())
         if tilt is not None:  # an open-loop attitude segment: no law output for the monitors to judge
             self._law_output = None

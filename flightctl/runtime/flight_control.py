@@ -226,14 +226,34 @@ class FlightControl:
         preloaded to continue the command last sent, and the tilt-rate limit from that command. The
         vertical loop is not the horizontal law's: it carries on as it was."""
         fc = FlightControl(self.design, kind, self.limits, self.vertical, self.hover_thrust)
-        fc.altitude, fc._sent_attitude = self.altitude, self._sent_attitude
+        fc.altitude = self.altitude
+        sent, n = list(self._sent_attitude), fc._sent_attitude.maxlen  # a longer dead time: the oldest held back
+        fc._sent_attitude = deque([sent[0]] * max(0, n - len(sent)) + sent, maxlen=n)
         c, s = math.cos(self.yaw_hold_rad), math.sin(self.yaw_hold_rad)
         v_fwd, v_right = c * inp.vn_mps + s * inp.ve_mps, -s * inp.vn_mps + c * inp.ve_mps
-        k_att = self.design.gains.model.k_att
+        k_att = fc.design.gains.model.k_att
         fc.forward.reset(-inp.pitch_rad, v_fwd, k_att, x0=self.forward.prior(), u_now=-self._last_pitch_sp)
         fc.right.reset(inp.roll_rad, v_right, k_att, x0=self.right.prior(), u_now=self._last_roll_sp)
         fc.yaw_hold_rad, fc.z_hold_m = self.yaw_hold_rad, self.z_hold_m
         fc._last_roll_sp, fc._last_pitch_sp = self._last_roll_sp, self._last_pitch_sp
+        return fc
+
+    def with_design(self, design) -> "FlightControl":
+        """The same law on another design of the same vehicle (the link's delay carried in:
+        :func:`flightctl.design.with_link_delay`), every state carried over: RM-ISMC's estimate,
+        reference, integral and commands in flight (:meth:`RmIsmcAxisTick.carry_from`), the holds, the
+        vertical loop. Only RM-ISMC has a predictor to change; the other laws keep their design."""
+        if self.kind != "rmismc":
+            return self
+        fc = FlightControl(design, self.kind, self.limits, self.vertical, self.hover_thrust)
+        fc.forward._fast.carry_from(self.forward._fast)
+        fc.right._fast.carry_from(self.right._fast)
+        for a, b in ((fc.forward, self.forward), (fc.right, self.right)):
+            a.sigma, a.u_eq_rad, a.v_ref_mps, a.estimate = b.sigma, b.u_eq_rad, b.v_ref_mps, b.estimate
+        fc.altitude, fc.yaw_hold_rad, fc.z_hold_m = self.altitude, self.yaw_hold_rad, self.z_hold_m
+        fc._last_roll_sp, fc._last_pitch_sp, fc.gated_samples = self._last_roll_sp, self._last_pitch_sp, self.gated_samples
+        sent, n = list(self._sent_attitude), fc._sent_attitude.maxlen  # a longer dead time: the oldest held back
+        fc._sent_attitude = deque([sent[0]] * max(0, n - len(sent)) + sent, maxlen=n)
         return fc
 
     def hold_attitude(self, inp: TickInput, roll_rad: float, pitch_rad: float) -> TickOutput:

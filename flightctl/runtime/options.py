@@ -45,6 +45,7 @@ class FlyOptions:
     realtime_priority: int = 0  # >0: ask for SCHED_FIFO at this priority (needs CAP_SYS_NICE); 0: normal
     raw_tlog: bool = True
     velocity_command: bool = False  # fly the mission with PX4's own velocity controller instead
+    follow_link_delay: bool = True  # carry the link's measured round trip (TIMESYNC) into RM-ISMC's predictor
     vertical: VerticalGains | None = None  # None: by the gains file's velocity lag (see UNLAGGED_VERTICAL)
     trim_streams: bool | None = None  # stop streams the runtime never reads (CPU at a speed factor > 1);
     #                                    None: only on a link no one else uses (never with gcs_url)

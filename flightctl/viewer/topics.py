@@ -41,7 +41,7 @@ TOPICS: dict[str, tuple[str, ...]] = {
                            "sigma_z", "u_z"),
     f"{PREFIX}/state": ("t_s", "state", "mode", "airborne", "sent", "vehicle_time_s", "wall_s"),
     f"{PREFIX}/loop": ("t_s", "tick_lateness_s", "tick_period_s", "overruns", "skipped_periods", "latency_s",
-                       "cpu_s"),
+                       "cpu_s", "link_rtt_s", "link_delay_s"),
 }
 VELOCITY_TOPIC = f"{PREFIX}/velocity/forward"
 
@@ -54,6 +54,8 @@ _DESCRIPTIONS = {
     "sigma_z": "the vertical RM-ISMC's sliding variable; null for the altitude PI",
     "u_z": "the collective sent relative to the hover thrust (thrust / hover - 1)",
     "target_vu_mps": "the altitude hold's climb-rate target (m/s, up)",
+    "link_rtt_s": "the offboard link's round trip (s, TIMESYNC, median of the latest 5; the vehicle's clock in lockstep)",
+    "link_delay_s": "the dead time RM-ISMC's predictor carries beyond its design's (s): the link's excess delay",
     "autopilot_target_age_s": "age of the autopilot's ATTITUDE_TARGET on this tick (s, the vehicle's clock)",
 }
 

@@ -1,0 +1,80 @@
+"""The link's round trip (TIMESYNC) and the law's predictor carrying it: the bookkeeping, the design
+with more dead time, its benefit on the linear model, and the bumpless switch to it."""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+
+import numpy as np
+import pytest
+
+from flightctl.design import design, with_link_delay
+from flightctl.gains import load_gains
+from flightctl.mavlink.round_trip import RoundTrip
+from flightctl.runtime.flight_control import FlightControl, TickInput
+from flightctl.simulate import Target, simulate
+
+
+def test_round_trip_is_the_median_of_answers_to_our_own_requests():
+    rt = RoundTrip()
+    assert rt.rtt_s is None and rt.excess_s == 0.0
+    lock = rt.request(12.34, lockstep=True)
+    assert lock.tc1 == 0 and lock.ts1 == 12_340 * 1_000_000  # the lockstep stamp: the batch's ms
+    wall = rt.request(100.0, lockstep=False)
+    assert wall.ts1 == 100 * 1_000_000_000
+    rt.answered(lock.ts1, 12.36)
+    rt.answered(wall.ts1, 100.05)
+    rt.answered(wall.ts1, 100.9)  # a duplicate answer: not ours any more
+    rt.answered(123, 5.0)  # another client's
+    assert rt.answers == 2 and rt.unknown == 2
+    assert rt.best_s == pytest.approx(0.02) and rt.rtt_s == pytest.approx(0.035)
+    for k, rtt in enumerate((0.32, 0.31, 0.33, 0.30, 0.9)):  # the link slows; one very late datagram
+        m = rt.request(200.0 + k, lockstep=False)
+        rt.answered(m.ts1, 200.0 + k + rtt)
+    assert rt.rtt_s == pytest.approx(0.32) and rt.excess_s == pytest.approx(0.30)
+
+
+@pytest.fixture(scope="module")
+def sitl_design():
+    return design(load_gains("sitl_hexa960_feedforward"))
+
+
+def test_with_link_delay_changes_the_predictor_only(sitl_design):
+    d = sitl_design
+    late = with_link_delay(d, 0.3)
+    assert late.delay.ticks == d.delay.ticks + 15 and late.gains.model.t_delay_s == pytest.approx(0.3)
+    assert np.array_equal(late.reference.a_m, d.reference.a_m) and np.array_equal(late.surface.s, d.surface.s)
+    assert np.array_equal(late.kalman_m, d.kalman_m) and late.gains.ismc == d.gains.ismc
+
+
+@pytest.mark.parametrize("extra_s", [0.2, 0.3])
+def test_the_predictor_over_the_link_delay_removes_the_overshoot(sitl_design, extra_s):
+    d = sitl_design
+    plant = dataclasses.replace(d.gains.model, t_delay_s=d.gains.model.t_delay_s + extra_s)
+    figures = {}
+    for name, dd in (("as designed", d), ("link delay carried", with_link_delay(d, extra_s))):
+        r = simulate(dd, "rmismc", Target("step", 2.0, start_s=1.0), 15.0, plant="linear", plant_model=plant,
+                     command_rate_max_rad_s=4.0)
+        t, v = np.asarray(r.t_s), np.asarray(r.v_mps)
+        figures[name] = (float(v.max() - 2.0), float(np.sqrt(np.mean((v[t > 8] - 2.0) ** 2))))
+    # measured: 0.17 / 0.55 m/s of overshoot as designed, none with the delay carried
+    assert figures["as designed"][0] > 0.1
+    assert figures["link delay carried"][0] < 0.02 and figures["link delay carried"][1] < 0.005, figures
+
+
+def test_the_delayed_design_takes_over_every_state(sitl_design):
+    fc = FlightControl(sitl_design, "rmismc", hover_thrust=0.3)
+    inp = TickInput(0.0, -0.05, 0.3, 1.0, 0.2, 0.0, -5.0, True, 2.0, 0.0)
+    fc.engage(inp)
+    for _ in range(50):
+        fc.tick(inp)
+    late = fc.with_design(with_link_delay(sitl_design, 0.3))
+    assert late.design.delay.ticks == 15 and late.altitude is fc.altitude
+    # nothing is reset: the estimate, the reference, the integral and the commands in flight carry over
+    for new, old in ((late.forward._fast, fc.forward._fast), (late.right._fast, fc.right._fast)):
+        assert (new.x, new.x_m, new.e_i) == (old.x, old.x_m, old.e_i)
+        assert new.ub[:len(old.ub)] == old.ub and len(new.ub) == 16 and set(new.ub[len(old.ub):]) == {old.ub[-1]}
+    assert (late.z_hold_m, late.yaw_hold_rad) == (fc.z_hold_m, fc.yaw_hold_rad)
+    same = fc.with_design(sitl_design)  # the same design: exactly the same next command
+    assert same.tick(inp).pitch_sp_rad == pytest.approx(copy.deepcopy(fc).tick(inp).pitch_sp_rad, abs=1e-12)
