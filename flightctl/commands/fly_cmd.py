@@ -47,6 +47,9 @@ def register(app: typer.Typer) -> None:
         velocity_source: str = typer.Option("local", help="local (LOCAL_POSITION_NED) or gps (GPS_RAW_INT)"),
         hover_thrust: Optional[float] = typer.Option(None, help="initial hover thrust (default: MPC_THR_HOVER or 0.5)"),
         px4_velocity: bool = typer.Option(False, "--px4-velocity", help="fly the mission with PX4's own velocity controller"),
+        follow_link_delay: bool = typer.Option(True, "--follow-link-delay/--no-follow-link-delay",
+                                               help="carry the link's round trip (TIMESYNC, 1 Hz) beyond its best "
+                                               "this flight into RM-ISMC's predictor"),
         live: bool = typer.Option(True, help="print progress once a second (stderr)"),
         realtime: int = typer.Option(0, help="SCHED_FIFO priority for the loop (1-99; needs root/CAP_SYS_NICE); 0 = normal"),
         gcs: Optional[str] = typer.Option(None, help="a ground station to share the vehicle link with (any URL form, "
@@ -160,7 +163,8 @@ def register(app: typer.Typer) -> None:
         opts = FlyOptions(url=connect, controller=controller, takeoff_alt_m=takeoff, land_at_end=land, clock=clock,
                           record_dir=record, limits=Limits(max_tilt_rad=max_tilt, max_tilt_rate_rad_s=tilt_rate),
                           velocity_source=velocity_source, hover_thrust=hover_thrust, live=live,
-                          velocity_command=px4_velocity, realtime_priority=realtime, system_id=system_id,
+                          velocity_command=px4_velocity, follow_link_delay=follow_link_delay,
+                          realtime_priority=realtime, system_id=system_id,
                           component_id=component_id, target_system=target_system, baud=baud,
                           flow_control=flow_control, gcs_url=gcs, signing_key=signing_key,
                           connect_timeout_s=connect_timeout, arm_timeout_s=arm_timeout, engage=engage,
