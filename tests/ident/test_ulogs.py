@@ -147,7 +147,9 @@ def test_cli_bad_logs_one_line_error(tmp_path, ident_app, make, needle):
 
 def test_cli_bad_options(tmp_path, ident_app):
     log = str(ulog_path(X500))
-    _one_line_error(CliRunner().invoke(ident_app, ["identify", log, "--axis", "z"]), "--axis must be x, y or both")
+    _one_line_error(CliRunner().invoke(ident_app, ["identify", log, "--axis", "w"]), "--axis must be x, y, both or z")
+    # the vertical axis reads the ULog's climb rate and collective; a position-hold mission hardly moves them
+    _one_line_error(CliRunner().invoke(ident_app, ["identify", log, "--axis", "z"]), "explains too little of the climb rate")
     _one_line_error(CliRunner().invoke(ident_app, ["identify", log, "--from", "50", "--to", "10"]), "must be after --from")
     _one_line_error(CliRunner().invoke(ident_app, ["identify", log, "--from", "500"]), "no data between --from and --to")
     _one_line_error(CliRunner().invoke(ident_app, ["identify", log, "--gains", str(tmp_path / "nope.toml")]), "no such file")

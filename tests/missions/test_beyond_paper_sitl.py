@@ -33,7 +33,7 @@ GAINS = REPO / "gains" / "sitl_hexa960_feedforward.toml"
 PAYLOAD_CHANGE_PCT = 1.0  # the target, on the mean of SEEDS: measured -0.03 and -0.19 %
 ONE_SEED_CHANGE_PCT = 2.5  # one seed: measured -1.30 to +0.53 %
 SEEDS = tuple(range(8))  # RM-ISMC, both masses
-PID_SEEDS = (0, 1, 2, 3)  # the PID beside it, both masses
+PID_SEEDS = (0, 1)  # the PID beside it, both masses (seeds 0-3 measured; two of them keep CI's time)
 
 
 @pytest.mark.sitl
