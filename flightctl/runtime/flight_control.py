@@ -232,8 +232,9 @@ class FlightControl:
         c, s = math.cos(self.yaw_hold_rad), math.sin(self.yaw_hold_rad)
         v_fwd, v_right = c * inp.vn_mps + s * inp.ve_mps, -s * inp.vn_mps + c * inp.ve_mps
         k_att = fc.design.gains.model.k_att
-        fc.forward.reset(-inp.pitch_rad, v_fwd, k_att, x0=self.forward.prior(), u_now=-self._last_pitch_sp)
-        fc.right.reset(inp.roll_rad, v_right, k_att, x0=self.right.prior(), u_now=self._last_roll_sp)
+        tilt_fwd, tilt_right = self.tilt_held_frame(inp)
+        fc.forward.reset(tilt_fwd, v_fwd, k_att, x0=self.forward.prior(), u_now=-self._last_pitch_sp)
+        fc.right.reset(tilt_right, v_right, k_att, x0=self.right.prior(), u_now=self._last_roll_sp)
         fc.yaw_hold_rad, fc.z_hold_m = self.yaw_hold_rad, self.z_hold_m
         fc._last_roll_sp, fc._last_pitch_sp = self._last_roll_sp, self._last_pitch_sp
         return fc
@@ -256,6 +257,19 @@ class FlightControl:
         fc._sent_attitude = deque([sent[0]] * max(0, n - len(sent)) + sent, maxlen=n)
         return fc
 
+    def tilt_held_frame(self, inp: TickInput) -> tuple[float, float]:
+        """The measured tilt ``(theta_fwd, theta_right) = (-pitch, roll)`` in the held heading's frame,
+        the frame of the velocities and of the setpoints. Roll and pitch are measured about the
+        vehicle's actual heading, and the autopilot tilts the thrust where the setpoint's heading
+        says (it aligns the thrust first, the heading after): with the heading off by ``d`` (a weak
+        motor's yaw torque, a gust) the measured angles are the held frame's rotated by ``d``."""
+        d = math.remainder(inp.yaw_rad - self.yaw_hold_rad, math.tau)
+        f, r = -inp.pitch_rad, inp.roll_rad
+        if d == 0.0:
+            return f, r
+        c, s = math.cos(d), math.sin(d)
+        return c * f - s * r, s * f + c * r
+
     def hold_attitude(self, inp: TickInput, roll_rad: float, pitch_rad: float) -> TickOutput:
         """Before we take over: ask for the attitude the vehicle already has, so that whenever
         the autopilot switches to OFFBOARD nothing changes for the vehicle (e.g. it keeps
@@ -273,8 +287,9 @@ class FlightControl:
         c, s = math.cos(self.yaw_hold_rad), math.sin(self.yaw_hold_rad)
         v_fwd, v_right = c * inp.vn_mps + s * inp.ve_mps, -s * inp.vn_mps + c * inp.ve_mps
         k_att = self.design.gains.model.k_att
-        self.forward.reset(-inp.pitch_rad, v_fwd, k_att, u_now=-pitch)
-        self.right.reset(inp.roll_rad, v_right, k_att, u_now=roll)
+        tilt_fwd, tilt_right = self.tilt_held_frame(inp)
+        self.forward.reset(tilt_fwd, v_fwd, k_att, u_now=-pitch)
+        self.right.reset(tilt_right, v_right, k_att, u_now=roll)
         return self._output(roll, pitch, thrust, v_fwd, v_right, 0.0, 0.0, -pitch, roll, limited)
 
     def level_hold(self, inp: TickInput) -> TickOutput:
@@ -303,8 +318,9 @@ class FlightControl:
             # an RTK jump, not a velocity the vehicle can have reached in one period: predict across it
             fresh, gated = False, True
             self.gated_samples += 1
-        u_fwd = self.forward.tick(-inp.pitch_rad, v_fwd, fresh, r_fwd)
-        u_right = self.right.tick(inp.roll_rad, v_right, fresh, r_right)
+        tilt_fwd, tilt_right = self.tilt_held_frame(inp)
+        u_fwd = self.forward.tick(tilt_fwd, v_fwd, fresh, r_fwd)
+        u_right = self.right.tick(tilt_right, v_right, fresh, r_right)
         roll_sp, pitch_sp, limited = self._limit_attitude(u_right, -u_fwd)
         # the filters must see the input the vehicle was actually given
         self.forward.predict(-pitch_sp)

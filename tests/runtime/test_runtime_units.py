@@ -318,3 +318,19 @@ def test_attitude_segments_parse_scale_round_trip_and_fly_open_loop(paper_design
     after = fc.tick(inp)
     assert abs(after.pitch_sp_rad - (-0.1)) <= 4.0 * fc.dt_s + 1e-9  # no jump when the law takes over
 
+
+
+def test_the_measured_tilt_is_taken_into_the_held_heading_frame():
+    """The heading 0.2 rad off the held one (a weak motor's yaw torque): a tilt straight along the held
+    forward axis is measured as part pitch, part roll; the axis loops see it as forward tilt alone."""
+    from flightctl.design import design
+    from flightctl.gains import load_gains
+
+    fc = FlightControl(design(load_gains("sitl_hexa960_feedforward")), "rmismc", hover_thrust=0.3)
+    fc.engage(TickInput(0.0, 0.0, 0.5, 0.0, 0.0, 0.0, -5.0, True, 0.0, 0.0))
+    d = 0.2
+    f_actual, r_actual = math.cos(d) * 0.1, -math.sin(d) * 0.1  # (0.1, 0) of the held frame, seen from yaw 0.7
+    inp = TickInput(r_actual, -f_actual, 0.5 + d, 0.0, 0.0, 0.0, -5.0, True, 0.0, 0.0)
+    assert fc.tilt_held_frame(inp) == pytest.approx((0.1, 0.0), abs=1e-12)
+    level = TickInput(0.02, -0.03, 0.5 + 2 * math.pi, 0.0, 0.0, 0.0, -5.0, True, 0.0, 0.0)  # the same heading, wrapped
+    assert fc.tilt_held_frame(level) == pytest.approx((0.03, 0.02), abs=1e-12)
