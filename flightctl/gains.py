@@ -92,11 +92,18 @@ class KalmanParams:
     """Input noise variance ``q``, measurement noise variances ``r`` on [theta, v_d], and
     ``disturbance_q``: variance of an unmodelled acceleration disturbance on ``a`` per tick
     ((m/s^2)^2; drag mismatch, wind). The paper has none (0): the filter is then designed on
-    the three states input noise excites (docs/design.md, "The Kalman filter's invariant mode")."""
+    the three states input noise excites (docs/design.md, "The Kalman filter's invariant mode").
+
+    ``tilt_bias_tau_s`` (0: off, the paper's): the attitude loop's steady tilt error (what it loses
+    of every command: a weak motor's torque it cannot trim, PX4's own tilt bias) learnt from the
+    filter's attitude innovation over this time, and fed forward (the runtime's RM-ISMC,
+    :class:`flightctl.control.fast.RmIsmcAxisTick`). A matched disturbance the switching term alone
+    holds only up to its authority."""
 
     q: float
     r: tuple[float, float]
     disturbance_q: float
+    tilt_bias_tau_s: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -245,7 +252,8 @@ _SCHEMA: dict[str, tuple[type, list[tuple]]] = {
             ("integrate_innovation", "bool", "any"),
         ],
     ),
-    "kalman": (KalmanParams, [("q", "float", "pos"), ("r", "float2", "pos"), ("disturbance_q", "float", "nonneg")]),
+    "kalman": (KalmanParams, [("q", "float", "pos"), ("r", "float2", "pos"), ("disturbance_q", "float", "nonneg"),
+                              ("tilt_bias_tau_s", "float", "nonneg", 0.0)]),
     "pid": (
         PidParams,
         [
@@ -304,6 +312,7 @@ _RANGES: dict[tuple[str, str], tuple[float, float]] = {
     ("envelope", "max_speed_mps"): (0.1, 50.0),
     ("envelope", "max_distance_m"): (1.0, 100_000.0),
     ("envelope", "altitude_band_m"): (-1000.0, 10_000.0),
+    ("kalman", "tilt_bias_tau_s"): (0.0, 60.0),
     ("vertical", "kp_z"): (0.05, 10.0),
     ("vertical", "ki_z"): (0.0, 5.0),
     ("vertical", "climb_blend_s"): (0.0, 60.0),

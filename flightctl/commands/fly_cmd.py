@@ -48,7 +48,7 @@ def register(app: typer.Typer) -> None:
         hover_thrust: Optional[float] = typer.Option(None, help="initial hover thrust (default: MPC_THR_HOVER or 0.5)"),
         px4_velocity: bool = typer.Option(False, "--px4-velocity", help="fly the mission with PX4's own velocity controller"),
         follow_link_delay: bool = typer.Option(True, "--follow-link-delay/--no-follow-link-delay",
-                                               help="carry the link's round trip (TIMESYNC, 1 Hz) beyond its best "
+                                               help="carry the link's round trip (TIMESYNC, 5 Hz) beyond its best "
                                                "this flight into RM-ISMC's predictor"),
         live: bool = typer.Option(True, help="print progress once a second (stderr)"),
         realtime: int = typer.Option(0, help="SCHED_FIFO priority for the loop (1-99; needs root/CAP_SYS_NICE); 0 = normal"),

@@ -34,7 +34,7 @@ class RmIsmcAxisTick:
     """
 
     __slots__ = ("_k", "_t", "_p", "_design", "_delay", "_ff", "_hedge", "_n", "x", "x_post", "x_m", "e_i", "sigma",
-                 "u_eq_rad", "u_unlimited_rad", "v_ref_mps", "ub", "_pending_r", "limited")
+                 "u_eq_rad", "u_unlimited_rad", "v_ref_mps", "ub", "_pending_r", "limited", "_bias_gain", "u_bias_rad")
 
     def __init__(self, design):
         self._design = design
@@ -64,6 +64,9 @@ class RmIsmcAxisTick:
         self._t = (float(tx[0, 1]), float(tx[0, 2]), *law.ff_x.tolist())
         # predictor over the dead time: rows theta, a, v of pred_x (3x4) and pred_u (3 x (n+1))
         self._p = (tuple(tuple(r) for r in dl.pred_x[:3].tolist()), tuple(tuple(r) for r in dl.pred_u[:3].tolist()))
+        # the attitude loop's tilt bias: learnt from the attitude innovation, fed forward (KalmanParams)
+        tau = design.gains.kalman.tilt_bias_tau_s
+        self._bias_gain = design.dt_s / tau / design.gains.model.k_att if tau > 0.0 else 0.0
         self.reset()
 
     def reset(self) -> None:
@@ -78,6 +81,7 @@ class RmIsmcAxisTick:
         self.ub = [0.0] * (self._n + 1)
         self._pending_r = 0.0
         self.limited = False  # the last command sent was limited (hedging: the reference follows the vehicle)
+        self.u_bias_rad = 0.0  # the command the attitude loop loses (its tilt bias), fed forward
 
     def start(self, x0, v_mps: float, u_now: float) -> None:
         """Take over bumplessly: the estimate ``x0`` (prior), every command in flight ``u_now``, the
@@ -100,6 +104,7 @@ class RmIsmcAxisTick:
         self.x, self.x_post, self.x_m = list(other.x), list(other.x_post), list(other.x_m)
         self.e_i, self.sigma, self.u_eq_rad, self.u_unlimited_rad = other.e_i, other.sigma, other.u_eq_rad, other.u_unlimited_rad
         self.v_ref_mps, self._pending_r, self.limited = other.v_ref_mps, other._pending_r, other.limited
+        self.u_bias_rad = other.u_bias_rad
         ub, n = list(other.ub), self._n + 1
         self.ub = (ub + [ub[-1]] * n)[:n]
 
@@ -136,6 +141,8 @@ class RmIsmcAxisTick:
         x0, x1, x2, x3 = self.x
         # eq. (9): measurement update with the fixed gain
         y0 = theta_meas_rad - x0
+        if self._bias_gain:  # the vehicle tilts more than the model said: it loses less of the command
+            self.u_bias_rad += self._bias_gain * y0
         y1 = v_meas_mps - x3 if v_valid else 0.0
         x0 = x0 + (m00 * y0 + m01 * y1)
         x1 = x1 + (m10 * y0 + m11 * y1)
@@ -177,15 +184,22 @@ class RmIsmcAxisTick:
         self.u_eq_rad = u_eq
         self.u_unlimited_rad = u
         self.v_ref_mps = xm2
+        if self._bias_gain:  # send what the vehicle needs to fly u_lim; the filter is told u_lim
+            u_cmd = u_lim - self.u_bias_rad
+            u_cmd = -u_max if u_cmd < -u_max else (u_max if u_cmd > u_max else u_cmd)
+        else:
+            u_cmd = u_lim
         if predict:
-            self.predict(u_lim)
-        return u_lim
+            self.predict(u_cmd)
+        return u_cmd
 
     def predict(self, u_sent_rad: float) -> None:
         """Eq. (8): ``x = Phi x + Gamma u`` from the posterior, with the command actually sent (with a
         dead time, ``Gamma_0 u[k-n] + Gamma_1 u[k-n-1]`` from the commands in flight); with hedging,
-        the reference advances on ``r - (u - u_sent) / K1``."""
+        the reference advances on ``r - (u - u_sent) / K1``. With a tilt bias learnt, the model's input
+        is what the vehicle flies of the command: ``u_sent + u_bias``."""
         k = self._k
+        u_sent_rad = u_sent_rad + self.u_bias_rad
         if self._hedge:
             xm0, xm1, xm2 = self.x_m
             self.limited = abs(self.u_unlimited_rad - u_sent_rad) > 1e-9

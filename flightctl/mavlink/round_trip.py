@@ -1,4 +1,4 @@
-"""The offboard link's round trip, measured with TIMESYNC (as MAVSDK does, at 1 Hz).
+"""The offboard link's round trip, measured with TIMESYNC (as MAVSDK does; the runtime asks at 5 Hz).
 
 A request (``tc1 = 0``) carries our clock in ``ts1`` (ns); PX4, and the in-repo SITL, answer with
 ``tc1`` = their clock and ``ts1`` echoed, so ``now - ts1`` is the round trip on our clock. The

@@ -34,7 +34,7 @@ from flightctl.runtime.velocity import VelocitySelector
 S = State
 AUTOPILOT_TARGET_MAX_AGE_S = 0.3  # an ATTITUDE_TARGET this fresh is what the autopilot holds now
 HOVER_LEARN_MAX_VD_MPS = 0.3  # the autopilot's collective is its hover thrust only while it holds height
-ROUND_TRIP_PERIOD_S = 1.0  # a TIMESYNC request this often (MAVSDK's rate)
+ROUND_TRIP_PERIOD_S = 0.2  # a TIMESYNC request this often (MAVSDK: 1 Hz; 5 Hz sees a congested link within ~1 s)
 LINK_DELAY_STEP_S = 0.04  # the predictor is re-made when the link's excess delay moved this much (two ticks)
 LINK_DELAY_MAX_S = 0.5  # beyond this the link is not a delay to predict over but a failing link
 
@@ -201,6 +201,8 @@ class ControlLoop:
             return
         dt = self.fc.dt_s
         want = round(min(max(self.round_trip.excess_s, 0.0), LINK_DELAY_MAX_S) / dt) * dt
+        if want < LINK_DELAY_STEP_S - 1e-9:
+            want = 0.0  # a tick of jitter is not a slower link
         if abs(want - self.link_delay_s) < LINK_DELAY_STEP_S - 1e-9:
             return
         base = self._base_design or self.fc.design

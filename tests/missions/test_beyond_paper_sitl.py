@@ -3,13 +3,15 @@ tracking mission with and without the +4.86 kg payload against the PID, and the 
 4 m/s wind with 1 m/s gusts (lockstep, full-length missions).
 
 Bounds, from what was measured (the gains file's header):
-- mean |r - v|: RM-ISMC 0.740-0.748 m/s nominal and 0.738-0.747 with the payload (seeds 0-15, two runs), PID
+- mean |r - v|: RM-ISMC 0.740-0.748 m/s nominal and 0.738-0.747 with the payload (seeds 0-15, two runs;
+  0.769-0.773 / 0.770-0.776, seeds 0-7, with the collective's tilt compensation and the tilt bias learnt), PID
   0.82-0.83 nominal and 0.78-0.79 with the payload (seeds 0-3): "at or below PID's" is the issue's
   target, here with 0.03 m/s to spare;
 - the payload's change of RM-ISMC's mean |r - v|: -1.30 to +0.53 % per seed (16 seeds); the same
   seed does not fly the same to the tick (one flight's chaotic differences move a seed's figure by
   about as much as another seed), so the issue's "under 1 %" is checked on the mean of eight seeds:
-  -0.03 % (seeds 0-7) and -0.19 % (8-15), a spread of about 0.17 % for such a mean; each seed within 2.5 %;
+  -0.03 % (seeds 0-7) and -0.19 % (8-15), a spread of about 0.17 % for such a mean (+0.22 %, seeds 0-7,
+  with the tilt bias learnt); each seed within 2.5 %;
 - hover: 0.11 m from the take-over point at most (the paper's law on sitl_hexa960: 0.14 m; the
   issue's ceiling is the 0.26-0.31 m flown before), bound 0.26 m.
 """
