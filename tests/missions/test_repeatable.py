@@ -15,8 +15,11 @@ from tests.conftest import REPO
 
 pytestmark = pytest.mark.sitl
 
-# the columns measured on the wall clock or the CPU: everything else is the simulation's and ours
-WALL_COLUMNS = {"wall_s", "tick_lateness_s", "tick_period_s", "latency_s", "cpu_s"}
+# the columns measured on the wall clock or the CPU: everything else is the simulation's and ours.
+# link_rtt_s too: the SITL answers a TIMESYNC sent beside a setpoint before or after it steps (which
+# process runs first), so a round trip reads 0 or 20 ms; what the law does with it (link_delay_s)
+# moves only in 40 ms steps and is compared
+WALL_COLUMNS = {"wall_s", "tick_lateness_s", "tick_period_s", "latency_s", "cpu_s", "link_rtt_s"}
 
 
 def _fly(out, seed: int) -> list[dict]:
