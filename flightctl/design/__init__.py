@@ -245,4 +245,5 @@ def design_summary(d: Design) -> dict:
             "mass_kg": d.tuning.mass_kg, "limit_rad": d.tuning.limit_rad, "peak_u_rad": d.tuning.peak_u_rad,
             "t90_s": d.tuning.t90_s, "steady_u_rad": d.tuning.steady_u_rad},
         "warnings": list(d.warnings),
+        "vertical": None if d.vertical is None else design_summary(d.vertical),  # [vertical] controller = "rmismc"
     }
