@@ -173,7 +173,8 @@ class Flight:
             self.hear(**hear)
         n = len(self.sent)
         self.loop.tick(Tick(self.clock(), self.clock(), self.clock()))
-        return self.sent[n:]
+        # the setpoints (and commands) the tick sent; the link's TIMESYNC requests (its round trip) aside
+        return [m for m in self.sent[n:] if m.get_type() != "TIMESYNC"]
 
 
 def test_lost_position_without_gps_levels_then_the_supervisor_hands_back(paper_design, tmp_path):
