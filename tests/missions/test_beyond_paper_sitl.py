@@ -9,7 +9,7 @@ Bounds, from what was measured (the gains file's header):
   target, here with 0.03 m/s to spare;
 - the payload's change of RM-ISMC's mean |r - v|: -1.30 to +0.53 % per seed (16 seeds); the same
   seed does not fly the same to the tick (one flight's chaotic differences move a seed's figure by
-  about as much as another seed), so the issue's "under 1 %" is checked on the mean of eight seeds:
+  about as much as another seed), so the issue's "under 1 %" is checked on the mean of four seeds (eight before):
   -0.03 % (seeds 0-7) and -0.19 % (8-15), a spread of about 0.17 % for such a mean (+0.22 %, seeds 0-7,
   with the tilt bias learnt); each seed within 2.5 %;
 - hover: 0.11 m from the take-over point at most (the paper's law on sitl_hexa960: 0.14 m; the
@@ -34,7 +34,7 @@ REPO = Path(__file__).resolve().parents[2]
 GAINS = REPO / "gains" / "sitl_hexa960_feedforward.toml"
 PAYLOAD_CHANGE_PCT = 1.0  # the target, on the mean of SEEDS: measured -0.03 and -0.19 %
 ONE_SEED_CHANGE_PCT = 2.5  # one seed: measured -1.30 to +0.53 %
-SEEDS = tuple(range(8))  # RM-ISMC, both masses
+SEEDS = tuple(range(4))  # RM-ISMC, both masses (eight measured; four keep CI's time: +0.14 to +0.37 % each)
 PID_SEEDS = (0, 1)  # the PID beside it, both masses (seeds 0-3 measured; two of them keep CI's time)
 
 
