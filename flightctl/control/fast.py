@@ -142,7 +142,9 @@ class RmIsmcAxisTick:
         # eq. (9): measurement update with the fixed gain
         y0 = theta_meas_rad - x0
         if self._bias_gain:  # the vehicle tilts more than the model said: it loses less of the command
-            self.u_bias_rad += self._bias_gain * y0
+            # bounded to half the tilt limit: more is not a loop's bias but a failing vehicle (a stuck attitude)
+            bound = 0.5 * u_max
+            self.u_bias_rad = min(max(self.u_bias_rad + self._bias_gain * y0, -bound), bound)
         y1 = v_meas_mps - x3 if v_valid else 0.0
         x0 = x0 + (m00 * y0 + m01 * y1)
         x1 = x1 + (m10 * y0 + m11 * y1)

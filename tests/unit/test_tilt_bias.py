@@ -59,3 +59,13 @@ def test_the_time_constant_is_checked():
     doc["kalman"]["tilt_bias_tau_s"] = -1.0
     with pytest.raises(GainsError, match=r"\[kalman\] tilt_bias_tau_s must be >= 0"):
         gains_from_dict(doc, "x.toml")
+
+
+def test_the_tilt_bias_is_bounded_to_half_the_tilt_limit():
+    g = load_gains("sitl_hexa960_feedforward")
+    d = design(g)
+    ax = RmIsmcAxisTick(d)
+    ax.start([0.0, 0.0, 0.0, 0.0], 0.0, 0.0)
+    for _ in range(500):  # an attitude always 0.3 rad beyond what the filter predicts (a stuck or failing vehicle)
+        ax.tick(ax.x[0] + 0.3, 0.0, 0.0)
+    assert ax.u_bias_rad == pytest.approx(0.5 * g.ismc.u_max_rad)
