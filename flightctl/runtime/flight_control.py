@@ -227,8 +227,7 @@ class FlightControl:
         vertical loop is not the horizontal law's: it carries on as it was."""
         fc = FlightControl(self.design, kind, self.limits, self.vertical, self.hover_thrust)
         fc.altitude = self.altitude
-        sent, n = list(self._sent_attitude), fc._sent_attitude.maxlen  # a longer dead time: the oldest held back
-        fc._sent_attitude = deque([sent[0]] * max(0, n - len(sent)) + sent, maxlen=n)
+        self._carry_sent_attitude(fc)
         c, s = math.cos(self.yaw_hold_rad), math.sin(self.yaw_hold_rad)
         v_fwd, v_right = c * inp.vn_mps + s * inp.ve_mps, -s * inp.vn_mps + c * inp.ve_mps
         k_att = fc.design.gains.model.k_att
@@ -253,9 +252,13 @@ class FlightControl:
             a.sigma, a.u_eq_rad, a.v_ref_mps, a.estimate = b.sigma, b.u_eq_rad, b.v_ref_mps, b.estimate
         fc.altitude, fc.yaw_hold_rad, fc.z_hold_m = self.altitude, self.yaw_hold_rad, self.z_hold_m
         fc._last_roll_sp, fc._last_pitch_sp, fc.gated_samples = self._last_roll_sp, self._last_pitch_sp, self.gated_samples
-        sent, n = list(self._sent_attitude), fc._sent_attitude.maxlen  # a longer dead time: the oldest held back
-        fc._sent_attitude = deque([sent[0]] * max(0, n - len(sent)) + sent, maxlen=n)
+        self._carry_sent_attitude(fc)
         return fc
+
+    def _carry_sent_attitude(self, fc: "FlightControl") -> None:
+        """``fc`` continues the setpoints sent so far (a longer dead time: the oldest held further back)."""
+        sent, n = list(self._sent_attitude), fc._sent_attitude.maxlen
+        fc._sent_attitude = deque([sent[0]] * max(0, n - len(sent)) + sent, maxlen=n)
 
     def tilt_held_frame(self, inp: TickInput) -> tuple[float, float]:
         """The measured tilt ``(theta_fwd, theta_right) = (-pitch, roll)`` in the held heading's frame,
