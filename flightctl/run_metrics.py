@@ -21,7 +21,8 @@ def load_mission_rows(path: Path) -> dict[str, np.ndarray]:
 
     cols = ("t_s", "vn_mps", "ve_mps", "target_vn_mps", "target_ve_mps", "roll_rad", "pitch_rad", "z_m",
             "x_m", "y_m", "u_fwd_rad", "u_right_rad", "sigma_fwd", "sigma_right", "ref_fwd_v_mps", "ref_right_v_mps",
-            "roll_sp_rad", "pitch_sp_rad", "thrust_norm", "est_fwd_a_mps2", "est_right_a_mps2", "yaw_rad")
+            "roll_sp_rad", "pitch_sp_rad", "thrust_norm", "est_fwd_a_mps2", "est_right_a_mps2", "yaw_rad",
+            "vehicle_time_s")
     out: dict[str, list] = {c: [] for c in cols}
     with open_record(path) as f:
         for row in csv.DictReader(f):
@@ -58,6 +59,12 @@ def step_figures(t, v, target, start_v) -> dict:
             "steady_rms_mps": float(np.sqrt(np.mean(err ** 2))), "duration_s": float(t[-1] - t[0])}
 
 
+def piece_figures(t: np.ndarray, v: np.ndarray, r: np.ndarray) -> list[dict]:
+    """:func:`step_figures` of every constant-target piece of at least 2.5 s (velocity ``v`` and
+    target ``r`` as N x 2 arrays, north and east)."""
+    return [step_figures(t[a:b], v[a:b], r[a:b], v[a]) for a, b in _pieces(r) if t[b - 1] - t[a] >= 2.5]
+
+
 def flight_metrics(path: Path) -> dict:
     d = load_mission_rows(path)
     t = d["t_s"]
@@ -68,11 +75,7 @@ def flight_metrics(path: Path) -> dict:
     e = r - v
     axis = int(np.argmax(np.var(r, axis=0) + np.mean(np.abs(r), axis=0)))
     tilt = np.hypot(d["roll_rad"], d["pitch_rad"])
-    steps = []
-    for a, b in _pieces(r):
-        if t[b - 1] - t[a] < 2.5:
-            continue
-        steps.append(step_figures(t[a:b], v[a:b], r[a:b], v[a]))
+    steps = piece_figures(t, v, r)
     alt = -d["z_m"]
     return {
         "ticks": int(t.size),

@@ -301,3 +301,35 @@ def linearised_closed_loop(design: Design, plant_model: ModelParams | None = Non
         dx[i] = eps
         jac[:, i] = (step(dx) - step(-dx)) / (2.0 * eps)
     return np.linalg.eigvals(jac)
+
+
+def hover_noise_response(design: Design, velocity_error_mps: np.ndarray, plant_model: ModelParams | None = None,
+                         settle_s: float = 5.0) -> dict:
+    """RM-ISMC holding hover (target 0) on the linear plant of one axis while the velocity it is given
+    carries ``velocity_error_mps`` (one sample a tick): what an estimator's error does to the vehicle.
+
+    With PX4 SIH's EKF2 error against its simulated truth (``tests/data/px4_sih_ekf_velocity_error.csv``)
+    this is the hover motion ``compare --px4`` measures: the loop takes the error for motion and tilts to
+    cancel it, so the vehicle moves and its attitude wanders. Returns ``osc_rad`` (the attitude's
+    oscillation amplitude above 0.3 Hz, :func:`~flightctl.px4.compare_metrics.oscillation_amplitude`, as in
+    ``compare --px4``), ``measured_rms_mps`` (RMS of the velocity the loop sees: what a steady RMS on the
+    estimate reports) and ``true_rms_mps`` (RMS of the plant's true velocity); the first ``settle_s``
+    are left out. Deterministic: no random numbers.
+    """
+    from flightctl.control.fast import RmIsmcAxisTick
+    from flightctl.px4.compare_metrics import oscillation_amplitude
+
+    noise = np.asarray(velocity_error_mps, dtype=float)
+    plant = _LinearPlant(plant_model or design.gains.model, design.dt_s)
+    fast = RmIsmcAxisTick(design)
+    theta = np.empty(noise.size)
+    measured = np.empty(noise.size)
+    true_v = np.empty(noise.size)
+    for k, n in enumerate(noise):
+        th, _, v, v_d = plant.state()
+        theta[k], measured[k], true_v[k] = th, v_d + n, v
+        plant.step(fast.tick(th, v_d + n, 0.0))
+    keep = slice(int(round(settle_s / design.dt_s)), None)
+    return {"osc_rad": oscillation_amplitude(theta[keep], design.dt_s),
+            "measured_rms_mps": float(np.sqrt(np.mean(measured[keep] ** 2))),
+            "true_rms_mps": float(np.sqrt(np.mean(true_v[keep] ** 2)))}

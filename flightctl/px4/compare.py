@@ -99,7 +99,9 @@ FIGURES = (("t90_s", "t90 (s)", "time to 90 % of a 5 m/s step"), ("overshoot_mps
            ("sine_rms_mps", "sine RMS (m/s)", "RMS error on the 2 m/s sine"),
            ("peak_tilt_deg", "peak tilt (deg)", "peak tilt"), ("altitude_max_dev_m", "alt. dev (m)", "largest altitude deviation"),
            ("hover_osc_rad", "hover osc. (rad)", "attitude oscillation in hover (amplitude)"),
-           ("hover_osc_band_rad", "hover 1.5-3 Hz (rad)", "hover oscillation at the dead-time frequency"))
+           ("hover_osc_band_rad", "hover 1.5-3 Hz (rad)", "hover oscillation at the dead-time frequency"),
+           ("true_steady_rms_mps", "true steady RMS (m/s)", "steady RMS on SIH's simulated truth, not the estimate"),
+           ("ekf_error_rms_mps", "EKF error (m/s)", "RMS of PX4's velocity estimate minus SIH's truth"))
 
 
 def run_comparison(spec: CompareSpec, console=None, progress=None) -> dict:
@@ -249,7 +251,10 @@ def markdown(results: dict, spec: CompareSpec) -> str:
           "target, so RM-ISMC's reference model (its shaping lag) counts against it on the sine. Hover oscillation: "
           "the amplitude (sqrt 2 x RMS above 0.3 Hz: lean, drift and slow wander removed) of roll or pitch, "
           "whichever is larger, over every hover piece from 2 s after it starts; hover 1.5-3 Hz: the same in the band "
-          "where PX4's attitude dead time makes a design without it oscillate (2-2.3 Hz).", "",
+          "where PX4's attitude dead time makes a design without it oscillate (2-2.3 Hz). True steady RMS: the same "
+          "pieces on the velocity SIH simulates (the ULog's vehicle_local_position_groundtruth), not the estimate the "
+          "controllers fly on; EKF error: the RMS of that estimate minus the truth over the mission (nan: no ground "
+          "truth in the log).", "",
           "## Results", "", _md_table(["mass", "controller", *HEADERS], table_rows(results, spec)), ""]
     if "payload_change" in results:
         md += [f"## Change with payload (SIH_MASS {spec.masses_kg[0]:g} -> {spec.masses_kg[-1]:g} kg)", "",
@@ -309,7 +314,7 @@ def plot_all(results: dict, spec: CompareSpec) -> None:
         fig.tight_layout()
         fig.savefig(spec.out_dir / f"velocity_{mass_key(mass)}.png", dpi=110)
         plt.close(fig)
-    fig, axes = plt.subplots(2, 4, figsize=(15, 6.5))
+    fig, axes = plt.subplots(2, 5, figsize=(18, 6.5))
     width = 0.8 / max(1, len(spec.masses_kg))
     x = np.arange(len(spec.controllers))
     for ax in axes.ravel()[len(FIGURES):]:

@@ -128,12 +128,55 @@ def skipped_periods(record: Path, dt_s: float = 0.02) -> float:
     return float(np.mean(np.diff(t) > 1.5 * dt_s)) if t.size > 2 else math.nan
 
 
+GROUND_TRUTH_TOPIC = "vehicle_local_position_groundtruth"  # what PX4 SIH simulates, beside what EKF2 estimates
+
+
+def ground_truth(record: Path, ulog: Path | None) -> dict:
+    """The flight against PX4 SIH's own truth: the vehicle's simulated velocity (the ULog's
+    :data:`GROUND_TRUTH_TOPIC`, on the record's vehicle clock, which is PX4's boot time) beside the
+    estimate the controllers flew on (``vn_mps``/``ve_mps``, EKF2's LOCAL_POSITION_NED).
+
+    ``true_steps``: the record's constant-target pieces (:func:`~flightctl.run_metrics.piece_figures`)
+    with the true velocity; ``ekf_error_rms_mps``: RMS of |estimate - truth| over the mission (m/s),
+    the estimator's own error, under any steady RMS measured on the estimate. Empty without a ULog
+    that has the topic (a real vehicle has no ground truth).
+    """
+    from flightctl.run_metrics import load_mission_rows, piece_figures
+
+    if ulog is None or not Path(ulog).exists():
+        return {}
+    from pyulog import ULog
+
+    try:
+        (truth,) = [d.data for d in ULog(str(ulog), [GROUND_TRUTH_TOPIC]).data_list if d.multi_id == 0]
+    except (ValueError, OSError, IndexError):  # no such topic (not SIH), or an unreadable file
+        return {}
+    d = load_mission_rows(record)
+    if d["t_s"].size < 10:
+        return {}
+    t_truth = truth["timestamp"] * 1e-6
+    tv = d["vehicle_time_s"]
+    true_v = np.column_stack([np.interp(tv, t_truth, truth["vx"]), np.interp(tv, t_truth, truth["vy"])])
+    v = np.column_stack([d["vn_mps"], d["ve_mps"]])
+    r = np.column_stack([d["target_vn_mps"], d["target_ve_mps"]])
+    inside = (tv >= t_truth[0]) & (tv <= t_truth[-1])
+    return {"true_steps": piece_figures(d["t_s"], true_v, r),
+            "ekf_error_rms_mps": float(np.sqrt(np.mean(np.sum((v - true_v)[inside] ** 2, axis=1))))}
+
+
+def _moves_and_stops(steps: list[dict]) -> tuple[list[int], list[int]]:
+    """Indices of the 5 m/s steps and of the stops back to hover among a flight's pieces."""
+    moves = [i for i, s in enumerate(steps) if np.linalg.norm(s["target_ned_mps"]) > 0.5]
+    stops = [i for i, s in enumerate(steps) if np.linalg.norm(s["target_ned_mps"]) <= 0.5 and s["step_mps"] > 0.5]
+    return moves, stops
+
+
 def summarize(summary: dict, record: Path) -> dict:
-    """The comparison's figures for one flight."""
+    """The comparison's figures for one flight (with PX4 SIH's ground truth where its ULog has it)."""
     m = summary["metrics"]
     steps = m.get("steps", [])
-    moves = [s for s in steps if np.linalg.norm(s["target_ned_mps"]) > 0.5]  # the 5 m/s steps
-    stops = [s for s in steps if np.linalg.norm(s["target_ned_mps"]) <= 0.5 and s["step_mps"] > 0.5]  # back to hover
+    i_moves, i_stops = _moves_and_stops(steps)
+    moves, stops = [steps[i] for i in i_moves], [steps[i] for i in i_stops]
     both = moves + stops
     hover = hover_oscillation(record)
 
@@ -162,4 +205,16 @@ def summarize(summary: dict, record: Path) -> dict:
         "hover_osc_freq_hz": hover["freq_hz"],
         "hover_osc_band_rad": hover["band_amplitude_rad"],
         "steps": steps,
-    }
+    } | _truth_figures(record, summary, steps, i_moves + i_stops)
+
+
+def _truth_figures(record: Path, summary: dict, steps: list[dict], both: list[int]) -> dict:
+    """``true_steady_rms_mps`` (the steady RMS of the same pieces on the true velocity) and
+    ``ekf_error_rms_mps`` (:func:`ground_truth`), NaN where there is no ground truth."""
+    ulogs = summary.get("ulogs") or []
+    truth = ground_truth(record, Path(ulogs[-1]) if ulogs else None)
+    true_steps = truth.get("true_steps", [])
+    if len(true_steps) != len(steps) or not both:
+        return {"true_steady_rms_mps": math.nan, "ekf_error_rms_mps": truth.get("ekf_error_rms_mps", math.nan)}
+    return {"true_steady_rms_mps": float(np.mean([true_steps[i]["steady_rms_mps"] for i in both])),
+            "ekf_error_rms_mps": truth["ekf_error_rms_mps"]}

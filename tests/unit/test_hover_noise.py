@@ -1,0 +1,117 @@
+"""The hover motion on PX4 SIH is the velocity loop following EKF2's velocity error.
+
+``tests/data/px4_sih_ekf_velocity_error.csv`` is that error, recorded: EKF2's velocity minus SIH's
+simulated truth (both in the flight's ULog) while PX4's own loop hovered. Fed to the linear hover
+loop (:func:`flightctl.simulate.hover_noise_response`) it gives the hover oscillation ``compare --px4``
+flew with the file's earlier filter (velocity variance 0.02 (m/s)^2: 0.032 rad on the east axis; flown
+0.035-0.036, three flights). A filter that trusts the velocity less follows less of the error (1.0: flown
+0.012-0.016 rad; 3.0: 0.013), but the velocity it sees wanders more, and the model's drag, which the
+filter then leans on, is wrong by the payload's +81.5 % at one end of the envelope: with 1.0 kg's drag
+the stop after a 5 m/s step at 1.815 kg overshoots by most of a metre per second (flown: 0.79 with 1.0,
+0.87-1.02 with 3.0). The shipped file takes 1.0 with the drag of the envelope's middle (1.5 kg).
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from flightctl.design import design
+from flightctl.gains import load_gains
+from flightctl.simulate import hover_noise_response, simulate
+
+from .test_beyond_paper import _StepAndBack, px4_like_plant
+
+REPO = Path(__file__).resolve().parents[2]
+ERROR_CSV = REPO / "tests" / "data" / "px4_sih_ekf_velocity_error.csv"
+
+
+@pytest.fixture(scope="module")
+def ekf_error():
+    with ERROR_CSV.open(newline="") as f:
+        rows = list(csv.DictReader(line for line in f if not line.startswith("#")))
+    t = np.array([float(r["t_s"]) for r in rows])
+    assert t.size == 1800 and np.allclose(np.diff(t), 0.02)
+    return {"north": np.array([float(r["vn_error_mps"]) for r in rows]),
+            "east": np.array([float(r["ve_error_mps"]) for r in rows])}
+
+
+@pytest.fixture(scope="module")
+def shipped():
+    return load_gains(REPO / "gains" / "px4_sih_hex.toml")
+
+
+def _with_velocity_variance(gains, r_v):
+    return dataclasses.replace(gains, kalman=dataclasses.replace(gains.kalman, r=(gains.kalman.r[0], r_v)))
+
+
+IDENTIFIED_C_V = 0.5096  # px4_sih_hex's drag as identified at 1.0 kg (the file's header)
+
+
+@pytest.fixture(scope="module")
+def before(shipped):
+    """The file before the hover work: the identified drag, velocity variance 0.02."""
+    return _with_velocity_variance(shipped, 0.02).with_model(c_v=IDENTIFIED_C_V)
+
+
+def test_the_recorded_error_is_slow_and_large(ekf_error):
+    """0.1-0.3 m/s RMS, nearly all of it below 0.3 Hz, and still a few hundredths of a m/s in the
+    0.3-1 Hz band the hover figure measures (the loop's crossover is there)."""
+    for axis, e in ekf_error.items():
+        e = e - e.mean()
+        power = np.abs(np.fft.rfft(e)) ** 2
+        f = np.fft.rfftfreq(e.size, 0.02)
+        band_rms = e.std() * np.sqrt(power[(f > 0.3) & (f < 1.0)].sum() / power[1:].sum())
+        assert 0.1 < e.std() < 0.35 and 0.01 < band_rms < 0.08, (axis, e.std(), band_rms)
+
+
+def test_the_earlier_design_on_the_recorded_error_flies_the_measured_hover_motion(ekf_error, before, shipped):
+    east = hover_noise_response(design(before), ekf_error["east"])
+    north = hover_noise_response(design(before), ekf_error["north"])
+    print(f"earlier px4_sih_hex on EKF2's error: east {east}, north {north}")
+    # compare --px4's hover oscillation with that file: 0.031-0.036 rad (east: the larger axis)
+    assert 0.025 < east["osc_rad"] < 0.045, east
+    assert north["osc_rad"] < east["osc_rad"], (north, east)
+    # the vehicle follows the error: its true velocity wanders more than the estimate it holds still
+    assert east["true_rms_mps"] > 3 * east["measured_rms_mps"], east
+    # the shipped file, on the vehicle's own drag (the plant: 1.0 kg): less than half the motion
+    # (flown 0.012-0.016 rad), at a third more wander seen
+    new = hover_noise_response(design(shipped), ekf_error["east"], plant_model=before.model)
+    print(f"shipped: {new}")
+    assert new["osc_rad"] < 0.5 * east["osc_rad"] and new["measured_rms_mps"] < 1.4 * east["measured_rms_mps"], new
+
+
+def test_less_trust_in_the_velocity_less_hover_motion_more_wander_seen(ekf_error, before):
+    """One knob, one front: the motion falls monotonically and the wander the loop sees rises."""
+    runs = [hover_noise_response(design(_with_velocity_variance(before, r_v)), ekf_error["east"])
+            for r_v in (0.02, 0.1, 0.3, 1.0, 3.0)]
+    osc = [r["osc_rad"] for r in runs]
+    seen = [r["measured_rms_mps"] for r in runs]
+    print("osc", np.round(osc, 4), "seen", np.round(seen, 4))
+    assert all(a > b for a, b in zip(osc, osc[1:])), osc
+    assert all(a < b for a, b in zip(seen, seen[1:])), seen
+    assert osc[-1] < 0.4 * osc[0] and seen[-1] < 1.6 * seen[0]
+
+
+def test_leaning_on_the_model_needs_the_drag_of_the_envelope_s_middle(before, shipped):
+    """The PX4-like plant (tests/unit/test_beyond_paper.py, SIH's 1 N/(m/s) on the vehicle's mass), a
+    5 m/s step and back at 1.0 and 1.815 kg: the earlier file stops cleanly at both masses; its drag with
+    the shipped variance overshoots the heavier vehicle's stop by most of a metre per second (it has
+    0.55x the drag per kg the model has); the shipped file, with the middle's drag, stays within 0.2 m/s
+    at both ends (flown: 0.21-0.31 m/s)."""
+    def overshoot(gains, mass):
+        r = simulate(design(gains), "rmismc", _StepAndBack(), 16.0, **px4_like_plant(before, mass))
+        on, off = (r.t_s >= 1) & (r.t_s < 9), r.t_s >= 9
+        return float(max(r.v_mps[on].max() - 5.0, -r.v_mps[off].min(), 0.0))
+
+    one_end = _with_velocity_variance(before, shipped.kalman.r[1])
+    figures = {name: [overshoot(g, m) for m in (1.0, 1.815)]
+               for name, g in (("before", before), ("one end", one_end), ("shipped", shipped))}
+    print({k: [round(v, 3) for v in vs] for k, vs in figures.items()})
+    assert max(figures["before"]) < 0.15
+    assert figures["one end"][1] > 0.5
+    assert max(figures["shipped"]) < 0.2
