@@ -51,6 +51,10 @@ class SteadyStateKalman:
         self._kf.x = np.zeros((4, 1)) if x0 is None else np.asarray(x0, float).reshape(4, 1).copy()
         self.ub = np.full(self._n + 1, float(u0))
 
+    def set_estimate(self, x: np.ndarray) -> None:
+        """Replace the estimate, keeping the commands in flight (a partial update done outside)."""
+        self._kf.x = np.asarray(x, float).reshape(4, 1).copy()
+
     def update(self, z: np.ndarray) -> np.ndarray:
         """Measurement update ``x += M (z - H x)``; returns the posterior."""
         self._kf.update_steadystate(np.asarray(z, dtype=float).reshape(2, 1))

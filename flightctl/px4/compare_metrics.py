@@ -160,6 +160,7 @@ def ground_truth(record: Path, ulog: Path | None) -> dict:
     v = np.column_stack([d["vn_mps"], d["ve_mps"]])
     r = np.column_stack([d["target_vn_mps"], d["target_ve_mps"]])
     inside = (tv >= t_truth[0]) & (tv <= t_truth[-1])
+    true_v[~inside] = math.nan  # a log that ended first (PX4 stopped before its last chunk) is not held flat
     return {"true_steps": piece_figures(d["t_s"], true_v, r),
             "ekf_error_rms_mps": float(np.sqrt(np.mean(np.sum((v - true_v)[inside] ** 2, axis=1))))}
 

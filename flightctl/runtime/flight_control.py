@@ -85,7 +85,7 @@ class AxisLoop:
             x = self._kf.update(np.array([theta_rad, v_meas_mps]))
         else:  # attitude only: innovation on theta with the theta column of M
             x = self._kf.x + self._h_theta * (theta_rad - self._kf.x[0])
-            self._kf.reset(x)
+            self._kf.set_estimate(x)  # (reset would also clear the commands in flight)
         cmd = self._ctl.step(x, target_mps, v_meas_mps if v_valid else None)
         self.sigma, self.v_ref_mps, self.estimate, self.u_eq_rad = cmd.sigma, cmd.v_ref_mps, tuple(x), cmd.u_eq_rad
         return cmd.u_rad
