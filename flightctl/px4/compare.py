@@ -100,8 +100,8 @@ FIGURES = (("t90_s", "t90 (s)", "time to 90 % of a 5 m/s step"), ("overshoot_mps
            ("peak_tilt_deg", "peak tilt (deg)", "peak tilt"), ("altitude_max_dev_m", "alt. dev (m)", "largest altitude deviation"),
            ("hover_osc_rad", "hover osc. (rad)", "attitude oscillation in hover (amplitude)"),
            ("hover_osc_band_rad", "hover 1.5-3 Hz (rad)", "hover oscillation at the dead-time frequency"),
-           ("true_steady_rms_mps", "true steady RMS (m/s)", "steady RMS on SIH's simulated truth, not the estimate"),
-           ("ekf_error_rms_mps", "EKF error (m/s)", "RMS of PX4's velocity estimate minus SIH's truth"))
+           ("true_steady_rms_mps", "true steady RMS (m/s)", "steady RMS on SIH's truth"),
+           ("ekf_error_rms_mps", "EKF error (m/s)", "PX4's velocity estimate - SIH's truth"))
 
 
 def run_comparison(spec: CompareSpec, console=None, progress=None) -> dict:
