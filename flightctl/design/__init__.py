@@ -23,7 +23,8 @@ from flightctl.design.kalman import KalmanDesign, dare_doubling, kalman_gain, so
 from flightctl.design.lqr import PAPER_LQR_F, LqrIsmcDesign, lqr_ismc_gain
 from flightctl.design.reference import (REFERENCE_OUTPUT, ReferenceModel, build_reference_model, reference_gains,
                                         reference_model_matrix)
-from flightctl.design.surface import (SlidingSurface, TrackingLaw, build_surface, feedforward_law, law_output,
+from flightctl.design.surface import (SlidingSurface, TrackingLaw, boundary_layer_for_delay, build_surface,
+                                      feedforward_law, law_output,
                                       paper_law, sliding_poles, sliding_system)
 from flightctl.design.tuning import ReferenceTuning, reference_demand, scaled_k_m, tune_reference
 from flightctl.design.vertical import flies_vertical_rmismc, vertical_axis_gains
@@ -190,13 +191,18 @@ def _design(gains: Gains) -> Design:
 def with_link_delay(d: Design, extra_s: float) -> Design:
     """``d`` with ``extra_s`` more dead time in its filter's prediction and its law's predictor (both
     axes' designs, the vertical one too): the link's delay beyond what the identification saw, as
-    :class:`~flightctl.mavlink.round_trip.RoundTrip` measures it. The reference, the surface and the
-    gains stay as designed (none depends on the dead time), so it costs a predictor, not a design:
-    fit for a flight in progress."""
+    :class:`~flightctl.mavlink.round_trip.RoundTrip` measures it; and the switching law's boundary
+    layer widened for it (:func:`~flightctl.design.surface.boundary_layer_for_delay`): the predictor
+    covers the model's own motion, but what the switching corrects is what the model did not
+    predict, and that it sees only after the whole dead time. The reference, the surface vector and
+    the gains stay as designed, so it costs no new design: fit for a flight in progress."""
     def delayed(x: Design) -> Design:
         m = x.gains.model
         gains = dataclasses.replace(x.gains, model=dataclasses.replace(m, t_delay_s=m.t_delay_s + extra_s))
-        return dataclasses.replace(x, gains=gains, delay=delayed_input(x.model, x.dt_s, m.t_delay_s + extra_s))
+        surface = dataclasses.replace(
+            x.surface, delta=boundary_layer_for_delay(x.surface.delta, x.dt_s, m.t_delay_s, extra_s))
+        return dataclasses.replace(x, gains=gains, surface=surface,
+                                   delay=delayed_input(x.model, x.dt_s, m.t_delay_s + extra_s))
 
     out = delayed(d)
     return dataclasses.replace(out, vertical=delayed(d.vertical)) if d.vertical is not None else out

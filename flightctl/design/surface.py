@@ -35,6 +35,34 @@ class SlidingSurface:
         return self.c / abs(self.sb)
 
 
+def delayed_correction_bound(dead_ticks: float) -> float:
+    """The largest per-tick gain ``g`` for which ``sigma_{k+1} = sigma_k - g sigma_{k-n}`` is stable,
+    ``2 sin(pi / (2 (2 n + 1)))`` for ``n = dead_ticks`` (2 with no dead time; ~pi / (2 n) for large n).
+
+    That is the switching law inside its boundary layer: ``u_sw = -(c / S B_s) sigma / delta`` removes
+    ``g = dt c / delta`` of sigma per tick, and what it corrects (the mismatch the model cannot
+    predict: a disturbance, a wrong drag) shows up in sigma only after the loop's dead time, which
+    no predictor of the model's own motion shortens.
+    """
+    n = max(float(dead_ticks), 0.0)
+    return 2.0 * float(np.sin(np.pi / (2.0 * (2.0 * n + 1.0))))
+
+
+def boundary_layer_for_delay(delta: float, dt_s: float, design_delay_s: float, extra_delay_s: float) -> float:
+    """The boundary layer ``delta`` widened for ``extra_delay_s`` of dead time beyond the design's
+    ``design_delay_s`` (s; a slower link): by the ratio of :func:`delayed_correction_bound` at the
+    two dead times, so the switching keeps the same fraction of its stability bound,
+
+        delta' = delta * bound(t_design / dt) / bound((t_design + t_extra) / dt)
+
+    (e.g. x5.8 for 0.08 s at 50 Hz and no design dead time, x1.3 for 0.04 s on a design with 0.116 s).
+    """
+    if extra_delay_s <= 0.0:
+        return float(delta)
+    n0 = max(design_delay_s, 0.0) / dt_s
+    return float(delta) * delayed_correction_bound(n0) / delayed_correction_bound(n0 + extra_delay_s / dt_s)
+
+
 def sliding_system(a_m: np.ndarray, c_m: np.ndarray, b3: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Eq. (17): ``A_s = [[A_m, 0], [C_m, 0]]``, ``B_s = [B3; 0]``."""
     a_s = np.zeros((4, 4))

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from flightctl.design import design, with_link_delay
+from flightctl.design.surface import boundary_layer_for_delay, delayed_correction_bound
 from flightctl.gains import load_gains
 from flightctl.mavlink.round_trip import RoundTrip
 from flightctl.runtime.flight_control import FlightControl, TickInput
@@ -40,12 +41,62 @@ def sitl_design():
     return design(load_gains("sitl_hexa960_feedforward"))
 
 
-def test_with_link_delay_changes_the_predictor_only(sitl_design):
+def test_with_link_delay_changes_the_predictor_and_the_boundary_layer_only(sitl_design):
     d = sitl_design
     late = with_link_delay(d, 0.3)
     assert late.delay.ticks == d.delay.ticks + 15 and late.gains.model.t_delay_s == pytest.approx(0.3)
     assert np.array_equal(late.reference.a_m, d.reference.a_m) and np.array_equal(late.surface.s, d.surface.s)
     assert np.array_equal(late.kalman_m, d.kalman_m) and late.gains.ismc == d.gains.ismc
+    assert late.surface.c == d.surface.c and late.surface.sb == d.surface.sb
+    assert late.surface.delta == pytest.approx(boundary_layer_for_delay(d.surface.delta, 0.02, 0.0, 0.3))
+    assert with_link_delay(d, 0.0).surface.delta == d.surface.delta
+
+
+@pytest.mark.parametrize("n", [0, 1, 3, 6, 15])
+def test_the_delayed_correction_bound_is_where_the_recurrence_turns_unstable(n):
+    """sigma_{k+1} = sigma_k - g sigma_{k-n}: its characteristic roots, z^{n+1} - z^n + g = 0, leave
+    the unit circle at g = 2 sin(pi / (2 (2n + 1))) (the textbook delayed integrator)."""
+    g = delayed_correction_bound(n)
+
+    def spectral_radius(gain: float) -> float:
+        coefficients = [1.0, gain - 1.0] if n == 0 else [1.0, -1.0] + [0.0] * (n - 1) + [gain]
+        return float(np.max(np.abs(np.roots(coefficients))))
+
+    assert spectral_radius(0.98 * g) < 1.0 < spectral_radius(1.02 * g)
+    if n == 0:
+        assert g == pytest.approx(2.0)
+
+
+def test_the_boundary_layer_widens_with_the_delay_by_the_bounds_ratio():
+    assert boundary_layer_for_delay(0.2, 0.02, 0.0, 0.0) == 0.2  # no extra delay: as designed
+    assert boundary_layer_for_delay(0.2, 0.02, 0.0, -0.1) == 0.2
+    # 4 ticks beyond none: 2 / (2 sin(pi / 18)) = 5.76; on PX4 SIH's 0.116 s design 2 ticks more: x1.31
+    assert boundary_layer_for_delay(0.2, 0.02, 0.0, 0.08) / 0.2 == pytest.approx(5.759, abs=1e-3)
+    assert boundary_layer_for_delay(1.0, 0.02, 0.116, 0.04) == pytest.approx(1.31, abs=0.01)
+    widths = [boundary_layer_for_delay(0.2, 0.02, 0.0, x) for x in (0.02, 0.08, 0.2, 0.5)]
+    assert widths == sorted(widths) and widths[0] > 0.2
+
+
+@pytest.mark.parametrize("extra_s", [0.08, 0.3])
+def test_the_widened_layer_holds_a_noisy_velocity_closer_through_the_delay(sitl_design, extra_s):
+    """On the linear plant with the link's dead time and noisy measurements (theta 0.005 rad,
+    velocity 0.1 m/s), the switching inside the design's layer passes the noise, seen a dead
+    time late, back into the tilt; the widened one less (measured steady RMS 0.033 -> 0.026 m/s
+    at 0.08 s, 0.038 -> 0.023 at 0.3 s, seed 1; the overshoot 0.08 -> 0.06, 0.09 -> 0.05)."""
+    d = sitl_design
+    plant = dataclasses.replace(d.gains.model, t_delay_s=d.gains.model.t_delay_s + extra_s)
+    late = with_link_delay(d, extra_s)
+    narrow = dataclasses.replace(late, surface=dataclasses.replace(late.surface, delta=d.surface.delta))
+    steady = {}
+    for name, dd in (("design's layer", narrow), ("widened", late)):
+        rms = []
+        for seed in (1, 2, 3):
+            r = simulate(dd, "rmismc", Target("step", 5.0, start_s=1.0), 20.0, plant="linear", plant_model=plant,
+                         command_rate_max_rad_s=4.0, noise_std=(0.005, 0.1), seed=seed)
+            t, v = np.asarray(r.t_s), np.asarray(r.v_mps)
+            rms.append(float(np.sqrt(np.mean((v[t > 8] - 5.0) ** 2))))
+        steady[name] = float(np.mean(rms))
+    assert steady["widened"] < 0.85 * steady["design's layer"], steady
 
 
 @pytest.mark.parametrize("extra_s", [0.2, 0.3])
