@@ -85,10 +85,17 @@ class SerialSender:
         return True
 
     def _run(self) -> None:
+        failed: BaseException | None = None  # the write failure this streak began with
         while (data := self._queue.get()) is not None:
             try:
                 self._write(data)
+                failed = None
             except Exception as exc:  # SerialTimeoutException, OSError, a port closed under us
+                if not self._port_open():
+                    # the loop closed the port under this write (the device was lost; pyserial then
+                    # raises TypeError on its fd): the reason is the first failure's, or the loss
+                    exc = failed or ConnectionError("serial port closed: the device was lost")
+                failed = exc
                 try:
                     self._loop.call_soon_threadsafe(self._on_error, exc)
                 except RuntimeError:  # the loop closed

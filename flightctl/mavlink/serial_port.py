@@ -81,7 +81,9 @@ class SerialPort:
         except (OSError, ValueError, serial.SerialException) as exc:
             raise SerialError(f"cannot open {self.device}: {exc}") from None
         self._port = port
-        self._tx = SerialSender(port.write, loop, self.tx_frames, self.on_tx_error, lambda: port.is_open)
+        # pyserial's close() drops its fd before it clears is_open: a write in between is on a closed port
+        self._tx = SerialSender(port.write, loop, self.tx_frames, self.on_tx_error,
+                                lambda: port.is_open and getattr(port, "fd", 0) is not None)
 
         def reader():
             while port.is_open:

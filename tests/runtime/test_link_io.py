@@ -98,7 +98,10 @@ async def test_a_failed_serial_write_is_counted_with_its_error():
             link.send(codec.heartbeat())
         await _until(lambda: link.counters.tx_errors == 5, "every failed write was counted")
         assert link.counters.tx_messages == 5  # handed on (numbered), then lost: the receiver sees a gap
-        assert link.counters.last_error.startswith("SerialException: write failed")
+        # the write saw the device go, or the reader did first and the loop closed the port under it
+        assert link.counters.last_error.startswith(("SerialException: write failed",
+                                                    "ConnectionError: serial port closed: the device was lost")), \
+            link.counters.last_error
     finally:
         link.close()
         os.close(slave)
