@@ -15,7 +15,10 @@ The runs alternate (``BENCH_FLEET_SIZES``, default ``0,99,0,999``, repeated ``BE
 times, default 1), so each fleet run has a baseline run beside it; each waits for a quiet machine
 (1-minute load < ``BENCH_MAX_LOAD``, 0.7). Everything shares the 2 cores here: the broker, the
 generator and the watcher, which on a real deployment run elsewhere than the companion.
-``BENCH_FLEET_REALTIME`` (default 0) gives the real loop SCHED_FIFO at that priority. The
+``BENCH_FLEET_REALTIME`` (default 0) gives the real loop SCHED_FIFO at that priority.
+``BENCH_FLEET_NEIGHBOURS`` (default ``idle``) runs the simulated fleet, which on a deployment is a
+thousand other computers, at SCHED_IDLE: it gets the CPU the flight leaves (its achieved rate says
+whether that was enough); ``normal`` lets it compete with the flight as an equal. The
 lateness is also split into the ticks during the ``watch`` (it parses the whole fleet's traffic for
 ~3 s on the same cores) and the others.
 """
@@ -37,6 +40,9 @@ DURATION_S = float(os.environ.get("BENCH_FLEET_S", "40"))
 SIZES = [int(x) for x in os.environ.get("BENCH_FLEET_SIZES", "0,99,0,999").split(",") if x.strip()]
 REPEATS = int(os.environ.get("BENCH_FLEET_REPEATS", "1"))
 REALTIME = int(os.environ.get("BENCH_FLEET_REALTIME", "0"))
+# the simulated fleet stands for a thousand other computers: "idle" publishes at SCHED_IDLE (only the
+# CPU the flight, its SITL, the broker and the watcher leave), "normal" competes with them as equals
+NEIGHBOURS = os.environ.get("BENCH_FLEET_NEIGHBOURS", "idle")
 WATCH_FOR_S = 2.0
 SAMPLED_SIM = 10
 
@@ -97,7 +103,7 @@ def _run(n: int) -> dict:
 
     load = lib.wait_quiet()
     with lib.mosquitto() as (url, broker_pid):
-        fleet = FleetLoad(url, n, 10.0, clients=2).start() if n else None
+        fleet = FleetLoad(url, n, 10.0, clients=2, idle=NEIGHBOURS == "idle").start() if n else None
         probe = _LatencyProbe(url, ["real"] + [f"sim-{i:04d}" for i in range(min(n, SAMPLED_SIM))])
         extra = ["--mqtt", url, "--vehicle-id", "real", "--telemetry-hz", "10"]
         if REALTIME:
@@ -131,6 +137,7 @@ def run() -> dict:
             runs.append(_run(n))
     out: dict = {"what": f"one real flight (--clock wall, SITL 1x, {DURATION_S:g} s mission, MQTT telemetry 10 Hz) "
                          f"beside N simulated companions at 10 Hz on one mosquitto; sizes {SIZES} x {REPEATS}",
+                 "fleet_priority": NEIGHBOURS, "loop_realtime_priority": REALTIME,
                  "targets": "1000 listed by watch --json within its window + 2 s; the real loop's p99 within 0.3 ms "
                             "of the run without the fleet"}
     for n in sorted(set(SIZES)):

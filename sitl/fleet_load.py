@@ -14,7 +14,7 @@ payload is a pre-built template with a few fields formatted in. It reports the r
 achieved (and how far it fell behind its deadlines): on a small machine beside a broker and a
 flight, ten thousand messages a second is near what one Python process can publish.
 
-Usage: python -m sitl.fleet_load --mqtt mqtt://127.0.0.1:1883 --vehicles 999 --hz 10 --seconds 60 [--json]
+Usage: python -m sitl.fleet_load --mqtt mqtt://127.0.0.1:1883 --vehicles 999 --hz 10 --seconds 60 [--idle] [--json]
 As a library: ``FleetLoad(url, vehicles, hz).start()`` ... ``.stop() -> dict``.
 """
 
@@ -44,8 +44,13 @@ def _telemetry_template(vid: str, state: str) -> str:
 class FleetLoad:
     """``vehicles`` simulated companions publishing telemetry at ``hz`` to ``url`` (mqtt://[USER:PASS@]HOST:PORT)."""
 
-    def __init__(self, url: str, vehicles: int, hz: float = 10.0, clients: int = 2, prefix: str = "sim"):
+    def __init__(self, url: str, vehicles: int, hz: float = 10.0, clients: int = 2, prefix: str = "sim",
+                 idle: bool = False):
+        """``idle``: run the publishing and the clients' network threads at SCHED_IDLE, so that on a
+        machine shared with a flight the fleet (which stands for other computers) takes only the CPU
+        the flight leaves; :meth:`result` says whether it still published its rate."""
         self.url = urlsplit(url)
+        self.idle = idle
         self.vehicles = [f"{prefix}-{i:04d}" for i in range(vehicles)]
         self.hz = hz
         self.n_clients = max(1, min(clients, vehicles or 1))
@@ -70,15 +75,37 @@ class FleetLoad:
         return c
 
     def start(self) -> "FleetLoad":
+        """Connect the clients, publish every vehicle's online status and start publishing telemetry
+        (returns once the statuses are handed to the clients; OSError if the broker is not there)."""
+        ready = threading.Event()
+        failed: list[BaseException] = []
+
+        def run() -> None:
+            try:
+                if self.idle:  # this thread and the clients' network threads it starts (they inherit it)
+                    os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))  # Linux; lowering needs no privilege
+                self._connect()
+            except BaseException as exc:  # noqa: BLE001 - handed to start()'s caller
+                failed.append(exc)
+                return
+            finally:
+                ready.set()
+            self._run()
+
+        self._thread = threading.Thread(target=run, name="fleet-load", daemon=True)
+        self._thread.start()
+        ready.wait()
+        if failed:
+            raise failed[0]
+        return self
+
+    def _connect(self) -> None:
         self._clients = [self._client(n) for n in range(self.n_clients)]
         for i, vid in enumerate(self.vehicles):  # the retained online status, as a companion's connect does
             self._clients[i % self.n_clients].publish(
                 f"flightctl/{vid}/status", json.dumps({"vehicle_id": vid, "online": True, "version": "sim",
                                                        "controller": "rmismc", "gains": "sim", "commands": "authenticated",
                                                        "t_unix_s": time.time(), "simulated": True}), qos=1, retain=True)
-        self._thread = threading.Thread(target=self._run, name="fleet-load", daemon=True)
-        self._thread.start()
-        return self
 
     def _run(self) -> None:
         period_s = 1.0 / self.hz
@@ -127,7 +154,7 @@ class FleetLoad:
         span = (self.t_end or time.monotonic()) - self.t_start
         asked = len(self.vehicles) * self.hz
         achieved = self.published / span if span > 0 else 0.0
-        return {"vehicles": len(self.vehicles), "hz": self.hz, "clients": self.n_clients, "seconds": span,
+        return {"vehicles": len(self.vehicles), "hz": self.hz, "clients": self.n_clients, "idle": self.idle, "seconds": span,
                 "published": self.published, "errors": self.errors, "asked_msgs_per_s": asked,
                 "achieved_msgs_per_s": achieved, "achieved_fraction": achieved / asked if asked else None,
                 "max_behind_deadline_s": self.max_behind_s}
@@ -140,9 +167,10 @@ def main() -> int:
     ap.add_argument("--hz", type=float, default=10.0)
     ap.add_argument("--seconds", type=float, default=30.0)
     ap.add_argument("--clients", type=int, default=2)
+    ap.add_argument("--idle", action="store_true", help="publish at SCHED_IDLE (only the CPU others leave)")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()
-    load = FleetLoad(args.mqtt, args.vehicles, args.hz, args.clients).start()
+    load = FleetLoad(args.mqtt, args.vehicles, args.hz, args.clients, idle=args.idle).start()
     try:
         time.sleep(args.seconds)
     except KeyboardInterrupt:
