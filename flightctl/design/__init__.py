@@ -52,6 +52,7 @@ __all__ = [
     "with_link_delay",
     "equivalent_control_at_rest",
     "feedforward_law",
+    "hover_variant",
     "kalman_gain",
     "law_output",
     "lqr_ismc_gain",
@@ -188,6 +189,16 @@ def _design(gains: Gains) -> Design:
     return Design(gains, model, dm, reference, surface, kalman, lqr, check, tuple(warnings), law, delay, tuning)
 
 
+def hover_variant(d: Design) -> Design | None:
+    """``d`` with the hover filter (``[kalman] hover_r_v`` as the velocity's measurement variance),
+    None when the gains file has none. Only the filter's gain changes: the reference, the surface and
+    the law do not depend on ``r``, so the runtime can swap it in and out with every state carried."""
+    k = d.gains.kalman
+    if k.hover_r_v <= 0.0:
+        return None
+    return design(dataclasses.replace(d.gains, kalman=dataclasses.replace(k, r=(k.r[0], k.hover_r_v))))
+
+
 def with_link_delay(d: Design, extra_s: float) -> Design:
     """``d`` with ``extra_s`` more dead time in its filter's prediction and its law's predictor (both
     axes' designs, the vertical one too): the link's delay beyond what the identification saw, as
@@ -228,6 +239,7 @@ def design_summary(d: Design) -> dict:
                             "poles": _poles(np.linalg.eigvals(ref.a_m)), "eq12_residual": ref.residual},
         "kalman": {"M": d.kalman_m.tolist(), "P": d.kalman_p.tolist(),
                    "q": d.gains.kalman.q, "r": list(d.gains.kalman.r), "disturbance_q": d.gains.kalman.disturbance_q,
+                   "hover_r_v": d.gains.kalman.hover_r_v,
                    "error_dynamics_radius": d.kalman.radius,
                    "designed_on": ("theta, v, v_d (a = g theta - d v held: input noise cannot excite the rest)"
                                    if d.kalman.holds_invariant else "theta, a, v, v_d")},

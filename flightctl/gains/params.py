@@ -84,12 +84,18 @@ class KalmanParams:
     of every command: a weak motor's torque it cannot trim, PX4's own tilt bias) learnt from the
     filter's attitude innovation over this time, and fed forward (the runtime's RM-ISMC,
     :class:`flightctl.control.fast.RmIsmcAxisTick`). A matched disturbance the switching term alone
-    holds only up to its authority."""
+    holds only up to its authority.
+
+    ``hover_r_v`` (0: off): the velocity's measurement variance while the vehicle holds a zero
+    velocity target (after :data:`flightctl.runtime.design_schedule.HOVER_AFTER_S`; a hover variant of
+    the design, :func:`flightctl.design.hover_variant`): an estimator's slow error is then most of
+    what the measurement says, and the law would tilt to cancel it."""
 
     q: float
     r: tuple[float, float]
     disturbance_q: float
     tilt_bias_tau_s: float = 0.0
+    hover_r_v: float = 0.0
 
 
 @dataclass(frozen=True)

@@ -62,7 +62,7 @@ _SCHEMA: dict[str, tuple[type, list[tuple]]] = {
         ],
     ),
     "kalman": (KalmanParams, [("q", "float", "pos"), ("r", "float2", "pos"), ("disturbance_q", "float", "nonneg"),
-                              ("tilt_bias_tau_s", "float", "nonneg", 0.0)]),
+                              ("tilt_bias_tau_s", "float", "nonneg", 0.0), ("hover_r_v", "float", "nonneg", 0.0)]),
     "pid": (
         PidParams,
         [
@@ -122,6 +122,7 @@ _RANGES: dict[tuple[str, str], tuple[float, float]] = {
     ("envelope", "max_distance_m"): (1.0, 100_000.0),
     ("envelope", "altitude_band_m"): (-1000.0, 10_000.0),
     ("kalman", "tilt_bias_tau_s"): (0.0, 60.0),
+    ("kalman", "hover_r_v"): (0.0, 1000.0),
     ("vertical", "kp_z"): (0.05, 10.0),
     ("vertical", "ki_z"): (0.0, 5.0),
     ("vertical", "climb_blend_s"): (0.0, 60.0),

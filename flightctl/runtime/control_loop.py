@@ -21,10 +21,10 @@ from __future__ import annotations
 import math
 from typing import Callable
 
-from flightctl.design import with_link_delay
 from flightctl.mavlink import codec
 from flightctl.mavlink.round_trip import RoundTrip
 from flightctl.runtime import failsafes
+from flightctl.runtime.design_schedule import DesignSchedule
 from flightctl.runtime.flight_control import FlightControl, TickInput, TickOutput
 from flightctl.runtime.pacing import Tick
 from flightctl.runtime.record import FlightRecord, tick_row
@@ -35,8 +35,6 @@ S = State
 AUTOPILOT_TARGET_MAX_AGE_S = 0.3  # an ATTITUDE_TARGET this fresh is what the autopilot holds now
 HOVER_LEARN_MAX_VD_MPS = 0.3  # the autopilot's collective is its hover thrust only while it holds height
 ROUND_TRIP_PERIOD_S = 0.2  # a TIMESYNC request this often (MAVSDK: 1 Hz; 5 Hz sees a congested link within ~1 s)
-LINK_DELAY_STEP_S = 0.04  # the predictor is re-made when the link's excess delay moved this much (two ticks)
-LINK_DELAY_MAX_S = 0.5  # beyond this the link is not a delay to predict over but a failing link
 
 
 class ControlLoop:
@@ -61,7 +59,6 @@ class ControlLoop:
         self.selector = VelocitySelector(opt.velocity_source, opt.rtk_bridge_s, say=say)
         self.round_trip = RoundTrip()
         self._round_trip_sent_s = -math.inf
-        self.link_delay_s = 0.0  # the dead time the law's predictor carries beyond its design's
         self.velocity = None
         self.policies: dict[State, Callable[[TickInput], TickOutput | None]] = {
             S.CONNECTING: self._bumpless, S.ARMING: self._bumpless, S.TAKEOFF: self._bumpless,
@@ -75,7 +72,9 @@ class ControlLoop:
         self._law_output: TickOutput | None = None  # the control law's output on the previous tick
         self._held_attitude: tuple[float, float] | None = None
         self._last_tick_wall: float | None = None
-        self._base_design = None  # the design before the link's delay was carried into it
+        # RM-ISMC's designs (the flight's, hover, the link's delay): the hover variant is a whole design
+        # (~0.15 s), made here, before the flight, never in a tick
+        self.schedule = DesignSchedule.for_design(fc.design)
 
     def request_controller(self, name: str) -> None:
         """Switch the control law at the next mission tick (bumpless: FlightControl.switched)."""
@@ -137,7 +136,9 @@ class ControlLoop:
                            self.pacer_stats.overruns, inp, out, latency, period, self.velocity.source,
                            self.pacer_stats.skipped_periods, autopilot_flies=self._autopilot_flies(state))
             rtt = self.round_trip.rtt_s
-            row.update(link_rtt_s="" if rtt is None else f"{rtt:.3f}", link_delay_s=f"{self.link_delay_s:.3f}")
+            sch = self.schedule
+            row.update(link_rtt_s="" if rtt is None else f"{rtt:.3f}", link_delay_s=f"{sch.link_delay_s:.3f}",
+                       hover_filter=int(sch.hovering and state is S.MISSION))
             self.record.write(row, t.wall_s)
 
     # -- what each state streams ----------------------------------------------------------------
@@ -193,24 +194,22 @@ class ControlLoop:
         """An answer to a TIMESYNC request (the telemetry reader's hook)."""
         self.round_trip.answered(ts1_ns, self._round_trip_clock())
 
-    def _follow_link_delay(self, inp: TickInput) -> None:
-        """The link slower than at its best this flight: the law's predictor (and filter) carry the
-        excess as dead time (:func:`flightctl.design.with_link_delay`), re-made bumplessly when it
-        moves by :data:`LINK_DELAY_STEP_S`; RM-ISMC only (the PID and Method B have no predictor)."""
-        if not self.opt.follow_link_delay or self.fc.kind != "rmismc":
+    def _follow_schedule(self, inp: TickInput) -> None:
+        """RM-ISMC's design for this tick (:class:`~flightctl.runtime.design_schedule.DesignSchedule`): the
+        link's excess delay carried into the predictor (unless ``--no-follow-link-delay``), the hover
+        filter in a hold; swapped bumplessly when it changes. The PID and Method B keep their design."""
+        if self.fc.kind != "rmismc":
             return
-        dt = self.fc.dt_s
-        want = round(min(max(self.round_trip.excess_s, 0.0), LINK_DELAY_MAX_S) / dt) * dt
-        if want < LINK_DELAY_STEP_S - 1e-9:
-            want = 0.0  # a tick of jitter is not a slower link
-        if abs(want - self.link_delay_s) < LINK_DELAY_STEP_S - 1e-9:
+        sch, was_delay = self.schedule, self.schedule.link_delay_s
+        excess = self.round_trip.excess_s if self.opt.follow_link_delay else 0.0
+        d = sch.update(self.now(), math.hypot(inp.target_vn_mps, inp.target_ve_mps), excess, self.fc.dt_s)
+        if d is None:
             return
-        base = self._base_design or self.fc.design
-        self._base_design = base
-        self.fc = self.fc.with_design(with_link_delay(base, want) if want > 0 else base)
-        self.say(f"link round trip {self.round_trip.rtt_s:.3f} s ({want:.2f} s over its best this flight): "
-                 f"the predictor now covers {base.gains.model.t_delay_s + want:.2f} s of dead time")
-        self.link_delay_s = want
+        self.fc = self.fc.with_design(d)
+        if sch.link_delay_s != was_delay:
+            self.say(f"link round trip {self.round_trip.rtt_s:.3f} s ({sch.link_delay_s:.2f} s over its best this "
+                     f"flight): the predictor now covers {sch.base.gains.model.t_delay_s + sch.link_delay_s:.2f} s "
+                     "of dead time")
 
     def _mission(self, inp: TickInput) -> TickOutput:
         p = self.tm.position
@@ -218,7 +217,7 @@ class ControlLoop:
         if self._requested_controller is not None:
             self.fc = self.fc.switched(self._requested_controller, inp)
             self._requested_controller = None
-        self._follow_link_delay(inp)
+        self._follow_schedule(inp)
         tilt = self.targets.attitude(self.now())
         if tilt is not None:  # an open-loop attitude segment: no law output for the monitors to judge
             self._law_output = None

@@ -45,7 +45,7 @@ COLUMNS = (
     "tick_lateness_s", "tick_period_s", "overruns", "latency_s", "cpu_s", "velocity_source", "velocity_gated",
     "skipped_periods", "u_eq_fwd_rad", "u_eq_right_rad",
     "autopilot_roll_sp_rad", "autopilot_pitch_sp_rad", "autopilot_thrust", "autopilot_target_age_s",
-    "target_vu_mps", "ref_vu_mps", "sigma_z", "u_z", "link_rtt_s", "link_delay_s",
+    "target_vu_mps", "ref_vu_mps", "sigma_z", "u_z", "link_rtt_s", "link_delay_s", "hover_filter",
 )
 
 

@@ -36,7 +36,8 @@ TOPICS: dict[str, tuple[str, ...]] = {
     f"{PREFIX}/sliding": ("t_s", "sigma_fwd", "sigma_right", "u_fwd_rad", "u_right_rad", "u_eq_fwd_rad",
                           "u_eq_right_rad"),
     f"{PREFIX}/estimate": ("t_s", "est_fwd_theta_rad", "est_fwd_a_mps2", "est_fwd_v_mps", "est_fwd_vd_mps",
-                           "est_right_theta_rad", "est_right_a_mps2", "est_right_v_mps", "est_right_vd_mps"),
+                           "est_right_theta_rad", "est_right_a_mps2", "est_right_v_mps", "est_right_vd_mps",
+                           "hover_filter"),
     f"{PREFIX}/altitude": ("t_s", "z_m", "x_m", "y_m", "thrust_norm", "hover_thrust", "target_vu_mps", "ref_vu_mps",
                            "sigma_z", "u_z"),
     f"{PREFIX}/state": ("t_s", "state", "mode", "airborne", "sent", "vehicle_time_s", "wall_s"),
@@ -56,6 +57,7 @@ _DESCRIPTIONS = {
     "target_vu_mps": "the altitude hold's climb-rate target (m/s, up)",
     "link_rtt_s": "the offboard link's round trip (s, TIMESYNC, median of the latest 5; the vehicle's clock in lockstep)",
     "link_delay_s": "the dead time RM-ISMC's predictor carries beyond its design's (s): the link's excess delay",
+    "hover_filter": "1 while RM-ISMC flies its hover filter ([kalman] hover_r_v: a zero target held 2 s), else 0",
     "autopilot_target_age_s": "age of the autopilot's ATTITUDE_TARGET on this tick (s, the vehicle's clock)",
 }
 

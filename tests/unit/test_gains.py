@@ -50,6 +50,8 @@ BAD_CASES = [
     (("ismc", "c"), 0.0, "[ismc] c must be > 0"),
     (("ismc", "u_max_rad"), 2.0, "[ismc] u_max_rad must be in"),
     (("kalman", "r"), [0.1, -10.0], "[kalman] r[1] must be > 0"),
+    (("kalman", "hover_r_v"), -1.0, "[kalman] hover_r_v must be >= 0"),
+    (("kalman", "hover_r_v"), 1e6, "[kalman] hover_r_v must be in"),
     (("pid", "derivative_on_measurement"), "yes", "[pid] derivative_on_measurement must be true or false"),
     (("meta", "loop_rate_hz"), 0.0, "[meta] loop_rate_hz must be > 0"),
     (("envelope", "mass_range_kg"), [10.0, 5.0], "[envelope] mass_range_kg must be [low, high]"),

@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from flightctl.design import design
+from flightctl.design import design, hover_variant
 from flightctl.gains import load_gains
 from flightctl.simulate import hover_noise_response, simulate
 
@@ -83,6 +83,21 @@ def test_the_earlier_design_on_the_recorded_error_flies_the_measured_hover_motio
     new = hover_noise_response(design(shipped), ekf_error["east"], plant_model=before.model)
     print(f"shipped: {new}")
     assert new["osc_rad"] < 0.5 * east["osc_rad"] and new["measured_rms_mps"] < 1.4 * east["measured_rms_mps"], new
+
+
+def test_in_a_hold_the_shipped_file_s_hover_filter_halves_the_motion_again(ekf_error, before, shipped):
+    """``[kalman] hover_r_v``: what the runtime flies once a zero target has been held
+    (flightctl/runtime/design_schedule.py). On the recorded error and the vehicle's own drag, the
+    motion falls below 0.01 rad (replayed: 0.0155 -> 0.0082 on the east axis; flown on PX4 SIH
+    0.015-0.016 -> 0.008-0.010 rad, PX4's own loop 0.010)."""
+    d = design(shipped)
+    hover = hover_variant(d)
+    assert hover is not None and hover.gains.kalman.r == (shipped.kalman.r[0], shipped.kalman.hover_r_v)
+    for axis, e in ekf_error.items():
+        flown = hover_noise_response(d, e, plant_model=before.model)
+        held = hover_noise_response(hover, e, plant_model=before.model)
+        print(axis, "shipped", flown, "hover filter", held)
+        assert held["osc_rad"] < 0.65 * flown["osc_rad"] and held["osc_rad"] < 0.01, (axis, flown, held)
 
 
 def test_less_trust_in_the_velocity_less_hover_motion_more_wander_seen(ekf_error, before):
