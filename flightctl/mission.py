@@ -29,12 +29,12 @@ Loading validates every field and refuses a bad file with a one-line :class:`Mis
 from __future__ import annotations
 
 import math
-import tomllib
 from bisect import bisect_right
 from dataclasses import dataclass, replace
 from pathlib import Path
 
 from flightctl.messages import show_key, show_value
+from flightctl.tomlio import read_toml
 
 
 class MissionError(ValueError):
@@ -243,16 +243,7 @@ def mission_to_dict(mission: Mission) -> dict:
 
 def load_mission(path: str | Path) -> Mission:
     path = Path(path)
-    try:
-        doc = tomllib.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise MissionError(f"{path}: no such file") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise MissionError(f"{path}: cannot read ({exc.__class__.__name__})") from None
-    except ValueError as exc:  # TOMLDecodeError, and an integer past Python's 4300-digit limit
-        raise MissionError(f"{path}: not valid TOML ({exc})") from None
-    except RecursionError:  # arrays or inline tables nested hundreds deep
-        raise MissionError(f"{path}: not valid TOML (nested too deeply)") from None
+    doc = read_toml(path, MissionError)
     return mission_from_dict(doc, str(path))
 
 

@@ -4,13 +4,13 @@ path resolved, a TOML file read and validated, a :class:`~flightctl.gains.params
 
 from __future__ import annotations
 
-import tomllib
 from pathlib import Path
 
 import tomli_w
 
 from flightctl.gains.params import Gains, GainsError
 from flightctl.gains.schema import gains_from_dict, gains_to_dict
+from flightctl.tomlio import read_toml
 
 
 def builtin_gains_dir() -> Path:
@@ -42,20 +42,7 @@ def load_gains(path: str | Path) -> Gains:
     """Read and validate a gains TOML file (a path, or a shipped file's name, see
     :func:`resolve_gains`); raises :class:`GainsError` with a one-line reason."""
     path = resolve_gains(path)
-    src = str(path)
-    try:
-        text = path.read_bytes().decode("utf-8")
-    except FileNotFoundError:
-        raise GainsError(f"{src}: no such file") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise GainsError(f"{src}: cannot read ({exc.__class__.__name__})") from None
-    try:
-        doc = tomllib.loads(text)
-    except ValueError as exc:  # TOMLDecodeError, and an integer past Python's 4300-digit limit
-        raise GainsError(f"{src}: not valid TOML ({exc})") from None
-    except RecursionError:  # arrays or inline tables nested hundreds deep
-        raise GainsError(f"{src}: not valid TOML (nested too deeply)") from None
-    return gains_from_dict(doc, src)
+    return gains_from_dict(read_toml(path, GainsError), str(path))
 
 
 def dump_gains(gains: Gains, path: str | Path, header: str = "") -> None:
