@@ -1,4 +1,4 @@
-"""Reading a TOML file the user named, every failure one line: the gains and mission files' reader."""
+"""Reading a TOML file the user named, every failure one line: the gains, mission and service files' reader."""
 
 from __future__ import annotations
 
@@ -15,7 +15,7 @@ def read_toml(path: Path, error: type[Exception]) -> dict:
     except FileNotFoundError:
         raise error(f"{src}: no such file") from None
     except (OSError, UnicodeDecodeError) as exc:
-        raise error(f"{src}: cannot read ({exc.__class__.__name__})") from None
+        raise error(f"{src}: cannot read ({getattr(exc, 'strerror', None) or exc.__class__.__name__})") from None
     try:
         return tomllib.loads(text)
     except ValueError as exc:  # TOMLDecodeError, and an integer past Python's 4300-digit limit

@@ -50,6 +50,7 @@ __all__ = [
     "design",
     "design_summary",
     "with_link_delay",
+    "LINK_DELAY_TOLERATED_S",
     "equivalent_control_at_rest",
     "feedforward_law",
     "hover_variant",
@@ -199,21 +200,34 @@ def hover_variant(d: Design) -> Design | None:
     return design(dataclasses.replace(d.gains, kalman=dataclasses.replace(k, r=(k.r[0], k.hover_r_v))))
 
 
+# The link's excess dead time RM-ISMC flies through on its widened boundary layer alone; only the
+# excess over it goes into the predictor. Measured with `faults run` (sitl_hexa960_feedforward, seeds
+# 1-3): through 50 +- 20 ms each way the predictor cost tracking (mean |r - v| +11.6 % over the
+# no-fault flight with it, +5.7 % without; PID +5.7 %), through 150 +- 50 ms it held the loop
+# together (+0.5 % with it, +2.5 % without; PID +1.2 %). On the linearised hover loop the widened
+# layer alone keeps its damping beyond 0.3 s (tests/unit/test_link_delay.py).
+LINK_DELAY_TOLERATED_S = 0.16
+
+
 def with_link_delay(d: Design, extra_s: float) -> Design:
-    """``d`` with ``extra_s`` more dead time in its filter's prediction and its law's predictor (both
-    axes' designs, the vertical one too): the link's delay beyond what the identification saw, as
-    :class:`~flightctl.mavlink.round_trip.RoundTrip` measures it; and the switching law's boundary
-    layer widened for it (:func:`~flightctl.design.surface.boundary_layer_for_delay`): the predictor
-    covers the model's own motion, but what the switching corrects is what the model did not
-    predict, and that it sees only after the whole dead time. The reference, the surface vector and
-    the gains stay as designed, so it costs no new design: fit for a flight in progress."""
+    """``d`` flown through ``extra_s`` of dead time beyond what the identification saw (the link's,
+    as :class:`~flightctl.mavlink.round_trip.RoundTrip` measures it), both axes' designs and the
+    vertical one: the switching law's boundary layer widened for the whole of it
+    (:func:`~flightctl.design.surface.boundary_layer_for_delay`: what the switching corrects, it
+    sees only after the whole dead time), and the filter's prediction and the law's predictor
+    carrying what exceeds :data:`LINK_DELAY_TOLERATED_S`. The predictor makes the loop the
+    design's own, a dead time late: past a few ticks that late start costs the tracking more than
+    the damping it buys. The reference, the surface vector and the gains stay as designed, so it
+    costs no new design: fit for a flight in progress."""
+    predicted_s = max(0.0, extra_s - LINK_DELAY_TOLERATED_S)
+
     def delayed(x: Design) -> Design:
         m = x.gains.model
-        gains = dataclasses.replace(x.gains, model=dataclasses.replace(m, t_delay_s=m.t_delay_s + extra_s))
+        gains = dataclasses.replace(x.gains, model=dataclasses.replace(m, t_delay_s=m.t_delay_s + predicted_s))
         surface = dataclasses.replace(
             x.surface, delta=boundary_layer_for_delay(x.surface.delta, x.dt_s, m.t_delay_s, extra_s))
         return dataclasses.replace(x, gains=gains, surface=surface,
-                                   delay=delayed_input(x.model, x.dt_s, m.t_delay_s + extra_s))
+                                   delay=delayed_input(x.model, x.dt_s, m.t_delay_s + predicted_s))
 
     out = delayed(d)
     return dataclasses.replace(out, vertical=delayed(d.vertical)) if d.vertical is not None else out

@@ -208,8 +208,8 @@ class ControlLoop:
         self.fc = self.fc.with_design(d)
         if sch.link_delay_s != was_delay:
             self.say(f"link round trip {self.round_trip.rtt_s:.3f} s ({sch.link_delay_s:.2f} s over its best this "
-                     f"flight): the predictor now covers {sch.base.gains.model.t_delay_s + sch.link_delay_s:.2f} s "
-                     "of dead time")
+                     f"flight): flown through with a widened boundary layer, the predictor covering "
+                     f"{d.gains.model.t_delay_s:.2f} s of dead time")
 
     def _mission(self, inp: TickInput) -> TickOutput:
         p = self.tm.position

@@ -18,7 +18,7 @@ import math
 
 from flightctl.design import Design, hover_variant, with_link_delay
 
-LINK_DELAY_STEP_S = 0.04  # the predictor is re-made when the link's excess delay moved this much (two ticks)
+LINK_DELAY_STEP_S = 0.04  # the design is re-made when the link's excess delay moved this much (two ticks)
 LINK_DELAY_MAX_S = 0.5  # beyond this the link is not a delay to predict over but a failing link
 HOVER_AFTER_S = 2.0  # a zero target held this long (the stop and its tail are flown) is a hover
 HOVER_TARGET_MPS = 1e-9  # a target below this is zero: a hold, not a slow target
@@ -31,7 +31,7 @@ class DesignSchedule:
     def __init__(self, base: Design, hover: Design | None = None):
         self.base = base
         self.hover = hover
-        self.link_delay_s = 0.0  # the dead time the predictor carries beyond the design's
+        self.link_delay_s = 0.0  # the link's dead time beyond the design's that the law is flown through
         self.hovering = False  # the hover variant is flown
         self._zero_since_s: float | None = None
         self._made: dict[tuple[bool, float], Design] = {(False, 0.0): base}

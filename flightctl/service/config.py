@@ -31,12 +31,12 @@ from __future__ import annotations
 
 import math
 import os
-import tomllib
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Mapping
 
 from flightctl.messages import show_key, show_value
+from flightctl.tomlio import read_toml
 
 ENV_PREFIX = "FLIGHTCTL_"
 MAX_SECRET_FILE_BYTES = 1 << 20
@@ -292,19 +292,7 @@ def read_secret(path: str, what: str, strip: bool = False) -> bytes:
 def load_config(path: str | Path, env: Mapping[str, str] | None = None) -> ServeConfig:
     """Read, parse and validate ``path`` with ``env`` (default: the process environment)."""
     path = Path(path)
-    try:
-        text = path.read_bytes().decode("utf-8")
-    except FileNotFoundError:
-        raise ConfigError(f"{path}: no such file") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise ConfigError(f"{path}: cannot read ({getattr(exc, 'strerror', None) or exc.__class__.__name__})") \
-            from None
-    try:
-        doc = tomllib.loads(text)
-    except ValueError as exc:
-        raise ConfigError(f"{path}: not valid TOML ({exc})") from None
-    except RecursionError:
-        raise ConfigError(f"{path}: not valid TOML (nested too deeply)") from None
+    doc = read_toml(path, ConfigError)
     cfg = parse_config(doc, os.environ if env is None else env, str(path))
     for section, key in _SECRET_FILES:  # readable now: a service must not fail at its first flight
         part = getattr(cfg, section)

@@ -7,7 +7,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from flightctl.design import design, hover_variant, with_link_delay
+from flightctl.design import LINK_DELAY_TOLERATED_S, design, hover_variant, with_link_delay
 from flightctl.gains import load_gains
 from flightctl.runtime.design_schedule import HOVER_AFTER_S, DesignSchedule
 from flightctl.runtime.flight_control import FlightControl, TickInput
@@ -59,7 +59,8 @@ def test_without_hover_r_v_only_the_link_moves_the_design():
     assert all(s.update(k * DT, 0.0, 0.0, DT) is None for k in range(200)) and not s.hovering
     assert s.update(4.0, 0.0, 0.025, DT) is None  # a tick of excess (under the 40 ms step): jitter
     late = s.update(4.02, 0.0, 0.1, DT)
-    assert late is not None and late.delay.ticks == d.delay.ticks + 5 and s.link_delay_s == pytest.approx(0.1)
+    assert late is not None and s.link_delay_s == pytest.approx(0.1)
+    assert late.surface.delta > d.surface.delta and late.delay.ticks == d.delay.ticks  # flown through, unpredicted
     assert s.update(4.04, 0.0, 0.12, DT) is None  # moved less than a step
     assert s.update(4.06, 0.0, 0.0, DT) is d  # the link back at its best: the flight's own design
     assert s.update(4.08, 0.0, 0.1, DT) is late  # made once
@@ -69,10 +70,11 @@ def test_hover_and_the_link_delay_combine(px4_design):
     s = DesignSchedule.for_design(px4_design)
     s.update(0.0, 0.0, 0.0, DT)
     h = s.update(HOVER_AFTER_S, 0.0, 0.0, DT)
-    both = s.update(HOVER_AFTER_S + DT, 0.0, 0.2, DT)
-    assert both.gains.kalman.r == h.gains.kalman.r and both.delay.ticks == h.delay.ticks + 10
-    assert both.surface.delta == pytest.approx(with_link_delay(h, 0.2).surface.delta)
-    assert s.update(HOVER_AFTER_S + 2 * DT, 1.0, 0.2, DT).gains.kalman.r == px4_design.gains.kalman.r
+    both = s.update(HOVER_AFTER_S + DT, 0.0, 0.3, DT)
+    predicted_ticks = round((0.3 - LINK_DELAY_TOLERATED_S) / DT)
+    assert both.gains.kalman.r == h.gains.kalman.r and both.delay.ticks == h.delay.ticks + predicted_ticks
+    assert both.surface.delta == pytest.approx(with_link_delay(h, 0.3).surface.delta)
+    assert s.update(HOVER_AFTER_S + 2 * DT, 1.0, 0.3, DT).gains.kalman.r == px4_design.gains.kalman.r
 
 
 def test_swapping_in_the_hover_filter_is_bumpless(px4_design):

@@ -9,7 +9,7 @@ import dataclasses
 import numpy as np
 import pytest
 
-from flightctl.design import design, with_link_delay
+from flightctl.design import LINK_DELAY_TOLERATED_S, design, with_link_delay
 from flightctl.design.surface import boundary_layer_for_delay, delayed_correction_bound
 from flightctl.gains import load_gains
 from flightctl.mavlink.round_trip import RoundTrip
@@ -44,11 +44,17 @@ def sitl_design():
 def test_with_link_delay_changes_the_predictor_and_the_boundary_layer_only(sitl_design):
     d = sitl_design
     late = with_link_delay(d, 0.3)
-    assert late.delay.ticks == d.delay.ticks + 15 and late.gains.model.t_delay_s == pytest.approx(0.3)
+    predicted = 0.3 - LINK_DELAY_TOLERATED_S  # the predictor carries what exceeds the tolerated dead time
+    assert late.delay.ticks == d.delay.ticks + round(predicted / 0.02)
+    assert late.gains.model.t_delay_s == pytest.approx(predicted)
     assert np.array_equal(late.reference.a_m, d.reference.a_m) and np.array_equal(late.surface.s, d.surface.s)
     assert np.array_equal(late.kalman_m, d.kalman_m) and late.gains.ismc == d.gains.ismc
     assert late.surface.c == d.surface.c and late.surface.sb == d.surface.sb
+    # the layer is widened for the whole of the link's delay, predicted or not
     assert late.surface.delta == pytest.approx(boundary_layer_for_delay(d.surface.delta, 0.02, 0.0, 0.3))
+    within = with_link_delay(d, 0.1)
+    assert within.delay.ticks == d.delay.ticks and within.gains.model.t_delay_s == d.gains.model.t_delay_s
+    assert within.surface.delta == pytest.approx(boundary_layer_for_delay(d.surface.delta, 0.02, 0.0, 0.1))
     assert with_link_delay(d, 0.0).surface.delta == d.surface.delta
 
 
@@ -77,12 +83,12 @@ def test_the_boundary_layer_widens_with_the_delay_by_the_bounds_ratio():
     assert widths == sorted(widths) and widths[0] > 0.2
 
 
-@pytest.mark.parametrize("extra_s", [0.08, 0.3])
+@pytest.mark.parametrize("extra_s", [0.08, 0.16])
 def test_the_widened_layer_holds_a_noisy_velocity_closer_through_the_delay(sitl_design, extra_s):
     """On the linear plant with the link's dead time and noisy measurements (theta 0.005 rad,
     velocity 0.1 m/s), the switching inside the design's layer passes the noise, seen a dead
-    time late, back into the tilt; the widened one less (measured steady RMS 0.033 -> 0.026 m/s
-    at 0.08 s, 0.038 -> 0.023 at 0.3 s, seed 1; the overshoot 0.08 -> 0.06, 0.09 -> 0.05)."""
+    time late, back into the tilt; the widened one less (measured steady RMS over seeds 1-3,
+    unpredicted: 0.033 -> 0.026 m/s at 0.08 s, 0.041 -> 0.029 at 0.16 s)."""
     d = sitl_design
     plant = dataclasses.replace(d.gains.model, t_delay_s=d.gains.model.t_delay_s + extra_s)
     late = with_link_delay(d, extra_s)
@@ -99,8 +105,13 @@ def test_the_widened_layer_holds_a_noisy_velocity_closer_through_the_delay(sitl_
     assert steady["widened"] < 0.85 * steady["design's layer"], steady
 
 
-@pytest.mark.parametrize("extra_s", [0.2, 0.3])
-def test_the_predictor_over_the_link_delay_removes_the_overshoot(sitl_design, extra_s):
+@pytest.mark.parametrize("extra_s", [0.4, 0.5])
+def test_past_the_tolerated_delay_the_predictor_takes_out_the_overshoot(sitl_design, extra_s):
+    """On the linear model a dead time the design did not know overshoots a 2 m/s step by 0.95 /
+    1.34 m/s (0.4 / 0.5 s); carried (the layer widened, the predictor over what exceeds
+    LINK_DELAY_TOLERATED_S) by 0.14 m/s. Within the tolerance the linear model shows the cost of
+    flying unpredicted: 0.10 / 0.32 m/s at 0.1 / 0.16 s where the design alone overshoots by
+    0.00 / 0.03 (noise-free; with the SITL's noise the tracking mission is flown better so, docs/design.md)."""
     d = sitl_design
     plant = dataclasses.replace(d.gains.model, t_delay_s=d.gains.model.t_delay_s + extra_s)
     figures = {}
@@ -109,9 +120,31 @@ def test_the_predictor_over_the_link_delay_removes_the_overshoot(sitl_design, ex
                      command_rate_max_rad_s=4.0)
         t, v = np.asarray(r.t_s), np.asarray(r.v_mps)
         figures[name] = (float(v.max() - 2.0), float(np.sqrt(np.mean((v[t > 8] - 2.0) ** 2))))
-    # measured: 0.17 / 0.55 m/s of overshoot as designed, none with the delay carried
-    assert figures["as designed"][0] > 0.1
-    assert figures["link delay carried"][0] < 0.02 and figures["link delay carried"][1] < 0.005, figures
+    assert figures["as designed"][0] > 0.5 and figures["as designed"][1] > 0.1, figures
+    assert figures["link delay carried"][0] < 0.25 * figures["as designed"][0], figures
+    assert figures["link delay carried"][1] < 0.02, figures
+
+
+def test_the_widened_loop_holds_its_damping_unpredicted_up_to_the_tolerated_delay(sitl_design):
+    """Linearised about hover (:func:`~flightctl.simulate.linearised_closed_loop`), the loop flown
+    through a dead time it does not predict keeps its oscillatory modes as damped as the design's
+    own (largest |z| 0.941 at 0.45 Hz; measured 0.946 at 0.16 s and 0.942 at 0.4 s): the tolerance
+    is far inside the margin. With the design's own layer the same loop crosses the unit circle
+    near 0.3 s (|z| 1.002 at 0.72 Hz; 1.012 at 0.4 s)."""
+    from flightctl.simulate import linearised_closed_loop
+
+    d = sitl_design
+
+    def oscillatory_radius(dd, extra_s: float) -> float:
+        plant = dataclasses.replace(d.gains.model, t_delay_s=d.gains.model.t_delay_s + extra_s)
+        ev = linearised_closed_loop(dd, plant)
+        return float(np.max(np.abs(ev[np.abs(np.angle(ev)) > 2 * np.pi * 0.2 * d.dt_s])))
+
+    nominal = oscillatory_radius(d, 0.0)
+    for extra_s in (LINK_DELAY_TOLERATED_S, 0.4):
+        widened_unpredicted = dataclasses.replace(d, surface=with_link_delay(d, extra_s).surface)
+        assert oscillatory_radius(widened_unpredicted, extra_s) < nominal + 0.01, extra_s
+    assert oscillatory_radius(d, 0.4) > 1.005  # the design's own layer, the same dead time: unstable
 
 
 def test_the_delayed_design_takes_over_every_state(sitl_design):
@@ -120,7 +153,7 @@ def test_the_delayed_design_takes_over_every_state(sitl_design):
     fc.engage(inp)
     for _ in range(50):
         fc.tick(inp)
-    late = fc.with_design(with_link_delay(sitl_design, 0.3))
+    late = fc.with_design(with_link_delay(sitl_design, 0.46))  # 0.3 s predicted
     assert late.design.delay.ticks == 15 and late.altitude is fc.altitude
     # nothing is reset: the estimate, the reference, the integral and the commands in flight carry over
     for new, old in ((late.forward._fast, fc.forward._fast), (late.right._fast, fc.right._fast)):
