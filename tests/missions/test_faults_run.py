@@ -1,7 +1,9 @@
 """`flightctl faults run --all`: every shipped scenario with RM-ISMC and PID on the SITL (lockstep),
-the report, and what the issue asks of the flights: every one ends safe with a complete record;
-a 2 s RTK dropout in cruise is ridden through; a motor out ends upright in a hold; the tracking
-mission completes through 30 % loss and 50 +- 20 ms latency, with its error growth reported."""
+the controller beyond the paper (`sitl_hexa960_feedforward`), the report, and what the issues ask
+of the flights: every one ends safe with a complete record; a 2 s RTK dropout in cruise is ridden
+through; a motor out ends upright in a hold; the tracking mission completes through 30 % loss and
+50 +- 20 ms latency, with its error growth reported; and in no scenario does RM-ISMC's error grow
+more than PID's plus 5 points (issue 21)."""
 
 from __future__ import annotations
 
@@ -19,8 +21,9 @@ pytestmark = pytest.mark.sitl
 @pytest.fixture(scope="module")
 def report(tmp_path_factory):
     out = tmp_path_factory.mktemp("faults") / "all"
-    r = subprocess.run([sys.executable, "-m", "flightctl", "faults", "run", "--all", "--jobs", "2", "--out", str(out),
-                        "--json"], cwd=REPO, capture_output=True, text=True, timeout=1200)
+    r = subprocess.run([sys.executable, "-m", "flightctl", "faults", "run", "--all", "--jobs", "2", "--gains",
+                        "sitl_hexa960_feedforward", "--out", str(out), "--json"], cwd=REPO, capture_output=True, text=True,
+                       timeout=1200)
     doc = json.loads(r.stdout)
     return r, doc, out
 
@@ -73,6 +76,22 @@ def test_tracking_through_a_bad_radio_completes_and_its_error_growth_is_reported
           f"{o['baseline_abs_error_mean_mps']:.3f} without faults ({o['error_growth_pct']:+.1f} %)")
     assert f"| link-loss30-latency50 | rmismc | 0 | mission complete | {o['abs_error_mean_mps']:.2f} |" in \
         (out / "faults.md").read_text()
+
+
+def test_rmismc_error_grows_no_more_than_pids_plus_five_points_in_any_scenario(report):
+    """Measured (seeds 0-3): the largest excess 3.1 points (rtk-jump), 1.8 with the link's delay
+    (150 +- 50 ms), 0.9 through 30 % loss and 50 +- 20 ms (before RM-ISMC flew the link's first 0.16 s
+    unpredicted: 5.8-6.3)."""
+    _, doc, _ = report
+    by = {(o["scenario"], o["controller"]): o for o in doc["flights"]}
+    over = {}
+    for (scenario, controller), o in by.items():
+        if controller != "rmismc" or o["error_growth_pct"] is None:
+            continue
+        pid = by[(scenario, "pid")]["error_growth_pct"]
+        if pid is not None and o["error_growth_pct"] > pid + 5.0:
+            over[scenario] = (round(o["error_growth_pct"], 1), round(pid, 1))
+    assert not over, over
 
 
 def test_a_bad_scenario_file_is_one_line(tmp_path):
