@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 from typing import Optional
 
@@ -80,12 +81,13 @@ def faults_run(
     if not 1 <= jobs <= 16:
         fail("--jobs must be in [1, 16]")
     gains_path = _gains_path(gains, True)
-    try:
+    try:  # every scenario read before the run's folder is made: a bad file leaves no empty run behind
         paths = scenario_paths(scenarios or [], all_)
-        folder = new_run_dir(out, "faults")
-        specs = fault_specs(paths, ctls, gains_path, folder, seed)
+        specs = fault_specs(paths, ctls, gains_path, Path(), seed)
     except FaultScenarioError as exc:
         fail(str(exc))
+    folder = new_run_dir(out, "faults")
+    specs = [dataclasses.replace(s, out_dir=folder / s.out_dir) for s in specs]
     with _progress() as prog:
         task = prog.add_task(f"{len(specs)} faulted SITL flights", total=len(specs))
         results = run_specs(specs, jobs=jobs, on_done=lambda r: prog.advance(task), dask_address=dask)

@@ -97,6 +97,8 @@ def test_rmismc_error_grows_no_more_than_pids_plus_five_points_in_any_scenario(r
 def test_a_bad_scenario_file_is_one_line(tmp_path):
     bad = tmp_path / "bad.toml"
     bad.write_text('[[fault]]\nkind = "loss"\nstart_s = 1\nduration_s = 2\nfraction = 1.5\n')
-    r = subprocess.run([sys.executable, "-m", "flightctl", "faults", "run", str(bad)], cwd=REPO, capture_output=True,
-                       text=True, timeout=60)
+    out = tmp_path / "run"
+    r = subprocess.run([sys.executable, "-m", "flightctl", "faults", "run", str(bad), "--out", str(out)], cwd=REPO,
+                       capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and "fraction" in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
+    assert not out.exists()  # refused before a run folder was made
