@@ -201,11 +201,11 @@ def hover_variant(d: Design) -> Design | None:
 
 
 # The link's excess dead time RM-ISMC flies through on its widened boundary layer alone; only the
-# excess over it goes into the predictor. Measured with `faults run` (sitl_hexa960_feedforward, seeds
-# 1-3): through 50 +- 20 ms each way the predictor cost tracking (mean |r - v| +11.6 % over the
+# excess over it goes into the predictor. Measured with `faults run` (sitl_hexa960_feedforward, seed
+# 1): through 50 +- 20 ms each way the predictor cost tracking (mean |r - v| +11.6 % over the
 # no-fault flight with it, +5.7 % without; PID +5.7 %), through 150 +- 50 ms it held the loop
-# together (+0.5 % with it, +2.5 % without; PID +1.2 %). On the linearised hover loop the widened
-# layer alone keeps its damping beyond 0.3 s (tests/unit/test_link_delay.py).
+# together (+0.5 % with it, +2.5 % without; PID +1.2 %); docs/design.md has the rest. On the
+# linearised hover loop the widened layer alone keeps its damping beyond 0.3 s (tests/unit/test_link_delay.py).
 LINK_DELAY_TOLERATED_S = 0.16
 
 
