@@ -111,6 +111,7 @@ class MqttService:
         self.say = say
         self._telemetry: collections.deque = collections.deque(maxlen=queue_size)
         self._acks: collections.deque = collections.deque(maxlen=INCOMING_QUEUE)  # an ack for each waiting command
+        self._ack_in_flight: dict | None = None  # the ack being published
         self._wake = asyncio.Event()
         self._closing = asyncio.Event()
         self.stats = {"connected": False, "reconnects": 0, "telemetry_sent": 0, "telemetry_dropped": 0,
@@ -152,8 +153,9 @@ class MqttService:
                 return
             self.stats["reconnects"] += 1
             try:
-                await asyncio.wait_for(self._closing.wait(), timeout=backoff)
-            except asyncio.TimeoutError:
+                async with asyncio.timeout(backoff):
+                    await self._closing.wait()
+            except TimeoutError:
                 pass
             backoff = min(2.0 * backoff, 8.0)
 
@@ -165,7 +167,19 @@ class MqttService:
             for t in done:
                 if t.exception() is not None:
                     raise t.exception()
-            # closing: say goodbye (retained), so the fleet sees a clean "offline", not the will
+            for t in tasks:  # closing: no more commands taken, no more telemetry
+                t.cancel()
+            await asyncio.gather(*tasks, return_exceptions=True)
+            # the acks still waiting go out first: an abort ends the flight within a few ticks, and its
+            # ack is the operator's only word that it was taken (it was lost to this close in CI)
+            pending = [self._ack_in_flight] if self._ack_in_flight is not None else []
+            pending += list(self._acks)
+            self._acks.clear()
+            for doc in pending:
+                await client.publish(topic(self.vehicle_id, "ack"), dumps(doc, indent=None), qos=0, timeout=2.0)
+                self.stats["acks_sent"] += 1
+            self._ack_in_flight = None
+            # and the goodbye (retained), so the fleet sees a clean "offline", not the will
             await client.publish(topic(self.vehicle_id, "status"), json.dumps(
                 {"vehicle_id": self.vehicle_id, "online": False, "t_unix_s": time.time()}), qos=1, retain=True)
         finally:
@@ -196,17 +210,20 @@ class MqttService:
                 self._queue(self._telemetry, self.snapshot(), "telemetry_dropped")
                 next_s = max(next_s + self.period_s, now)  # no burst after a stall
             while self._acks:
-                await client.publish(topic(self.vehicle_id, "ack"), dumps(self._acks.popleft(), indent=None), qos=0,
+                self._ack_in_flight = self._acks.popleft()  # sent again at close if this publish is cut short
+                await client.publish(topic(self.vehicle_id, "ack"), dumps(self._ack_in_flight, indent=None), qos=0,
                                      timeout=2.0)
+                self._ack_in_flight = None
                 self.stats["acks_sent"] += 1
             while self._telemetry:
                 await client.publish(topic(self.vehicle_id, "telemetry"), dumps(self._telemetry.popleft(), indent=None),
                                      qos=0, timeout=2.0)
                 self.stats["telemetry_sent"] += 1
             self._wake.clear()
-            try:
-                await asyncio.wait_for(self._wake.wait(), timeout=max(0.0, next_s - time.monotonic()))
-            except asyncio.TimeoutError:
+            try:  # asyncio.timeout, not wait_for: on 3.11 wait_for loses a cancel that meets the wake
+                async with asyncio.timeout(max(0.0, next_s - time.monotonic())):
+                    await self._wake.wait()
+            except TimeoutError:
                 pass
 
     def _queue(self, queue: collections.deque, item: dict, dropped: str) -> None:
