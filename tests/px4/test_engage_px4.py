@@ -42,8 +42,12 @@ def test_the_pilot_engages_flightctl_on_px4_and_takes_it_back(px4, fly, tmp_path
         gcs.wait_until(lambda g: _rows(flight, "waiting"), 60, "flightctl waiting")
         gcs.arm(30.0)
         gcs.take_off(5.0)
-        gcs.wait_until(lambda g: g.mode == "AUTO.LOITER" and any(
-            float(r["z_m"]) < -4.5 for r in _rows(flight, "waiting")[-5:]), 90, "the pilot's take-off and hover")
+        # the pilot engages in a hover: in CI one engage came while PX4 was still climbing at 0.7 m/s after
+        # its take-off (LOITER already, z -5.3 m), before flightctl had learnt the hover thrust from a steady
+        # collective (it held PX4's MPC_THR_HOVER 0.5 against 0.34), and the climb ran on 0.42 m
+        gcs.wait_until(lambda g: g.mode == "AUTO.LOITER" and (lambda last: len(last) == 25 and all(
+            float(r["z_m"]) < -4.5 and abs(float(r["vd_mps"])) < 0.2 for r in last))(_rows(flight, "waiting")[-25:]),
+            90, "the pilot's take-off and hover")
         assert gcs.set_mode("OFFBOARD"), "PX4 refused OFFBOARD: flightctl's setpoints were not streaming"
         flight.wait_mission_time(6.0, timeout_s=60)
         assert gcs.mode == "OFFBOARD"
