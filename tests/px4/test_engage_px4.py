@@ -19,6 +19,15 @@ def _rows(flight: Fly, state: str) -> list[dict]:
     return [r for r in flight.rows() if r["state"] == state]
 
 
+def _hovering(rows: list[dict], ticks: int = 25) -> bool:
+    """The last ``ticks`` records above 4.5 m and below 0.2 m/s vertically. The pilot engages in a hover:
+    in CI one engage came while PX4 was still climbing at 0.7 m/s after its take-off (in LOITER already),
+    before flightctl had learnt the hover thrust from a steady collective (it held PX4's MPC_THR_HOVER
+    0.5 against 0.34 flown), and the climb ran on for 0.42 m."""
+    last = rows[-ticks:]
+    return len(last) == ticks and all(float(r["z_m"]) < -4.5 and abs(float(r["vd_mps"])) < 0.2 for r in last)
+
+
 def _commands_sent(tlog) -> set[int]:
     parser = codec.new_mavlink()
     data = tlog.read_bytes()
@@ -42,12 +51,8 @@ def test_the_pilot_engages_flightctl_on_px4_and_takes_it_back(px4, fly, tmp_path
         gcs.wait_until(lambda g: _rows(flight, "waiting"), 60, "flightctl waiting")
         gcs.arm(30.0)
         gcs.take_off(5.0)
-        # the pilot engages in a hover: in CI one engage came while PX4 was still climbing at 0.7 m/s after
-        # its take-off (LOITER already, z -5.3 m), before flightctl had learnt the hover thrust from a steady
-        # collective (it held PX4's MPC_THR_HOVER 0.5 against 0.34), and the climb ran on 0.42 m
-        gcs.wait_until(lambda g: g.mode == "AUTO.LOITER" and (lambda last: len(last) == 25 and all(
-            float(r["z_m"]) < -4.5 and abs(float(r["vd_mps"])) < 0.2 for r in last))(_rows(flight, "waiting")[-25:]),
-            90, "the pilot's take-off and hover")
+        gcs.wait_until(lambda g: g.mode == "AUTO.LOITER" and _hovering(_rows(flight, "waiting")), 90,
+                       "the pilot's take-off and hover")
         assert gcs.set_mode("OFFBOARD"), "PX4 refused OFFBOARD: flightctl's setpoints were not streaming"
         flight.wait_mission_time(6.0, timeout_s=60)
         assert gcs.mode == "OFFBOARD"
