@@ -176,8 +176,7 @@ class MqttService:
             pending += list(self._acks)
             self._acks.clear()
             for doc in pending:
-                await client.publish(topic(self.vehicle_id, "ack"), dumps(doc, indent=None), qos=0, timeout=2.0)
-                self.stats["acks_sent"] += 1
+                await self._send_ack(client, doc)
             self._ack_in_flight = None
             # and the goodbye (retained), so the fleet sees a clean "offline", not the will
             await client.publish(topic(self.vehicle_id, "status"), json.dumps(
@@ -211,10 +210,8 @@ class MqttService:
                 next_s = max(next_s + self.period_s, now)  # no burst after a stall
             while self._acks:
                 self._ack_in_flight = self._acks.popleft()  # sent again at close if this publish is cut short
-                await client.publish(topic(self.vehicle_id, "ack"), dumps(self._ack_in_flight, indent=None), qos=0,
-                                     timeout=2.0)
+                await self._send_ack(client, self._ack_in_flight)
                 self._ack_in_flight = None
-                self.stats["acks_sent"] += 1
             while self._telemetry:
                 await client.publish(topic(self.vehicle_id, "telemetry"), dumps(self._telemetry.popleft(), indent=None),
                                      qos=0, timeout=2.0)
@@ -225,6 +222,10 @@ class MqttService:
                     await self._wake.wait()
             except TimeoutError:
                 pass
+
+    async def _send_ack(self, client: aiomqtt.Client, doc: dict) -> None:
+        await client.publish(topic(self.vehicle_id, "ack"), dumps(doc, indent=None), qos=0, timeout=2.0)
+        self.stats["acks_sent"] += 1
 
     def _queue(self, queue: collections.deque, item: dict, dropped: str) -> None:
         if len(queue) == queue.maxlen:
