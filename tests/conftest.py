@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import contextlib
 import csv
+import io
 import json
 import os
 import subprocess
@@ -116,6 +117,12 @@ def gcs_for(sitl, **kw):
     from flightctl.mavlink.gcs import GroundStation
 
     return GroundStation(f"udpin://127.0.0.1:{sitl.gcs_client_port}", sitl.system_id, **kw)
+
+
+def csv_rows(path: Path) -> list[dict]:
+    """A CSV's rows as they are now, parsed from one read of its bytes: a DictReader on a file
+    that grows under it takes the header for a row when its first read finds the file empty."""
+    return list(csv.DictReader(io.StringIO(Path(path).read_bytes().decode("utf-8"), newline="")))
 
 
 def read_record(path: Path) -> list[dict]:

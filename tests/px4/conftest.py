@@ -13,7 +13,6 @@ Environment: ``FLIGHTCTL_PX4_INSTANCE`` (default: the first free of 3-6; ports 1
 from __future__ import annotations
 
 import atexit
-import csv
 import os
 import signal
 import subprocess
@@ -24,6 +23,8 @@ from pathlib import Path
 import pytest
 
 from flightctl.px4.sitl import ENV_VAR, Px4Error, Px4Sitl, free_instance, locate
+
+from ..conftest import csv_rows
 
 REPO = Path(__file__).resolve().parents[2]
 GAINS = REPO / "gains" / "px4_sih_hex.toml"
@@ -151,8 +152,7 @@ class Fly:
         path = self.record / "flight.csv"
         if not path.exists():
             return []
-        with open(path, newline="") as f:
-            return list(csv.DictReader(f))
+        return csv_rows(path)
 
     def wait_mission_time(self, seconds: float, timeout_s: float) -> None:
         """Until the record shows ``seconds`` of vehicle time in the OFFBOARD mission."""

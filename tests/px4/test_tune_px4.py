@@ -28,6 +28,20 @@ def _flightctl(*args: str, timeout_s: float = 400.0) -> subprocess.CompletedProc
                           timeout=timeout_s)
 
 
+def _last_seconds(doc: dict, seconds: float = 4.0) -> str:
+    """What the last phase flown recorded in its last seconds (a failed tune says why it failed)."""
+    import csv
+
+    if not doc.get("phases"):
+        return "no phase flown"
+    rows = list(csv.DictReader(open(doc["phases"][-1]["record"], newline="")))
+    cols = ("t_s", "state", "z_m", "vd_mps", "thrust_norm", "hover_thrust", "pitch_rad", "roll_rad",
+            "tick_lateness_s", "skipped_periods")
+    end = float(rows[-1]["t_s"]) if rows else 0.0
+    tail = [r for r in rows if float(r["t_s"]) >= end - seconds][::10]
+    return "\n".join([" ".join(cols)] + [" ".join(r.get(c, "") for c in cols) for r in tail])
+
+
 def _tune(px4, tmp_path: Path, name: str, mass_kg: float = 1.0, max_tilt_rad: float = 0.6, *extra: str) -> dict:
     base = tmp_path / f"{name}_base.toml"
     r = _flightctl("gains", "new", "--mass", f"{mass_kg:g}", "--max-speed", "5", "--max-tilt", f"{max_tilt_rad:g}",
@@ -38,7 +52,7 @@ def _tune(px4, tmp_path: Path, name: str, mass_kg: float = 1.0, max_tilt_rad: fl
                    f"{mass_kg:g}", "--base", str(base), "--out", str(out), "--json", *extra)
     assert r.stdout, r.stderr[-3000:]
     doc = json.loads(r.stdout)
-    assert r.returncode == 0 and doc["verified"], (r.returncode, doc["reason"], r.stderr[-2000:])
+    assert r.returncode == 0 and doc["verified"], (r.returncode, doc["reason"], r.stderr[-2000:], _last_seconds(doc))
     assert doc["flight_time_s"] < TUNE_FLIGHT_LIMIT_S, doc["flight_time_s"]
     header = (out / "gains.toml").read_text().splitlines()[0]
     assert header.startswith("# VERIFIED by flightctl tune"), header

@@ -14,6 +14,8 @@ from flightctl.mission import MissionError, constant_velocity, mission_from_dict
 from flightctl.runtime.flight_control import FlightControl, Limits, TickInput
 from flightctl.runtime.record import COLUMNS, FlightRecord
 
+from ..conftest import csv_rows
+
 
 @given(st.floats(-1.2, 1.2), st.floats(-1.2, 1.2), st.floats(-3.1, 3.1))
 def test_quaternion_round_trip(roll, pitch, yaw):
@@ -236,11 +238,15 @@ def test_record_columns_and_flush(tmp_path):
 
     rec = FlightRecord(tmp_path / "f.csv", flush_interval_s=0.5)
     rec.write({"t_s": 0.0, "roll_rad": 0.1, "not_a_column": 5}, now_s=0.0)
-    # the first row wakes the writer thread: readable by another process before close
+    # the first row wakes the writer thread: readable by another process before close (read as
+    # csv_rows does: a DictReader on the growing file once took the first row for the header)
+    def whole(rows: list[dict]) -> bool:  # the header and every field of the first row
+        return bool(rows) and list(rows[0]) == list(COLUMNS) and None not in rows[0].values()
+
     deadline = time.monotonic() + 10
-    while not (rows := list(csv.DictReader(open(tmp_path / "f.csv")))) and time.monotonic() < deadline:
+    while not whole(rows := csv_rows(tmp_path / "f.csv")) and time.monotonic() < deadline:
         time.sleep(0.01)
-    assert rows[0]["roll_rad"] == "0.1" and list(rows[0]) == list(COLUMNS)
+    assert whole(rows) and rows[0]["roll_rad"] == "0.1", rows[:1]
     rec.write({"t_s": 0.1}, now_s=0.1)
     rec.close()
     assert len(list(csv.DictReader(open(tmp_path / "f.csv")))) == 2

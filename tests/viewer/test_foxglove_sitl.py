@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import csv
 import json
 import shutil
 import signal
@@ -27,7 +26,7 @@ import pytest
 
 from flightctl.viewer.topics import TOPICS, VELOCITY_TOPIC
 
-from ..conftest import REPO, SITL_GAINS, Flight
+from ..conftest import REPO, SITL_GAINS, Flight, csv_rows
 from . import foxglove_client
 
 pytestmark = pytest.mark.sitl
@@ -41,11 +40,6 @@ def _free_port() -> int:
     port = s.getsockname()[1]
     s.close()
     return port
-
-
-def _csv_rows(path: Path) -> list[dict]:
-    with open(path, newline="") as f:
-        return list(csv.DictReader(f))
 
 
 def _num(cell: str) -> float | None:
@@ -91,7 +85,7 @@ def flight(tmp_path_factory):
     assert code == 0, f.stderr[-3000:]
     assert viewers.error is None, repr(viewers.error)
     return {"out": out, "summary": f.summary, "stderr": f.stderr, "viewers": viewers,
-            "rows": _csv_rows(out / "flight.csv")}
+            "rows": csv_rows(out / "flight.csv")}
 
 
 def test_foxglove_client_gets_every_tick_of_the_velocity_topic(flight):
@@ -204,7 +198,7 @@ def test_flight_mcap_after_kill_9_keeps_every_whole_chunk(tmp_path):
         try:
             f.wait_for_state("mission", timeout_s=120)
             t_end = time.monotonic() + 60
-            while len(_csv_rows(out / "flight.csv")) < 700 and time.monotonic() < t_end:  # ~5 s into the mission
+            while len(csv_rows(out / "flight.csv")) < 700 and time.monotonic() < t_end:  # ~5 s into the mission
                 time.sleep(0.05)
             f.proc.send_signal(signal.SIGKILL)
             f.proc.communicate(timeout=30)
@@ -212,7 +206,7 @@ def test_flight_mcap_after_kill_9_keeps_every_whole_chunk(tmp_path):
             with contextlib.suppress(ProcessLookupError):
                 f.proc.kill()
     assert f.proc.returncode == -signal.SIGKILL
-    rows = _csv_rows(out / "flight.csv")
+    rows = csv_rows(out / "flight.csv")
     with open(out / "flight.mcap", "rb") as fh:
         data = fh.read()
     assert data[-8:] != b"\x89MCAP0\r\n"  # no footer: the writer never finished
@@ -223,7 +217,9 @@ def test_flight_mcap_after_kill_9_keeps_every_whole_chunk(tmp_path):
     # (killed past 700 rows; a loaded machine's viewer thread may lag the loop, so half of them)
     assert n >= 350 and n % CHUNK_ROWS == 0, (n, got.truncated)
     whole = rows[:-1]  # the CSV's last row may be torn by the kill
-    assert n <= len(whole) + CHUNK_ROWS
+    # two threads write the files, so either may be ahead at the kill (a loaded machine once had the
+    # mcap 53 rows past the CSV's): compared where both have the rows, 350 of them at least
+    assert min(n, len(whole)) >= 350, (n, len(whole))
     for a, b in zip(got.rows, whole):
         assert all(_num(a[c]) == _num(b[c]) if c not in ("mode", "state", "velocity_source") else a[c] == b[c]
                    for c in b), a["t_s"]
