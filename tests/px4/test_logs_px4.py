@@ -1,7 +1,7 @@
 """The vehicle's ULog over MAVLink's log protocol on the real PX4 (SIH), from the companion's link.
 
 One PX4, one flight: take off, 5 s at 2 m/s north, land (flightctl's default), PX4 disarms and closes
-its ULog (PX4 SITL logs from boot to the first disarm); ``fly --fetch-ulog`` downloads it into the run
+its ULog (logged from arming, SDLOG_MODE 0, as on a vehicle); ``fly --fetch-ulog`` downloads it into the run
 folder. Then, on the same PX4, ``logs list`` shows that log and ``logs fetch --last`` downloads it
 again. Each file is PX4's own, byte for byte, and pyulog reads it. Throughput is printed, not asserted.
 """
@@ -22,7 +22,13 @@ def _flightctl(*args: str, timeout_s: float = 300) -> subprocess.CompletedProces
                           timeout=timeout_s)
 
 
-def test_fly_fetch_ulog_then_logs_list_and_fetch_last(px4, fly, tmp_path):
+# PX4 SITL logs from boot (SDLOG_MODE 1: 9.9 MB for this flight, fetched twice); a vehicle's default is
+# from arming to disarm (SDLOG_MODE 0: 7.7 MB, the same flight in it)
+ULOG_PARAMS = {"SDLOG_MODE": 0}
+
+
+def test_fly_fetch_ulog_then_logs_list_and_fetch_last(px4_factory, fly, tmp_path):
+    px4 = px4_factory(params=ULOG_PARAMS)
     flight = fly(px4, tmp_path / "run", "--velocity", "2,0", "--duration", "5", "--fetch-ulog", "--json")
     assert flight.wait(timeout_s=400) == 0, flight.stderr[-3000:]
     summary = json.loads(flight.stdout)
