@@ -27,6 +27,16 @@ SHARED = REPO.parent / "shared"
 PAPER_GAINS = REPO / "gains" / "hexa960.toml"
 
 
+def pytest_sessionstart(session):
+    """Byte-compile the packages the tests start as subprocesses (``python -m flightctl``, ``-m sitl``).
+    With PYTHONDONTWRITEBYTECODE set (as on this project's CI machines) no interpreter caches them, and
+    each of the suite's hundreds of subprocesses compiled them again: 0.8 s of CPU per SITL flight."""
+    import compileall
+
+    for package in ("flightctl", "sitl"):
+        compileall.compile_dir(REPO / package, quiet=1)
+
+
 @pytest.fixture(scope="session")
 def paper_gains():
     from flightctl.gains import load_gains
