@@ -30,10 +30,10 @@ from flightctl.runtime.pacing import Tick
 from flightctl.runtime.record import FlightRecord, tick_row
 from flightctl.runtime.supervisor import SetpointCount, State, Supervisor
 from flightctl.runtime.velocity import VelocitySelector
+from flightctl.runtime.vertical import HoverThrustLearner
 
 S = State
 AUTOPILOT_TARGET_MAX_AGE_S = 0.3  # an ATTITUDE_TARGET this fresh is what the autopilot holds now
-HOVER_LEARN_MAX_VD_MPS = 0.3  # the autopilot's collective is its hover thrust only while it holds height
 ROUND_TRIP_PERIOD_S = 0.2  # a TIMESYNC request this often (MAVSDK: 1 Hz; 5 Hz sees a congested link within ~1 s)
 
 
@@ -58,6 +58,7 @@ class ControlLoop:
         self.say = say
         self.selector = VelocitySelector(opt.velocity_source, opt.rtk_bridge_s, say=say)
         self.round_trip = RoundTrip()
+        self.hover_learner = HoverThrustLearner()
         self._round_trip_sent_s = -math.inf
         self.velocity = None
         self.policies: dict[State, Callable[[TickInput], TickOutput | None]] = {
@@ -170,11 +171,18 @@ class ControlLoop:
         return self._bumpless(inp)
 
     def _learn_hover_thrust(self, inp: TickInput) -> None:
+        """While the autopilot flies a steady hover or climb, its collective is the hover thrust."""
         tm, fc = self.tm, self.fc
-        if (self.opt.hover_thrust is None and tm.autopilot_thrust is not None and tm.airborne
-                and abs(inp.vd_mps) < HOVER_LEARN_MAX_VD_MPS):
-            # while the autopilot holds height, its collective is the hover thrust (PX4's estimate)
-            fc.set_hover_thrust(0.9 * fc.hover_thrust_initial + 0.1 * tm.autopilot_thrust)
+        if self.opt.hover_thrust is not None:
+            return
+        if not tm.airborne:
+            self.hover_learner.reset()
+            return
+        fresh = tm.autopilot_target is not None and \
+            self.wall() - tm.autopilot_target_wall_s < AUTOPILOT_TARGET_MAX_AGE_S
+        tilt_cos = math.cos(inp.roll_rad) * math.cos(inp.pitch_rad)
+        fc.set_hover_thrust(self.hover_learner.update(self.now(), fc.hover_thrust_initial,
+                                                      tm.autopilot_thrust if fresh else None, inp.vd_mps, tilt_cos))
 
     def _entering(self, inp: TickInput) -> TickOutput:
         """The switch may take effect any tick now: keep asking for the attitude the vehicle had when

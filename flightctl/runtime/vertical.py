@@ -9,6 +9,7 @@ Up is positive here (``v_up = -vd``); the altitude hold keeps NED ``z_hold_m``.
 
 from __future__ import annotations
 
+import collections
 import math
 from dataclasses import dataclass
 
@@ -168,6 +169,55 @@ class AltitudeRmIsmc:
         st.target_vu_mps, st.ref_vu_mps, st.sigma = target, ax.v_ref_mps, ax.sigma
         return clipped
 
+
+class HoverThrustLearner:
+    """The hover thrust from the autopilot's own collective while the autopilot flies the vehicle
+    (before flightctl takes over): ``T_hover = T cos(roll) cos(pitch)``, filtered over ``tau_s``,
+    while the flight is steady over the last ``window_s``: the climb rate's mean change below
+    ``max_accel_mps2`` (the collective is then within ``max_accel / g``, 3 %, of the hover thrust),
+    the collective within ``max_thrust_change`` of its mean there (the autopilot's command leads the
+    acceleration it makes: a climb that starts to slow is seen at once), the climb below
+    ``max_climb_mps`` (where drag is small).
+
+    A steady climb teaches it as a hover does: a collective that climbs without accelerating is
+    holding the weight. A pilot who selects OFFBOARD while PX4 still climbs after its take-off then
+    hands over a learnt collective (gated on the climb rate alone, the estimate stayed at PX4's
+    MPC_THR_HOVER 0.5 against the 0.34 flown, and the climb ran on 0.42 m). Pure: no I/O, no clock
+    (``t_s`` is the caller's)."""
+
+    def __init__(self, tau_s: float = 0.2, window_s: float = 0.5, max_accel_mps2: float = 0.3,
+                 max_thrust_change: float = 0.06, max_climb_mps: float = 3.0):
+        self.tau_s, self.window_s = tau_s, window_s
+        self.max_accel_mps2, self.max_thrust_change, self.max_climb_mps = max_accel_mps2, max_thrust_change, max_climb_mps
+        self._window: collections.deque[tuple[float, float, float]] = collections.deque()  # (t_s, v_up, T cos)
+        self._t_last: float | None = None
+
+    def reset(self) -> None:
+        """Forget the history (the autopilot stopped flying the vehicle, or it landed)."""
+        self._window.clear()
+        self._t_last = None
+
+    def update(self, t_s: float, hover_thrust: float, thrust: float | None, vd_mps: float, tilt_cos: float) -> float:
+        """The estimate after this tick, from ``hover_thrust`` before it (unchanged unless steady)."""
+        window = self._window
+        dt = t_s - self._t_last if self._t_last is not None else 0.0
+        self._t_last = t_s
+        if thrust is None or dt > self.window_s:
+            window.clear()  # no collective heard, or a gap in the ticks: nothing is steady across it
+            if thrust is None:
+                return hover_thrust
+        level = thrust * tilt_cos
+        window.append((t_s, -vd_mps, level))
+        while len(window) > 1 and t_s - window[1][0] >= self.window_s:
+            window.popleft()
+        span = t_s - window[0][0]
+        if span < self.window_s or abs(vd_mps) > self.max_climb_mps:
+            return hover_thrust
+        a_up = (window[-1][1] - window[0][1]) / span
+        mean = sum(w[2] for w in window) / len(window)
+        if abs(a_up) > self.max_accel_mps2 or abs(level - mean) > self.max_thrust_change * mean:
+            return hover_thrust
+        return hover_thrust + min(1.0, dt / self.tau_s) * (level - hover_thrust)
 
 def make_vertical_loop(vertical_design, params, pi_gains: VerticalGains, limits, dt_s: float, hover_thrust: float):
     """RM-ISMC when there is a vertical design, else the PI; either with the altitude hold ``kp_z, ki_z``

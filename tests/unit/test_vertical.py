@@ -156,3 +156,39 @@ def test_the_vertical_fit_recovers_a_known_model_and_refuses_a_flat_collective()
         fit_vertical(t, np.zeros(n), v, np.ones(n, bool), 0.2, DT, G)
     with pytest.raises(VerticalIdentError, match="no airborne stretch"):
         fit_vertical(t, u, v, np.zeros(n, bool), 0.2, DT, G)
+
+
+def _autopilot_climb(hover: float, tilt_rad: float = 0.0, dt_s: float = 0.02):
+    """PX4's climb after a take-off, as the companion sees it: accelerating to 1.5 m/s over 1 s, a steady
+    climb for 3 s, slowing over 1 s, a hover; its collective ``hover (1 + a_up / g) / cos(tilt)``, the
+    climb rate reported at 30 Hz (held between samples). Yields ``(t_s, thrust, vd_mps)``."""
+    v_up, reported, next_sample = 0.0, 0.0, 0.0
+    for k in range(int(7.0 / dt_s)):
+        t = k * dt_s
+        a_up = 1.5 if t < 1.0 else -1.5 if 4.0 <= t < 5.0 else 0.0
+        v_up += a_up * dt_s
+        if t >= next_sample:
+            reported, next_sample = v_up, next_sample + 1.0 / 30.0
+        yield t, hover * (1.0 + a_up / 9.80665) / math.cos(tilt_rad), -reported
+
+
+def test_the_hover_thrust_is_learnt_in_a_steady_climb_and_not_while_it_accelerates():
+    """A pilot may select OFFBOARD while PX4 still climbs after its take-off: the collective that climbs
+    steadily is the hover thrust (gated on a low climb rate, the estimate stayed at MPC_THR_HOVER 0.5
+    against the 0.34 flown on PX4 SIH, and the take-over climbed on 0.42 m)."""
+    from flightctl.runtime.vertical import HoverThrustLearner
+
+    for tilt in (0.0, 0.2):
+        learner, hover, seen = HoverThrustLearner(), 0.5, {}
+        for t, thrust, vd in _autopilot_climb(0.34, tilt):
+            hover = learner.update(t, hover, thrust, vd, math.cos(tilt))
+            seen[round(t, 2)] = hover
+        assert seen[1.0] == 0.5, tilt  # the acceleration: its collective is not the hover thrust
+        assert seen[3.0] == pytest.approx(0.34, abs=0.005), tilt  # learnt in the steady climb
+        # and not unlearnt while the climb slows (its collective drops before the climb rate does)
+        assert all(h == pytest.approx(0.34, abs=0.005) for t, h in seen.items() if t >= 3.0), tilt
+    # no collective heard, or a gap in the ticks: nothing learnt across it
+    learner = HoverThrustLearner()
+    assert all(learner.update(0.02 * k, 0.5, None, -1.5, 1.0) == 0.5 for k in range(100))
+    learner.update(0.0, 0.5, 0.34, 0.0, 1.0)
+    assert learner.update(10.0, 0.5, 0.34, -3.0, 1.0) == 0.5  # 10 s later, 3 m/s: no acceleration from it
