@@ -114,6 +114,7 @@ class SitlServer:
         self._drops_reported = 0
         self._drops_report_t = -1e9
         self.lockstep_engaged = False
+        self._lockstep_released = False  # the companion said it is going away: free-run without waiting
         self._sp_since_step = False
         self._batch_ms = -1_000_000           # time_boot_ms of the last lockstep batch
         self._sp_seen_count = 0
@@ -129,7 +130,7 @@ class SitlServer:
         total.update(self.counters)
         return {k: int(total[k]) for k in (*DROP_COUNTERS, "rx_messages", "rx_datagrams",
                                            "tx_packets", "lockstep_steps", "lockstep_timeouts",
-                                           "lockstep_stale", "lockstep_resends")}
+                                           "lockstep_releases", "lockstep_stale", "lockstep_resends")}
 
     def stop(self) -> None:
         self.stop_event.set()
@@ -231,6 +232,12 @@ class SitlServer:
                     self._end_batch()
                     self.counters["lockstep_steps"] += 1
                     wait_started = last_resend = time.monotonic()
+                    continue
+                if self._lockstep_released:
+                    # the stepping companion ended (its last HEARTBEAT): free-run now, not after the timeout
+                    self._lockstep_released = self.lockstep_engaged = starting = False
+                    self.counters["lockstep_releases"] += 1
+                    anchor_wall, anchor_sim = time.monotonic(), self.t_s
                     continue
                 now = time.monotonic()
                 limit = o.lockstep_start_timeout_s if starting else o.lockstep_timeout_s
@@ -372,6 +379,8 @@ class SitlServer:
             # a GCS or a companion (on a vehicle, the companion shares our system id: component 191)
             if (msg.get_srcSystem(), msg.get_srcComponent()) != (self.system_id, COMPONENT_ID):
                 self.ap.peer_heartbeat()
+            if link is self.offboard and msg.system_status == MAV.MAV_STATE_POWEROFF and self.lockstep_engaged:
+                self._lockstep_released = True  # (setpoints that come after it lock on again)
             return
         if t in ("SET_ATTITUDE_TARGET", "SET_POSITION_TARGET_LOCAL_NED", "COMMAND_LONG",
                  "COMMAND_INT", "PARAM_REQUEST_LIST", "PARAM_REQUEST_READ", "PARAM_SET",

@@ -371,10 +371,11 @@ def set_mode_command(target_system: int, mode: str, confirmation: int = 0):
                         (custom >> 16) & 0xFF, (custom >> 24) & 0xFF, confirmation=confirmation)
 
 
-def heartbeat():
-    """The companion computer's HEARTBEAT (type onboard controller, no autopilot)."""
+def heartbeat(system_status: int = MAV.MAV_STATE_ACTIVE):
+    """The companion computer's HEARTBEAT (type onboard controller, no autopilot); its last one says
+    ``MAV_STATE_POWEROFF`` (this component is going away: a lockstep SITL free-runs at once)."""
     return MAV.MAVLink_heartbeat_message(MAV.MAV_TYPE_ONBOARD_CONTROLLER, MAV.MAV_AUTOPILOT_INVALID, 0, 0,
-                                         MAV.MAV_STATE_ACTIVE, 3)
+                                         system_status, 3)
 
 
 def gcs_heartbeat():

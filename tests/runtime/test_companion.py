@@ -102,6 +102,15 @@ def test_a_signed_flight_completes_with_proper_signatures(sitl_factory, fly, tmp
         assert abs(MAVLINK_EPOCH_S + ts / 1e5 - unix_s) < 5.0  # wall-clock time, 10 us units since 2015
         stamps.append(ts)
     assert all(b > a for a, b in zip(stamps, stamps[1:]))
+    # flightctl's last word is a HEARTBEAT saying it is going away, and the lockstep SITL free-runs on it
+    # at once (a release, not a timeout after a second of waiting for the next setpoint)
+    last = [m for _, _, m in _tlog_frames(tmp_path / "run" / "flight.tlog") if m is not None
+            and m.get_srcComponent() == 191][-1]
+    assert last.get_type() == "HEARTBEAT" and last.system_status == codec.MAV.MAV_STATE_POWEROFF
+    sitl.__exit__(None, None, None)
+    sitl._drain.join(5)
+    summary_line = next(line for line in sitl.output_lines if line.startswith("SITL stopped"))
+    assert "'lockstep_releases': 1" in summary_line and "'lockstep_timeouts': 0" in summary_line, summary_line
 
 
 def test_unsigned_frames_are_ignored_by_a_signing_vehicle_and_by_a_signing_flightctl(sitl_factory, fly, tmp_path):

@@ -52,6 +52,35 @@ def test_lockstep_advances_one_period_per_setpoint_and_waits(lockstep_sitl):
 
 
 @pytest.mark.sitl
+def test_a_poweroff_heartbeat_from_the_stepping_client_releases_lockstep_at_once(sitl_factory):
+    """A companion that ends says so in its last HEARTBEAT (MAV_STATE_POWEROFF): the SITL free-runs at
+    once instead of waiting out its lockstep timeout (here 60 s, so only the release can free it)."""
+    from sitl.client import LockstepClient
+
+    sitl = sitl_factory(speed="max", lockstep=True, gcs=False, lockstep_timeout_s=60.0)
+    with LockstepClient(sitl.client_port, sitl.system_id) as c:
+        c.wait_connected()
+        c.run_for(0.2)
+        c.streaming = False
+        c.step()
+        t_stalled = c.time_boot_ms
+        c.send(c.mav.heartbeat_encode(codec.MAV.MAV_TYPE_ONBOARD_CONTROLLER, codec.MAV.MAV_AUTOPILOT_INVALID, 0, 0,
+                                      codec.MAV.MAV_STATE_POWEROFF))
+        t0 = time.monotonic()
+        while c.time_boot_ms < t_stalled + 2000 and time.monotonic() - t0 < 20.0:
+            for m in c._recv(0.05):
+                c._on(m)
+        assert c.time_boot_ms >= t_stalled + 2000, "still waiting for a setpoint after the client's POWEROFF"
+        # setpoints that come after it lock it again: one period per setpoint
+        c.streaming = True
+        c._send_setpoint()
+        c.step()
+        a = c.step()
+        b = c.step()
+        assert b - a == 20
+
+
+@pytest.mark.sitl
 def test_lockstep_extra_replies_to_a_batch_do_not_advance_time(lockstep_sitl):
     """A client that answers twice per batch (stamped with the batch time) stays in step."""
     sitl, c = lockstep_sitl
