@@ -270,7 +270,8 @@ class FlightApp:
                 t.cancel()
             await asyncio.gather(*tasks, return_exceptions=True)
             self.record.close()
-            self.link.send(codec.heartbeat(codec.MAV.MAV_STATE_POWEROFF))  # the last word: flightctl is going away
+            if self.opt.last_heartbeat_poweroff:  # the last word: flightctl is going away
+                self.link.send(codec.heartbeat(codec.MAV.MAV_STATE_POWEROFF))
             self.link.close()
             if self.gcs is not None:
                 self.gcs.close()

@@ -64,6 +64,9 @@ class FlyOptions:
     signing_key: bytes | None = None  # MAVLink 2 signing: sign ours, require it of everything we hear
     fetch_ulog: bool = False  # after the hand-back, a disarmed vehicle's newest log into record_dir/autopilot.ulg
     mcap: bool = True  # the record's topics also in record_dir/flight.mcap (flightctl/viewer)
+    # the link's last HEARTBEAT says MAV_STATE_POWEROFF: this program leaves the link (a lockstep SITL free-runs
+    # at once); a service that flies again on the same link keeps its component alive between flights (False)
+    last_heartbeat_poweroff: bool = True
     foxglove: tuple[str, int] | None = None  # (host, port): a Foxglove WebSocket server for this flight
 
     @property

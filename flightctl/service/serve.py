@@ -130,7 +130,8 @@ class Service:
                           wait_for_device=True, system_id=v.system_id, component_id=v.component_id,
                           target_system=v.target_system, gcs_url=v.gcs, signing_key=self.signing_key,
                           realtime_priority=v.realtime_priority, connect_timeout_s=CONNECT_PATIENCE_S,
-                          silence_s=v.silence_s, live=False, fetch_ulog=v.fetch_ulog, mcap=self.cfg.runs.mcap)
+                          silence_s=v.silence_s, live=False, fetch_ulog=v.fetch_ulog, mcap=self.cfg.runs.mcap,
+                          last_heartbeat_poweroff=False)  # the service stays on the link between flights
 
     # -- the process ------------------------------------------------------------------------
     async def run(self) -> ExitCode:

@@ -207,7 +207,11 @@ def test_waiting_streams_what_the_autopilot_holds_and_engages_on_the_pilots_sele
     f.tm.autopilot_target_wall_s = f.clock.t
     (msg,) = f.step(attitude=True)
     assert _attitude(msg) == pytest.approx((0.05, -0.03), abs=1e-6)
-    assert f.fc.hover_thrust_initial > 0.5  # learning the autopilot's collective (0.62) while it holds
+    for _ in range(60):  # 1.2 s of a steady hold: the autopilot's collective (0.62) is learnt as the hover thrust
+        f.tm.autopilot_target = codec.AutopilotTarget(f.clock.t, 0.62, 0.05, -0.03, 0.0)
+        f.tm.autopilot_target_wall_s = f.clock.t
+        (msg,) = f.step(attitude=True)
+    assert f.fc.hover_thrust_initial == pytest.approx(0.62 * math.cos(0.05) * math.cos(0.03), abs=0.01)
     assert f.sup.engage_point_ne_m is None and not f.sup.engaged
     f.tm.position = codec.LocalPosition(f.clock.t, 12.0, -3.0, -5.0, 0.0, 0.0, 0.0)
     f.mode = "OFFBOARD"  # the pilot flips the switch
