@@ -29,8 +29,8 @@ PAPER_GAINS = REPO / "gains" / "hexa960.toml"
 
 def pytest_sessionstart(session):
     """Byte-compile the packages the tests start as subprocesses (``python -m flightctl``, ``-m sitl``).
-    With PYTHONDONTWRITEBYTECODE set (as on this project's CI machines) no interpreter caches them, and
-    each of the suite's hundreds of subprocesses compiled them again: 0.8 s of CPU per SITL flight."""
+    With PYTHONDONTWRITEBYTECODE set (as on this machine) no interpreter caches them, and each of the
+    suite's hundreds of subprocesses compiled them again (a `mission run --sitl`: 0.8 s more CPU)."""
     import compileall
 
     for package in ("flightctl", "sitl"):

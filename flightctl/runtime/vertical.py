@@ -219,6 +219,7 @@ class HoverThrustLearner:
             return hover_thrust
         return hover_thrust + min(1.0, dt / self.tau_s) * (level - hover_thrust)
 
+
 def make_vertical_loop(vertical_design, params, pi_gains: VerticalGains, limits, dt_s: float, hover_thrust: float):
     """RM-ISMC when there is a vertical design, else the PI; either with the altitude hold ``kp_z, ki_z``
     and the climb rate blended over ``climb_blend_s`` (``params``: the gains file's ``[vertical]``;

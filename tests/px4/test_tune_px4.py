@@ -18,6 +18,7 @@ from flightctl.px4 import missions
 from flightctl.px4.compare_metrics import summarize
 from flightctl.runs import RunSpec, fly_run
 
+from ..conftest import csv_rows
 from .conftest import GAINS, REPO
 
 TUNE_FLIGHT_LIMIT_S = 300.0  # the issue: the whole tune in under 5 minutes of flight time
@@ -30,11 +31,9 @@ def _flightctl(*args: str, timeout_s: float = 400.0) -> subprocess.CompletedProc
 
 def _last_seconds(doc: dict, seconds: float = 4.0) -> str:
     """What the last phase flown recorded in its last seconds (a failed tune says why it failed)."""
-    import csv
-
     if not doc.get("phases"):
         return "no phase flown"
-    rows = list(csv.DictReader(open(doc["phases"][-1]["record"], newline="")))
+    rows = csv_rows(doc["phases"][-1]["record"])
     cols = ("t_s", "state", "z_m", "vd_mps", "thrust_norm", "hover_thrust", "pitch_rad", "roll_rad",
             "tick_lateness_s", "skipped_periods")
     end = float(rows[-1]["t_s"]) if rows else 0.0
