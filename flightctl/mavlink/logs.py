@@ -96,9 +96,10 @@ class LogClient:
             if left <= 0:
                 return False
             self._wake.clear()
-            try:
-                await asyncio.wait_for(self._wake.wait(), left)
-            except asyncio.TimeoutError:
+            try:  # asyncio.timeout, not wait_for: on 3.11 wait_for loses a cancel that meets the wake
+                async with asyncio.timeout(left):
+                    await self._wake.wait()
+            except TimeoutError:
                 pass  # answers may have come meanwhile: quiet_until() decides
         return True
 

@@ -197,9 +197,10 @@ class Service:
             self.app.request_stop()
 
     async def _pause(self, seconds: float) -> None:
-        try:
-            await asyncio.wait_for(self.stopping.wait(), timeout=seconds)
-        except asyncio.TimeoutError:
+        try:  # asyncio.timeout, not wait_for: on 3.11 wait_for loses a cancel that meets the wake
+            async with asyncio.timeout(seconds):
+                await self.stopping.wait()
+        except TimeoutError:
             pass
 
     async def _session(self) -> dict:
