@@ -153,8 +153,8 @@ class ControlLoop:
             return None
         self.fc.engage(inp)  # follow the vehicle until flightctl takes over
         self._learn_hover_thrust(inp)
-        target = self.tm.autopilot_target
-        if target is not None and self.wall() - self.tm.autopilot_target_wall_s < AUTOPILOT_TARGET_MAX_AGE_S:
+        target = self._autopilot_target()
+        if target is not None:
             return self.fc.hold_attitude(inp, target.roll_rad, target.pitch_rad)
         return self.fc.hold_attitude(inp, inp.roll_rad, inp.pitch_rad)
 
@@ -178,11 +178,18 @@ class ControlLoop:
         if not tm.airborne:
             self.hover_learner.reset()
             return
-        fresh = tm.autopilot_target is not None and \
-            self.wall() - tm.autopilot_target_wall_s < AUTOPILOT_TARGET_MAX_AGE_S
+        target = self._autopilot_target()
         tilt_cos = math.cos(inp.roll_rad) * math.cos(inp.pitch_rad)
         fc.set_hover_thrust(self.hover_learner.update(self.now(), fc.hover_thrust_initial,
-                                                      tm.autopilot_thrust if fresh else None, inp.vd_mps, tilt_cos))
+                                                      None if target is None else target.thrust_norm, inp.vd_mps,
+                                                      tilt_cos))
+
+    def _autopilot_target(self):
+        """The autopilot's ATTITUDE_TARGET if it is what the autopilot holds now (fresh), else None."""
+        target = self.tm.autopilot_target
+        if target is None or self.wall() - self.tm.autopilot_target_wall_s >= AUTOPILOT_TARGET_MAX_AGE_S:
+            return None
+        return target
 
     def _entering(self, inp: TickInput) -> TickOutput:
         """The switch may take effect any tick now: keep asking for the attitude the vehicle had when
