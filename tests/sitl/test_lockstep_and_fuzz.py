@@ -17,6 +17,16 @@ from sitl.runner import free_udp_ports
 from sitl.server import SitlOptions, SitlServer
 
 
+def _relocks_one_period_per_setpoint(c) -> None:
+    """Streaming again, the client's setpoints lock the SITL: one period per setpoint."""
+    c.streaming = True
+    c._send_setpoint()
+    c.step()
+    a = c.step()
+    b = c.step()
+    assert b - a == 20
+
+
 @pytest.mark.sitl
 def test_lockstep_advances_one_period_per_setpoint_and_waits(lockstep_sitl):
     sitl, c = lockstep_sitl
@@ -42,13 +52,7 @@ def test_lockstep_advances_one_period_per_setpoint_and_waits(lockstep_sitl):
         for m in c._recv(0.05):
             c._on(m)
     assert c.time_boot_ms > t_stalled + 1000
-    # a setpoint locks it again: one period per setpoint
-    c.streaming = True
-    c._send_setpoint()
-    c.step()
-    a = c.step()
-    b = c.step()
-    assert b - a == 20
+    _relocks_one_period_per_setpoint(c)  # a setpoint locks it again
 
 
 @pytest.mark.sitl
@@ -71,13 +75,7 @@ def test_a_poweroff_heartbeat_from_the_stepping_client_releases_lockstep_at_once
             for m in c._recv(0.05):
                 c._on(m)
         assert c.time_boot_ms >= t_stalled + 2000, "still waiting for a setpoint after the client's POWEROFF"
-        # setpoints that come after it lock it again: one period per setpoint
-        c.streaming = True
-        c._send_setpoint()
-        c.step()
-        a = c.step()
-        b = c.step()
-        assert b - a == 20
+        _relocks_one_period_per_setpoint(c)  # setpoints that come after it lock it again
 
 
 @pytest.mark.sitl
