@@ -4,6 +4,7 @@ Examples::
 
     sitl                                   # 1x real time, PX4 ports (14580 <- -> 14540, 14550)
     sitl --speed max --lockstep            # as fast as the offboard client allows
+    sitl --speed 1 --lockstep              # locked, and real time (a wall-clock service beside it)
     sitl --instance 1 --payload-at 0       # second vehicle (sysid 2, ports +1), 10.82 kg
     sitl --wind 4 --wind-from 270 --gust 1 # the paper's 3-5 m/s gusts
     sitl --signing-key key.bin             # MAVLink 2 signing required (32- or 40-byte key)

@@ -6,9 +6,9 @@ advance simulated time, emit the telemetry streams that fell due, pace against t
 Time: all MAVLink time stamps are simulated time (``time_boot_ms = t_sim``). Pacing is either
 ``speed`` x real time (a float; ``math.inf`` = as fast as possible) or lockstep (see
 sitl/README.md): once a peer streams setpoints, the server advances ``lockstep_period_s``,
-sends that step's telemetry followed by a SYSTEM_TIME marker, and waits for the next setpoint;
-after ``lockstep_timeout_s`` of wall time without one it free-runs at ``speed`` until setpoints
-resume.
+sends that step's telemetry followed by a SYSTEM_TIME marker, and waits for the next setpoint
+(and, at a finite ``speed``, for the step's time at that speed); after ``lockstep_timeout_s``
+of wall time without one it free-runs at ``speed`` until setpoints resume.
 """
 
 from __future__ import annotations
@@ -51,6 +51,35 @@ DROP_COUNTERS = ("rx_bad_crc", "rx_garbage", "rx_oversize", "rx_nan", "rx_wrong_
 DROP_LABELS = {"rx_bad_crc": "crc", "rx_garbage": "junk", "rx_oversize": "big", "rx_nan": "nan",
                "rx_wrong_target": "tgt", "rx_bad_setpoint": "badsp", "rx_unsupported": "unsup",
                "rx_handler_error": "err", "rx_unsigned": "unsig", "rx_bad_signature": "badsig"}
+
+
+class WallPace:
+    """Simulated time against the wall: ``speed`` x real time (``math.inf``: no pacing).
+
+    Anchored at one (wall, simulated) pair; a run more than :attr:`MAX_SLIP_S` off that
+    schedule (held up by a slow client, or paused) is re-anchored where it is, so it never
+    catches up in a burst.
+    """
+
+    MAX_SLIP_S = 0.5
+
+    def __init__(self, speed: float, sim_s: float):
+        self.speed = speed
+        self.anchor(sim_s)
+
+    def anchor(self, sim_s: float) -> None:
+        self._wall_s, self._sim_s = time.monotonic(), sim_s
+
+    def deadline(self, sim_s: float, step_s: float) -> float:
+        """The monotonic wall time at which simulated time may advance from ``sim_s`` by ``step_s``."""
+        if math.isinf(self.speed):
+            return -math.inf
+        now = time.monotonic()
+        deadline = self._wall_s + (sim_s + step_s - self._sim_s) / self.speed
+        if abs(deadline - now) > self.MAX_SLIP_S:
+            self._wall_s, self._sim_s = now, sim_s
+            deadline = now + step_s / self.speed
+        return deadline
 
 
 class SitlServer:
@@ -199,8 +228,7 @@ class SitlServer:
     def _run(self) -> None:
         o = self.opts
         speed = o.speed if o.speed > 0 else math.inf
-        anchor_wall = time.monotonic()
-        anchor_sim = self.t_s
+        pace = WallPace(speed, self.t_s)
         self._emit_due()
         self.ready_event.set()
         if o.announce:           # the start-up handshake SitlProcess waits for (even if quiet)
@@ -226,6 +254,10 @@ class SitlServer:
             self._service()
             if o.lockstep and self.lockstep_engaged:
                 if self._sp_since_step:
+                    left = pace.deadline(self.t_s, o.lockstep_period_s) - time.monotonic()
+                    if left > 0.0:  # locked, and no faster than --speed (PX4's lockstep with a speed factor)
+                        wait_readable(self.links, left)
+                        continue
                     self._sp_since_step = False
                     starting = False
                     self._advance(o.lockstep_period_s)
@@ -237,7 +269,7 @@ class SitlServer:
                     # the stepping companion ended (its last HEARTBEAT): free-run now, not after the timeout
                     self._lockstep_released = self.lockstep_engaged = starting = False
                     self.counters["lockstep_releases"] += 1
-                    anchor_wall, anchor_sim = time.monotonic(), self.t_s
+                    pace.anchor(self.t_s)
                     continue
                 now = time.monotonic()
                 limit = o.lockstep_start_timeout_s if starting else o.lockstep_timeout_s
@@ -246,7 +278,7 @@ class SitlServer:
                     # dead or slow client: free-run so sim-time failsafes still happen
                     self.lockstep_engaged = starting = False
                     self.counters["lockstep_timeouts"] += 1
-                    anchor_wall, anchor_sim = time.monotonic(), self.t_s
+                    pace.anchor(self.t_s)
                     continue
                 if now - last_resend >= LOCKSTEP_RESEND_S:
                     # the batch terminator (or the reply) may have been lost: say it again;
@@ -261,11 +293,7 @@ class SitlServer:
                 self.lockstep_engaged = True       # setpoints (re)appeared: lock on
                 continue
             if not math.isinf(speed):
-                deadline = anchor_wall + (self.t_s + FREE_RUN_CHUNK_S - anchor_sim) / speed
-                now = time.monotonic()
-                if deadline - now > 0.5 or now - deadline > 0.5:
-                    anchor_wall, anchor_sim = now, self.t_s     # no catch-up bursts
-                    deadline = now + FREE_RUN_CHUNK_S / speed
+                deadline = pace.deadline(self.t_s, FREE_RUN_CHUNK_S)
                 while not self.stop_event.is_set():
                     left = deadline - time.monotonic()
                     if left <= 0.0:

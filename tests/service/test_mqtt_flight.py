@@ -1,5 +1,6 @@
-"""flightctl as a companion service against a real mosquitto broker and the SITL (real UDP), at
-real-time speed in lockstep (so that wall time, the broker's time, is the vehicle's time).
+"""flightctl as a companion service against a real mosquitto broker and the SITL (real UDP), in
+lockstep held to real time (``--speed 1``: wall time, the broker's time, is the vehicle's time
+unless a loaded machine steps slower; what a command does is judged on the vehicle's clock).
 
 Telemetry at 10 +- 1 Hz, a retained status with a will, live velocity commands that fly and
 decay to hover, land; every kind of bad command refused with a reason (or dropped by the
@@ -76,16 +77,22 @@ def test_telemetry_status_velocity_command_decay_and_land(sitl_factory, fly, tmp
         assert key in doc, key
     assert doc["mode"] == "OFFBOARD" and doc["armed"] and doc["loop"]["lateness_p99_ms"] is not None
     assert [d["seq"] for _, d in got] == list(range(got[0][1]["seq"], got[0][1]["seq"] + len(got)))
-    # a velocity command flies within one reference-model rise time (plus the loop's lag)
+    # a velocity command flies within one reference-model rise time (plus the loop's lag and the
+    # telemetry's 0.1 s sampling), judged on the vehicle's clock (t_s): a loaded machine may step slower
+    t_cmd = time.monotonic()
     ack = _command(probe, "veh1", {"id": "v1", "command": "velocity", "vn_mps": 2.0, "ve_mps": 0.0, "hold_s": 6.0})
     assert ack == {**ack, "ok": True, "reason": "", "command": "velocity"}
-    t_cmd = time.monotonic()
-    reached = probe.wait_for("flightctl/veh1/telemetry", lambda d: d["vn_mps"] >= 1.8, _reference_t90_s() + 2.0,
+    flying = probe.wait_for("flightctl/veh1/telemetry", lambda d: d["target_vn_mps"] == 2.0, 10.0, "the command's target",
+                            t_cmd)
+    reached = probe.wait_for("flightctl/veh1/telemetry", lambda d: d["vn_mps"] >= 1.8, 30.0,
                              "90 % of the commanded 2 m/s", t_cmd)
     assert reached["target_vn_mps"] == 2.0
+    assert reached["t_s"] - flying["t_s"] <= _reference_t90_s() + 0.5, (flying, reached)
     # no renewal: after hold_s the target is zero and the vehicle comes back to hover
-    probe.wait_for("flightctl/veh1/telemetry", lambda d: d["target_vn_mps"] == 0.0, 8.0, "the decay to hover", t_cmd)
-    probe.wait_for("flightctl/veh1/telemetry", lambda d: abs(d["vn_mps"]) < 0.3, 10.0, "hover", t_cmd)
+    decayed = probe.wait_for("flightctl/veh1/telemetry", lambda d: d["target_vn_mps"] == 0.0, 30.0, "the decay to hover",
+                             t_cmd)
+    assert 6.0 - 0.3 <= decayed["t_s"] - flying["t_s"] <= 6.0 + 0.3, (flying, decayed)
+    probe.wait_for("flightctl/veh1/telemetry", lambda d: abs(d["vn_mps"]) < 0.3, 30.0, "hover", t_cmd)
     # land ends the flight the way SIGTERM does: hold, then land
     assert _command(probe, "veh1", {"id": 9, "command": "land"})["ok"]
     assert f.wait(90) == 0, f.stderr[-2000:]

@@ -222,3 +222,20 @@ def test_speed_factor_paces_simulated_time_against_the_wall(sitl_factory):
         ratio = (c.time_boot_ms - t0_ms) / 1000.0 / (time.monotonic() - w0)
     print(f"\n--speed 5: {ratio:.2f} x real time")
     assert 4.0 < ratio < 5.5
+
+
+def test_lockstep_is_no_faster_than_the_speed_factor(sitl_factory):
+    """--speed 5 --lockstep: a client that answers every batch at once is still held to five
+    times the wall (PX4's lockstep with a speed factor), each step released by its setpoint."""
+    sitl = sitl_factory(speed=5.0, gcs=False, lockstep=True)
+    with LockstepClient(sitl.client_port) as c:
+        c.wait_connected()
+        c.run_for(0.5)  # locked and stepping
+        t0_ms, w0, steps = c.time_boot_ms, time.monotonic(), 0
+        while time.monotonic() - w0 < 1.0:
+            c.step()
+            steps += 1
+        ratio = (c.time_boot_ms - t0_ms) / 1000.0 / (time.monotonic() - w0)
+    print(f"\n--speed 5 --lockstep: {ratio:.2f} x real time over {steps} steps")
+    assert c.time_boot_ms - t0_ms <= 20 * steps  # never more than one 20 ms step per setpoint
+    assert 4.0 < ratio < 5.5
