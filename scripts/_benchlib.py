@@ -38,11 +38,9 @@ def wait_quiet(say=lambda text: print(text, file=sys.stderr, flush=True)) -> flo
 
 
 def free_port(kind=socket.SOCK_STREAM) -> int:
-    s = socket.socket(socket.AF_INET, kind)
-    s.bind(("127.0.0.1", 0))
-    port = s.getsockname()[1]
-    s.close()
-    return port
+    from sitl.runner import free_ports
+
+    return free_ports(1, kind)[0]
 
 
 @contextlib.contextmanager

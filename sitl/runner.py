@@ -10,13 +10,15 @@ are context managers with the same attributes::
 
 ``client_port`` is where the SITL sends its offboard link (the client binds it),
 ``sitl_port`` is the SITL's own offboard port, ``gcs_client_port`` the GCS-link destination.
-Ports are picked free by the OS, so tests can run in parallel.
+Ports are picked free, below the kernel's ephemeral range (:func:`free_udp_ports`), so tests can run in
+parallel.
 """
 
 from __future__ import annotations
 
 import math
 import os
+import random
 import socket
 import subprocess
 import sys
@@ -26,19 +28,53 @@ import time
 from .server import SitlOptions, SitlServer
 
 
-def free_udp_ports(n: int) -> list[int]:
-    """n distinct UDP ports that are free right now (bound to 0, read back, released)."""
-    socks, ports = [], []
+# Ports handed out are picked below the kernel's ephemeral range: many are bound only later (a SITL's
+# remote ports wait for their client), and a socket the kernel numbers itself (a bind to 0, a first
+# sendto) anywhere on the machine could take one in between; from below that range it never does.
+PORT_SPAN = 12000
+_handed_out: set[int] = set()
+_rng = random.Random()  # (seeded from the OS: two processes do not draw the same sequence)
+
+
+def _ephemeral_low() -> int:
     try:
-        for _ in range(n):
-            s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-            s.bind(("127.0.0.1", 0))
-            socks.append(s)
-            ports.append(s.getsockname()[1])
-    finally:
-        for s in socks:
-            s.close()
-    return ports
+        return int(open("/proc/sys/net/ipv4/ip_local_port_range").read().split()[0])
+    except (OSError, ValueError, IndexError):
+        return 32768  # Linux's default (and IANA's dynamic range starts at 49152, above it)
+
+
+def free_ports(n: int, kind: int = socket.SOCK_DGRAM) -> list[int]:
+    """n distinct ports on 127.0.0.1 free now for ``kind`` (UDP, or ``socket.SOCK_STREAM``), below
+    the ephemeral range, and not among the last few thousand this process handed out."""
+    hi = _ephemeral_low()
+    lo = max(1024, hi - PORT_SPAN)
+    if len(_handed_out) > (hi - lo) // 2:
+        _handed_out.clear()  # those handed out thousands of picks ago are long done with
+    ports: list[int] = []
+    for _ in range(50 * n + 100):
+        if len(ports) == n:
+            return ports
+        port = _rng.randrange(lo, hi)
+        if port in _handed_out:
+            continue
+        with socket.socket(socket.AF_INET, kind) as s:
+            try:
+                s.bind(("127.0.0.1", port))
+            except OSError:
+                continue
+        _handed_out.add(port)
+        ports.append(port)
+    raise OSError(f"no {n} free ports in [{lo}, {hi})")
+
+
+def free_udp_ports(n: int) -> list[int]:
+    """n UDP ports (:func:`free_ports`)."""
+    return free_ports(n)
+
+
+def free_tcp_port() -> int:
+    """A TCP port (:func:`free_ports`): a broker's, a viewer's."""
+    return free_ports(1, socket.SOCK_STREAM)[0]
 
 
 def _speed_arg(speed) -> str:

@@ -158,8 +158,11 @@ class VehicleClockPacer:
         recovery_s = min(0.05, self.stale_wall_s / 2)
         while not self._stopped:
             try:
-                await asyncio.wait_for(self._event.wait(), timeout=recovery_s)
-            except asyncio.TimeoutError:
+                # (not wait_for: on 3.11 it wraps the wait in a task of its own every tick, and a cancel
+                # that meets the wake-up is lost, so a flight being cancelled could tick on)
+                async with asyncio.timeout(recovery_s):
+                    await self._event.wait()
+            except TimeoutError:
                 if self._event.is_set():
                     # the trigger came as the wait timed out (a busy event loop runs both in one
                     # turn): tick on it, not a recovery (which would tick its sample twice)

@@ -21,13 +21,9 @@ AIRBORNE = ("--takeoff", "2", "--no-land")
 
 
 def _free_tcp_port() -> int:
-    import socket
+    from sitl.runner import free_tcp_port
 
-    s = socket.socket()
-    s.bind(("127.0.0.1", 0))
-    port = s.getsockname()[1]
-    s.close()
-    return port
+    return free_tcp_port()
 
 
 def _fly_over(sitl, fly, tmp_path, url, *args):

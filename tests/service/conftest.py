@@ -52,11 +52,9 @@ def pytest_collection_modifyitems(config, items):
 
 
 def _free_tcp_port() -> int:
-    s = socket.socket()
-    s.bind(("127.0.0.1", 0))
-    port = s.getsockname()[1]
-    s.close()
-    return port
+    from sitl.runner import free_tcp_port
+
+    return free_tcp_port()
 
 
 def make_certificates(folder: Path, name: str = "ca") -> tuple[Path, Path, Path]:

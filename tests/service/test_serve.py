@@ -67,11 +67,9 @@ class NotifySocket:
 
 
 def _free_port() -> int:
-    s = socket.socket()
-    s.bind(("127.0.0.1", 0))
-    port = s.getsockname()[1]
-    s.close()
-    return port
+    from sitl.runner import free_tcp_port
+
+    return free_tcp_port()
 
 
 class _Viewer(threading.Thread):

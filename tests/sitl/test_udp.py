@@ -239,3 +239,19 @@ def test_lockstep_is_no_faster_than_the_speed_factor(sitl_factory):
     print(f"\n--speed 5 --lockstep: {ratio:.2f} x real time over {steps} steps")
     assert c.time_boot_ms - t0_ms <= 20 * steps  # never more than one 20 ms step per setpoint
     assert 4.0 < ratio < 5.5
+
+
+def test_free_ports_are_outside_what_the_kernel_numbers_itself_and_never_repeat():
+    """A SITL's remote ports are bound only when its client comes: picked below the ephemeral
+    range, no socket the kernel numbers (a bind to 0) can take one in between (CI: a GCS port taken)."""
+    from sitl import runner
+
+    low = runner._ephemeral_low()
+    picked = runner.free_udp_ports(300) + [runner.free_tcp_port() for _ in range(50)]
+    assert len(set(picked)) == len(picked) and all(1024 <= p < low for p in picked)
+    kernel = []
+    for _ in range(200):
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+            s.bind(("127.0.0.1", 0))
+            kernel.append(s.getsockname()[1])
+    assert min(kernel) >= low

@@ -3,7 +3,6 @@
 import json
 import math
 import re
-import socket
 import subprocess
 import sys
 from pathlib import Path
@@ -156,9 +155,9 @@ SITL_GAINS = REPO / "gains" / "sitl_hexa960.toml"
 
 
 def _free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+    from sitl.runner import free_udp_ports
+
+    return free_udp_ports(1)[0]
 
 
 def _no_vehicle(*args, out: Path):

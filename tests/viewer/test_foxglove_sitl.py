@@ -15,7 +15,6 @@ import contextlib
 import json
 import shutil
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -35,11 +34,9 @@ CHUNK_ROWS = 50  # flightctl.viewer.hub.CHUNK_ROWS: the file's chunks, each whol
 
 
 def _free_port() -> int:
-    s = socket.socket()
-    s.bind(("127.0.0.1", 0))
-    port = s.getsockname()[1]
-    s.close()
-    return port
+    from sitl.runner import free_tcp_port
+
+    return free_tcp_port()
 
 
 def _num(cell: str) -> float | None:
