@@ -128,22 +128,28 @@ def test_a_trigger_racing_the_recovery_timeout_ticks_its_sample_once(monkeypatch
 
     state = {"t": 0.0, "raced": 0}
     race_after = {0.1, 0.2, 0.3}  # the wait after the tick on these samples times out as a sample comes
-    real_wait_for = asyncio.wait_for
+    real_timeout = asyncio.timeout
+
+    class TimedOutAsTheSampleCame:
+        async def __aenter__(self):
+            raise TimeoutError
+
+        async def __aexit__(self, *exc):
+            return False
 
     async def fly():
         pacer = VehicleClockPacer("vehicle", PERIOD_S, lambda: state["t"], lambda: 0.0, lambda: False, 10.0)
 
-        async def racing_wait_for(aw, timeout):
+        def racing_timeout(delay):
             if state["t"] in race_after:
                 race_after.discard(state["t"])
                 state["raced"] += 1
-                aw.close()
                 state["t"] = round(state["t"] + PERIOD_S, 6)  # the sample arrives as the wait ends
                 pacer.on_attitude(state["t"], 0.0)
-                raise asyncio.TimeoutError
-            return await real_wait_for(aw, timeout)
+                return TimedOutAsTheSampleCame()
+            return real_timeout(delay)
 
-        monkeypatch.setattr(pacing.asyncio, "wait_for", racing_wait_for)
+        monkeypatch.setattr(pacing.asyncio, "timeout", racing_timeout)
         ticks = []
 
         async def consume():
