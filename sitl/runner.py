@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import math
 import os
-import random
 import socket
 import subprocess
 import sys
@@ -31,9 +30,11 @@ from .server import SitlOptions, SitlServer
 # Ports handed out are picked below the kernel's ephemeral range: many are bound only later (a SITL's
 # remote ports wait for their client), and a socket the kernel numbers itself (a bind to 0, a first
 # sendto) anywhere on the machine could take one in between; from below that range it never does.
+# Each process takes them in turn from a block of its own (by its pid: a pool's workers start SITLs at
+# the same time), so a port comes round again only after the whole block.
 PORT_SPAN = 12000
-_handed_out: set[int] = set()
-_rng = random.Random()  # (seeded from the OS: two processes do not draw the same sequence)
+PORT_BLOCKS = 16
+_cursor: dict[int, int] = {}  # pid -> the next port to try (a forked child has its own pid, so its own block)
 
 
 def _ephemeral_low() -> int:
@@ -43,28 +44,36 @@ def _ephemeral_low() -> int:
         return 32768  # Linux's default (and IANA's dynamic range starts at 49152, above it)
 
 
+def port_block(pid: int | None = None) -> tuple[int, int]:
+    """The ports [lo, hi) this process hands out."""
+    top = _ephemeral_low()
+    bottom = max(1024, top - PORT_SPAN)
+    size = (top - bottom) // PORT_BLOCKS
+    lo = bottom + (os.getpid() if pid is None else pid) % PORT_BLOCKS * size
+    return lo, lo + size
+
+
 def free_ports(n: int, kind: int = socket.SOCK_DGRAM) -> list[int]:
-    """n distinct ports on 127.0.0.1 free now for ``kind`` (UDP, or ``socket.SOCK_STREAM``), below
-    the ephemeral range, and not among the last few thousand this process handed out."""
-    hi = _ephemeral_low()
-    lo = max(1024, hi - PORT_SPAN)
-    if len(_handed_out) > (hi - lo) // 2:
-        _handed_out.clear()  # those handed out thousands of picks ago are long done with
+    """n distinct ports on 127.0.0.1 free now for ``kind`` (UDP, or ``socket.SOCK_STREAM``), from
+    this process's block below the ephemeral range (:func:`port_block`), in turn."""
+    lo, hi = port_block()
+    pid = os.getpid()
+    port = _cursor.get(pid, lo + (time.monotonic_ns() // 1000) % (hi - lo))  # (a run starts anywhere in it)
     ports: list[int] = []
-    for _ in range(50 * n + 100):
+    for _ in range(hi - lo):
         if len(ports) == n:
-            return ports
-        port = _rng.randrange(lo, hi)
-        if port in _handed_out:
-            continue
+            break
         with socket.socket(socket.AF_INET, kind) as s:
             try:
                 s.bind(("127.0.0.1", port))
+                ports.append(port)
             except OSError:
-                continue
-        _handed_out.add(port)
-        ports.append(port)
-    raise OSError(f"no {n} free ports in [{lo}, {hi})")
+                pass
+        port = lo if port + 1 >= hi else port + 1
+    _cursor[pid] = port
+    if len(ports) < n:
+        raise OSError(f"no {n} free ports in [{lo}, {hi})")
+    return ports
 
 
 def free_udp_ports(n: int) -> list[int]:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import os
 import socket
 import time
 
@@ -243,12 +244,15 @@ def test_lockstep_is_no_faster_than_the_speed_factor(sitl_factory):
 
 def test_free_ports_are_outside_what_the_kernel_numbers_itself_and_never_repeat():
     """A SITL's remote ports are bound only when its client comes: picked below the ephemeral
-    range, no socket the kernel numbers (a bind to 0) can take one in between (CI: a GCS port taken)."""
+    range, no socket the kernel numbers (a bind to 0) can take one in between (CI: a GCS port
+    taken); two processes (a pool's workers) draw from blocks of their own."""
     from sitl import runner
 
     low = runner._ephemeral_low()
+    lo, hi = runner.port_block()
     picked = runner.free_udp_ports(300) + [runner.free_tcp_port() for _ in range(50)]
-    assert len(set(picked)) == len(picked) and all(1024 <= p < low for p in picked)
+    assert len(set(picked)) == len(picked) and all(lo <= p < hi <= low for p in picked)
+    assert runner.port_block(os.getpid() + 1)[0] in (hi, runner.port_block(0)[0])  # the next pid: the next block
     kernel = []
     for _ in range(200):
         with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
