@@ -39,7 +39,8 @@ _cursor: dict[int, int] = {}  # pid -> the next port to try (a forked child has 
 
 def _ephemeral_low() -> int:
     try:
-        return int(open("/proc/sys/net/ipv4/ip_local_port_range").read().split()[0])
+        with open("/proc/sys/net/ipv4/ip_local_port_range") as f:
+            return int(f.read().split()[0])
     except (OSError, ValueError, IndexError):
         return 32768  # Linux's default (and IANA's dynamic range starts at 49152, above it)
 
