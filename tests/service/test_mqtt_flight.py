@@ -89,10 +89,11 @@ def test_telemetry_status_velocity_command_decay_and_land(sitl_factory, fly, tmp
     assert reached["target_vn_mps"] == 2.0
     assert reached["t_s"] - flying["t_s"] <= _reference_t90_s() + 0.5, (flying, reached)
     # no renewal: after hold_s the target is zero and the vehicle comes back to hover
-    decayed = probe.wait_for("flightctl/veh1/telemetry", lambda d: d["target_vn_mps"] == 0.0, 30.0, "the decay to hover",
-                             t_cmd)
+    decayed = probe.wait_for("flightctl/veh1/telemetry", lambda d: d["t_s"] > flying["t_s"] and d["target_vn_mps"] == 0.0,
+                             30.0, "the decay to hover", t_cmd)
     assert 6.0 - 0.3 <= decayed["t_s"] - flying["t_s"] <= 6.0 + 0.3, (flying, decayed)
-    probe.wait_for("flightctl/veh1/telemetry", lambda d: abs(d["vn_mps"]) < 0.3, 30.0, "hover", t_cmd)
+    probe.wait_for("flightctl/veh1/telemetry", lambda d: d["t_s"] > decayed["t_s"] and abs(d["vn_mps"]) < 0.3, 30.0,
+                   "hover", t_cmd)
     # land ends the flight the way SIGTERM does: hold, then land
     assert _command(probe, "veh1", {"id": 9, "command": "land"})["ok"]
     assert f.wait(90) == 0, f.stderr[-2000:]
