@@ -90,7 +90,8 @@ async def test_a_failed_serial_write_is_counted_with_its_error():
     """The other end goes away (a USB cable pulled: here the pty's master closes): the writer
     thread's failed write is a tx_error with its reason in last_error, as in the event loop before."""
     master, slave = os.openpty()
-    link = MavlinkLink(f"serial://{os.ttyname(slave)}:115200", lambda m, t: None)
+    device = os.ttyname(slave)  # (asked once the master is closed, the pty answers EIO)
+    link = MavlinkLink(f"serial://{device}:115200", lambda m, t: None)
     await link.open()
     try:
         os.close(master)
@@ -98,10 +99,11 @@ async def test_a_failed_serial_write_is_counted_with_its_error():
             link.send(codec.heartbeat())
         await _until(lambda: link.counters.tx_errors == 5, "every failed write was counted")
         assert link.counters.tx_messages == 5  # handed on (numbered), then lost: the receiver sees a gap
-        # the write saw the device go, or the reader did first and the loop closed the port under it
+        # the write saw the device go, or the reader did first and the loop closed the port under it, or the
+        # reader's report of the loss came after the failed writes (the newest error is the one kept)
         assert link.counters.last_error.startswith(("SerialException: write failed",
-                                                    "ConnectionError: serial port closed: the device was lost")), \
-            link.counters.last_error
+                                                    "ConnectionError: serial port closed: the device was lost",
+                                                    f"{device}: ")), link.counters.last_error
     finally:
         link.close()
         os.close(slave)
