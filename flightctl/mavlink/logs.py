@@ -22,6 +22,7 @@ from typing import Callable
 
 from flightctl.mavlink import codec
 from flightctl.mavlink.codec import LogData, LogEntry
+from flightctl.waits import wait_set
 
 LOG = logging.getLogger("flightctl.logs")
 
@@ -96,11 +97,7 @@ class LogClient:
             if left <= 0:
                 return False
             self._wake.clear()
-            try:  # asyncio.timeout, not wait_for: on 3.11 wait_for loses a cancel that meets the wake
-                async with asyncio.timeout(left):
-                    await self._wake.wait()
-            except TimeoutError:
-                pass  # answers may have come meanwhile: quiet_until() decides
+            await wait_set(self._wake, left)  # answers may have come meanwhile: quiet_until() decides
         return True
 
     # -- listing ---------------------------------------------------------------------------

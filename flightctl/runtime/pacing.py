@@ -22,6 +22,8 @@ import time
 from dataclasses import dataclass, field
 from typing import Callable
 
+from flightctl.waits import wait_set
+
 
 @dataclass(frozen=True)
 class Tick:
@@ -157,16 +159,9 @@ class VehicleClockPacer:
     async def __aiter__(self):
         recovery_s = min(0.05, self.stale_wall_s / 2)
         while not self._stopped:
-            try:
-                # (not wait_for: on 3.11 it wraps the wait in a task of its own every tick, and a cancel
-                # that meets the wake-up is lost, so a flight being cancelled could tick on)
-                async with asyncio.timeout(recovery_s):
-                    await self._event.wait()
-            except TimeoutError:
-                if self._event.is_set():
-                    # the trigger came as the wait timed out (a busy event loop runs both in one
-                    # turn): tick on it, not a recovery (which would tick its sample twice)
-                    continue
+            # a trigger that came as the wait timed out (a busy event loop runs both in one turn) is
+            # ticked on, not a recovery (which would tick its sample twice)
+            if not await wait_set(self._event, recovery_s):
                 now = self.clock()
                 newer = self.vehicle_time() > self._last_tick_vehicle_s
                 silent = now - self.last_heard_wall() > self.stale_wall_s

@@ -21,6 +21,7 @@ from urllib.parse import unquote, urlsplit
 import aiomqtt
 
 from flightctl.jsonio import dumps
+from flightctl.waits import wait_set
 
 TOPIC_ROOT = "flightctl"
 # commands waiting for the handler: a second of a 1000/s flood (the rate limit answers them in
@@ -152,11 +153,7 @@ class MqttService:
             if self._closing.is_set():
                 return
             self.stats["reconnects"] += 1
-            try:
-                async with asyncio.timeout(backoff):
-                    await self._closing.wait()
-            except TimeoutError:
-                pass
+            await wait_set(self._closing, backoff)
             backoff = min(2.0 * backoff, 8.0)
 
     async def _serve(self, client: aiomqtt.Client) -> None:
@@ -217,11 +214,7 @@ class MqttService:
                                      qos=0, timeout=2.0)
                 self.stats["telemetry_sent"] += 1
             self._wake.clear()
-            try:  # asyncio.timeout, not wait_for: on 3.11 wait_for loses a cancel that meets the wake
-                async with asyncio.timeout(max(0.0, next_s - time.monotonic())):
-                    await self._wake.wait()
-            except TimeoutError:
-                pass
+            await wait_set(self._wake, next_s - time.monotonic())
 
     async def _send_ack(self, client: aiomqtt.Client, doc: dict) -> None:
         await client.publish(topic(self.vehicle_id, "ack"), dumps(doc, indent=None), qos=0, timeout=2.0)

@@ -37,6 +37,7 @@ from flightctl.run_dirs import finished_runs, make_run_dir, prune
 from flightctl.runtime.port import FlightSnapshot
 from flightctl.service.config import ConfigError, ServeConfig, read_secret
 from flightctl.service.sdnotify import SystemdNotifier
+from flightctl.waits import wait_set
 
 LOG = eventlog.get("serve")
 CONNECT_PATIENCE_S = 365 * 24 * 3600.0  # a service waits for its vehicle as long as it runs
@@ -197,11 +198,7 @@ class Service:
             self.app.request_stop()
 
     async def _pause(self, seconds: float) -> None:
-        try:  # asyncio.timeout, not wait_for: on 3.11 wait_for loses a cancel that meets the wake
-            async with asyncio.timeout(seconds):
-                await self.stopping.wait()
-        except TimeoutError:
-            pass
+        await wait_set(self.stopping, seconds)
 
     async def _session(self) -> dict:
         from flightctl.runs import flight_summary
