@@ -43,15 +43,38 @@ def free_port(kind=socket.SOCK_STREAM) -> int:
     return free_ports(1, kind)[0]
 
 
+def at_idle_priority() -> None:
+    """``preexec_fn`` for a process that stands for another computer: SCHED_IDLE, so it takes only
+    the CPU the flight leaves (Linux; lowering one's own policy needs no privilege)."""
+    os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
+
+
 @contextlib.contextmanager
-def mosquitto():
-    """A fresh broker (anonymous, loopback): (its URL, its pid)."""
+def on_cpus(cpus: set[int] | None):
+    """Run the block with the calling thread on ``cpus`` (None: as it is): the processes and threads
+    it starts inherit them (Linux affinity)."""
+    if not cpus:
+        yield
+        return
+    before = os.sched_getaffinity(0)
+    os.sched_setaffinity(0, cpus)
+    try:
+        yield
+    finally:
+        os.sched_setaffinity(0, before)
+
+
+@contextlib.contextmanager
+def mosquitto(idle: bool = False):
+    """A fresh broker (anonymous, loopback): (its URL, its pid); ``idle``: at SCHED_IDLE
+    (:func:`at_idle_priority`)."""
     with tempfile.TemporaryDirectory() as tmp:
         port = free_port()
         conf = Path(tmp) / "mosquitto.conf"
         conf.write_text(f"user {getpass.getuser()}\nlistener {port} 127.0.0.1\nallow_anonymous true\n"
                         "persistence false\nmax_queued_messages 10000\n")
-        proc = subprocess.Popen(["mosquitto", "-c", str(conf)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        proc = subprocess.Popen(["mosquitto", "-c", str(conf)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                                preexec_fn=at_idle_priority if idle else None)
         try:
             for _ in range(100):
                 try:
@@ -98,9 +121,10 @@ def mission_lateness(record: Path, window_s: tuple[float, float] | None = None) 
 
 
 class WallFlight:
-    """``flightctl fly --clock wall`` at 1x against a fresh SITL, for ``duration_s`` of mission."""
+    """``flightctl fly --clock wall`` at 1x against a fresh SITL, for ``duration_s`` of mission;
+    ``flight_cpus``: the flight's cores (the SITL keeps the caller's)."""
 
-    def __init__(self, duration_s: float, *extra: str):
+    def __init__(self, duration_s: float, *extra: str, flight_cpus: set[int] | None = None):
         from sitl.runner import SitlProcess
 
         self._tmp = tempfile.TemporaryDirectory()
@@ -111,7 +135,8 @@ class WallFlight:
             [sys.executable, "-m", "flightctl", "fly", "--connect", f"udpin:127.0.0.1:{self.sitl.client_port}",
              "--gains", str(REPO / "gains" / "sitl_hexa960.toml"), "--clock", "wall", "--takeoff", "5",
              "--velocity", "2,0", "--duration", f"{duration_s:g}", "--out", str(self.out), "--no-live", "--json",
-             *extra], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO)
+             *extra], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO,
+            preexec_fn=(lambda: os.sched_setaffinity(0, flight_cpus)) if flight_cpus else None)
         self.duration_s = duration_s
 
     def wait_for_mission(self, timeout_s: float = 120.0) -> float:

@@ -13,14 +13,20 @@ the generator's achieved publish rate.
 
 The runs alternate (``BENCH_FLEET_SIZES``, default ``0,99,0,999``, repeated ``BENCH_FLEET_REPEATS``
 times, default 1), so each fleet run has a baseline run beside it; each waits for a quiet machine
-(1-minute load < ``BENCH_MAX_LOAD``, 0.7). Everything shares the 2 cores here: the broker, the
-generator and the watcher, which on a real deployment run elsewhere than the companion.
+(1-minute load < ``BENCH_MAX_LOAD``, 0.7). The broker, the generator and the watcher run on the
+same machine as the flight here; on a deployment they run elsewhere than the companion, which the
+two settings below stand in for.
 ``BENCH_FLEET_REALTIME`` (default 0) gives the real loop SCHED_FIFO at that priority.
-``BENCH_FLEET_NEIGHBOURS`` (default ``idle``) runs the simulated fleet, which on a deployment is a
-thousand other computers, at SCHED_IDLE: it gets the CPU the flight leaves (its achieved rate says
-whether that was enough); ``normal`` lets it compete with the flight as an equal. The
-lateness is also split into the ticks during the ``watch`` (it parses the whole fleet's traffic for
-~3 s on the same cores) and the others.
+``BENCH_FLEET_NEIGHBOURS`` (default ``idle``) runs what on a deployment are other computers at
+SCHED_IDLE: the simulated fleet (a thousand companions), the broker (a ground server) and the
+watcher (an operator's laptop). They get the CPU the flight and its SITL leave (the generator's
+achieved rate, the broker's CPU, the latencies and the watcher's time say whether that was
+enough); ``fleet`` puts only the simulated fleet there (the broker and the watcher compete with
+the flight as equals), ``normal`` none of them. ``BENCH_FLEET_PIN`` (default 1, on a machine with
+2 cores or more) gives those neighbours and the SITL (the autopilot's own processor) the last core
+and the flight the others, as a companion computer has them (what reaches the flight from the
+fleet is its own telemetry's trip to the broker); 0 lets them all share every core. The lateness is also split
+into the ticks during the ``watch`` (it parses the whole fleet's traffic for ~3 s) and the others.
 """
 
 from __future__ import annotations
@@ -40,9 +46,18 @@ DURATION_S = float(os.environ.get("BENCH_FLEET_S", "40"))
 SIZES = [int(x) for x in os.environ.get("BENCH_FLEET_SIZES", "0,99,0,999").split(",") if x.strip()]
 REPEATS = int(os.environ.get("BENCH_FLEET_REPEATS", "1"))
 REALTIME = int(os.environ.get("BENCH_FLEET_REALTIME", "0"))
-# the simulated fleet stands for a thousand other computers: "idle" publishes at SCHED_IDLE (only the
-# CPU the flight, its SITL, the broker and the watcher leave), "normal" competes with them as equals
+# what stands for other computers: "idle" runs the simulated fleet, the broker and the watcher at
+# SCHED_IDLE (only the CPU the flight and its SITL leave), "fleet" only the simulated fleet, "normal" none
 NEIGHBOURS = os.environ.get("BENCH_FLEET_NEIGHBOURS", "idle")
+if NEIGHBOURS not in ("idle", "fleet", "normal"):
+    sys.exit(f"bench fleet: BENCH_FLEET_NEIGHBOURS must be idle, fleet or normal, not {NEIGHBOURS!r}")
+FLEET_IDLE = NEIGHBOURS in ("idle", "fleet")
+OTHERS_IDLE = NEIGHBOURS == "idle"  # the broker and the watcher
+# the neighbours' cores (the SITL's too) and the flight's: apart, or None (every core for all)
+_CPUS = sorted(os.sched_getaffinity(0))
+PIN = os.environ.get("BENCH_FLEET_PIN", "1") != "0" and len(_CPUS) >= 2
+NEIGHBOUR_CPUS = {_CPUS[-1]} if PIN else None
+FLIGHT_CPUS = set(_CPUS[:-1]) if PIN else None
 WATCH_FOR_S = 2.0
 SAMPLED_SIM = 10
 
@@ -88,7 +103,8 @@ class _LatencyProbe:
 def _watch(url: str) -> dict:
     t0 = time.monotonic()
     r = subprocess.run([sys.executable, "-m", "flightctl", "watch", "--mqtt", url, "--json", "--for",
-                        str(WATCH_FOR_S)], capture_output=True, text=True, cwd=lib.REPO, timeout=120)
+                        str(WATCH_FOR_S)], capture_output=True, text=True, cwd=lib.REPO, timeout=120,
+                       preexec_fn=lib.at_idle_priority if OTHERS_IDLE else None)
     wall = time.monotonic() - t0
     if r.returncode != 0:
         return {"exit_code": r.returncode, "stderr": r.stderr[-500:], "wall_s": wall}
@@ -102,13 +118,15 @@ def _run(n: int) -> dict:
     from sitl.fleet_load import FleetLoad
 
     load = lib.wait_quiet()
-    with lib.mosquitto() as (url, broker_pid):
-        fleet = FleetLoad(url, n, 10.0, clients=2, idle=NEIGHBOURS == "idle").start() if n else None
+    # the broker, the fleet, the SITL, the probe and the watcher (a child of this thread) on the
+    # neighbours' core, the flight alone on the others
+    with lib.on_cpus(NEIGHBOUR_CPUS), lib.mosquitto(idle=OTHERS_IDLE) as (url, broker_pid):
+        fleet = FleetLoad(url, n, 10.0, clients=2, idle=FLEET_IDLE).start() if n else None
         probe = _LatencyProbe(url, ["real"] + [f"sim-{i:04d}" for i in range(min(n, SAMPLED_SIM))])
         extra = ["--mqtt", url, "--vehicle-id", "real", "--telemetry-hz", "10"]
         if REALTIME:
             extra += ["--realtime", str(REALTIME)]
-        flight = lib.WallFlight(DURATION_S, *extra)
+        flight = lib.WallFlight(DURATION_S, *extra, flight_cpus=FLIGHT_CPUS)
         try:
             t_mission = flight.wait_for_mission()
             probe.recording = True
@@ -137,7 +155,9 @@ def run() -> dict:
             runs.append(_run(n))
     out: dict = {"what": f"one real flight (--clock wall, SITL 1x, {DURATION_S:g} s mission, MQTT telemetry 10 Hz) "
                          f"beside N simulated companions at 10 Hz on one mosquitto; sizes {SIZES} x {REPEATS}",
-                 "fleet_priority": NEIGHBOURS, "loop_realtime_priority": REALTIME,
+                 "neighbours": NEIGHBOURS,
+                 "cpus": {"neighbours": sorted(NEIGHBOUR_CPUS), "flight": sorted(FLIGHT_CPUS)} if PIN else "shared",
+                 "at_sched_idle": [w for w, on in (("fleet", FLEET_IDLE), ("broker", OTHERS_IDLE), ("watch", OTHERS_IDLE)) if on], "loop_realtime_priority": REALTIME,
                  "targets": "1000 listed by watch --json within its window + 2 s; the real loop's p99 within 0.3 ms "
                             "of the run without the fleet"}
     for n in sorted(set(SIZES)):
