@@ -25,8 +25,9 @@ enough); ``fleet`` puts only the simulated fleet there (the broker and the watch
 the flight as equals), ``normal`` none of them. ``BENCH_FLEET_PIN`` (default 1, on a machine with
 2 cores or more) gives those neighbours and the SITL (the autopilot's own processor) the last core
 and the flight the others, as a companion computer has them (what reaches the flight from the
-fleet is its own telemetry's trip to the broker); 0 lets them all share every core. The lateness is also split
-into the ticks during the ``watch`` (it parses the whole fleet's traffic for ~3 s) and the others.
+fleet is its own telemetry's trip to the broker); 0 lets them all share every core. The lateness
+is also split into the ticks during the ``watch`` (it parses the whole fleet's traffic for ~3 s)
+and the others.
 """
 
 from __future__ import annotations
@@ -157,7 +158,9 @@ def run() -> dict:
                          f"beside N simulated companions at 10 Hz on one mosquitto; sizes {SIZES} x {REPEATS}",
                  "neighbours": NEIGHBOURS,
                  "cpus": {"neighbours": sorted(NEIGHBOUR_CPUS), "flight": sorted(FLIGHT_CPUS)} if PIN else "shared",
-                 "at_sched_idle": [w for w, on in (("fleet", FLEET_IDLE), ("broker", OTHERS_IDLE), ("watch", OTHERS_IDLE)) if on], "loop_realtime_priority": REALTIME,
+                 "at_sched_idle": [w for w, on in (("fleet", FLEET_IDLE), ("broker", OTHERS_IDLE),
+                                                   ("watch", OTHERS_IDLE)) if on],
+                 "loop_realtime_priority": REALTIME,
                  "targets": "1000 listed by watch --json within its window + 2 s; the real loop's p99 within 0.3 ms "
                             "of the run without the fleet"}
     for n in sorted(set(SIZES)):
