@@ -1,7 +1,11 @@
 """The paper's pipeline on the real PX4: excitation flight -> the ULog PX4 wrote -> `flightctl identify`
 -> design (the authority check on the paper's c) -> the 5 m/s step test flown with the designed gains.
 
-One PX4 start for both flights (flightctl takes off again after PX4 disarmed).
+One PX4 start for both flights (flightctl takes off again after PX4 disarmed), its simulated battery
+held full (``SIM_BAT_MIN_PCT`` 100): PX4's battery simulator drains to 50 % over the first 30 s armed
+and jumps back to full at the disarm, and once (fresh-clone CI, 2026-12-24) PX4 then reported
+"Preflight Fail: Battery unhealthy" for the whole minute flightctl asked it to arm for the second
+flight (exit 4, arming refused). A battery that never changes keeps the test on what it is about.
 """
 
 from __future__ import annotations
@@ -16,7 +20,8 @@ from .conftest import GAINS
 PAPER_C = 1.6  # the paper's switching gain
 
 
-def test_identify_px4_ulog_design_and_fly(px4, fly, tmp_path):
+def test_identify_px4_ulog_design_and_fly(px4_factory, fly, tmp_path):
+    px4 = px4_factory(params={"SIM_BAT_MIN_PCT": 100})
     # base tunables: the vehicle's gains file (its law: feed-forward, hedged, tuned reference) with the
     # paper's c; the paper's law with the fitted dead time flew the steps at the edge of the bounds
     # (fresh-clone CI: t90 4.4-4.8 s, altitude 0.502 m), the vehicle's law is what it flies
