@@ -78,18 +78,22 @@ def test_the_earlier_design_on_the_recorded_error_flies_the_measured_hover_motio
     assert north["osc_rad"] < east["osc_rad"], (north, east)
     # the vehicle follows the error: its true velocity wanders more than the estimate it holds still
     assert east["true_rms_mps"] > 3 * east["measured_rms_mps"], east
-    # the shipped file, on the vehicle's own drag (the plant: 1.0 kg): less than half the motion
-    # (flown 0.012-0.016 rad), at a third more wander seen
-    new = hover_noise_response(design(shipped), ekf_error["east"], plant_model=before.model)
-    print(f"shipped: {new}")
-    assert new["osc_rad"] < 0.5 * east["osc_rad"] and new["measured_rms_mps"] < 1.4 * east["measured_rms_mps"], new
+    # the fifth session's fix, velocity variance 1.0 on the envelope's drag, on the vehicle's own drag
+    # (the plant: 1.0 kg): less than half the motion (flown 0.012-0.016 rad), at a third more wander
+    # seen. The shipped file flies steps with 0.02 again and holds with hover_r_v (the next test).
+    fifth = hover_noise_response(design(_with_velocity_variance(shipped, 1.0)), ekf_error["east"],
+                                 plant_model=before.model)
+    print(f"velocity variance 1.0: {fifth}")
+    assert fifth["osc_rad"] < 0.5 * east["osc_rad"] and fifth["measured_rms_mps"] < 1.4 * east["measured_rms_mps"], fifth
 
 
 def test_in_a_hold_the_shipped_file_s_hover_filter_halves_the_motion_again(ekf_error, before, shipped):
     """``[kalman] hover_r_v``: what the runtime flies once a zero target has been held
     (flightctl/runtime/design_schedule.py). On the recorded error and the vehicle's own drag, the
-    motion falls below 0.01 rad (replayed: 0.0155 -> 0.0082 on the east axis; flown on PX4 SIH
-    0.015-0.016 -> 0.008-0.010 rad, PX4's own loop 0.010)."""
+    motion falls below 0.01 rad (replayed with the motion filter at velocity variance 1.0: 0.0155 ->
+    0.0082 on the east axis; flown on PX4 SIH 0.015-0.016 -> 0.008-0.010 rad, PX4's own loop 0.010;
+    the shipped motion filter, 0.02 since 2026-12-24, trusts EKF2 more in steps and stops, so the
+    hold filter's share is larger: flown 0.008-0.0096 rad)."""
     d = design(shipped)
     hover = hover_variant(d)
     assert hover is not None and hover.gains.kalman.r == (shipped.kalman.r[0], shipped.kalman.hover_r_v)
@@ -115,15 +119,15 @@ def test_less_trust_in_the_velocity_less_hover_motion_more_wander_seen(ekf_error
 def test_leaning_on_the_model_needs_the_drag_of_the_envelope_s_middle(before, shipped):
     """The PX4-like plant (tests/unit/test_beyond_paper.py, SIH's 1 N/(m/s) on the vehicle's mass), a
     5 m/s step and back at 1.0 and 1.815 kg: the earlier file stops cleanly at both masses; its drag with
-    the shipped variance overshoots the heavier vehicle's stop by most of a metre per second (it has
-    0.55x the drag per kg the model has); the shipped file, with the middle's drag, stays within 0.2 m/s
-    at both ends (flown: 0.21-0.31 m/s)."""
+    the fifth session's variance (1.0: a filter leaning on the model) overshoots the heavier vehicle's
+    stop by most of a metre per second (it has 0.55x the drag per kg the model has); the shipped file,
+    with the middle's drag, stays within 0.2 m/s at both ends (flown: 0.18-0.31 m/s)."""
     def overshoot(gains, mass):
         r = simulate(design(gains), "rmismc", _StepAndBack(), 16.0, **px4_like_plant(before, mass))
         on, off = (r.t_s >= 1) & (r.t_s < 9), r.t_s >= 9
         return float(max(r.v_mps[on].max() - 5.0, -r.v_mps[off].min(), 0.0))
 
-    one_end = _with_velocity_variance(before, shipped.kalman.r[1])
+    one_end = _with_velocity_variance(before, 1.0)
     figures = {name: [overshoot(g, m) for m in (1.0, 1.815)]
                for name, g in (("before", before), ("one end", one_end), ("shipped", shipped))}
     print({k: [round(v, 3) for v in vs] for k, vs in figures.items()})
