@@ -43,10 +43,11 @@ def free_port(kind=socket.SOCK_STREAM) -> int:
     return free_ports(1, kind)[0]
 
 
-def at_idle_priority() -> None:
-    """``preexec_fn`` for a process that stands for another computer: SCHED_IDLE, so it takes only
-    the CPU the flight leaves (Linux; lowering one's own policy needs no privilege)."""
-    os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
+def at_idle_priority(cmd: list[str], idle: bool = True) -> list[str]:
+    """``cmd`` run at SCHED_IDLE (util-linux ``chrt --idle 0``), for a process that stands for another
+    computer: it takes only the CPU the flight leaves. (Not a ``preexec_fn``: the benches have threads
+    when they start their children, and a ``preexec_fn`` can deadlock a child forked beside them.)"""
+    return ["chrt", "--idle", "0", *cmd] if idle else list(cmd)
 
 
 @contextlib.contextmanager
@@ -67,14 +68,14 @@ def on_cpus(cpus: set[int] | None):
 @contextlib.contextmanager
 def mosquitto(idle: bool = False):
     """A fresh broker (anonymous, loopback): (its URL, its pid); ``idle``: at SCHED_IDLE
-    (:func:`at_idle_priority`)."""
+    (:func:`at_idle_priority`; ``chrt`` execs mosquitto, so the pid is the broker's)."""
     with tempfile.TemporaryDirectory() as tmp:
         port = free_port()
         conf = Path(tmp) / "mosquitto.conf"
         conf.write_text(f"user {getpass.getuser()}\nlistener {port} 127.0.0.1\nallow_anonymous true\n"
                         "persistence false\nmax_queued_messages 10000\n")
-        proc = subprocess.Popen(["mosquitto", "-c", str(conf)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-                                preexec_fn=at_idle_priority if idle else None)
+        proc = subprocess.Popen(at_idle_priority(["mosquitto", "-c", str(conf)], idle),
+                                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         try:
             for _ in range(100):
                 try:
@@ -131,12 +132,12 @@ class WallFlight:
         self.out = Path(self._tmp.name) / "run"
         self._sitl_cm = SitlProcess(speed="1", lockstep=False, gcs=False, lockstep_timeout_s=1.0)
         self.sitl = self._sitl_cm.__enter__()
-        self.proc = subprocess.Popen(
-            [sys.executable, "-m", "flightctl", "fly", "--connect", f"udpin:127.0.0.1:{self.sitl.client_port}",
-             "--gains", str(REPO / "gains" / "sitl_hexa960.toml"), "--clock", "wall", "--takeoff", "5",
-             "--velocity", "2,0", "--duration", f"{duration_s:g}", "--out", str(self.out), "--no-live", "--json",
-             *extra], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO,
-            preexec_fn=(lambda: os.sched_setaffinity(0, flight_cpus)) if flight_cpus else None)
+        with on_cpus(flight_cpus):  # the child inherits this thread's cores
+            self.proc = subprocess.Popen(
+                [sys.executable, "-m", "flightctl", "fly", "--connect", f"udpin:127.0.0.1:{self.sitl.client_port}",
+                 "--gains", str(REPO / "gains" / "sitl_hexa960.toml"), "--clock", "wall", "--takeoff", "5",
+                 "--velocity", "2,0", "--duration", f"{duration_s:g}", "--out", str(self.out), "--no-live", "--json",
+                 *extra], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO)
         self.duration_s = duration_s
 
     def wait_for_mission(self, timeout_s: float = 120.0) -> float:

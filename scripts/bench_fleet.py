@@ -103,9 +103,9 @@ class _LatencyProbe:
 
 def _watch(url: str) -> dict:
     t0 = time.monotonic()
-    r = subprocess.run([sys.executable, "-m", "flightctl", "watch", "--mqtt", url, "--json", "--for",
-                        str(WATCH_FOR_S)], capture_output=True, text=True, cwd=lib.REPO, timeout=120,
-                       preexec_fn=lib.at_idle_priority if OTHERS_IDLE else None)
+    r = subprocess.run(lib.at_idle_priority([sys.executable, "-m", "flightctl", "watch", "--mqtt", url, "--json",
+                                             "--for", str(WATCH_FOR_S)], OTHERS_IDLE),
+                       capture_output=True, text=True, cwd=lib.REPO, timeout=120)
     wall = time.monotonic() - t0
     if r.returncode != 0:
         return {"exit_code": r.returncode, "stderr": r.stderr[-500:], "wall_s": wall}
