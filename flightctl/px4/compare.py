@@ -101,7 +101,10 @@ FIGURES = (("t90_s", "t90 (s)", "time to 90 % of a 5 m/s step"), ("overshoot_mps
            ("hover_osc_rad", "hover osc. (rad)", "attitude oscillation in hover (amplitude)"),
            ("hover_osc_band_rad", "hover 1.5-3 Hz (rad)", "hover oscillation at the dead-time frequency"),
            ("true_steady_rms_mps", "true steady RMS (m/s)", "steady RMS on SIH's truth"),
+           ("ekf_steady_floor_mps", "EKF floor (m/s)", "steady RMS on target exactly (estimate - truth)"),
            ("ekf_error_rms_mps", "EKF error (m/s)", "PX4's velocity estimate - SIH's truth"))
+# what the estimator shows, not how a controller flies: left out of the "where RM-ISMC is not better" list
+ESTIMATOR_FIGURES = ("ekf_steady_floor_mps", "ekf_error_rms_mps")
 
 
 def run_comparison(spec: CompareSpec, console=None, progress=None) -> dict:
@@ -177,6 +180,8 @@ def verdict(results: dict, spec: CompareSpec) -> list[str]:
     for mass in spec.masses_kg:
         runs_m = results["runs"][mass_key(mass)]
         for key, label, _ in FIGURES + (("rms_error_mps", "RMS error over the whole mission (m/s)", ""),):
+            if key in ESTIMATOR_FIGURES:
+                continue
             worse = [c for c in ctls if runs_m["rmismc"][key] > runs_m[c][key]]
             if worse:
                 out.append(f"where RM-ISMC is not better, {mass:g} kg: {label} {runs_m['rmismc'][key]:.3f} vs "
@@ -253,7 +258,9 @@ def markdown(results: dict, spec: CompareSpec) -> str:
           "whichever is larger, over every hover piece from 2 s after it starts; hover 1.5-3 Hz: the same in the band "
           "where PX4's attitude dead time makes a design without it oscillate (2-2.3 Hz). True steady RMS: the same "
           "pieces on the velocity SIH simulates (the ULog's vehicle_local_position_groundtruth), not the estimate the "
-          "controllers fly on; EKF error: the RMS of that estimate minus the truth over the mission (nan: no ground "
+          "controllers fly on; EKF floor: the steady RMS a vehicle exactly on its target would show on the estimate (the "
+          "estimate minus the truth over the same windows): a steady RMS below it is the vehicle moving with the "
+          "estimator's error; EKF error: the RMS of that estimate minus the truth over the mission (nan: no ground "
           "truth in the log).", "",
           "## Results", "", _md_table(["mass", "controller", *HEADERS], table_rows(results, spec)), ""]
     if "payload_change" in results:
@@ -314,7 +321,7 @@ def plot_all(results: dict, spec: CompareSpec) -> None:
         fig.tight_layout()
         fig.savefig(spec.out_dir / f"velocity_{mass_key(mass)}.png", dpi=110)
         plt.close(fig)
-    fig, axes = plt.subplots(2, 5, figsize=(18, 6.5))
+    fig, axes = plt.subplots(2, math.ceil(len(FIGURES) / 2), figsize=(21, 6.5))
     width = 0.8 / max(1, len(spec.masses_kg))
     x = np.arange(len(spec.controllers))
     for ax in axes.ravel()[len(FIGURES):]:

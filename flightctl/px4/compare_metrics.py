@@ -137,11 +137,13 @@ def ground_truth(record: Path, ulog: Path | None) -> dict:
     estimate the controllers flew on (``vn_mps``/``ve_mps``, EKF2's LOCAL_POSITION_NED).
 
     ``true_steps``: the record's constant-target pieces (:func:`~flightctl.run_metrics.piece_figures`)
-    with the true velocity; ``ekf_error_rms_mps``: RMS of |estimate - truth| over the mission (m/s),
-    the estimator's own error, under any steady RMS measured on the estimate. Empty without a ULog
-    that has the topic (a real vehicle has no ground truth).
+    with the true velocity; ``floor_steps``: the same pieces flown by a vehicle exactly on its target
+    (its estimate is the target plus the estimator's error, ``r + v - v_true``), whose steady RMS is
+    the estimator's own error over each steady window; ``ekf_error_rms_mps``: RMS of |estimate -
+    truth| over the mission (m/s), the estimator's own error, under any steady RMS measured on the
+    estimate. Empty without a ULog that has the topic (a real vehicle has no ground truth).
     """
-    from flightctl.run_metrics import load_mission_rows, piece_figures
+    from flightctl.run_metrics import load_mission_rows
 
     if ulog is None or not Path(ulog).exists():
         return {}
@@ -154,14 +156,23 @@ def ground_truth(record: Path, ulog: Path | None) -> dict:
     d = load_mission_rows(record)
     if d["t_s"].size < 10:
         return {}
-    t_truth = truth["timestamp"] * 1e-6
+    return against_truth(d, truth["timestamp"] * 1e-6, truth["vx"], truth["vy"])
+
+
+def against_truth(d: dict, t_truth_s: np.ndarray, true_vn_mps: np.ndarray, true_ve_mps: np.ndarray) -> dict:
+    """:func:`ground_truth`'s figures from the record's mission rows ``d``
+    (:func:`~flightctl.run_metrics.load_mission_rows`) and the true velocity on the vehicle's clock."""
+    from flightctl.run_metrics import piece_figures
+
     tv = d["vehicle_time_s"]
-    true_v = np.column_stack([np.interp(tv, t_truth, truth["vx"]), np.interp(tv, t_truth, truth["vy"])])
+    true_v = np.column_stack([np.interp(tv, t_truth_s, true_vn_mps), np.interp(tv, t_truth_s, true_ve_mps)])
     v = np.column_stack([d["vn_mps"], d["ve_mps"]])
     r = np.column_stack([d["target_vn_mps"], d["target_ve_mps"]])
-    inside = (tv >= t_truth[0]) & (tv <= t_truth[-1])
+    inside = (tv >= t_truth_s[0]) & (tv <= t_truth_s[-1])
     true_v[~inside] = math.nan  # a log that ended first (PX4 stopped before its last chunk) is not held flat
     return {"true_steps": piece_figures(d["t_s"], true_v, r),
+            # the same pieces (the same target) for a vehicle whose true velocity is the target
+            "floor_steps": piece_figures(d["t_s"], r + (v - true_v), r),
             "ekf_error_rms_mps": float(np.sqrt(np.mean(np.sum((v - true_v)[inside] ** 2, axis=1))))}
 
 
@@ -210,12 +221,17 @@ def summarize(summary: dict, record: Path) -> dict:
 
 
 def _truth_figures(record: Path, summary: dict, steps: list[dict], both: list[int]) -> dict:
-    """``true_steady_rms_mps`` (the steady RMS of the same pieces on the true velocity) and
+    """``true_steady_rms_mps`` (the steady RMS of the same pieces on the true velocity),
+    ``ekf_steady_floor_mps`` (the steady RMS on the estimate of a vehicle exactly on its target: below
+    it, a loop holds the estimate by moving the vehicle with the estimator's error) and
     ``ekf_error_rms_mps`` (:func:`ground_truth`), NaN where there is no ground truth."""
     ulogs = summary.get("ulogs") or []
     truth = ground_truth(record, Path(ulogs[-1]) if ulogs else None)
     true_steps = truth.get("true_steps", [])
     if len(true_steps) != len(steps) or not both:
-        return {"true_steady_rms_mps": math.nan, "ekf_error_rms_mps": truth.get("ekf_error_rms_mps", math.nan)}
+        return {"true_steady_rms_mps": math.nan, "ekf_steady_floor_mps": math.nan,
+                "ekf_error_rms_mps": truth.get("ekf_error_rms_mps", math.nan)}
+    floor = truth["floor_steps"]
     return {"true_steady_rms_mps": float(np.mean([true_steps[i]["steady_rms_mps"] for i in both])),
+            "ekf_steady_floor_mps": float(np.mean([floor[i]["steady_rms_mps"] for i in both])),
             "ekf_error_rms_mps": truth["ekf_error_rms_mps"]}

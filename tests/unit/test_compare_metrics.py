@@ -1,5 +1,5 @@
 """The PX4 comparison's figures on synthetic flight records: the hover attitude oscillation, the sine
-RMS (the sine's ticks only), the verdict's standing rule."""
+RMS (the sine's ticks only), the figures against SIH's truth, the verdict's standing rule."""
 
 from __future__ import annotations
 
@@ -10,7 +10,8 @@ import numpy as np
 import pytest
 
 from flightctl.px4.compare import LABELS, _standing
-from flightctl.px4.compare_metrics import dominant_frequency_hz, hover_oscillation, oscillation_amplitude, sine_rms
+from flightctl.px4.compare_metrics import (against_truth, dominant_frequency_hz, hover_oscillation, oscillation_amplitude,
+                                          sine_rms)
 from flightctl.runtime.record import COLUMNS
 
 
@@ -74,6 +75,33 @@ def test_sine_rms_leaves_out_the_step_edges(tmp_path):
     path = tmp_path / "flight.csv"
     _record(path, t, target, np.zeros_like(t), np.zeros_like(t), ve)
     assert sine_rms(path) == pytest.approx(0.0, abs=1e-6)
+
+
+def test_the_estimate_floor_is_the_estimators_error_over_the_steady_windows():
+    """A vehicle whose true velocity settles on its target (5 m/s east for 8 s, then 6 s of hover) while
+    its estimate is off the truth by 0.1 m/s north and a 0.05 m/s, 1 Hz wobble east: on the truth its
+    steady RMS is ~0; a vehicle exactly on target would show sqrt(0.1^2 + 0.05^2 / 2) on the estimate in
+    every piece (the floor), and so does the estimator's error over the mission."""
+    t = np.arange(0, 14, 0.02)
+    target_e = np.where(t < 8, 5.0, 0.0)
+    true_e = np.zeros_like(t)
+    for k in range(1, t.size):  # a 0.3 s lag onto the target
+        true_e[k] = true_e[k - 1] + 0.02 / 0.3 * (target_e[k - 1] - true_e[k - 1])
+    err_n, err_e = 0.1 * np.ones_like(t), 0.05 * np.sin(2 * np.pi * 1.0 * t)
+    boot_s = 20.0  # the record's vehicle clock is PX4's boot time, the truth's too
+    d = {"t_s": t, "vehicle_time_s": boot_s + t, "vn_mps": err_n, "ve_mps": true_e + err_e,
+         "target_vn_mps": np.zeros_like(t), "target_ve_mps": target_e}
+    fine = np.arange(0, 14, 0.004)  # the ULog's truth at its own rate
+    out = against_truth(d, boot_s + fine, np.zeros_like(fine), np.interp(fine, t, true_e))
+    want = math.sqrt(0.1 ** 2 + 0.05 ** 2 / 2)
+    assert len(out["floor_steps"]) == len(out["true_steps"]) == 2
+    for floor, true in zip(out["floor_steps"], out["true_steps"]):
+        assert floor["steady_rms_mps"] == pytest.approx(want, rel=0.02)
+        assert true["steady_rms_mps"] < 0.01
+    assert out["ekf_error_rms_mps"] == pytest.approx(want, rel=0.05)  # the step edges' interpolation adds a little
+    # a log that ended first: the pieces past its end have no truth (NaN), not the last value held
+    short = against_truth(d, boot_s + fine[fine < 7], np.zeros(int(np.sum(fine < 7))), np.interp(fine[fine < 7], t, true_e))
+    assert math.isnan(short["floor_steps"][1]["steady_rms_mps"]) and math.isnan(short["true_steps"][0]["steady_rms_mps"])
 
 
 def test_standing_rule():

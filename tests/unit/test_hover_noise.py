@@ -134,3 +134,34 @@ def test_leaning_on_the_model_needs_the_drag_of_the_envelope_s_middle(before, sh
     assert max(figures["before"]) < 0.15
     assert figures["one end"][1] > 0.5
     assert max(figures["shipped"]) < 0.2
+
+
+def test_no_design_of_the_family_holds_the_estimate_within_0_05_on_ekf2_s_error(ekf_error, shipped):
+    """The issue's steady RMS target (0.05 m/s on the estimate) against what EKF2's recorded error alone
+    leaves in a hover, over the knobs of the structure: the filter's velocity and force variances, the
+    boundary layer and the surface's integral weight (24 designs around the shipped file; a 270-design
+    grid, with the velocity weight too, gave at least 0.064, and at least 0.099 within PX4's own hover
+    motion; filters that trust EKF2 100x more than the shipped one approach 0.058, at five times PX4's
+    hover motion). Every one leaves more than 0.05 on the estimate (both axes), and the ones whose hover
+    motion is within PX4's own (0.0085-0.0115 rad flown) about twice it: holding the estimate tighter is
+    tilting the vehicle after the estimator's error (docs/design.md, "The steady RMS floor")."""
+    s0 = np.array(shipped.ismc.s)
+    results = []
+    for r_v in (0.005, 0.1, 3.0, 30.0):
+        for force_q in (0.001, 0.1):
+            for delta, integral_weight in ((0.2, 1.0), (1.0, 0.5), (0.2, 2.0)):
+                s = s0.copy()
+                s[3] *= integral_weight
+                g = dataclasses.replace(
+                    shipped, kalman=dataclasses.replace(shipped.kalman, r=(shipped.kalman.r[0], r_v), disturbance_q=force_q),
+                    ismc=dataclasses.replace(shipped.ismc, delta=delta, s=tuple(s)))
+                d = design(g)
+                runs = [hover_noise_response(d, e) for e in ekf_error.values()]
+                seen = float(np.hypot(*(r["measured_rms_mps"] for r in runs)))
+                results.append((seen, max(r["osc_rad"] for r in runs), r_v, force_q, delta, integral_weight))
+    results.sort()
+    for row in results[:4]:
+        print("seen %.3f m/s, hover %.4f rad: velocity variance %g, force %g, delta %g, integral x%g" % row)
+    assert results[0][0] > 0.055, results[0]
+    calm = [r for r in results if r[1] <= 0.0115]
+    assert calm and min(r[0] for r in calm) > 0.09, calm[:3]
