@@ -265,6 +265,32 @@ def linearised_closed_loop(design: Design, plant_model: ModelParams | None = Non
     loop holds hover; a pair on or outside the unit circle at an angle ``w dt`` is a limit cycle
     at ``w / 2 pi`` Hz (the hover oscillation a design without the dead time has on PX4).
     """
+    a, _, _, _ = _hover_loop(design, plant_model, eps)
+    return np.linalg.eigvals(a)
+
+
+def noise_sensitivity(design: Design, freqs_hz, plant_model: ModelParams | None = None) -> dict:
+    """What the linearised hover loop (:func:`linearised_closed_loop`) does with an error ``n`` in the
+    velocity it is given (an estimator's: PX4's EKF2 on SIH), per frequency (Hz), as complex gains:
+
+    - ``seen``: ``(v_d + n) / n``, the output sensitivity ``S``: what a steady RMS on the estimate
+      reports (1: the error passes as it is; 0: the vehicle moves to cancel it in the estimate);
+    - ``true``: ``v / n``, the vehicle's true motion it causes (``S - 1`` without the sensor lag);
+    - ``theta``: ``theta / n`` (rad per m/s), the attitude motion it causes.
+
+    ``z = exp(j 2 pi f dt)``, ``G(z) = C (z I - A)^-1 B + D`` of the loop linearised at 50 Hz.
+    """
+    a, b, c, d = _hover_loop(design, plant_model)
+    eye = np.eye(a.shape[0])
+    gains = np.array([c @ np.linalg.solve(np.exp(2j * np.pi * f * design.dt_s) * eye - a, b) + d
+                      for f in np.atleast_1d(np.asarray(freqs_hz, dtype=float))])
+    return {"seen": gains[:, 0], "true": gains[:, 1], "theta": gains[:, 2]}
+
+
+def _hover_loop(design: Design, plant_model: ModelParams | None = None, eps: float = 1e-7):
+    """``(A, B, C, D)`` of RM-ISMC's hover loop at 50 Hz, linearised (:func:`linearised_closed_loop`
+    for the state): input the error ``n`` added to the velocity the loop is given, outputs
+    ``[v_d + n, v, theta]``."""
     from flightctl.control.fast import RmIsmcAxisTick
     from flightctl.model import input_invariant
 
@@ -277,30 +303,33 @@ def linearised_closed_loop(design: Design, plant_model: ModelParams | None = Non
     filter_basis = input_invariant(design.model)[1] if design.kalman.holds_invariant else np.eye(4)
     n_plant_buf = len(plant.sent)
     n_ub = len(fast.ub)
-    sizes = (3, n_plant_buf, filter_basis.shape[1], n_ub, 3, 1)
+    sizes = (plant_basis.shape[1], n_plant_buf, filter_basis.shape[1], n_ub, 3, 1)
     dim = sum(sizes)
     plant_left, filter_left = np.linalg.pinv(plant_basis), np.linalg.pinv(filter_basis)
 
-    def step(state: np.ndarray) -> np.ndarray:
+    def step(state: np.ndarray, n: float) -> tuple[np.ndarray, np.ndarray]:
         parts = np.split(state, np.cumsum(sizes)[:-1])
         plant.x = plant_basis @ parts[0]
         plant.sent = parts[1].tolist()
         fast.x = (filter_basis @ parts[2]).tolist()
         fast.ub, fast.x_m, fast.e_i = parts[3].tolist(), parts[4].tolist(), float(parts[5][0])
-        theta, _, _, v_d = plant.state()
-        u = fast.tick(theta, v_d, 0.0)
+        theta, _, v, v_d = plant.state()
+        y = np.array([v_d + n, v, theta])
+        u = fast.tick(theta, v_d + n, 0.0)
         if plant.delay is None:
             plant.sent = [u]
         plant.step(u)
         return np.concatenate([plant_left @ plant.x, plant.sent, filter_left @ np.array(fast.x), fast.ub, fast.x_m,
-                               [fast.e_i]])
+                               [fast.e_i]]), y
 
-    jac = np.zeros((dim, dim))
+    a, c = np.zeros((dim, dim)), np.zeros((3, dim))
     for i in range(dim):
         dx = np.zeros(dim)
         dx[i] = eps
-        jac[:, i] = (step(dx) - step(-dx)) / (2.0 * eps)
-    return np.linalg.eigvals(jac)
+        (xp, yp), (xm, ym) = step(dx, 0.0), step(-dx, 0.0)
+        a[:, i], c[:, i] = (xp - xm) / (2.0 * eps), (yp - ym) / (2.0 * eps)
+    (xp, yp), (xm, ym) = step(np.zeros(dim), eps), step(np.zeros(dim), -eps)
+    return a, (xp - xm) / (2.0 * eps), c, (yp - ym) / (2.0 * eps)
 
 
 def hover_noise_response(design: Design, velocity_error_mps: np.ndarray, plant_model: ModelParams | None = None,

@@ -35,6 +35,7 @@ def test_compare_command_short_profile(px4_source, tmp_path):
         assert r["steps"] and r["steps"][0]["target_ned_mps"] == [0.0, 5.0]
         # PX4 SIH's ground truth from the flight's ULog: the figures on the true velocity are there
         assert 0.0 < r["ekf_error_rms_mps"] < 2.0 and 0.0 < r["true_steady_rms_mps"] < 5.0, r
+        assert 0.0 < r["ekf_steady_floor_mps"] < 2.0, r  # what a vehicle exactly on target would show
     assert runs["rmismc"]["t90_s"] < 5.0
     assert "## Verdict" in (out / "report.md").read_text()
     assert instance_free(instance), "every PX4 the comparison started is stopped"

@@ -18,14 +18,14 @@ DT = 0.02
 @pytest.fixture(scope="module")
 def px4_design():
     d = design(load_gains("px4_sih_hex"))
-    assert d.gains.kalman.hover_r_v == 10.0  # the shipped file's
+    assert d.gains.kalman.hover_r_v == 30.0  # the shipped file's
     return d
 
 
 def test_the_hover_variant_changes_the_filter_gain_only(px4_design):
     d = px4_design
     h = hover_variant(d)
-    assert h.gains.kalman.r == (d.gains.kalman.r[0], 10.0)
+    assert h.gains.kalman.r == (d.gains.kalman.r[0], d.gains.kalman.hover_r_v)
     assert np.array_equal(h.reference.a_m, d.reference.a_m) and np.array_equal(h.surface.s, d.surface.s)
     assert h.surface.delta == d.surface.delta and h.law.feedforward == d.law.feedforward
     assert h.delay.ticks == d.delay.ticks
@@ -42,7 +42,7 @@ def test_a_held_zero_target_hovers_after_a_second_and_the_next_target_leaves_at_
     for k in range(int(round(HOVER_AFTER_S / DT))):  # the stop: still the flight's design
         assert s.update(t0 + k * DT, 0.0, 0.0, DT) is None
     hover = s.update(t0 + HOVER_AFTER_S, 0.0, 0.0, DT)
-    assert hover is not None and s.hovering and hover.gains.kalman.r[1] == 10.0
+    assert hover is not None and s.hovering and hover.gains.kalman.r[1] == 30.0
     assert s.update(t0 + 5.0, 0.0, 0.0, DT) is None  # it stays
     back = s.update(t0 + 5.02, 0.3, 0.0, DT)  # the first tick of a new target
     assert back is px4_design and not s.hovering
