@@ -54,7 +54,7 @@ def load(path: Path):
     """The SITL's own validation of the file, and its [flight] table."""
     import tomllib
 
-    from sitl.scenario import FaultFileError, load_scenario
+    from sitl.faults.scenario import FaultFileError, load_scenario
 
     try:
         scenario = load_scenario(path)

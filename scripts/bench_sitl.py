@@ -34,7 +34,7 @@ sys.path.insert(0, str(REPO))
 from sitl.client import LockstepClient  # noqa: E402
 from sitl.runner import SitlProcess, free_udp_ports  # noqa: E402
 from sitl.server import SitlOptions, SitlServer  # noqa: E402
-from sitl.vehicle import Vehicle  # noqa: E402
+from sitl.autopilot.vehicle import Vehicle  # noqa: E402
 
 
 def bench_physics(sim_s: float = 30.0) -> dict:

@@ -18,9 +18,9 @@ import math
 import signal
 import sys
 
-from .config import VehicleFileError
+from .physics.config import VehicleFileError
 from .server import SitlOptions, SitlServer
-from .wind import wind_from_speed_direction
+from .physics.wind import wind_from_speed_direction
 
 
 def _speed(text: str) -> float:

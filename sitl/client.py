@@ -14,9 +14,10 @@ import select
 import socket
 import time
 
-from . import codec, quat
-from .codec import MAV
-from .commander import custom_mode_of
+from .mavlink import codec
+from .physics import quat
+from .mavlink.codec import MAV
+from .autopilot.commander import custom_mode_of
 
 
 class LockstepClient:

@@ -1,6 +1,6 @@
 """What the ``sitl`` CLI can set (:class:`SitlOptions`) and the vehicle built from it.
 
-:func:`build_autopilot` turns the options into an :class:`~sitl.commander.Autopilot`: the
+:func:`build_autopilot` turns the options into an :class:`~sitl.autopilot.commander.Autopilot`: the
 vehicle file, the CLI overrides (validated like the file) and the start-up parameters.
 """
 
@@ -8,10 +8,10 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-from .commander import Autopilot
-from .config import load_vehicle
-from .params import ParamStore
-from .vehicle import Vehicle
+from .autopilot.commander import Autopilot
+from .physics.config import load_vehicle
+from .autopilot.params import ParamStore
+from .autopilot.vehicle import Vehicle
 
 
 @dataclass
@@ -41,7 +41,7 @@ class SitlOptions:
     payload_mass_kg: float | None = None    # payload mass; inertia scales with it
     params: dict = field(default_factory=dict)
     signing_key_file: str | None = None     # 32/40-byte key file: sign and require signing
-    faults_file: str | None = None          # fault scenario (faults/*.toml; sitl/scenario.py)
+    faults_file: str | None = None          # fault scenario (faults/*.toml; sitl/faults/scenario.py)
     fault_log_file: str | None = None       # JSON lines: each fault's start and end
     setpoint_log_file: str | None = None    # JSON lines: every offboard setpoint received, and the mode
     quiet: bool = False

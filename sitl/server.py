@@ -1,4 +1,4 @@
-"""The SITL server: an :class:`~sitl.commander.Autopilot` behind PX4-style MAVLink UDP links.
+"""The SITL server: an :class:`~sitl.autopilot.commander.Autopilot` behind PX4-style MAVLink UDP links.
 
 One thread, one loop (``SitlServer.run``): read every link without blocking, handle messages,
 advance simulated time, emit the telemetry streams that fell due, pace against the wall clock.
@@ -20,17 +20,18 @@ import threading
 import time
 from collections import Counter
 
-from . import codec, quat
-from .codec import MAV
-from .commander import Autopilot, mode_of_main_sub
-from .commands import CommandHandler
-from .faults import FaultInjector
-from .link import UdpLink, wait_readable
-from .link_faults import LinkFaults
+from .mavlink import codec
+from .physics import quat
+from .mavlink.codec import MAV
+from .autopilot.commander import Autopilot, mode_of_main_sub
+from .mavlink.commands import CommandHandler
+from .faults.injector import FaultInjector
+from .mavlink.link import UdpLink, wait_readable
+from .faults.link_faults import LinkFaults
 from .options import SitlOptions, build_autopilot
-from .scenario import FaultFileError, Scenario, load_scenario
-from .signing import SigningConfig
-from .telemetry import (GCS_RATES_HZ, MSG_IDS, NAMES_BY_ID, ONBOARD_RATES_HZ,  # noqa: F401
+from .faults.scenario import FaultFileError, Scenario, load_scenario
+from .mavlink.signing import SigningConfig
+from .mavlink.telemetry import (GCS_RATES_HZ, MSG_IDS, NAMES_BY_ID, ONBOARD_RATES_HZ,  # noqa: F401
                         SENSOR_BITS, StreamScheduler, TelemetryEncoder)
 
 __all__ = ["SitlOptions", "SitlServer", "build_autopilot"]
@@ -83,10 +84,10 @@ class WallPace:
 
 
 class SitlServer:
-    """The loop around one :class:`~sitl.commander.Autopilot`: links, pacing, lockstep.
+    """The loop around one :class:`~sitl.autopilot.commander.Autopilot`: links, pacing, lockstep.
 
-    Telemetry scheduling and encoding live in :mod:`sitl.telemetry`, commands and parameters
-    in :mod:`sitl.commands`; this class reads the links, dispatches, advances simulated time
+    Telemetry scheduling and encoding live in :mod:`sitl.mavlink.telemetry`, commands and parameters
+    in :mod:`sitl.mavlink.commands`; this class reads the links, dispatches, advances simulated time
     and paces it (free run at ``speed`` or lockstep).
     """
 
@@ -181,7 +182,7 @@ class SitlServer:
         return f", faults {sc.name!r} ({len(sc.faults)})" if sc is not None else ""
 
     def _setup_faults(self, fault_log) -> None:
-        """Fault injection (sitl/faults.py); link faults only on the offboard link."""
+        """Fault injection (sitl/faults/injector.py); link faults only on the offboard link."""
         scenario = self.scenario
         if scenario is not None and any(f.is_link for f in scenario.faults):
             off = self.offboard
@@ -322,7 +323,7 @@ class SitlServer:
 
     def _end_batch(self, with_heartbeat: bool = False) -> None:
         """Lockstep batch terminator: SYSTEM_TIME with time_boot_ms = the step's end, a datagram
-        of its own, never delayed or dropped by a link fault (sitl/link_faults.py)."""
+        of its own, never delayed or dropped by a link fault (sitl/faults/link_faults.py)."""
         self._batch_ms = self._boot_ms()
         for link in self.links:
             if with_heartbeat:         # waiting at t = 0: let a late client discover us
@@ -475,7 +476,7 @@ class SitlServer:
 
     def _pace_on_arrival(self, msg) -> None:
         """With link faults: a valid setpoint releases its lockstep step when it arrives,
-        whatever the faults then do with it (sitl/link_faults.py)."""
+        whatever the faults then do with it (sitl/faults/link_faults.py)."""
         t = msg.get_type()
         if t == "TIMESYNC" and msg.tc1 == 0:
             self._release_step(_timesync_stamp_ms(msg))

@@ -123,7 +123,7 @@ def tune_command(
     except ValueError as exc:
         fail(str(exc))
     if sitl and vehicle is not None:
-        from sitl.config import load_vehicle
+        from sitl.physics.config import load_vehicle
 
         try:
             load_vehicle(vehicle)

@@ -6,12 +6,12 @@
   a Gains with finite numbers, or one line of ``GainsError``. ``design(gains)`` on whatever
   loads (and on gains drawn inside the schema's ranges, extremes included): a Design or one line
   of ``DesignError``.
-* Vehicle: ``sitl.config.load_vehicle(path)`` / ``config_from_dict`` on mutations of
+* Vehicle: ``sitl.physics.config.load_vehicle(path)`` / ``config_from_dict`` on mutations of
   sitl/vehicles/hexa960.toml: a VehicleConfig or one line of ``VehicleFileError``.
 * Mission: ``load_mission(path)`` / ``mission_from_dict(doc)`` on mutations of the built-in
   missions and of documents using every segment kind: a Mission whose targets are finite, or
   one line of ``MissionError``.
-* Fault scenarios: ``sitl.scenario.load_scenario(path)`` / ``scenario_from_dict`` on mutations
+* Fault scenarios: ``sitl.faults.scenario.load_scenario(path)`` / ``scenario_from_dict`` on mutations
   of every shipped file in faults/: a Scenario whose times and parameters are finite (a
   duration may be inf: until the end), or one line of ``FaultFileError``.
 """
@@ -34,8 +34,8 @@ from flightctl.design import DesignError, design
 from flightctl.gains import GainsError, builtin_gains_dir, gains_from_dict, load_gains
 from flightctl.mission import Mission, MissionError, load_mission, mission_from_dict
 from flightctl.fault_campaign import builtin_faults_dir
-from sitl.scenario import FaultFileError, Scenario, load_scenario, scenario_from_dict
-from sitl.config import DEFAULT_VEHICLE, VehicleConfig, VehicleFileError, config_from_dict, load_vehicle
+from sitl.faults.scenario import FaultFileError, Scenario, load_scenario, scenario_from_dict
+from sitl.physics.config import DEFAULT_VEHICLE, VehicleConfig, VehicleFileError, config_from_dict, load_vehicle
 
 from .conftest import finite, fuzz_settings, fuzz_target, one_line_error
 from .toml_docs import file_bytes, mutated_doc, schema_names

@@ -1,6 +1,6 @@
 """The SITL's MAVLink input under hostile bytes: its codec, its setpoint decoders, the server.
 
-* ``sitl.codec.parse_datagram`` (unsigned and with signing): never raises, counts every
+* ``sitl.mavlink.codec.parse_datagram`` (unsigned and with signing): never raises, counts every
   non-empty datagram somewhere, leaves the parser reset so the next good datagram parses.
 * ``decode_attitude_target`` / ``decode_position_target``: hostile field values and masks give a
   finite setpoint or a one-line ``SetpointError`` whose counter is one of the server's drop
@@ -24,11 +24,11 @@ import pytest
 from hypothesis import event, given
 from hypothesis import strategies as st
 
-from sitl import codec
-from sitl.link import wait_readable
+from sitl.mavlink import codec
+from sitl.mavlink.link import wait_readable
 from sitl.runner import SitlThread, free_udp_ports
 from sitl.server import DROP_COUNTERS, SitlOptions, SitlServer
-from sitl.signing import SigningConfig
+from sitl.mavlink.signing import SigningConfig
 
 from .conftest import finite, fuzz_settings, fuzz_target, one_line_error
 from .mavlink_frames import COMMAND_TYPES, message, mutated, pack, raw_frame, raw_payload_frame

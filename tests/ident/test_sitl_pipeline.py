@@ -21,8 +21,8 @@ pytestmark = pytest.mark.sitl
 
 
 def test_identify_sitl_record_then_fly_the_fitted_design(tmp_path):
-    from sitl.ident import fit_roll_model
-    from sitl.vehicle import Vehicle
+    from sitl.physics.ident import fit_roll_model
+    from sitl.autopilot.vehicle import Vehicle
 
     truth = fit_roll_model(Vehicle.from_file(seed=1))  # the SITL's own 10 deg roll step at 5.96 kg
 

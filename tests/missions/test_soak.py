@@ -85,7 +85,7 @@ def test_random_faults_are_valid_scenarios(tmp_path):
 
     import tomli_w
 
-    from sitl.scenario import load_scenario
+    from sitl.faults.scenario import load_scenario
 
     for seed in range(20):
         path = tmp_path / f"s{seed}.toml"

@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import math
 
-from sitl import quat
-from sitl.commander import Autopilot
-from sitl.vehicle import Vehicle
+from sitl.physics import quat
+from sitl.autopilot.commander import Autopilot
+from sitl.autopilot.vehicle import Vehicle
 
 
 def _ap(**params) -> Autopilot:

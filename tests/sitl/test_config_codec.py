@@ -6,10 +6,11 @@ import math
 
 import pytest
 
-from sitl import codec, quat
-from sitl.codec import MAV
-from sitl.commander import custom_mode_of, mode_of_custom
-from sitl.config import DEFAULT_VEHICLE, VehicleFileError, load_vehicle
+from sitl.mavlink import codec
+from sitl.physics import quat
+from sitl.mavlink.codec import MAV
+from sitl.autopilot.commander import custom_mode_of, mode_of_custom
+from sitl.physics.config import DEFAULT_VEHICLE, VehicleFileError, load_vehicle
 from sitl.server import SitlOptions
 
 

@@ -27,12 +27,12 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from sitl import codec
+from sitl.mavlink import codec
 from sitl.client import LockstepClient
-from sitl.codec import MAV
-from sitl.commander import custom_mode_of
+from sitl.mavlink.codec import MAV
+from sitl.autopilot.commander import custom_mode_of
 from sitl.runner import SitlProcess, SitlThread
-from sitl.scenario import FIELDS, KINDS, FaultFileError, load_scenario
+from sitl.faults.scenario import FIELDS, KINDS, FaultFileError, load_scenario
 
 pytestmark = pytest.mark.sitl
 
@@ -880,7 +880,7 @@ _keys = st.sampled_from(sorted({k for f in FIELDS.values() for k in f}
     "fault": st.one_of(_values, st.lists(st.dictionaries(_keys, _values, max_size=8),
                                          max_size=3))}))
 def test_any_document_loads_or_is_refused_cleanly(doc):
-    from sitl.scenario import scenario_from_dict
+    from sitl.faults.scenario import scenario_from_dict
     doc = {k: v for k, v in doc.items() if v is not None}
     try:
         s = scenario_from_dict(doc, "fuzz.toml")

@@ -11,8 +11,8 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from sitl import codec
-from sitl.commander import custom_mode_of
+from sitl.mavlink import codec
+from sitl.autopilot.commander import custom_mode_of
 from sitl.runner import free_udp_ports
 from sitl.server import SitlOptions, SitlServer
 
@@ -147,7 +147,7 @@ def test_plain_pymavlink_mavutil_client_flies_in_lockstep(sitl_factory):
     try:
         assert m.wait_heartbeat(timeout=5) is not None
         q_level = (1.0, 0.0, 0.0, 0.0)
-        q_roll = tuple(__import__("sitl.quat", fromlist=["from_euler"]).from_euler(
+        q_roll = tuple(__import__("sitl.physics.quat", fromlist=["from_euler"]).from_euler(
             math.radians(10), 0.0, 0.0))
         q, thrust = q_level, 0.0
         state, east0, east, t_ms, acks = "settle", None, None, 0, {}

@@ -7,10 +7,10 @@ import math
 import numpy as np
 import pytest
 
-from sitl import quat
-from sitl.ident import fit_roll_model
-from sitl.motors import MotorBank, effectiveness_matrix, Mixer
-from sitl.vehicle import Vehicle
+from sitl.physics import quat
+from sitl.physics.ident import fit_roll_model
+from sitl.physics.motors import MotorBank, effectiveness_matrix, Mixer
+from sitl.autopilot.vehicle import Vehicle
 
 PAPER_K_ATT, PAPER_T_ATT = 0.93, 0.27
 
@@ -178,8 +178,8 @@ def test_same_seed_same_flight_different_seed_different_noise():
 
 
 def test_fused_motor_wrench_matches_the_reference_functions():
-    from sitl.dynamics import rotor_wrench
-    from sitl.motors import HEXA_X_LAYOUT, rotor_positions_m
+    from sitl.physics.dynamics import rotor_wrench
+    from sitl.physics.motors import HEXA_X_LAYOUT, rotor_positions_m
     xy = rotor_positions_m(0.48)
     spins = tuple(s for _, s in HEXA_X_LAYOUT)
     a = MotorBank(32.0, 740.0, 0.06, 0.016, 0.002)

@@ -17,10 +17,10 @@ from collections import Counter
 
 import pytest
 
-from sitl import codec, signing
+from sitl.mavlink import codec, signing
 from sitl.client import LockstepClient
-from sitl.codec import MAV
-from sitl.commander import custom_mode_of
+from sitl.mavlink.codec import MAV
+from sitl.autopilot.commander import custom_mode_of
 from sitl.runner import SitlThread
 
 pytestmark = pytest.mark.sitl

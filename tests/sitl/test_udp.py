@@ -9,10 +9,10 @@ import time
 
 import pytest
 
-from sitl import codec
+from sitl.mavlink import codec
 from sitl.client import LockstepClient
-from sitl.codec import MAV
-from sitl.commander import custom_mode_of
+from sitl.mavlink.codec import MAV
+from sitl.autopilot.commander import custom_mode_of
 
 pytestmark = pytest.mark.sitl
 

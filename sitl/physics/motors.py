@@ -162,7 +162,7 @@ class MotorBank:
     def step_wrench(self, speed_target_radps: list[float]) -> tuple[float, float, float, float]:
         """Advance rotor speeds one step and return (thrust N, tau_x, tau_y, tau_z N m).
 
-        Fused form of :meth:`step` + :func:`sitl.dynamics.rotor_wrench` for the hot loop
+        Fused form of :meth:`step` + :func:`sitl.physics.dynamics.rotor_wrench` for the hot loop
         (400 Hz); unrolled over the six rotors because a Python loop costs more than the maths.
         """
         a, k = self.alpha, self.k_thrust

@@ -21,9 +21,9 @@ from __future__ import annotations
 
 import math
 
-from . import quat
-from .config import HoverThrustEstimator as HteCfg
-from .config import PositionControl as PosCfg
+from ..physics import quat
+from ..physics.config import HoverThrustEstimator as HteCfg
+from ..physics.config import PositionControl as PosCfg
 
 
 def _clamp(v: float, lo: float, hi: float) -> float:

@@ -1,4 +1,4 @@
-"""Fault injection: a :class:`~sitl.scenario.Scenario` applied to a running SITL.
+"""Fault injection: a :class:`~sitl.faults.scenario.Scenario` applied to a running SITL.
 
 Timing: every fault's ``start_s`` counts from the **first time the vehicle's mode becomes
 OFFBOARD** (the mission's start), in simulated time; if the vehicle never enters OFFBOARD no
@@ -16,7 +16,7 @@ flushed at once (``t_s``: the time_boot_ms the SITL stamps its telemetry with, i
 Effects (overlapping faults of one kind combine: offsets and biases add, vibration
 amplitudes add in quadrature, motor fractions multiply):
 
-* link kinds: :mod:`sitl.link_faults` on the offboard link;
+* link kinds: :mod:`sitl.faults.link_faults` on the offboard link;
 * ``rtk_dropout``: LOCAL_POSITION_NED and GLOBAL_POSITION_INT withheld (also on request);
   GPS_RAW_INT (normally the delayed RTK solution) still sent: with ``gps_fix_type`` >= 2
   (default 3) a standalone fix, current but noisier (``gps_pos_noise_m``,
@@ -42,13 +42,13 @@ import json
 import math
 from typing import IO, Callable
 
-from .codec import MAV
-from .commander import Autopilot
+from ..mavlink.codec import MAV
+from ..autopilot.commander import Autopilot
 from .link_faults import LinkFaults, fault_rng
 from .scenario import LINK_KINDS, Fault, Scenario
-from .sensors import NoiseSource
-from .telemetry import TelemetryEncoder
-from .wind import wind_from_speed_direction
+from ..physics.sensors import NoiseSource
+from ..mavlink.telemetry import TelemetryEncoder
+from ..physics.wind import wind_from_speed_direction
 
 SENSOR_RNG_TAG = 0x5E45       # vibration noise [seed, tag, 0], standalone GPS noise [.., 1]
 RTK_MESSAGES = frozenset({"LOCAL_POSITION_NED", "GLOBAL_POSITION_INT"})

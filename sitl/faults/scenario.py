@@ -30,7 +30,7 @@ from pathlib import Path
 from types import MappingProxyType
 from typing import Any, Mapping
 
-from sitl.config import show_key, show_value
+from ..physics.config import show_key, show_value
 
 LINK_KINDS = ("cut", "loss", "duplicate", "reorder", "latency", "garbage")
 SENSOR_KINDS = ("rtk_dropout", "rtk_jump", "attitude_bias", "vibration")

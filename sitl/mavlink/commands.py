@@ -1,6 +1,6 @@
 """COMMAND_LONG / COMMAND_INT, the parameter protocol and LOG_REQUEST_LIST, as PX4 answers them.
 
-:class:`CommandHandler` turns commands into :class:`~sitl.commander.Autopilot` calls and always
+:class:`CommandHandler` turns commands into :class:`~sitl.autopilot.commander.Autopilot` calls and always
 answers with a COMMAND_ACK (to the sender's address); parameters are exchanged as REAL32
 PARAM_VALUEs. Replies go out on the link the request came in on. Hostile input (NaN/inf where
 an integer is needed) is DENIED and counted as ``rx_nan``, never raised.
@@ -13,7 +13,7 @@ from collections import Counter
 from typing import Callable
 
 from .codec import MAV
-from .commander import Autopilot, mode_of_main_sub
+from ..autopilot.commander import Autopilot, mode_of_main_sub
 from .telemetry import MSG_IDS, NAMES_BY_ID, StreamScheduler, TelemetryEncoder
 
 # commands whose first n parameters must be finite integers

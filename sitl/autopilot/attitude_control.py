@@ -17,8 +17,8 @@ from __future__ import annotations
 
 import math
 
-from . import quat
-from .config import AttitudeControl as AttCfg
+from ..physics import quat
+from ..physics.config import AttitudeControl as AttCfg
 
 
 class AttitudeController:

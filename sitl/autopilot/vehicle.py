@@ -30,14 +30,14 @@ from pathlib import Path
 
 import numpy as np
 
-from . import quat
+from ..physics import quat
 from .attitude_control import AttitudeController
-from .config import VehicleConfig, load_vehicle
-from .dynamics import RigidBody
-from .motors import HEXA_X_LAYOUT, Mixer, MotorBank, rotor_positions_m
+from ..physics.config import VehicleConfig, load_vehicle
+from ..physics.dynamics import RigidBody
+from ..physics.motors import HEXA_X_LAYOUT, Mixer, MotorBank, rotor_positions_m
 from .position_control import HoverThrustEstimator, PositionController
-from .sensors import AttitudeEstimate, Imu, NoiseSource, Rtk
-from .wind import WindModel
+from ..physics.sensors import AttitudeEstimate, Imu, NoiseSource, Rtk
+from ..physics.wind import WindModel
 
 CONTROL_MODES = ("off", "idle", "attitude", "velocity", "position")
 
@@ -221,7 +221,7 @@ class Vehicle:
     # ------------------------------------------------------------------ estimates
     @property
     def state(self):
-        """True :class:`~sitl.dynamics.BodyState` (ground truth)."""
+        """True :class:`~sitl.physics.dynamics.BodyState` (ground truth)."""
         return self.body.state
 
     @property

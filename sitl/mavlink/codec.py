@@ -2,7 +2,7 @@
 
 * :func:`new_mavlink` gives an encoder/decoder ``MAVLink(file=None)``; encoding is
   ``mav.<msg>_encode(...).pack(mav)`` (bytes), decoding is ``parse_buffer``. With a
-  :class:`~sitl.signing.SigningConfig` it signs every frame it packs and accepts only
+  :class:`~sitl.mavlink.signing.SigningConfig` it signs every frame it packs and accepts only
   correctly signed ones (the signing timestamp is the one use of a clock: the wall clock).
 * :func:`parse_datagram_counts` decodes one UDP datagram and classifies what was wrong with
   it (bad CRC, garbage bytes, unsigned, bad signature); the parser is reset afterwards, so a

@@ -5,8 +5,8 @@
   due times so a physics step touches only the streams that fell due. SET_MESSAGE_INTERVAL
   changes one link's stream (-1 off, 0 default).
 * :class:`TelemetryEncoder`: one message from the current simulated state of an
-  :class:`~sitl.commander.Autopilot`, as bytes ready to send (the high-rate streams through
-  the precomputed :class:`~sitl.codec.FastFrame` framing). All time stamps are simulated time.
+  :class:`~sitl.autopilot.commander.Autopilot`, as bytes ready to send (the high-rate streams through
+  the precomputed :class:`~sitl.mavlink.codec.FastFrame` framing). All time stamps are simulated time.
 
 No sockets here: the server queues the bytes on its links.
 """
@@ -19,8 +19,8 @@ import math
 
 from . import codec
 from .codec import MAV
-from .commander import Autopilot, custom_mode_of
-from .sensors import ned_to_geodetic
+from ..autopilot.commander import Autopilot, custom_mode_of
+from ..physics.sensors import ned_to_geodetic
 
 # MAV_SYS_STATUS_SENSOR bits reported present + enabled + healthy (what MAVSDK checks)
 SENSOR_BITS = (

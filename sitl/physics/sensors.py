@@ -88,7 +88,7 @@ class AttitudeEstimate:
         self.q_err = quat.IDENTITY
         self._t_next = 0.0
         self.q = quat.IDENTITY
-        # fault injection (sitl/faults.py): a fixed roll/pitch bias and extra white noise
+        # fault injection (sitl/faults/injector.py): a fixed roll/pitch bias and extra white noise
         self.fault_bias_rad = (0.0, 0.0)
         self.fault_noise_rad = 0.0
         self.fault_noise: NoiseSource | None = None

@@ -16,7 +16,7 @@ from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any
 
-VEHICLES_DIR = Path(__file__).resolve().parent / "vehicles"
+VEHICLES_DIR = Path(__file__).resolve().parents[1] / "vehicles"  # sitl/vehicles: the vehicle files, not only the physics
 DEFAULT_VEHICLE = VEHICLES_DIR / "hexa960.toml"
 
 

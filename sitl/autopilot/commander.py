@@ -1,7 +1,7 @@
 """PX4-like commander: flight modes, arming rules, take-off/land/RTL, offboard rules, failsafes.
 
 Pure logic on simulated time (no I/O, no clock): :class:`Autopilot` owns a
-:class:`~sitl.vehicle.Vehicle`, advances it with :meth:`Autopilot.step`, and runs the commander
+:class:`~sitl.autopilot.vehicle.Vehicle`, advances it with :meth:`Autopilot.step`, and runs the commander
 every ``commander_period_s`` of simulated time. Every timeout (offboard loss, auto-disarm,
 failsafe land) is measured in simulated time, as PX4 does when sped up.
 

@@ -4,9 +4,9 @@ A :class:`UdpLink` is one PX4-style MAVLink port: it binds a local port, always 
 configured remote (e.g. 127.0.0.1:14540), and once it hears from a peer it also sends to that
 peer's address (PX4 SITL behaviour, so ``udpout`` clients work as well as ``udpin`` ones).
 Each link has its own encoder (its own sequence numbers) and a parser per peer address.
-With a :class:`~sitl.signing.SigningConfig` the encoder signs every frame with the link's own
+With a :class:`~sitl.mavlink.signing.SigningConfig` the encoder signs every frame with the link's own
 link id and every parser (peers' and the throwaway one for unknown senders) requires the key.
-With a :class:`~sitl.link_faults.LinkFaults` in ``faults`` every datagram sent goes through
+With a :class:`~sitl.faults.link_faults.LinkFaults` in ``faults`` every datagram sent goes through
 the fault pipeline first (unless ``bypass_faults``: the lockstep clock, fault announcements).
 """
 
@@ -45,7 +45,7 @@ class UdpLink:
         self.counters: Counter = Counter()
         self.last_rx_addr: tuple | None = None
         self._out = bytearray()
-        self.faults = None            # sitl.link_faults.LinkFaults (fault injection) or None
+        self.faults = None            # sitl.faults.link_faults.LinkFaults (fault injection) or None
 
     def fileno(self) -> int:
         return self.sock.fileno()
