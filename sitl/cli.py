@@ -19,8 +19,8 @@ import signal
 import sys
 
 from .physics.config import VehicleFileError
-from .server import SitlOptions, SitlServer
 from .physics.wind import wind_from_speed_direction
+from .server import SitlOptions, SitlServer
 
 
 def _speed(text: str) -> float:

@@ -14,10 +14,10 @@ import select
 import socket
 import time
 
-from .mavlink import codec
-from .physics import quat
-from .mavlink.codec import MAV
 from .autopilot.commander import custom_mode_of
+from .mavlink import codec
+from .mavlink.codec import MAV
+from .physics import quat
 
 
 class LockstepClient:

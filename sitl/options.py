@@ -9,9 +9,9 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 from .autopilot.commander import Autopilot
-from .physics.config import load_vehicle
 from .autopilot.params import ParamStore
 from .autopilot.vehicle import Vehicle
+from .physics.config import load_vehicle
 
 
 @dataclass

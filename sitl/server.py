@@ -20,19 +20,19 @@ import threading
 import time
 from collections import Counter
 
-from .mavlink import codec
-from .physics import quat
-from .mavlink.codec import MAV
 from .autopilot.commander import Autopilot, mode_of_main_sub
-from .mavlink.commands import CommandHandler
 from .faults.injector import FaultInjector
-from .mavlink.link import UdpLink, wait_readable
 from .faults.link_faults import LinkFaults
-from .options import SitlOptions, build_autopilot
 from .faults.scenario import FaultFileError, Scenario, load_scenario
+from .mavlink import codec
+from .mavlink.codec import MAV
+from .mavlink.commands import CommandHandler
+from .mavlink.link import UdpLink, wait_readable
 from .mavlink.signing import SigningConfig
 from .mavlink.telemetry import (GCS_RATES_HZ, MSG_IDS, NAMES_BY_ID, ONBOARD_RATES_HZ,  # noqa: F401
                         SENSOR_BITS, StreamScheduler, TelemetryEncoder)
+from .options import SitlOptions, build_autopilot
+from .physics import quat
 
 __all__ = ["SitlOptions", "SitlServer", "build_autopilot"]
 

@@ -31,13 +31,13 @@ from pathlib import Path
 import numpy as np
 
 from ..physics import quat
-from .attitude_control import AttitudeController
 from ..physics.config import VehicleConfig, load_vehicle
 from ..physics.dynamics import RigidBody
 from ..physics.motors import HEXA_X_LAYOUT, Mixer, MotorBank, rotor_positions_m
-from .position_control import HoverThrustEstimator, PositionController
 from ..physics.sensors import AttitudeEstimate, Imu, NoiseSource, Rtk
 from ..physics.wind import WindModel
+from .attitude_control import AttitudeController
+from .position_control import HoverThrustEstimator, PositionController
 
 CONTROL_MODES = ("off", "idle", "attitude", "velocity", "position")
 

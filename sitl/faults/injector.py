@@ -42,13 +42,13 @@ import json
 import math
 from typing import IO, Callable
 
-from ..mavlink.codec import MAV
 from ..autopilot.commander import Autopilot
+from ..mavlink.codec import MAV
+from ..mavlink.telemetry import TelemetryEncoder
+from ..physics.sensors import NoiseSource
+from ..physics.wind import wind_from_speed_direction
 from .link_faults import LinkFaults, fault_rng
 from .scenario import LINK_KINDS, Fault, Scenario
-from ..physics.sensors import NoiseSource
-from ..mavlink.telemetry import TelemetryEncoder
-from ..physics.wind import wind_from_speed_direction
 
 SENSOR_RNG_TAG = 0x5E45       # vibration noise [seed, tag, 0], standalone GPS noise [.., 1]
 RTK_MESSAGES = frozenset({"LOCAL_POSITION_NED", "GLOBAL_POSITION_INT"})

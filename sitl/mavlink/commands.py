@@ -12,8 +12,8 @@ import math
 from collections import Counter
 from typing import Callable
 
-from .codec import MAV
 from ..autopilot.commander import Autopilot, mode_of_main_sub
+from .codec import MAV
 from .telemetry import MSG_IDS, NAMES_BY_ID, StreamScheduler, TelemetryEncoder
 
 # commands whose first n parameters must be finite integers

@@ -17,10 +17,10 @@ import heapq
 import itertools
 import math
 
-from . import codec
-from .codec import MAV
 from ..autopilot.commander import Autopilot, custom_mode_of
 from ..physics.sensors import ned_to_geodetic
+from . import codec
+from .codec import MAV
 
 # MAV_SYS_STATUS_SENSOR bits reported present + enabled + healthy (what MAVSDK checks)
 SENSOR_BITS = (
