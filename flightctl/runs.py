@@ -9,7 +9,6 @@ comparison are all built from it.
 
 from __future__ import annotations
 
-import asyncio
 import dataclasses
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -21,6 +20,7 @@ from flightctl.leash import Leash, mission_problem
 from flightctl.mission import Mission, MissionError, velocity_command_problem
 from flightctl.run_metrics import flight_metrics
 from flightctl.runtime.app import FlightApp, FlyOptions
+from flightctl.runtime.event_loop import run_flight
 from flightctl.mavlink.codec import MAV
 from flightctl.runtime.flight_control import Limits
 
@@ -121,7 +121,7 @@ def fly(options: FlyOptions, gains, targets, console=None, companions=()) -> dic
         if problem:
             raise MissionError(problem)
     app = FlightApp(design(gains), targets, options, console=console, companions=companions)
-    asyncio.run(app.run())
+    run_flight(app.run(), options.clock)
     return flight_summary(app)
 
 

@@ -12,7 +12,9 @@
 * ``closed_loop_*``: ``flightctl mission run steps --sitl --seed 3`` (the flightctl runtime and
   a SITL subprocess in lockstep, the flight record and tlog and flight.mcap written): simulated
   over wall time in the mission phase and over the whole flight (connect to landed), and the
-  CPU seconds both processes spent per simulated second.
+  CPU seconds both processes spent per simulated second (of the fastest of five; the median and the
+  slowest of the five beside it). Both sides poll briefly for each other's datagrams before they
+  sleep (``sitl.runner.LOCKSTEP_SPIN_S``, ``flightctl.runtime.event_loop``).
 * ``*_cpu``: the same divided by this process's CPU time (robust to other load on the box).
 * ``peak_rss_mb``: peak resident memory of this process (the in-process parts).
 """
@@ -90,13 +92,15 @@ def bench_lockstep(sim_s: float = 20.0) -> dict:
                 "lockstep_steps_per_s": (c.batches - n0) / wall}
 
 
-def bench_closed_loop(repeats: int = 3) -> dict:
-    """The best of ``repeats`` steps missions (the fastest is the least disturbed by the box)."""
+def bench_closed_loop(repeats: int = 5) -> dict:
+    """``repeats`` steps missions: the best (the least disturbed by the box) and the median and
+    slowest, because on a shared virtual machine the same flight's speed varies by up to 2x from
+    one run to the next."""
     import csv
     import subprocess
     import tempfile
 
-    best = None
+    runs = []
     for _ in range(repeats):
         with tempfile.TemporaryDirectory() as tmp:
             before = resource.getrusage(resource.RUSAGE_CHILDREN)
@@ -112,9 +116,10 @@ def bench_closed_loop(repeats: int = 3) -> dict:
                     / (float(rs[-1]["wall_s"]) - float(rs[0]["wall_s"])))
         sim_s = float(rows[-1]["vehicle_time_s"]) - float(rows[0]["vehicle_time_s"])
         cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
-        r = {"mission": speed(mission), "flight": speed(rows), "cpu_s_per_sim_s": cpu / sim_s}
-        best = r if best is None or r["mission"] > best["mission"] else best
-    return best
+        runs.append({"mission": speed(mission), "flight": speed(rows), "cpu_s_per_sim_s": cpu / sim_s})
+    best = max(runs, key=lambda r: r["mission"])
+    missions = sorted(r["mission"] for r in runs)
+    return {**best, "mission_median": missions[len(missions) // 2], "mission_slowest": missions[0]}
 
 
 def run() -> dict:
@@ -133,6 +138,8 @@ def run() -> dict:
     out["sitl_lockstep_steps_per_s"] = round(ls["lockstep_steps_per_s"], 1)
     cl = bench_closed_loop()
     out["closed_loop_mission_x_realtime"] = round(cl["mission"], 1)
+    out["closed_loop_mission_x_realtime_median"] = round(cl["mission_median"], 1)
+    out["closed_loop_mission_x_realtime_slowest"] = round(cl["mission_slowest"], 1)
     out["closed_loop_flight_x_realtime"] = round(cl["flight"], 1)
     out["closed_loop_cpu_s_per_sim_s"] = round(cl["cpu_s_per_sim_s"], 4)
     out["sitl_peak_rss_mb"] = round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)

@@ -61,6 +61,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="wall seconds to wait for a setpoint before free-running (0.2)")
     p.add_argument("--lockstep-start-timeout", type=float, default=1.0, metavar="S",
                    help="wall seconds t = 0 waits for the first setpoint (1)")
+    p.add_argument("--lockstep-spin", type=float, default=0.0, metavar="S",
+                   help="wall seconds to poll for the client's answer before sleeping (0: sleep at once; "
+                        "a core of its own makes waking faster than a sleep)")
     p.add_argument("--bind", default="0.0.0.0", help="local address to bind (0.0.0.0)")
     p.add_argument("--remote", default="127.0.0.1", help="address the links send to")
     p.add_argument("--offboard-port", type=int, help="local offboard/API port (14580+N)")
@@ -102,7 +105,8 @@ def options_from_args(args: argparse.Namespace) -> SitlOptions:
         vehicle=args.vehicle, seed=args.seed, instance=args.instance, speed=args.speed,
         lockstep=args.lockstep, lockstep_period_s=args.lockstep_period,
         lockstep_timeout_s=args.lockstep_timeout,
-        lockstep_start_timeout_s=args.lockstep_start_timeout, bind_host=args.bind,
+        lockstep_start_timeout_s=args.lockstep_start_timeout, lockstep_spin_s=args.lockstep_spin,
+        bind_host=args.bind,
         remote_host=args.remote,
         offboard_local_port=args.offboard_port, offboard_remote_port=args.offboard_remote_port,
         gcs_local_port=args.gcs_port, gcs_remote_port=None if args.no_gcs else args.gcs_remote_port,

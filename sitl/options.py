@@ -26,6 +26,7 @@ class SitlOptions:
     lockstep_period_s: float = 0.02
     lockstep_timeout_s: float = 0.2
     lockstep_start_timeout_s: float = 1.0   # wall: how long t = 0 waits for a first setpoint
+    lockstep_spin_s: float = 0.0            # wall: poll this long for the client's answer before sleeping
     bind_host: str = "0.0.0.0"
     remote_host: str = "127.0.0.1"
     offboard_local_port: int | None = None  # default 14580 + N

@@ -99,6 +99,18 @@ def _speed_arg(speed) -> str:
 # watch of what the vehicle does alone, the next phase of a tune) no more is lost than this
 FLIGHT_LOCKSTEP_TIMEOUT_S = 1.0
 
+# how long (wall s) a lockstep SITL process at full speed polls for its client's answer before it
+# sleeps: on a virtual machine a wake from sleep costs tens of microseconds, about what the answer
+# takes (measured on the 2-core development VM: closed-loop flights 1.2-1.4x faster with both sides
+# polling); only with a core for each side, never in a thread of the client's process (the GIL)
+LOCKSTEP_SPIN_S = 0.001
+
+
+def lockstep_spin_s(speed, lockstep: bool) -> float:
+    """The poll before sleep for a lockstep SITL at ``speed`` (0 where it would take a core from the client)."""
+    full_speed = _speed_arg(speed) == "max"
+    return LOCKSTEP_SPIN_S if lockstep and full_speed and len(os.sched_getaffinity(0)) >= 2 else 0.0
+
 
 class _Base:
     def __init__(self, speed="max", lockstep: bool = False, gcs: bool = True,
@@ -112,6 +124,7 @@ class _Base:
         self.seed = seed
         self.system_id = instance + 1
         self.lockstep_timeout_s = lockstep_timeout_s
+        self.lockstep_spin_s = lockstep_spin_s(speed, lockstep)
         self.extra_args = list(extra_args or [])
         self.start_timeout_s = start_timeout_s
 
@@ -123,6 +136,8 @@ class _Base:
              "--lockstep-timeout", str(self.lockstep_timeout_s)]
         if self.lockstep:
             a.append("--lockstep")
+            if self.lockstep_spin_s > 0.0:
+                a += ["--lockstep-spin", str(self.lockstep_spin_s)]
         if self.gcs:
             a += ["--gcs-port", str(self.gcs_port), "--gcs-remote-port", str(self.gcs_client_port)]
         else:
@@ -189,6 +204,7 @@ class SitlThread(_Base):
 
     def __enter__(self) -> "SitlThread":
         from .cli import build_parser, options_from_args
+        self.lockstep_spin_s = 0.0  # a thread that polls holds the GIL its client needs
         opts: SitlOptions = options_from_args(build_parser().parse_args(self.args() + ["--quiet"]))
         opts.announce = False
         self.server = SitlServer(opts)

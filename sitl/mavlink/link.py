@@ -12,8 +12,10 @@ the fault pipeline first (unless ``bypass_faults``: the lockstep clock, fault an
 
 from __future__ import annotations
 
+import os
 import select
 import socket
+import time
 from collections import Counter, OrderedDict
 
 from . import codec
@@ -183,3 +185,20 @@ def wait_readable(links: list[UdpLink], timeout_s: float) -> bool:
         timeout_s = 0.0
     r, _, _ = select.select(links, [], [], timeout_s)
     return bool(r)
+
+
+def poll_readable(links: list[UdpLink], spin_s: float) -> bool:
+    """Poll (never sleep) up to spin_s until any link has data; True if one has.
+
+    A process that sleeps in select is woken by the kernel when a datagram comes, which on a
+    virtual machine costs tens of microseconds per wake (the idle core's exit from halt): more than
+    a lockstep client takes to answer. Polling keeps the core awake for that long; sched_yield
+    between polls gives the core to anything else that wants it."""
+    end = time.perf_counter() + spin_s
+    while True:
+        r, _, _ = select.select(links, [], [], 0.0)
+        if r:
+            return True
+        if time.perf_counter() >= end:
+            return False
+        os.sched_yield()
