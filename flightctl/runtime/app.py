@@ -71,7 +71,8 @@ class FlightApp:
         if view is None and (opt.mcap or opt.foxglove is not None):
             from flightctl.viewer.hub import ViewHub
 
-            self.view, self._own_view = ViewHub(), True
+            # in lockstep the tick publishes its row itself (the vehicle waits for us; a thread costs more)
+            self.view, self._own_view = ViewHub(inline=opt.clock == "lockstep"), True
             if opt.foxglove is not None:
                 try:
                     self.view.start_server(*opt.foxglove)

@@ -58,7 +58,7 @@ class FlightRecord:
     row), so rows reach the kernel (survive a kill -9) within it. The file is created here with
     ``O_EXCL`` (FileExistsError: one flight per file, never overwritten). ``view``: gets each row's
     text too (``view.put(tick, text)``, a queue put: :class:`flightctl.viewer.hub.ViewHub`, which
-    makes the Foxglove topics and ``flight.mcap`` from it on its own thread).
+    makes the Foxglove topics and ``flight.mcap`` from it on its own thread; in lockstep, inline).
     """
 
     def __init__(self, path: Path, flush_interval_s: float = 0.5, writer: DiskWriter | None = None, view=None):

@@ -24,6 +24,13 @@ One hub serves one flight (``fly``) or a whole ``serve`` process (the WebSocket 
 across flights; each flight opens and closes its own ``flight.mcap`` on it). Threads: the event
 loop calls :meth:`put`, :meth:`open_record`, :meth:`close_record` and :meth:`close`; each counter
 is written by one thread only.
+
+``inline=True`` (a flight in lockstep with a simulated vehicle, which waits for every answer): no
+thread; each call does its work at once on the caller's thread (the row is published in the tick,
+after its setpoint left; the chunks flushed and synced there). There no deadline is at stake, only
+how fast the flight simulates, and the thread's wake-up and the interpreter's hand-offs for every
+row cost more than the row itself: measured on the 2-core development VM, a steps mission simulated
+~27 % slower with the thread than with no flight.mcap at all.
 """
 
 from __future__ import annotations
@@ -77,14 +84,16 @@ class _Listener:
 
 class ViewHub:
     """``put(tick, row_text)`` from the tick; a thread publishes the topics to the MCAP file and the
-    WebSocket server. ``max_rows``: queue bound; ``chunk_rows``: rows per MCAP chunk."""
+    WebSocket server. ``max_rows``: queue bound; ``chunk_rows``: rows per MCAP chunk; ``inline``: no
+    thread, the caller's does the work (lockstep: see the module's docstring)."""
 
     def __init__(self, max_rows: int = DEFAULT_MAX_ROWS, chunk_rows: int = CHUNK_ROWS, name: str = "viewer",
-                 sync_interval_s: float = DEFAULT_SYNC_INTERVAL_S):
+                 sync_interval_s: float = DEFAULT_SYNC_INTERVAL_S, inline: bool = False):
         import foxglove
 
         self.max_rows = max_rows
         self.chunk_rows = chunk_rows
+        self.inline = inline
         self.sync_interval_s = sync_interval_s
         self.context = foxglove.Context()
         self.channels = {t: foxglove.Channel(t, schema=topics.schema(t), context=self.context) for t in topics.TOPICS}
@@ -107,8 +116,9 @@ class ViewHub:
         self._sync_fd: int | None = None  # flight.mcap opened again to fdatasync it (the SDK holds its own)
         self._synced_wall_s = 0.0
         self.record: dict | None = None  # the open (or last) flight.mcap's figures
-        self._thread = threading.Thread(target=self._run, name=name, daemon=True)
-        self._thread.start()
+        self._thread = None if inline else threading.Thread(target=self._run, name=name, daemon=True)
+        if self._thread is not None:
+            self._thread.start()
 
     # -- the event loop's side ---------------------------------------------------------------
     def put(self, tick: int, row_text: str) -> bool:
@@ -117,6 +127,12 @@ class ViewHub:
         if depth >= self.max_rows or self._closing:
             self.rows_dropped += 1
             return False
+        if self.inline:
+            self._puts += 1
+            self.rows_queued += 1
+            self._takes += 1
+            self._guard(self._publish, tick, row_text)
+            return True
         self._queue.put((tick, row_text))
         self._puts += 1
         self.rows_queued += 1
@@ -142,11 +158,18 @@ class ViewHub:
     def open_record(self, path: Path) -> None:
         """Start ``flight.mcap`` at ``path`` (created by the thread, never over an existing file);
         rows put from now on go into it."""
+        if self.inline:
+            self._guard(self._finish)
+            self._guard(self._open, Path(path))
+            return
         self._queue.put(_Open(Path(path)))
 
     def close_record(self, timeout_s: float = CLOSE_TIMEOUT_S) -> bool:
         """Write what was put before, finish the file (summary, footer); blocks until then (call it
         off the event loop: ``asyncio.to_thread``). True once the file is finished."""
+        if self.inline:
+            self._guard(self._finish)
+            return True
         done = threading.Event()
         self._queue.put(_Close(done))
         return done.wait(timeout_s)
@@ -154,8 +177,11 @@ class ViewHub:
     def close(self, timeout_s: float = CLOSE_TIMEOUT_S) -> None:
         """Finish an open record, stop the server and the thread (blocks: after the flight)."""
         self._closing = True
-        self._queue.put(_STOP)
-        self._thread.join(timeout_s)
+        if self._thread is None:
+            self._guard(self._finish)
+        else:
+            self._queue.put(_STOP)
+            self._thread.join(timeout_s)
         if self.server is not None:
             self.server.stop()
 

@@ -72,6 +72,29 @@ def test_bad_listen_addresses_are_one_line(text):
     assert "\n" not in str(err.value) and "--foxglove" in str(err.value)
 
 
+def test_an_inline_hub_publishes_each_row_as_it_is_put_on_the_callers_thread(tmp_path):
+    """Lockstep's hub: no thread of its own; a row is in flight.mcap's chunk when put returns, and a
+    row it cannot make messages of is counted, never raised into the tick."""
+    import threading
+
+    before = {t.name for t in threading.enumerate()}
+    hub = ViewHub(inline=True, name="inline-viewer")
+    assert "inline-viewer" not in {t.name for t in threading.enumerate()} - before
+    hub.open_record(tmp_path / "flight.mcap")
+    record = FlightRecord(tmp_path / "flight.csv", view=hub)
+    for i in range(CHUNK_ROWS + 3):
+        record.write(_row(i), time.monotonic())
+        assert hub.rows_published == i + 1 and hub.max_queue_rows == 0  # nothing ever waits
+    assert hub.stats["mcap"]["chunks"] == 1
+    assert hub.put(99, "") and hub.errors == 1 and "viewer:" in hub.last_error  # no cells: counted
+    record.close()
+    assert hub.close_record()
+    hub.close()
+    assert not hub.put(100, "x") and hub.rows_dropped == 1
+    got = read_mcap(tmp_path / "flight.mcap")
+    assert got.finished and len(got.rows) == CHUNK_ROWS + 3 and hub.stats["mcap"]["chunks"] == 2
+
+
 def test_the_hub_drops_and_counts_past_its_bound_and_after_close():
     hub = ViewHub(max_rows=0)
     assert not hub.put(0, "x") and hub.rows_dropped == 1
@@ -81,14 +104,15 @@ def test_the_hub_drops_and_counts_past_its_bound_and_after_close():
     assert not full.put(0, "x") and full.rows_dropped == 1 and full.rows_queued == 0
 
 
-def test_flight_mcap_is_synced_to_disk_about_once_a_second_and_at_its_end(tmp_path, monkeypatch):
+@pytest.mark.parametrize("inline", [False, True])
+def test_flight_mcap_is_synced_to_disk_about_once_a_second_and_at_its_end(tmp_path, monkeypatch, inline):
     """As the CSV: what a power loss may take is bounded by the sync interval, not by the OS."""
     import os
 
     synced: list[int] = []
     real = os.fdatasync
     monkeypatch.setattr(os, "fdatasync", lambda fd: (synced.append(os.fstat(fd).st_ino), real(fd))[1])
-    hub = ViewHub(sync_interval_s=0.0)  # (every chunk)
+    hub = ViewHub(sync_interval_s=0.0, inline=inline)  # (every chunk)
     hub.open_record(tmp_path / "flight.mcap")
     record = FlightRecord(tmp_path / "flight.csv", view=hub)
     for i in range(3 * CHUNK_ROWS):
@@ -105,8 +129,9 @@ def test_flight_mcap_is_synced_to_disk_about_once_a_second_and_at_its_end(tmp_pa
     assert lazy.stats["mcap"]["syncs"] >= 1 and (tmp_path / "lazy.mcap").stat().st_ino in synced
 
 
-def test_a_cut_flight_mcap_gives_whole_rows_of_the_whole_file(tmp_path):
-    hub = ViewHub()
+@pytest.mark.parametrize("inline", [False, True])
+def test_a_cut_flight_mcap_gives_whole_rows_of_the_whole_file(tmp_path, inline):
+    hub = ViewHub(inline=inline)
     hub.open_record(tmp_path / "flight.mcap")
     record = FlightRecord(tmp_path / "flight.csv", view=hub)
     n = 7 * CHUNK_ROWS + 13
