@@ -122,7 +122,8 @@ class ViewHub:
 
     # -- the event loop's side ---------------------------------------------------------------
     def put(self, tick: int, row_text: str) -> bool:
-        """Queue one record row (its CSV text) and return at once; False if it was dropped."""
+        """Queue one record row (its CSV text; an inline hub publishes it here) and return; False if it
+        was dropped."""
         depth = self._puts - self._takes
         if depth >= self.max_rows or self._closing:
             self.rows_dropped += 1
@@ -156,8 +157,8 @@ class ViewHub:
         return self.server.port
 
     def open_record(self, path: Path) -> None:
-        """Start ``flight.mcap`` at ``path`` (created by the thread, never over an existing file);
-        rows put from now on go into it."""
+        """Start ``flight.mcap`` at ``path`` (created by the thread, or here by an inline hub; never over
+        an existing file); rows put from now on go into it."""
         if self.inline:
             self._guard(self._finish)
             self._guard(self._open, Path(path))
