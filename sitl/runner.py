@@ -113,6 +113,8 @@ def lockstep_spin_s(speed, lockstep: bool) -> float:
 
 
 class _Base:
+    can_poll = True  # may poll for the client's answer (lockstep_spin_s)
+
     def __init__(self, speed="max", lockstep: bool = False, gcs: bool = True,
                  extra_args: list[str] | None = None, instance: int = 0, seed: int = 0,
                  lockstep_timeout_s: float = 0.2, start_timeout_s: float = 10.0):
@@ -124,7 +126,7 @@ class _Base:
         self.seed = seed
         self.system_id = instance + 1
         self.lockstep_timeout_s = lockstep_timeout_s
-        self.lockstep_spin_s = lockstep_spin_s(speed, lockstep)
+        self.lockstep_spin_s = lockstep_spin_s(speed, lockstep) if self.can_poll else 0.0
         self.extra_args = list(extra_args or [])
         self.start_timeout_s = start_timeout_s
 
@@ -202,9 +204,10 @@ class SitlProcess(_Base):
 class SitlThread(_Base):
     """The server in a daemon thread of this process; ``.server`` gives direct access."""
 
+    can_poll = False  # a thread that polls holds the GIL its client needs
+
     def __enter__(self) -> "SitlThread":
         from .cli import build_parser, options_from_args
-        self.lockstep_spin_s = 0.0  # a thread that polls holds the GIL its client needs
         opts: SitlOptions = options_from_args(build_parser().parse_args(self.args() + ["--quiet"]))
         opts.announce = False
         self.server = SitlServer(opts)

@@ -27,7 +27,7 @@ from .faults.scenario import FaultFileError, Scenario, load_scenario
 from .mavlink import codec
 from .mavlink.codec import MAV
 from .mavlink.commands import CommandHandler
-from .mavlink.link import UdpLink, poll_readable, wait_readable
+from .mavlink.link import UdpLink, wait_readable
 from .mavlink.signing import SigningConfig
 from .mavlink.telemetry import (GCS_RATES_HZ, MSG_IDS, NAMES_BY_ID, ONBOARD_RATES_HZ,  # noqa: F401
                         SENSOR_BITS, StreamScheduler, TelemetryEncoder)
@@ -287,13 +287,10 @@ class SitlServer:
                     last_resend = now
                     self._end_batch(with_heartbeat=starting)
                     self.counters["lockstep_resends"] += 1
-                wait = min(remaining, LOCKSTEP_RESEND_S)
                 # the answer usually comes within microseconds: poll for it (a while after the batch),
                 # then sleep
-                spin = max(0.0, min(wait_started + o.lockstep_spin_s - now, wait))
-                if spin > 0.0 and poll_readable(self.links, spin):
-                    continue
-                wait_readable(self.links, wait - spin)
+                wait_readable(self.links, min(remaining, LOCKSTEP_RESEND_S),
+                              poll_s=max(0.0, wait_started + o.lockstep_spin_s - now))
                 continue
             # free run at `speed`
             if o.lockstep and self._sp_since_step:

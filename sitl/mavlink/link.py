@@ -179,26 +179,26 @@ class UdpLink:
         self.sock.close()
 
 
-def wait_readable(links: list[UdpLink], timeout_s: float) -> bool:
-    """Block up to timeout_s until any link has data; True if one has."""
-    if timeout_s < 0:
-        timeout_s = 0.0
-    r, _, _ = select.select(links, [], [], timeout_s)
-    return bool(r)
-
-
-def poll_readable(links: list[UdpLink], spin_s: float) -> bool:
-    """Poll (never sleep) up to spin_s until any link has data; True if one has.
+def wait_readable(links: list[UdpLink], timeout_s: float, poll_s: float = 0.0) -> bool:
+    """Wait up to timeout_s until any link has data; True if one has. The first ``poll_s`` of it
+    polls (never sleeps), the rest sleeps in select.
 
     A process that sleeps in select is woken by the kernel when a datagram comes, which on a
     virtual machine costs tens of microseconds per wake (the idle core's exit from halt): more than
     a lockstep client takes to answer. Polling keeps the core awake for that long; sched_yield
     between polls gives the core to anything else that wants it."""
-    end = time.perf_counter() + spin_s
-    while True:
+    if timeout_s < 0:
+        timeout_s = 0.0
+    start = time.perf_counter()
+    end = start + min(poll_s, timeout_s)
+    while end > start:
         r, _, _ = select.select(links, [], [], 0.0)
         if r:
             return True
-        if time.perf_counter() >= end:
-            return False
+        now = time.perf_counter()
+        if now >= end:
+            timeout_s = max(0.0, timeout_s - (now - start))
+            break
         os.sched_yield()
+    r, _, _ = select.select(links, [], [], timeout_s)
+    return bool(r)

@@ -9,7 +9,7 @@ import time
 import pytest
 
 from sitl.cli import build_parser, options_from_args
-from sitl.mavlink.link import poll_readable
+from sitl.mavlink.link import wait_readable
 from sitl.runner import LOCKSTEP_SPIN_S, SitlProcess, SitlThread, lockstep_spin_s
 
 TWO_CORES = len(os.sched_getaffinity(0)) >= 2
@@ -27,15 +27,18 @@ class _Sock:
         return self.sock.fileno()
 
 
-def test_poll_readable_sees_a_waiting_datagram_and_gives_up_after_its_time():
+def test_a_polling_wait_sees_a_waiting_datagram_and_gives_up_after_its_time():
     a, b = _Sock(), _Sock()
     try:
-        assert poll_readable([a], 0.0005) is False
+        assert wait_readable([a], 0.0005, poll_s=0.0005) is False
         start = time.perf_counter()
-        assert poll_readable([a], 0.002) is False
+        assert wait_readable([a], 0.002, poll_s=0.002) is False
         assert time.perf_counter() - start >= 0.002  # polled the whole time, then gave up
+        start = time.perf_counter()
+        assert wait_readable([a], 0.003, poll_s=0.001) is False  # the poll, then a sleep for the rest
+        assert time.perf_counter() - start >= 0.003
         b.sock.sendto(b"x", a.sock.getsockname())
-        assert poll_readable([a, b], 0.5) is True  # at once: the datagram is there
+        assert wait_readable([a, b], 0.5, poll_s=0.5) is True  # at once: the datagram is there
     finally:
         a.sock.close()
         b.sock.close()
