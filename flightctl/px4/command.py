@@ -6,6 +6,8 @@ each flight starts a fresh PX4 (SIH hexacopter) on instance ``--instance`` (port
 
 from __future__ import annotations
 
+import math
+import re
 from pathlib import Path
 from typing import Optional
 
@@ -17,6 +19,24 @@ from flightctl.exits import ExitCode
 from flightctl.gains import builtin_gains_names
 
 _GAINS = ", ".join(builtin_gains_names())  # listed from the package: every shipped file, in every help text
+
+
+def _px4_params(pairs: list[str]) -> dict:
+    """``NAME=VALUE`` strings as PX4 boot parameters (an int or a float value); a malformed one fails in one line."""
+    params: dict = {}
+    for pair in pairs:
+        name, sep, value = pair.partition("=")
+        if not sep or not re.fullmatch(r"[A-Z][A-Z0-9_]{0,15}", name):
+            _fail(f"--px4-param: expected NAME=VALUE with a PX4 parameter name (got {pair!r})")
+        if name == "SIH_MASS":
+            _fail("--px4-param: SIH_MASS is --mass")
+        try:
+            params[name] = int(value) if re.fullmatch(r"[+-]?\d+", value) else float(value)
+        except ValueError:
+            _fail(f"--px4-param: {name}'s value must be a number (got {value!r})")
+        if isinstance(params[name], float) and not math.isfinite(params[name]):
+            _fail(f"--px4-param: {name}'s value must be finite (got {value!r})")
+    return params
 
 
 def register(app: typer.Typer) -> None:
@@ -34,6 +54,8 @@ def register(app: typer.Typer) -> None:
         controllers: str = typer.Option("rmismc,pid,px4", help="comma list of rmismc, pid, px4"),
         instance: int = typer.Option(4, help="PX4_INSTANCE (ports 14540+N); keep it free of other PX4s"),
         speed: float = typer.Option(4.0, help="PX4_SIM_SPEED_FACTOR (lockstep; flightctl paces on PX4's clock; lower it on a loaded machine)"),
+        px4_param: list[str] = typer.Option([], "--px4-param", help="NAME=VALUE: a PX4 parameter every flight boots "
+                                            "with (repeat for more), e.g. EKF2_ACC_NOISE=1.0"),
         as_json: bool = typer.Option(False, "--json", help="print the comparison (compare.json) on stdout"),
     ) -> None:
         """Fly the same velocity profile with RM-ISMC, PID and PX4's velocity controller, nominal and with payload."""
@@ -59,6 +81,7 @@ def register(app: typer.Typer) -> None:
             _fail(f"--instance must be in [0, 9] (got {instance})")
         if not 1 <= speed <= 20:
             _fail(f"--speed must be in [1, 20] (got {speed:g})")
+        params = _px4_params(px4_param)
         try:
             load_gains(gains)
             if mission is not None:
@@ -76,7 +99,7 @@ def register(app: typer.Typer) -> None:
         out = new_run_dir(out, "px4-compare")
         masses = (cmp.NOMINAL_MASS_KG,) + ((mass,) if mass else ())
         spec = cmp.CompareSpec(out_dir=out, gains=gains, mission=doc, masses_kg=masses, controllers=ctls,
-                               instance=instance, speed_factor=speed)
+                               instance=instance, speed_factor=speed, px4_params=params)
         try:
             results = cmp.run_comparison(spec, progress=lambda s: console.print(f"[bold cyan]compare[/bold cyan] {s}"))
         except Px4Error as exc:

@@ -15,7 +15,7 @@ Payload: the same flights with ``SIH_MASS`` raised (1.815 kg = +81.5 %), the gai
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -42,6 +42,7 @@ class CompareSpec:
     instance: int = 4
     speed_factor: float = 5.0
     takeoff_alt_m: float = 5.0
+    px4_params: dict = field(default_factory=dict)  # PX4 parameters every flight boots with (beside SIH_MASS)
 
 
 def mass_key(mass_kg: float) -> str:
@@ -81,7 +82,7 @@ def _fly_on_fresh_px4(spec: CompareSpec, controller: str, mass_kg: float, out: P
     from flightctl.gains import load_gains
     from flightctl.runs import RunSpec, fly_run
 
-    params = {} if abs(mass_kg - NOMINAL_MASS_KG) < 1e-9 else {"SIH_MASS": mass_kg}
+    params = dict(spec.px4_params) | ({} if abs(mass_kg - NOMINAL_MASS_KG) < 1e-9 else {"SIH_MASS": mass_kg})
     with Px4Sitl(instance=spec.instance, speed_factor=spec.speed_factor, params=params,
                  run_dir=out / "px4") as px4:
         run = RunSpec(missions.mission(spec.mission), spec.gains, out, controller="pid" if controller == "pid" else "rmismc",
@@ -111,7 +112,7 @@ def run_comparison(spec: CompareSpec, console=None, progress=None) -> dict:
     spec.out_dir.mkdir(parents=True, exist_ok=True)
     missions.write(spec.mission, spec.out_dir / "mission.toml")
     results: dict = {"gains": str(spec.gains), "mission": spec.mission["name"], "speed_factor": spec.speed_factor,
-                     "masses_kg": list(spec.masses_kg), "runs": {}}
+                     "px4_params": dict(spec.px4_params), "masses_kg": list(spec.masses_kg), "runs": {}}
     for mass in spec.masses_kg:
         for ctl in spec.controllers:
             if progress:
@@ -249,7 +250,10 @@ def markdown(results: dict, spec: CompareSpec) -> str:
     md = ["# RM-ISMC vs PID vs PX4's velocity controller on the real PX4 (SIH hexacopter)", "",
           f"Mission `{results['mission']}` (file `mission.toml`), gains `{spec.gains}`, each flight on a fresh PX4 "
           f"(SITL, SIH, lockstep at PX4_SIM_SPEED_FACTOR {spec.speed_factor:g}), take-off to {spec.takeoff_alt_m:g} m "
-          "by PX4, then OFFBOARD. PX4's velocity controller flies with its default parameters. Velocity is PX4's own "
+          "by PX4, then OFFBOARD. "
+          + (f"Every flight boots with {', '.join(f'{k}={v:g}' for k, v in spec.px4_params.items())} (`--px4-param`). "
+             if spec.px4_params else "")
+          + "PX4's velocity controller flies with its default parameters. Velocity is PX4's own "
           "estimate (LOCAL_POSITION_NED). t90 is the mean over the 5 m/s steps; overshoot the largest over steps and "
           "returns to hover (inf: some step never reached 90 % within its 8 s); steady RMS the mean over the last 2 s "
           "of every constant piece (steps and hovers); sine RMS over the sine's ticks (2-D). Errors are against the raw "

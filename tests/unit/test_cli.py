@@ -393,6 +393,62 @@ def test_tables_go_to_stderr_compare(monkeypatch, tmp_path):
     _both_ways(run)
 
 
+def test_compare_px4_params_reach_every_flight_and_bad_ones_fail_in_one_line(monkeypatch, tmp_path):
+    """--px4-param NAME=VALUE (repeatable) is a boot parameter of every PX4 the comparison starts;
+    a malformed one, or SIH_MASS (that is --mass), fails before any PX4 starts."""
+    from flightctl.cli import app
+    from flightctl.px4 import compare, sitl
+
+    seen = []
+    monkeypatch.setattr(sitl, "locate", lambda: (tmp_path, ""))
+    monkeypatch.setattr(compare, "run_comparison", lambda spec, progress: seen.append(spec) or {
+        "mission": "m", "runs": {"m1kg": {"rmismc": {"exit_code": 0}}}, "verdict": []})
+    monkeypatch.setattr(compare, "rich_tables", lambda results, spec: [])
+    base = ["compare", "--px4", "--mass", "0", "--controllers", "rmismc"]
+    r = CliRunner().invoke(app, [*base, "--out", str(tmp_path / "ok"), "--px4-param", "EKF2_GYR_NOISE=0.1",
+                                 "--px4-param", "COM_OF_LOSS_T=2"])
+    assert r.exit_code == 0, r.output
+    assert seen[0].px4_params == {"EKF2_GYR_NOISE": 0.1, "COM_OF_LOSS_T": 2}
+    assert isinstance(seen[0].px4_params["COM_OF_LOSS_T"], int)
+    for bad, says in (("EKF2_GYR_NOISE", "expected NAME=VALUE"), ("ekf2_gyr_noise=0.1", "expected NAME=VALUE"),
+                      ("EKF2_GYR_NOISE=fast", "must be a number"), ("EKF2_GYR_NOISE=nan", "must be finite"),
+                      ("SIH_MASS=1.5", "SIH_MASS is --mass")):
+        r = CliRunner().invoke(app, [*base, "--out", str(tmp_path / "bad"), "--px4-param", bad])
+        assert r.exit_code == 2 and says in r.stderr and len(r.stderr.strip().splitlines()) == 1, (bad, r.stderr)
+    assert len(seen) == 1 and not (tmp_path / "bad").exists()
+
+
+def test_a_comparison_s_px4_params_boot_every_px4_beside_the_payload_mass(monkeypatch, tmp_path):
+    """CompareSpec.px4_params go into each Px4Sitl's parameters, SIH_MASS only on the payload flight."""
+    from flightctl.px4 import compare
+
+    booted = []
+
+    class FakePx4:  # records what PX4 would boot with; the flight itself is stubbed below
+        def __init__(self, **kw):
+            booted.append(kw["params"])
+
+        def __enter__(self):
+            return self
+
+        def __exit__(self, *exc):
+            return False
+
+        offboard_url = "udpin:0.0.0.0:1"
+
+        def ulogs(self):
+            return []
+
+    monkeypatch.setattr(compare, "Px4Sitl", FakePx4)
+    monkeypatch.setattr("flightctl.runs.fly_run", lambda run, console=None: {"exit_code": 0})
+    spec = compare.CompareSpec(out_dir=tmp_path, gains=Path("px4_sih_hex"), mission=compare.missions.COMPARE,
+                               px4_params={"EKF2_GYR_NOISE": 0.1})
+    for mass in (compare.NOMINAL_MASS_KG, compare.PAYLOAD_MASS_KG):
+        summary = compare._fly_on_fresh_px4(spec, "rmismc", mass, tmp_path / f"{mass:g}")
+        assert summary["px4_params"] == booted[-1]
+    assert booted == [{"EKF2_GYR_NOISE": 0.1}, {"EKF2_GYR_NOISE": 0.1, "SIH_MASS": 1.815}]
+
+
 @pytest.mark.sitl
 def test_report_reads_a_fly_run(tmp_path, sitl_factory, fly):
     """fly leaves run.json (its --json summary) in its run folder, so `report` takes a fly run."""
