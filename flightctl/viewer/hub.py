@@ -117,7 +117,7 @@ class ViewHub:
         self._synced_wall_s = 0.0
         self.record: dict | None = None  # the open (or last) flight.mcap's figures
         self._thread = None if inline else threading.Thread(target=self._run, name=name, daemon=True)
-        if self._thread is not None:
+        if not inline:
             self._thread.start()
 
     # -- the event loop's side ---------------------------------------------------------------
@@ -178,7 +178,7 @@ class ViewHub:
     def close(self, timeout_s: float = CLOSE_TIMEOUT_S) -> None:
         """Finish an open record, stop the server and the thread (blocks: after the flight)."""
         self._closing = True
-        if self._thread is None:
+        if self.inline:
             self._guard(self._finish)
         else:
             self._queue.put(_STOP)
