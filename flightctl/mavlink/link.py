@@ -28,6 +28,7 @@ from typing import Callable
 
 from flightctl.mavlink import signing
 from flightctl.mavlink.codec import COMPANION_COMPONENT_ID, DEFAULT_SYSTEM_ID, new_mavlink, reset_parser
+from flightctl.mavlink.datagram import decode_datagram
 from flightctl.mavlink.link_io import ChunkSink, TlogWriter  # noqa: F401 (TlogWriter: re-exported)
 from flightctl.mavlink.serial_port import FLOW_CONTROL, SerialError, SerialPort
 
@@ -208,16 +209,19 @@ class MavlinkLink:
         """
         now = self._clock()
         self.counters.rx_bytes += len(data)
-        try:
-            msgs = self._rx.parse_buffer(data) or []
-        except Exception:  # pymavlink raises on some malformed headers: drop what it held
-            self.counters.rx_bad += 1
-            reset_parser(self._rx)
-            return
-        if datagram:
-            if len(self._rx.buf) > self._rx.buf_index:
-                self.counters.rx_bad += 1  # a torn or fake frame
-            reset_parser(self._rx)
+        # a whole datagram of plain frames needs no stream parser (the parser is empty between datagrams)
+        msgs = decode_datagram(data) if datagram and not self.signed else None
+        if msgs is None:
+            try:
+                msgs = self._rx.parse_buffer(data) or []
+            except Exception:  # pymavlink raises on some malformed headers: drop what it held
+                self.counters.rx_bad += 1
+                reset_parser(self._rx)
+                return
+            if datagram:
+                if len(self._rx.buf) > self._rx.buf_index:
+                    self.counters.rx_bad += 1  # a torn or fake frame
+                reset_parser(self._rx)
         for msg in msgs:
             if msg.get_type() == "BAD_DATA":
                 if not self.signed or "signature" not in getattr(msg, "reason", ""):
