@@ -331,7 +331,7 @@ class SitlServer:
         for link in self.links:
             if with_heartbeat:         # waiting at t = 0: let a late client discover us
                 link.send(self.encode(link.mav, "HEARTBEAT"), bypass_faults=True)
-            link.send_msg(link.mav.system_time_encode(0, self._boot_ms()), bypass_faults=True)
+            link.send(codec.FAST_SYSTEM_TIME.pack(link.mav, 0, self._batch_ms), bypass_faults=True)
 
     def _service(self) -> None:
         for link in self.links:

@@ -154,12 +154,13 @@ def test_fast_frames_are_byte_identical_to_pymavlink_and_advance_seq():
          (99, 1.0, -2.0, -5.0, 0.1, 0.0, 0.0)),
         (codec.FAST_GLOBAL_POSITION_INT, "global_position_int_encode",
          (5, 473977420, 85455940, 488000, 5000, 10, -20, 0, 9000)),
+        (codec.FAST_SYSTEM_TIME, "system_time_encode", (0, 4180)),
     ]
     for fast, enc, args in cases:
         x = fast.pack(a, *args)
         y = codec.pack(b, getattr(b, enc)(*args))
         assert x == y
-    assert a.seq == b.seq == 4
+    assert a.seq == b.seq == 5
 
 
 def test_cli_options_map_to_the_vehicle():
