@@ -13,8 +13,8 @@ Whatever a viewer does (connects, subscribes, disconnects, sends garbage) happen
 server threads; an exception in this thread is counted and kept in ``last_error``, never raised.
 
 ``flight.mcap``: chunked (zstd), one chunk per ``chunk_rows`` rows, each flushed to the kernel
-when it closes, so after a ``kill -9`` the file holds every chunk closed before it (a fraction of
-a second of flight is lost, like the CSV's queue); the reader needs no summary or footer
+when it closes, so after a ``kill -9`` the file holds every chunk closed before it (about the
+last second of flight is lost, like the CSV's queue); the reader needs no summary or footer
 (:mod:`flightctl.viewer.mcap_record`). A clean end writes the summary and footer. Like the CSV
 (:mod:`flightctl.disk`), the file is ``fdatasync``-ed after a chunk about once every
 ``sync_interval_s`` and at its end, so a power loss takes about that much (on this thread: the
@@ -24,12 +24,6 @@ One hub serves one flight (``fly``) or a whole ``serve`` process (the WebSocket 
 across flights; each flight opens and closes its own ``flight.mcap`` on it). Threads: the event
 loop calls :meth:`put`, :meth:`open_record`, :meth:`close_record` and :meth:`close`; each counter
 is written by one thread only.
-
-Why 10 rows a chunk: the SDK holds the interpreter while it compresses and writes a chunk. With
-50 (a second of flight) that took 0.55-1.2 ms in a lockstep steps mission, longer than the SITL's
-whole answer (~0.3 ms), so once a second the next batch waited for it (~3 % of the flight's wall
-time); 10 rows compress in ~0.1 ms, inside the SITL's step, and the file is ~11 % larger (the steps
-mission's messages rewritten: 1.94 against 1.75 MB; 0.08 against 0.42 ms a flush, warm).
 
 ``inline=True`` (a flight in lockstep with a simulated vehicle, which waits for every answer): no
 thread; each call does its work at once on the caller's thread (the row is published in the tick,
@@ -53,7 +47,7 @@ from flightctl.disk import DEFAULT_SYNC_INTERVAL_S, datasync
 from flightctl.viewer import topics
 
 DEFAULT_MAX_ROWS = 2048  # ~40 s of the loop behind a stalled viewer thread
-CHUNK_ROWS = 10  # one MCAP chunk per 0.2 s of a 50 Hz flight: what a kill -9 may take (see _publish)
+CHUNK_ROWS = 50  # one MCAP chunk per second of a 50 Hz flight: what a kill -9 may take
 CLOSE_TIMEOUT_S = 10.0
 SERVER_BACKLOG_MESSAGES = 4096
 

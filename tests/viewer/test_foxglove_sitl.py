@@ -30,7 +30,7 @@ from . import foxglove_client
 
 pytestmark = pytest.mark.sitl
 MISSION = Path(__file__).with_name("steps_short.toml")
-CHUNK_ROWS = 10  # flightctl.viewer.hub.CHUNK_ROWS: the file's chunks, each whole after a kill -9
+CHUNK_ROWS = 50  # flightctl.viewer.hub.CHUNK_ROWS: the file's chunks, each whole after a kill -9
 
 
 def _free_port() -> int:
@@ -209,7 +209,7 @@ def test_flight_mcap_after_kill_9_keeps_every_whole_chunk(tmp_path):
     assert data[-8:] != b"\x89MCAP0\r\n"  # no footer: the writer never finished
     got = read_mcap(out / "flight.mcap")
     assert not got.finished
-    # every complete chunk: whole chunks of 10 rows, the record's rows exactly, up to the last one
+    # every complete chunk: whole chunks of 50 rows, the record's rows exactly, up to the last one
     n = len(got.rows)
     # (killed past 700 rows; a loaded machine's viewer thread may lag the loop, so half of them)
     assert n >= 350 and n % CHUNK_ROWS == 0, (n, got.truncated)

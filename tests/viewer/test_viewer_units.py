@@ -134,7 +134,7 @@ def test_a_cut_flight_mcap_gives_whole_rows_of_the_whole_file(tmp_path, inline):
     hub = ViewHub(inline=inline)
     hub.open_record(tmp_path / "flight.mcap")
     record = FlightRecord(tmp_path / "flight.csv", view=hub)
-    n = 7 * CHUNK_ROWS + 3
+    n = 7 * CHUNK_ROWS + 13
     for i in range(n):
         record.write(_row(i), time.monotonic())
     record.close()
