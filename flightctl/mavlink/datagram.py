@@ -1,9 +1,10 @@
 """One UDP datagram of plain MAVLink 2 frames decoded in one pass, or None where pymavlink must judge.
 
 pymavlink's parser takes bytes as a stream: every frame goes through its byte buffer, its state
-machine and a decoder that re-derives each message type's layout per frame; on the flight's
-critical path (the lockstep batch's last datagram and its terminator) that is ~25 of the ~30 us
-flightctl spends between the terminator's arrival and the tick. A UDP datagram holds whole frames,
+machine and a decoder that re-derives each message type's layout per frame. In lockstep that sits
+on the critical path: the frames of the batch's last physics step (ATTITUDE, ATTITUDE_QUATERNION,
+GLOBAL_POSITION_INT: 25 us in pymavlink, 9 here) and the terminator (8 us, 2 here) are parsed
+between the SITL's last step and flightctl's tick. A UDP datagram holds whole frames,
 so :func:`decode_datagram` splits it by the length bytes and decodes each frame with the message
 type's struct from pymavlink's own dialect (``mavlink_map``: its unpacker, field order, array
 lengths and CRC extra), into the same message objects pymavlink builds (same fields, ``_msgbuf``,

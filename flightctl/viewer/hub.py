@@ -48,6 +48,7 @@ from flightctl.viewer import topics
 
 DEFAULT_MAX_ROWS = 2048  # ~40 s of the loop behind a stalled viewer thread
 CHUNK_ROWS = 50  # one MCAP chunk per second of a 50 Hz flight: what a kill -9 may take
+ZSTD_LEVEL = 1  # the chunks' compression (see _open)
 CLOSE_TIMEOUT_S = 10.0
 SERVER_BACKLOG_MESSAGES = 4096
 
@@ -252,8 +253,11 @@ class ViewHub:
 
         self.record = {"path": str(path), "rows": 0, "messages": 0, "chunks": 0, "errors": 0, "finished": False}
         # no size limit: a chunk ends when this thread flushes it (every chunk_rows rows)
-        options = MCAPWriteOptions(compression=MCAPCompression.Zstd, chunk_size=None, profile="",
-                                   compression_threads=0)
+        # zstd level 1, not the SDK's default (3): the SDK holds the interpreter while it compresses a
+        # chunk, and in a lockstep steps mission a chunk's flush took 422 us instead of 851 (median of
+        # 60), for a file 8 % smaller (1.62 against 1.76 MB)
+        options = MCAPWriteOptions(compression=MCAPCompression.Zstd, compression_level=ZSTD_LEVEL, chunk_size=None,
+                                   profile="", compression_threads=0)
         self._writer = foxglove.open_mcap(path, allow_overwrite=False, context=self.context, writer_options=options)
         self.record["syncs"] = 0
         self._sync_fd = os.open(path, os.O_RDONLY | getattr(os, "O_CLOEXEC", 0))
