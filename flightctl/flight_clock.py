@@ -28,6 +28,9 @@ class FlightClock(Protocol):
     async def sleep(self, duration_s: float) -> None:
         """``duration_s`` on this clock."""
 
+    async def until(self, condition: Callable[[], bool]) -> None:
+        """Until ``condition()`` holds, looked at when a :meth:`pause` would end (the same decisions)."""
+
 
 class WallClock:
     def __init__(self, wall: Callable[[], float] = time.monotonic):
@@ -42,6 +45,10 @@ class WallClock:
     async def sleep(self, duration_s: float) -> None:
         await asyncio.sleep(duration_s)
 
+    async def until(self, condition: Callable[[], bool]) -> None:
+        while not condition():
+            await self.pause()
+
 
 class LockstepClock:
     """``vehicle_time()``: the vehicle's clock (s); :meth:`on_batch` is called as each lockstep
@@ -55,6 +62,7 @@ class LockstepClock:
         self.poll_wall_s = poll_wall_s  # a poll's wall time-out: stop flags are seen without batches
         self._waiters: list[asyncio.Future] = []  # pause(): the next batch
         self._sleepers: list[tuple[float, asyncio.Future]] = []  # sleep(): the batch that reaches a time
+        self._conditions: list[tuple[Callable[[], bool], asyncio.Future]] = []  # until(): the batch it holds at
         self._last_batch_wall = wall()
         self._silent_s = 0.0  # wall time counted so far while the batches had stopped
 
@@ -73,6 +81,20 @@ class LockstepClock:
                 self._sleepers = [e for e in self._sleepers if e[0] > t]
                 for _, f in due:
                     _resolve(f)
+        if self._conditions:
+            waiting = []
+            for condition, f in self._conditions:
+                if f.done():
+                    continue  # its wall poll ended it
+                try:
+                    holds = condition()
+                except Exception:  # noqa: BLE001 - the waiting task looks again and meets the error itself
+                    holds = True
+                if holds:
+                    _resolve(f)
+                else:
+                    waiting.append((condition, f))
+            self._conditions = waiting
 
     def now(self) -> float:
         silent = max(0.0, self.wall() - self._last_batch_wall - self.grace_wall_s)
@@ -90,6 +112,21 @@ class LockstepClock:
             await f
         finally:
             timer.cancel()
+
+    async def until(self, condition: Callable[[], bool]) -> None:
+        # the same decisions as ``while not condition(): await self.pause()``, but the condition is
+        # looked at in on_batch, so a batch that leaves it false wakes no task: a flight's mission
+        # waits on its state like this for every batch, and that wake-up was ~6 % of a lockstep
+        # period (an in-flight A/B, 20 us of ~300)
+        loop = asyncio.get_running_loop()
+        while not condition():
+            f = loop.create_future()
+            self._conditions.append((condition, f))
+            timer = loop.call_later(self.poll_wall_s, _resolve, f)
+            try:
+                await f
+            finally:
+                timer.cancel()
 
     async def sleep(self, duration_s: float) -> None:
         # woken by the batch that reaches t_end (not by every batch before it), or by the wall

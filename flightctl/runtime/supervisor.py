@@ -244,7 +244,9 @@ class Supervisor:
         while not done():
             if self.stop.is_set():
                 self.end(Exit(ExitStatus.STOPPED_BY_SIGNAL))
-            await self.flight_clock.pause()
+                await self.flight_clock.pause()
+                continue
+            await self.flight_clock.until(lambda: done() or self.stop.is_set())
 
     async def _connect(self) -> None:
         await self.offboard.wait_for(lambda: self.tm.heartbeat is not None, self.opt.connect_timeout_s,

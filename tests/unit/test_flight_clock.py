@@ -45,6 +45,63 @@ def test_a_pause_ends_at_the_next_batch_and_a_sleep_is_vehicle_time():
     assert clock.now() == vehicle["t"]
 
 
+def test_until_wakes_only_at_the_batch_where_its_condition_holds():
+    """The decisions of ``while not cond(): await pause()``, looked at in on_batch: a batch that
+    leaves the condition false wakes nobody; one whose condition raises wakes the waiter, which
+    meets the error itself; with no batches the wall poll still looks again."""
+    vehicle = {"t": 0.0}
+    wall = FakeWall()
+    clock = LockstepClock(lambda: vehicle["t"], wall, poll_wall_s=0.01)
+    looked: list[float] = []
+    steps = {"task": 0}
+
+    def reached_0_1() -> bool:
+        looked.append(vehicle["t"])
+        return vehicle["t"] >= 0.1
+
+    calls = {"broken": 0}
+
+    def broken() -> bool:  # false when the waiter first looks, then a bug of its own
+        calls["broken"] += 1
+        if calls["broken"] > 1:
+            raise ZeroDivisionError("the condition's own bug")
+        return False
+
+    async def scenario():
+        async def waiter():
+            await clock.until(reached_0_1)
+            steps["task"] = vehicle["t"]
+
+        task = asyncio.create_task(waiter())
+        await asyncio.sleep(0)
+        for _ in range(8):
+            vehicle["t"] = round(vehicle["t"] + 0.02, 6)
+            clock.on_batch()
+            await asyncio.sleep(0)
+            await asyncio.sleep(0)
+        await asyncio.wait_for(task, 1.0)
+        assert not clock._conditions  # nobody left waiting
+        failing = asyncio.create_task(clock.until(broken))
+        await asyncio.sleep(0)
+        assert not failing.done()
+        clock.on_batch()
+        try:
+            await asyncio.wait_for(failing, 1.0)
+        except ZeroDivisionError:
+            pass
+        else:
+            raise AssertionError("the condition's error did not reach its waiter")
+        silent = {"ok": False}
+        quiet = asyncio.create_task(clock.until(lambda: silent["ok"]))
+        await asyncio.sleep(0.02)  # no batch: the wall poll looks again
+        silent["ok"] = True
+        await asyncio.wait_for(quiet, 1.0)
+
+    asyncio.run(scenario())
+    assert steps["task"] == 0.1
+    assert looked == [0.0, 0.02, 0.04, 0.06, 0.08, 0.1, 0.1]  # each batch once, and the waiter's own look at the end
+
+
 def test_without_batches_the_wall_clock_counts_after_the_grace():
     wall = FakeWall()
     clock = LockstepClock(lambda: 5.0, wall, grace_wall_s=1.0)
