@@ -121,9 +121,11 @@ def test_a_ground_station_on_udpin_sees_the_vehicle_and_cannot_steer_it(sitl_fac
     log = tmp_path / "setpoints.jsonl"
     sitl = sitl_factory(gcs=False, extra_args=["--setpoint-log", str(log)])  # its only link goes through flightctl
     (port,) = free_udp_ports(1)
-    # 30 s of mission: in lockstep ~1.5 s of wall time, for the ground station to see it and try
-    f = fly(sitl, tmp_path / "run", "--takeoff", "5", "--velocity", "0,3", "--duration", "30", "--no-land",
+    # 120 s of mission: in lockstep 1-6 s of wall time, for the ground station to see it and try (its
+    # tries are paced by its own 20 ms polls of the wall clock, so how many fit depends on the machine)
+    f = fly(sitl, tmp_path / "run", "--takeoff", "5", "--velocity", "0,3", "--duration", "120", "--no-land",
             "--gcs", f"udpin://127.0.0.1:{port}")
+    sent = 0
     # a QGroundControl (system 255) that connects to flightctl's port (its heartbeats find it once it listens)
     with GroundStation(f"udpout://127.0.0.1:{port}", sitl.system_id, timeout_s=30) as gcs:
         gcs.wait_until(lambda g: g.mode == "OFFBOARD" and g.tm.position is not None, 60, "the flight, as QGC sees it")
@@ -131,12 +133,16 @@ def test_a_ground_station_on_udpin_sees_the_vehicle_and_cannot_steer_it(sitl_fac
             if gcs.mode != "OFFBOARD":
                 break
             gcs.send(codec.attitude_target(0, sitl.system_id, 0.8, 0.0, 0.0, 0.7))
+            sent += 1
             t = gcs.tm.vehicle_time_s
             gcs.wait_until(lambda g: g.tm.vehicle_time_s >= t + 0.1 or g.mode != "OFFBOARD", 10, "time to pass")
         code = f.wait(90)
     assert code == ExitCode.OK, f.stderr[-2000:]
     assert f.summary["gcs_link"]["tx_messages"] > 500  # telemetry reached it
-    assert f.summary["gcs_bridge"]["dropped_setpoints"] >= 30 and f.summary["gcs_bridge"]["forwarded"] > 0
+    # every setpoint it sent while flightctl flew was dropped (but for the last two: QGC learns of the
+    # hand-back from a 1 Hz HEARTBEAT, and flightctl no longer streams then, so they go on)
+    assert sent >= 10 and f.summary["gcs_bridge"]["dropped_setpoints"] >= sent - 2, (sent, f.summary["gcs_bridge"])
+    assert f.summary["gcs_bridge"]["forwarded"] > 0
     sitl.__exit__(None, None, None)
     received = _setpoints(log)
     # none of its setpoints reached the vehicle while flightctl flew it
