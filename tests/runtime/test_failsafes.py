@@ -109,8 +109,9 @@ def test_corrupt_and_hostile_packets_do_not_disturb_the_flight(sitl_factory, fly
     with UdpProxy(sitl.client_port, port, seed=3) as proxy:
         proxy.corrupt_fraction = 0.05
         proxy.garbage_every = 7
-        # 30 s of mission (~1.5 s of wall time in lockstep): the injection below lands inside it
-        f = fly(sitl, tmp_path / "run", "--takeoff", "5", "--velocity", "4,0", "--duration", "30",
+        # 60 s of mission (1-3 s of wall time in lockstep, however fast the machine simulates): the
+        # injection below lands inside it
+        f = fly(sitl, tmp_path / "run", "--takeoff", "5", "--velocity", "4,0", "--duration", "60",
                 url=f"udpin:127.0.0.1:{port}")
         f.wait_for_state("mission")
         # hostile but well-formed: NaN attitude, an old position from the vehicle's autopilot id,
