@@ -116,8 +116,8 @@ class LockstepClock:
     async def until(self, condition: Callable[[], bool]) -> None:
         # the same decisions as ``while not condition(): await self.pause()``, but the condition is
         # looked at in on_batch, so a batch that leaves it false wakes no task: a flight's mission
-        # waits on its state like this for every batch, and that wake-up was ~6 % of a lockstep
-        # period (an in-flight A/B, 20 us of ~300)
+        # waits on its state like this for every batch, and that wake-up cost 3-17 us of a ~300 us
+        # lockstep period (median; an in-flight A/B, the two ways alternating every 50 ticks)
         loop = asyncio.get_running_loop()
         while not condition():
             f = loop.create_future()
