@@ -138,7 +138,7 @@ FAST_ATTITUDE = FastFrame(MAV.MAVLink_attitude_message)
 FAST_ATTITUDE_QUATERNION = FastFrame(MAV.MAVLink_attitude_quaternion_message)
 FAST_LOCAL_POSITION_NED = FastFrame(MAV.MAVLink_local_position_ned_message)
 FAST_GLOBAL_POSITION_INT = FastFrame(MAV.MAVLink_global_position_int_message)
-FAST_SYSTEM_TIME = FastFrame(MAV.MAVLink_system_time_message)  # the lockstep terminator, every batch
+FAST_SYSTEM_TIME = FastFrame(MAV.MAVLink_system_time_message)  # the stream and the lockstep terminator
 
 
 def reset_parser(mav: MAV.MAVLink) -> None:

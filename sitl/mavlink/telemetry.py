@@ -228,7 +228,7 @@ class TelemetryEncoder:
             return mav.altitude_encode(int(t_s * 1e6), amsl, amsl, -z, -z, math.nan,
                                        -z)
         if name == "SYSTEM_TIME":
-            return mav.system_time_encode(0, ms)
+            return codec.FAST_SYSTEM_TIME.pack(mav, 0, ms)
         if name == "ATTITUDE_TARGET":
             # what the onboard attitude loop is tracking: in Hold this thrust is PX4's hover
             # thrust (an offboard client can learn it from here, as from PX4)
