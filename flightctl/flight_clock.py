@@ -104,43 +104,34 @@ class LockstepClock:
         # awaited directly, the future wakes its task in the loop turn after on_batch, ahead of the
         # tick (which waits on an event through wait_for: a turn later); a time-out only when no
         # batch comes, and the state looked at is then unchanged
-        loop = asyncio.get_running_loop()
-        f = loop.create_future()
-        self._waiters.append(f)
-        timer = loop.call_later(self.poll_wall_s, _resolve, f)
-        try:
-            await f
-        finally:
-            timer.cancel()
+        await self._woken(self._waiters.append, self.poll_wall_s)
 
     async def until(self, condition: Callable[[], bool]) -> None:
         # the same decisions as ``while not condition(): await self.pause()``, but the condition is
         # looked at in on_batch, so a batch that leaves it false wakes no task: a flight's mission
         # waits on its state like this for every batch, and that wake-up cost 3-17 us of a ~300 us
         # lockstep period (median; an in-flight A/B, the two ways alternating every 50 ticks)
-        loop = asyncio.get_running_loop()
         while not condition():
-            f = loop.create_future()
-            self._conditions.append((condition, f))
-            timer = loop.call_later(self.poll_wall_s, _resolve, f)
-            try:
-                await f
-            finally:
-                timer.cancel()
+            await self._woken(lambda f: self._conditions.append((condition, f)), self.poll_wall_s)
 
     async def sleep(self, duration_s: float) -> None:
         # woken by the batch that reaches t_end (not by every batch before it), or by the wall
         # clock's poll when no batch comes
         t_end = self.now() + duration_s
-        loop = asyncio.get_running_loop()
         while self.now() < t_end:
-            f = loop.create_future()
-            self._sleepers.append((t_end, f))
-            timer = loop.call_later(max(self.poll_wall_s, duration_s), _resolve, f)
-            try:
-                await f
-            finally:
-                timer.cancel()
+            await self._woken(lambda f: self._sleepers.append((t_end, f)), max(self.poll_wall_s, duration_s))
+
+    @staticmethod
+    async def _woken(register: Callable[[asyncio.Future], None], timeout_wall_s: float) -> None:
+        """Until on_batch resolves the future ``register`` hands it, or ``timeout_wall_s`` of wall time."""
+        loop = asyncio.get_running_loop()
+        f = loop.create_future()
+        register(f)
+        timer = loop.call_later(timeout_wall_s, _resolve, f)
+        try:
+            await f
+        finally:
+            timer.cancel()
 
 
 def _resolve(f: asyncio.Future) -> None:
