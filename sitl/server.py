@@ -8,7 +8,9 @@ Time: all MAVLink time stamps are simulated time (``time_boot_ms = t_sim``). Pac
 sitl/README.md): once a peer streams setpoints, the server advances ``lockstep_period_s``,
 sends that step's telemetry followed by a SYSTEM_TIME marker, and waits for the next setpoint
 (and, at a finite ``speed``, for the step's time at that speed); after ``lockstep_timeout_s``
-of wall time without one it free-runs at ``speed`` until setpoints resume.
+of wall time without one it free-runs at ``speed`` until setpoints resume. At full speed it
+computes the next step while it waits, as far as the answer cannot matter, and holds what that
+sends until the answer comes (:meth:`SitlServer._step_ahead`).
 """
 
 from __future__ import annotations
@@ -147,6 +149,10 @@ class SitlServer:
         self._lockstep_released = False  # the companion said it is going away: free-run without waiting
         self._sp_since_step = False
         self._batch_ms = -1_000_000           # time_boot_ms of the last lockstep batch
+        self._batch_end: dict[UdpLink, bytes] = {}   # the last batch's terminator, per link (resends)
+        # a batch computed ahead (_step_ahead): its steps left after the held commander tick (-1: it
+        # had none, all of it is done); None: nothing ahead
+        self._ahead: int | None = None
         self._sp_seen_count = 0
         self.wall_start = time.monotonic()
         self.last_handler_error = ""
@@ -261,13 +267,20 @@ class SitlServer:
                         continue
                     self._sp_since_step = False
                     starting = False
-                    self._advance(o.lockstep_period_s)
+                    if self._ahead is not None:
+                        self._finish_ahead()
+                    else:
+                        self._advance(o.lockstep_period_s)
                     self._end_batch()
                     self.counters["lockstep_steps"] += 1
                     wait_started = last_resend = time.monotonic()
+                    if math.isinf(speed) and (o.duration_s is None
+                                              or self.t_s + o.lockstep_period_s < o.duration_s - 1e-9):
+                        self._step_ahead(o.lockstep_period_s)
                     continue
                 if self._lockstep_released:
                     # the stepping companion ended (its last HEARTBEAT): free-run now, not after the timeout
+                    self._finish_ahead()
                     self._lockstep_released = self.lockstep_engaged = starting = False
                     self.counters["lockstep_releases"] += 1
                     pace.anchor(self.t_s)
@@ -277,6 +290,7 @@ class SitlServer:
                 remaining = wait_started + limit - now
                 if remaining <= 0.0:
                     # dead or slow client: free-run so sim-time failsafes still happen
+                    self._finish_ahead()
                     self.lockstep_engaged = starting = False
                     self.counters["lockstep_timeouts"] += 1
                     pace.anchor(self.t_s)
@@ -285,7 +299,7 @@ class SitlServer:
                     # the batch terminator (or the reply) may have been lost: say it again;
                     # a duplicate reply is stale and does not release a second step
                     last_resend = now
-                    self._end_batch(with_heartbeat=starting)
+                    self._resend_batch_end(with_heartbeat=starting)
                     self.counters["lockstep_resends"] += 1
                 # the answer usually comes within microseconds: poll for it (a while after the batch),
                 # then sleep
@@ -312,17 +326,64 @@ class SitlServer:
 
     def _advance(self, duration_s: float) -> None:
         """Step the autopilot for duration_s of simulated time, emitting streams on time."""
+        self._steps(int(round(duration_s / self.v.dt_s)))
+
+    def _steps(self, n: int, ahead: bool = False) -> None:
+        """n physics steps with their commander ticks, each followed by the fault tick and the streams
+        that fell due. ``ahead``: stop at the first commander tick that falls due (after its step's
+        physics) and leave it, with the rest, to :meth:`_finish_ahead`."""
         ap = self.ap
-        faults = self.faults
-        n = int(round(duration_s / self.v.dt_s))
-        for _ in range(n):
-            ap.step()
-            if faults is not None:
-                faults.tick(self.v.t_s)
-            if self.v.t_s + 1e-9 >= self.scheduler.next_due_s:
-                self._emit_due()
+        for i in range(n):
+            if ap.step_vehicle():
+                if ahead:
+                    # the faults' events of this instant before any input of it, as on every
+                    # other step (their tick after the commander's comes again when it runs)
+                    if self.faults is not None:
+                        self.faults.tick(self.v.t_s)
+                    self._ahead = n - i - 1
+                    return
+                ap.update()
+            self._after_step()
+        if ahead:
+            self._ahead = -1
+            return
         self._flush_statustext()
         self._report_drops()
+
+    def _after_step(self) -> None:
+        """What follows a physics step and its commander tick: the faults' tick, the streams that fell due."""
+        if self.faults is not None:
+            self.faults.tick(self.v.t_s)
+        if self.v.t_s + 1e-9 >= self.scheduler.next_due_s:
+            self._emit_due()
+
+    def _step_ahead(self, duration_s: float) -> None:
+        """Lockstep at full speed: compute the next batch while the client answers this one, as far as
+        its answer cannot matter. Only the commander's tick applies an offboard setpoint, so the batch
+        runs up to the physics of the first step whose commander tick falls due (in a batch of one
+        commander period, the last step). Everything the links would send meanwhile is held
+        (:meth:`UdpLink.hold`): the client must not see the next batch before it has answered this one.
+        Input that comes in the wait is handled at that held tick's time, just before the tick: what a
+        client sends in answer to batch k acts at the end of batch k + 1 either way."""
+        for link in self.links:
+            link.hold()
+        self._steps(int(round(duration_s / self.v.dt_s)), ahead=True)
+
+    def _finish_ahead(self) -> None:
+        """The batch computed ahead, completed: the held commander tick (with what came in the wait),
+        its step's fault tick and streams, the batch's remaining steps; then what was held leaves."""
+        if self._ahead is None:
+            return
+        rest, self._ahead = self._ahead, None
+        if rest >= 0:
+            self.ap.update()
+            self._after_step()
+            self._steps(rest)
+        else:
+            self._flush_statustext()
+            self._report_drops()
+        for link in self.links:
+            link.release()
 
     def _end_batch(self, with_heartbeat: bool = False) -> None:
         """Lockstep batch terminator: SYSTEM_TIME with time_boot_ms = the step's end, a datagram
@@ -331,7 +392,20 @@ class SitlServer:
         for link in self.links:
             if with_heartbeat:         # waiting at t = 0: let a late client discover us
                 link.send(self.encode(link.mav, "HEARTBEAT"), bypass_faults=True)
-            link.send(codec.FAST_SYSTEM_TIME.pack(link.mav, 0, self._batch_ms), bypass_faults=True)
+            frame = codec.FAST_SYSTEM_TIME.pack(link.mav, 0, self._batch_ms)
+            self._batch_end[link] = frame
+            link.send(frame, bypass_faults=True)
+
+    def _resend_batch_end(self, with_heartbeat: bool = False) -> None:
+        """The last batch's terminator again (it or its answer may have been lost). With the next batch
+        computed ahead, the very same frame, past what is held (the held frames come after it)."""
+        if self._ahead is None:
+            self._end_batch(with_heartbeat)
+            return
+        for link in self.links:
+            frame = self._batch_end.get(link)
+            if frame is not None:
+                link.send_now(frame, past_hold=True)
 
     def _service(self) -> None:
         for link in self.links:

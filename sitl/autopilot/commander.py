@@ -127,9 +127,15 @@ class Autopilot:
         return self.vehicle.armed
 
     def step(self) -> None:
-        self.vehicle.step()
-        if self.vehicle.step_count % self.cmd_every == 0:
+        if self.step_vehicle():
             self.update()
+
+    def step_vehicle(self) -> bool:
+        """One physics step of the vehicle alone; True if the commander's tick (:meth:`update`,
+        which :meth:`step` runs next) falls due after it. Only that tick applies an offboard
+        setpoint, so the steps before it do not depend on one that has not yet come."""
+        self.vehicle.step()
+        return self.vehicle.step_count % self.cmd_every == 0
 
     def run_for(self, duration_s: float) -> None:
         n = int(round(duration_s / self.vehicle.dt_s))

@@ -48,6 +48,7 @@ class UdpLink:
         self.last_rx_addr: tuple | None = None
         self._out = bytearray()
         self.faults = None            # sitl.faults.link_faults.LinkFaults (fault injection) or None
+        self._held: list[tuple[bytes, tuple | None]] | None = None     # see hold()
 
     def fileno(self) -> int:
         return self.sock.fileno()
@@ -72,8 +73,45 @@ class UdpLink:
             return
         self.send_now(data)
 
-    def send_now(self, data: bytes) -> None:
-        """Send one datagram to every destination, past any link fault."""
+    def hold(self) -> None:
+        """From now on keep what would go on the wire, in order, until :meth:`release` (a lockstep
+        server computing a batch ahead holds its frames until the client has answered the last one)."""
+        if self._held is None:
+            self._held = []
+
+    def release(self) -> None:
+        """Send what :meth:`hold` kept, in order, and stop holding. Consecutive datagrams to the same
+        destinations share one datagram (up to BUNDLE_BYTES): they are whole frames, and one system call
+        is cheaper than several. Not with link faults: a fault acts on a datagram, and what it did to
+        each (duplicated, reordered, garbled) must reach the client as it did it."""
+        held, self._held = self._held, None
+        if not held:
+            return
+        data, addr = held[0]
+        for nxt, nxt_addr in held[1:]:
+            if nxt_addr == addr and len(data) + len(nxt) <= BUNDLE_BYTES and self.faults is None:
+                data += nxt
+                continue
+            self._sendto(data, addr)
+            data, addr = nxt, nxt_addr
+        self._sendto(data, addr)
+
+    @property
+    def holding(self) -> bool:
+        return self._held is not None
+
+    def _sendto(self, data: bytes, addr: tuple | None) -> None:
+        if addr is None:
+            self.send_now(data)
+        else:
+            self.send_to_now(data, addr)
+
+    def send_now(self, data: bytes, past_hold: bool = False) -> None:
+        """Send one datagram to every destination, past any link fault (and, with ``past_hold``, past a
+        :meth:`hold`)."""
+        if self._held is not None and not past_hold:
+            self._held.append((data, None))
+            return
         for addr in self.destinations():
             try:
                 self.sock.sendto(data, addr)
@@ -116,6 +154,9 @@ class UdpLink:
         self.send_to_now(data, addr)
 
     def send_to_now(self, data: bytes, addr: tuple) -> None:
+        if self._held is not None:
+            self._held.append((data, addr))
+            return
         try:
             self.sock.sendto(data, addr)
         except OSError:

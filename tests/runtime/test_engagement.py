@@ -100,7 +100,8 @@ def test_after_a_tilt_saturation_every_setpoint_until_hold_is_level(sitl_factory
     sitl.__exit__(None, None, None)  # the log is whole once the SITL stopped
     received = [s for s in _setpoints(log) if s["src"][1] == FLIGHTCTL and s["kind"] == "attitude"]
     rows = read_record(tmp_path / "run" / "flight.csv")
-    t_failsafe = next(r["vehicle_time_s"] for r in rows if r["state"] == "handing-back")
+    # the SITL handles (and logs) the answer to the batch ending at t at t + one lockstep period
+    t_failsafe = next(r["vehicle_time_s"] for r in rows if r["state"] == "handing-back") + 0.02
     saturated = [s for s in received if s["t_s"] < t_failsafe - 0.05 and s["mode"] == "OFFBOARD"][-1]
     assert math.hypot(saturated["roll_rad"], saturated["pitch_rad"]) == pytest.approx(0.15, abs=0.01)
     # from the failsafe on, flightctl streams level until its heartbeat shows Hold (PX4's is 1 Hz)

@@ -176,7 +176,20 @@ def enter_offboard(c: Client, setpoint=("attitude", (1.0, 0.0, 0.0, 0.0), 0.0)) 
     c.run_for(0.1)
     t_before = c.time_boot_ms
     assert c.set_mode("OFFBOARD") == MAV.MAV_RESULT_ACCEPTED
-    return t_before + PERIOD_MS        # command() sends it with the next batch's setpoint
+    # command() sends it with the answer to the next batch
+    return handled_ms(t_before + PERIOD_MS)
+
+
+def handled_ms(batch_ms: float) -> float:
+    """When the SITL handles what a client sends in answer to the batch ending at ``batch_ms``: at
+    the end of the next batch, which it computed while waiting for the answer (its commander tick,
+    the first thing that answer can act on, comes last in a batch)."""
+    return batch_ms + PERIOD_MS
+
+
+def up_window(ts1_ns: int, lo_ms: float, hi_ms: float) -> bool:
+    """A TIMESYNC request stamped ``ts1_ns`` (its batch) reached the SITL in [lo_ms, hi_ms)."""
+    return lo_ms <= handled_ms(ts1_ns / 1e6) < hi_ms
 
 
 def takeoff_to_offboard(c: Client, setpoint, alt_m: float = 5.0) -> int:
@@ -230,10 +243,10 @@ def test_loss_down_and_up_fractions(faulty):
     expected = int(DOWN_WINDOW[1] * 100)
     down = 1.0 - len(got) / expected
     assert set(stamps(c.received("ATTITUDE"), ref, lo)) >= set(range(ref + 10, int(lo), 10))
-    asked = [t for t in c.ts_sent if ulo * 1e6 <= t < uhi * 1e6]
+    asked = [t for t in c.ts_sent if up_window(t, ulo, uhi)]
     answered = {ts for ts, _ in c.ts_replies}
     up = 1.0 - sum(t in answered for t in asked) / len(asked)
-    assert all(t in answered for t in c.ts_sent if t < ulo * 1e6)
+    assert all(t in answered for t in c.ts_sent if handled_ms(t / 1e6) < ulo)
     d = sitl.server.drop_counters()
     print(f"\nloss 0.2: down {down:.3f} of {expected} ATTITUDE, up {up:.3f} of {len(asked)} "
           f"TIMESYNC; lockstep timeouts {d['lockstep_timeouts']}")
@@ -247,8 +260,8 @@ def test_loss_down_and_up_fractions(faulty):
 
 def test_latency_in_sim_time_down_and_up(faulty):
     """100 +- 20 ms each way, measured in simulated time: down, a datagram stamped t arrives
-    in the batch ending at ceil(t + delay); up, the SITL handles a TIMESYNC sent at batch
-    time t at t + delay (its tc1), on the next physics step."""
+    in the batch ending at ceil(t + delay); up, a TIMESYNC that reaches the SITL at
+    handled_ms(t) (t its batch) is handled delay later (its tc1), on the next physics step."""
     mean, jit, start, dur = 0.1, 0.02, 0.5, 5.0
     sitl, c, _ = faulty([{"kind": "latency", "start_s": start, "duration_s": dur,
                           "mean_s": mean, "jitter_s": jit}])
@@ -264,7 +277,8 @@ def test_latency_in_sim_time_down_and_up(faulty):
                     t = m.time_boot_ms
                     key = "before" if t < lo else ("during" if t < hi else "after")
                     delays[key].append(end - t)
-    up = [(tc1 - ts1) / 1e6 for ts1, tc1 in c.ts_replies if lo * 1e6 <= ts1 < hi * 1e6]
+    up = [tc1 / 1e6 - handled_ms(ts1 / 1e6) for ts1, tc1 in c.ts_replies
+          if lo <= handled_ms(ts1 / 1e6) < hi]
     d = delays["during"]
     print(f"\nlatency 100+-20 ms: down {min(d)}..{max(d)} ms (mean {statistics.mean(d):.1f}, "
           f"n {len(d)}), up {min(up):.1f}..{max(up):.1f} ms (n {len(up)}); before "
@@ -288,8 +302,8 @@ def test_duplicate_down_and_up(faulty):
     (lo, hi), (ulo, uhi) = run_two_windows(c, ref)
     att = stamps(c.received("ATTITUDE"), lo, hi)
     twice = len(att) - len(set(att))
-    asked = [t for t in c.ts_sent if ulo * 1e6 <= t < uhi * 1e6]
-    replies = [ts for ts, _ in c.ts_replies if ulo * 1e6 <= ts < uhi * 1e6]
+    asked = [t for t in c.ts_sent if up_window(t, ulo, uhi)]
+    replies = [ts for ts, _ in c.ts_replies if up_window(ts, ulo, uhi)]
     up_twice = len(replies) - len(set(replies))
     print(f"\nduplicate 0.2: down {twice}/{len(set(att))}, up {up_twice}/{len(asked)}")
     assert len(set(att)) == DOWN_WINDOW[1] * 100 and set(replies) == set(asked)   # none lost
@@ -298,7 +312,9 @@ def test_duplicate_down_and_up(faulty):
     before = stamps(c.received("ATTITUDE"), ref, lo)
     assert len(before) == len(set(before))
     # every duplicated datagram (ATTITUDE or not) arrived twice in a row, byte for byte
-    repeats = sum(a[0] == b[0] and bool(b[1]) for a, b in zip(c.rx, c.rx[1:]))
+    # (but the lockstep terminator, which the SITL says again, the same frame, while it waits)
+    repeats = sum(a[0] == b[0] and bool(b[1]) and b[1][-1].get_type() != "SYSTEM_TIME"
+                  for a, b in zip(c.rx, c.rx[1:]))
     assert repeats == sitl.server.fault_counters()["down_duplicate_duplicated"]
     assert up_twice == sitl.server.fault_counters()["up_duplicate_duplicated"]
 
@@ -333,7 +349,7 @@ def test_reorder_down_and_up(faulty):
         if last_seq is None or not _seq_behind(last, last_seq):
             last_seq = last
     down = held / (n - held)
-    order = [ts for ts, _ in c.ts_replies if ulo * 1e6 <= ts < uhi * 1e6]
+    order = [ts for ts, _ in c.ts_replies if up_window(ts, ulo, uhi)]
     up_held = sum(b < a for a, b in zip(order, order[1:]))
     up = up_held / (len(order) - up_held)
     counters = sitl.server.fault_counters()
@@ -343,7 +359,7 @@ def test_reorder_down_and_up(faulty):
     assert counters["up_reorder_held"] - up_held in (0, 1)
     assert abs(down - p) <= four_sigma(p, n - held)
     assert abs(up - p) <= four_sigma(p, len(order) - up_held)
-    assert sorted(order) == sorted(t for t in c.ts_sent if ulo * 1e6 <= t < uhi * 1e6)
+    assert sorted(order) == sorted(t for t in c.ts_sent if up_window(t, ulo, uhi))
 
 
 def test_garbage_toward_the_client_and_the_vehicle(faulty):
@@ -390,14 +406,14 @@ def test_cut_silences_both_ways_and_the_clock_keeps_going(faulty):
               if m.get_type() != "STATUSTEXT"            # the fault announcement passes
               and (lo <= getattr(m, "time_boot_ms", -1) < hi or lo + PERIOD_MS <= end < hi)]
     assert any(m.time_boot_ms == hi for m in c.received("ATTITUDE"))     # back at the end
-    asked = [t for t in c.ts_sent if lo * 1e6 <= t < hi * 1e6]
+    asked = [t for t in c.ts_sent if up_window(t, lo, hi)]      # reached the SITL in the cut
     answered = {ts for ts, _ in c.ts_replies}
     print(f"\ncut 3 s: {len(inside)} messages through, {sum(t in answered for t in asked)} of "
           f"{len(asked)} TIMESYNC answered; mode after {c.mode == custom_mode_of('AUTO.LOITER')}")
     assert inside == []
     assert not any(t in answered for t in asked)
-    assert all(t in answered for t in c.ts_sent if t < lo * 1e6 - 1e6 or hi * 1e6 + 1e6 <= t
-               < c.ts_sent[-2])
+    assert all(t in answered for t in c.ts_sent
+               if not up_window(t, lo, hi) and t < c.ts_sent[-2])    # (the last: not yet)
     assert c.mode == custom_mode_of("AUTO.LOITER")     # the failsafe happened during the cut
     ends = [t for t, _ in c.batch_log() if lo <= t < hi]
     assert {b - a for a, b in zip(ends, ends[1:])} == {PERIOD_MS}
@@ -718,9 +734,12 @@ def test_faulted_lockstep_runs_are_reproducible_from_the_seed(tmp_path):
             c.wait_connected()
             ref = takeoff_to_offboard(c, ("velocity", (2.0, 0.5, 0.0), 0.0))
             c.run_until_ms(ref + 30000)
-            assert s.server.drop_counters()["lockstep_timeouts"] == 0
+            c.streaming = False
+            c.step()        # the next batch: the SITL has handled our last answer
             track = [(m.time_boot_ms, m.x, m.y, m.z) for m in c.received("LOCAL_POSITION_NED")]
-            return track, log.read_text(), s.server.fault_counters()
+        # stopped (it was waiting for an answer to that batch): its counters move no more
+        assert s.server.drop_counters()["lockstep_timeouts"] == 0
+        return track, log.read_text(), s.server.fault_counters()
     a, b, other = run(5, "a"), run(5, "b"), run(6, "c")
     print(f"\nbad day: {len(a[0])} positions, {len(a[1].splitlines())} log lines, {a[2]}")
     assert len(a[1].splitlines()) == 24
