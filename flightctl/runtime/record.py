@@ -11,8 +11,8 @@ the file, so the tick never waits on the disk. A ``kill -9`` loses at most the l
 a second, a power loss about the last second; the file only holds whole rows but for the very
 end after a kill.
 
-Why the tick formats (60-75 us a row on the 2-core development VM, mostly ~40 float reprs; the
-same as ``csv.DictWriter.writerow`` before; queueing the dict instead would cost ~0.2 us) rather
+Why the tick formats (:func:`format_row`, ~20 us a row on the 2-core development VM, mostly ~50
+float reprs, where ``csv.writer`` took 57; queueing the dict instead would cost ~0.2 us) rather
 than the thread: a Python thread cannot format in parallel with the event loop (the GIL), so
 moving it only moves *when* the loop loses that time. In the tick it is at a fixed point, right
 after the setpoint was sent, ~20 ms before the next deadline. In the thread it would land
@@ -87,8 +87,7 @@ class FlightRecord:
 
     def write(self, row: dict, now_s: float) -> None:
         """Format ``row`` and queue it; never blocks (a full queue drops the row and counts it)."""
-        self._csv.writerow([row.get(k, "") for k in COLUMNS])
-        text = self._lines.pop()
+        text = format_row([row.get(k, "") for k in COLUMNS], self._csv, self._lines)
         if self._sink.write(text.encode("utf-8")):
             self.rows += 1
         if self.view is not None:
@@ -111,6 +110,21 @@ class FlightRecord:
         self._sink.close()
         if self._own_writer:
             self.writer.close()
+
+
+def format_row(cells: list, writer, lines: list[str]) -> str:
+    """One CSV line (``\r\n`` ended) of ``cells``, exactly as ``writer`` (a ``csv.writer`` into
+    ``lines``) writes it. Record cells are numbers and plain words, which csv writes as ``str``
+    gives them (a float's repr, an int's digits), unquoted: joined with commas, in a third of
+    the writer's time (20 against 57 us on the development VM, mostly the floats' reprs). A cell
+    the writer would write otherwise (None as empty, anything quoted: a comma, a quote, a line
+    break) goes through the writer."""
+    text = ",".join(map(str, cells))
+    if (text.count(",") != len(cells) - 1 or '"' in text or "\r" in text or "\n" in text or None in cells
+            or len(cells) < 2):  # (a lone empty cell is quoted)
+        writer.writerow(cells)
+        return lines.pop()
+    return text + "\r\n"
 
 
 _EST = ("theta_rad", "a_mps2", "v_mps", "vd_mps")

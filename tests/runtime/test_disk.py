@@ -16,11 +16,14 @@ import subprocess
 import sys
 import threading
 import time
+from types import SimpleNamespace
 
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from flightctl.disk import DiskWriter
-from flightctl.runtime.record import COLUMNS, FlightRecord
+from flightctl.runtime.record import COLUMNS, FlightRecord, format_row
 
 from .conftest import REPO
 
@@ -144,8 +147,8 @@ def test_one_writer_for_the_run_folder(tmp_path):
 
 def test_record_rows_are_what_csv_dictwriter_wrote(tmp_path):
     """The tick's formatting is today's, byte for byte (extra keys ignored, missing ones empty)."""
-    rows = [_row(k) | {"not_a_column": 5, "z_m": None, "airborne": True, "x_m": -0.0, "y_m": 1e300}
-            for k in range(20)]
+    rows = [_row(k) | {"not_a_column": 5, "airborne": True, "x_m": -0.0, "y_m": 1e300}
+            | ({"z_m": None} if k % 2 else {}) for k in range(20)]      # (None: the csv writer's case)
     rec = FlightRecord(tmp_path / "flight.csv")
     for k, row in enumerate(rows):
         rec.write(row, now_s=k * 0.02)
@@ -155,6 +158,21 @@ def test_record_rows_are_what_csv_dictwriter_wrote(tmp_path):
     w.writeheader()
     w.writerows(rows)
     assert (tmp_path / "flight.csv").read_bytes() == expected.getvalue().encode()
+
+
+_CELL = st.one_of(st.floats(), st.integers(), st.booleans(), st.none(), st.text(max_size=8),
+                  st.sampled_from(["", "OFFBOARD", "rtk", "a,b", 'say "x"', "two\nlines", "cr\r", "nan"]))
+
+
+@settings(max_examples=400, deadline=None)
+@given(st.lists(_CELL, min_size=1, max_size=70))
+def test_a_row_is_formatted_exactly_as_the_csv_writer_does(cells):
+    lines: list[str] = []
+    writer = csv.writer(SimpleNamespace(write=lines.append), lineterminator="\r\n")
+    expected = io.StringIO()
+    csv.writer(expected, lineterminator="\r\n").writerow(cells)
+    assert format_row(list(cells), writer, lines) == expected.getvalue()
+    assert lines == []
 
 
 CHILD = """
