@@ -268,7 +268,7 @@ class SitlServer:
                     self._sp_since_step = False
                     starting = False
                     if self._ahead is not None:
-                        self._finish_ahead()
+                        self._finish_ahead(release=False)    # (the terminator joins what was held)
                     else:
                         self._advance(o.lockstep_period_s)
                     self._end_batch()
@@ -369,9 +369,10 @@ class SitlServer:
             link.hold()
         self._steps(int(round(duration_s / self.v.dt_s)), ahead=True)
 
-    def _finish_ahead(self) -> None:
+    def _finish_ahead(self, release: bool = True) -> None:
         """The batch computed ahead, completed: the held commander tick (with what came in the wait),
-        its step's fault tick and streams, the batch's remaining steps; then what was held leaves."""
+        its step's fault tick and streams, the batch's remaining steps; then what was held leaves
+        (``release`` False: with the batch's terminator, :meth:`_end_batch`)."""
         if self._ahead is None:
             return
         rest, self._ahead = self._ahead, None
@@ -382,12 +383,14 @@ class SitlServer:
         else:
             self._flush_statustext()
             self._report_drops()
-        for link in self.links:
-            link.release()
+        if release:
+            for link in self.links:
+                link.release()
 
     def _end_batch(self, with_heartbeat: bool = False) -> None:
-        """Lockstep batch terminator: SYSTEM_TIME with time_boot_ms = the step's end, a datagram
-        of its own, never delayed or dropped by a link fault (sitl/faults/link_faults.py)."""
+        """Lockstep batch terminator: SYSTEM_TIME with time_boot_ms = the step's end, never delayed
+        or dropped by a link fault (sitl/faults/link_faults.py); a datagram of its own but after a
+        batch computed ahead, where it ends the held frames' datagram (faults or not, it comes last)."""
         self._batch_ms = self._boot_ms()
         for link in self.links:
             if with_heartbeat:         # waiting at t = 0: let a late client discover us
@@ -395,6 +398,9 @@ class SitlServer:
             frame = codec.FAST_SYSTEM_TIME.pack(link.mav, 0, self._batch_ms)
             self._batch_end[link] = frame
             link.send(frame, bypass_faults=True)
+            # after a batch computed ahead: what was held, the terminator last (without link faults
+            # in the same datagram: one system call, one wake of the client, one parse)
+            link.release()
 
     def _resend_batch_end(self, with_heartbeat: bool = False) -> None:
         """The last batch's terminator again (it or its answer may have been lost). With the next batch
