@@ -57,7 +57,7 @@ class FlightRecord:
     ``flush_interval_s``: the writer is woken at least this often of ``now_s`` (and on the first
     row), so rows reach the kernel (survive a kill -9) within it. The file is created here with
     ``O_EXCL`` (FileExistsError: one flight per file, never overwritten). ``view``: gets each row's
-    text too (``view.put(tick, text)``, a queue put: :class:`flightctl.viewer.hub.ViewHub`, which
+    text too (``view.put(tick, text, cells)``, a queue put: :class:`flightctl.viewer.hub.ViewHub`, which
     makes the Foxglove topics and ``flight.mcap`` from it on its own thread; in lockstep, inline).
     """
 
@@ -87,11 +87,11 @@ class FlightRecord:
 
     def write(self, row: dict, now_s: float) -> None:
         """Format ``row`` and queue it; never blocks (a full queue drops the row and counts it)."""
-        text = format_row([row.get(k, "") for k in COLUMNS], self._csv, self._lines)
+        text, cells = format_row([row.get(k, "") for k in COLUMNS], self._csv, self._lines)
         if self._sink.write(text.encode("utf-8")):
             self.rows += 1
         if self.view is not None:
-            self.view.put(self.ticks, text)
+            self.view.put(self.ticks, text, cells)
         self.ticks += 1
         if now_s - self._last_flush_s >= self._flush_interval_s:
             self._last_flush_s = now_s
@@ -112,19 +112,21 @@ class FlightRecord:
             self.writer.close()
 
 
-def format_row(cells: list, writer, lines: list[str]) -> str:
-    """One CSV line (``\r\n`` ended) of ``cells``, exactly as ``writer`` (a ``csv.writer`` into
-    ``lines``) writes it. Record cells are numbers and plain words, which csv writes as ``str``
-    gives them (a float's repr, an int's digits), unquoted: joined with commas, in a third of
-    the writer's time (20 against 57 us on the development VM, mostly the floats' reprs). A cell
-    the writer would write otherwise (None as empty, anything quoted: a comma, a quote, a line
-    break) goes through the writer."""
-    text = ",".join(map(str, cells))
-    if (text.count(",") != len(cells) - 1 or '"' in text or "\r" in text or "\n" in text or None in cells
+def format_row(values: list, writer, lines: list[str]) -> tuple[str, list[str] | None]:
+    """One CSV line (``\r\n`` ended) of ``values``, exactly as ``writer`` (a ``csv.writer`` into
+    ``lines``) writes it, and its cells' text (what a CSV reader gives back; None where the writer
+    wrote the line). Record values are numbers and plain words, which csv writes as ``str`` gives
+    them (a float's repr, an int's digits), unquoted: joined with commas, in a third of the
+    writer's time in a loop (20 against 57 us on the development VM, mostly the floats' reprs; 38
+    against 47 in flight). A value the writer writes otherwise (None as empty, anything quoted: a
+    comma, a quote, a line break) goes through the writer."""
+    cells = list(map(str, values))
+    text = ",".join(cells)
+    if (text.count(",") != len(cells) - 1 or '"' in text or "\r" in text or "\n" in text or None in values
             or len(cells) < 2):  # (a lone empty cell is quoted)
-        writer.writerow(cells)
-        return lines.pop()
-    return text + "\r\n"
+        writer.writerow(values)
+        return lines.pop(), None
+    return text + "\r\n", cells
 
 
 _EST = ("theta_rad", "a_mps2", "v_mps", "vd_mps")

@@ -1,6 +1,6 @@
 """The flight's topics to Foxglove (a live WebSocket server) and to ``flight.mcap``, off the 50 Hz path.
 
-    tick -> FlightRecord formats its CSV row -> ViewHub.put(tick, row text)   [the event loop: a queue put]
+    tick -> FlightRecord formats its CSV row -> ViewHub.put(tick, row text, cells)   [the event loop: a queue put]
     viewer thread: row text -> one JSON message per topic -> foxglove-sdk channels (one Context)
         -> the MCAP writer's sink (flight.mcap, a chunk closed and flushed every ``chunk_rows``)
         -> the WebSocket server's sink (the subscribed clients; foxglove-sdk's own threads)
@@ -122,9 +122,10 @@ class ViewHub:
             self._thread.start()
 
     # -- the event loop's side ---------------------------------------------------------------
-    def put(self, tick: int, row_text: str) -> bool:
-        """Queue one record row (its CSV text; an inline hub publishes it here) and return; False if it
-        was dropped."""
+    def put(self, tick: int, row_text: str, cells: list[str] | None = None) -> bool:
+        """Queue one record row (its CSV text, and its cells' text if the caller has them: what a CSV
+        reader gives back from the text; an inline hub publishes it here) and return; False if it was
+        dropped."""
         depth = self._puts - self._takes
         if depth >= self.max_rows or self._closing:
             self.rows_dropped += 1
@@ -133,9 +134,9 @@ class ViewHub:
             self._puts += 1
             self.rows_queued += 1
             self._takes += 1
-            self._guard(self._publish, tick, row_text)
+            self._guard(self._publish, tick, row_text, cells)
             return True
-        self._queue.put((tick, row_text))
+        self._queue.put((tick, row_text, cells))
         self._puts += 1
         self.rows_queued += 1
         if depth >= self.max_queue_rows:
@@ -227,8 +228,9 @@ class ViewHub:
             if self.record is not None:
                 self.record["errors"] += 1
 
-    def _publish(self, tick: int, row_text: str) -> None:
-        cells = next(csv.reader((row_text,)))
+    def _publish(self, tick: int, row_text: str, cells: list[str] | None = None) -> None:
+        if cells is None:
+            cells = next(csv.reader((row_text,)))
         log_time = topics.log_time_ns(cells)
         channels = self.channels
         n = 0

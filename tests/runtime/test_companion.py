@@ -117,8 +117,10 @@ def test_unsigned_frames_are_ignored_by_a_signing_vehicle_and_by_a_signing_fligh
     _, keyfile = _key(tmp_path)
     hold = tmp_path / "hold.toml"
     hold.write_text('name = "ground"\n[[segment]]\nkind = "hold"\nduration_s = 2\n')
-    # flightctl unsigned, the vehicle signing: its commands never take effect (arming is never answered)
-    signing_sitl = sitl_factory(gcs=False, extra_args=["--signing-key", keyfile])
+    # flightctl unsigned, the vehicle signing: its commands never take effect (arming is never answered).
+    # Never locked (no answer of flightctl's is valid), the vehicle runs at real time: at full speed a
+    # slow flightctl could see seconds of it pass with no drop report (seen once on a fresh machine)
+    signing_sitl = sitl_factory(gcs=False, speed=1, extra_args=["--signing-key", keyfile])
     f = fly(signing_sitl, tmp_path / "unsigned", "--mission", str(hold), "--takeoff", "3", "--arm-timeout", "2")
     assert f.wait(120) == ExitCode.NOT_FLOWN, f.stderr[-2000:]
     # never acknowledged: the newest word from the vehicle is its count of unsigned frames dropped

@@ -171,8 +171,9 @@ def test_a_row_is_formatted_exactly_as_the_csv_writer_does(cells):
     writer = csv.writer(SimpleNamespace(write=lines.append), lineterminator="\r\n")
     expected = io.StringIO()
     csv.writer(expected, lineterminator="\r\n").writerow(cells)
-    assert format_row(list(cells), writer, lines) == expected.getvalue()
-    assert lines == []
+    text, parts = format_row(list(cells), writer, lines)
+    assert text == expected.getvalue() and lines == []
+    assert parts is None or parts == next(csv.reader((text,)))     # the cells a reader gets back
 
 
 CHILD = """
