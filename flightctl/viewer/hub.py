@@ -84,7 +84,7 @@ class _Listener:
 
 
 class ViewHub:
-    """``put(tick, row_text)`` from the tick; a thread publishes the topics to the MCAP file and the
+    """``put(tick, row_text, cells)`` from the tick; a thread publishes the topics to the MCAP file and the
     WebSocket server. ``max_rows``: queue bound; ``chunk_rows``: rows per MCAP chunk; ``inline``: no
     thread, the caller's does the work (lockstep: see the module's docstring)."""
 
