@@ -193,12 +193,6 @@ class SitlServer:
         if scenario is not None and any(f.is_link for f in scenario.faults):
             off = self.offboard
 
-            def send_down(data: bytes, addr: tuple | None) -> None:
-                if addr is None:
-                    off.send_now(data)
-                else:
-                    off.send_to_now(data, addr)
-
             def deliver_up(msgs: list, addr: tuple) -> None:
                 for m in msgs:
                     self._dispatch(off, m, addr, paced=False)
@@ -207,7 +201,7 @@ class SitlServer:
                 addr = off.last_rx_addr or ("0.0.0.0", 0)
                 deliver_up(off.parse(data, addr), addr)
 
-            self.link_faults = LinkFaults(self.opts.seed, lambda: self.v.t_s, send_down,
+            self.link_faults = LinkFaults(self.opts.seed, lambda: self.v.t_s, off.send_past_faults,
                                           deliver_up, inject_up)
             off.faults = self.link_faults
         if scenario is None:                      # a fault log alone: it stays empty

@@ -92,15 +92,16 @@ class UdpLink:
             if nxt_addr == addr and len(data) + len(nxt) <= BUNDLE_BYTES and self.faults is None:
                 data += nxt
                 continue
-            self._sendto(data, addr)
+            self.send_past_faults(data, addr)
             data, addr = nxt, nxt_addr
-        self._sendto(data, addr)
+        self.send_past_faults(data, addr)
 
     @property
     def holding(self) -> bool:
         return self._held is not None
 
-    def _sendto(self, data: bytes, addr: tuple | None) -> None:
+    def send_past_faults(self, data: bytes, addr: tuple | None) -> None:
+        """One datagram past any link fault: to ``addr``, or (None) to every destination."""
         if addr is None:
             self.send_now(data)
         else:
