@@ -17,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from pymavlink.dialects.v20.common import MAV_CMD_COMPONENT_ARM_DISARM, MAV_CMD_NAV_TAKEOFF
 
 from .conftest import REPO_ROOT
 
@@ -141,7 +142,18 @@ def fly_excitation(run_dir: Path, instance: int) -> Path:
             armed = True
             break
     assert armed, "PX4 refused to arm"
-    mav.command(22, *([math.nan] * 7))
+    # PX4 may deny a take-off for a moment after arming (and disarm if none comes): retried as
+    # flightctl's own take-off is (flightctl.mavlink.offboard.Offboard.take_off), seen once on a fresh clone
+    climbing = False
+    for _ in range(15):
+        if not mav.armed:
+            mav.command(MAV_CMD_COMPONENT_ARM_DISARM, 1.0)
+            mav.wait_vehicle_s(1.0, until=lambda: mav.armed, timeout_wall_s=5)
+        mav.command(MAV_CMD_NAV_TAKEOFF, *([math.nan] * 7))
+        if mav.wait_vehicle_s(2.0, until=lambda: mav.z_m < -0.3, timeout_wall_s=10):
+            climbing = True
+            break
+    assert climbing, "PX4 refused to take off"
     assert mav.wait_vehicle_s(30, until=lambda: mav.z_m < -(ALT_M - 0.5), timeout_wall_s=60), "no takeoff"
     mav.wait_vehicle_s(2.0)
     yaw0 = mav.yaw_rad
