@@ -592,7 +592,8 @@ def test_motor_out_the_thrust_goes_and_it_hovers_on_five(faulty):
     def sample(c):
         thrusts.append(tuple(v.motors.thrust_n))
         zs.append(v.state.pos_ned_m[2])
-    c.run_until_ms(int(hi) - 20, on_step=sample)
+    # (the in-process state may be a batch ahead of ours: the SITL computes the next while it waits)
+    c.run_until_ms(int(hi) - 20 - PERIOD_MS, on_step=sample)
     p1 = v.state.pos_ned_m
     loss = max(zs) - z0
     drift = math.hypot(p1[0] - p0[0], p1[1] - p0[1])
