@@ -69,7 +69,8 @@ class TelemetryReader:
     (None: the first autopilot heard); ``on_vehicle(system_id)``: called once it is found;
     ``on_log(value, arrival_s)``: each :class:`~flightctl.mavlink.codec.LogEntry` and
     :class:`~flightctl.mavlink.codec.LogData` from the vehicle's autopilot (settable later: a log
-    client attaches itself to a running reader).
+    client attaches itself to a running reader); ``on_text(value, arrival_s)``: each
+    :class:`~flightctl.mavlink.codec.StatusText` of the vehicle's autopilot.
     """
 
     def __init__(self, tm: Telemetry, us: Callable[[], tuple[int, int]], target_system: int | None = None,
@@ -77,7 +78,8 @@ class TelemetryReader:
                  on_attitude: Callable[[float, float], None] | None = None,
                  on_batch: Callable[[float, float], None] | None = None,
                  on_log: Callable[[object, float], None] | None = None,
-                 on_timesync: Callable[[int, float], None] | None = None):
+                 on_timesync: Callable[[int, float], None] | None = None,
+                 on_text: Callable[[codec.StatusText, float], None] | None = None):
         self.tm = tm
         self.us = us
         self.target_system = target_system
@@ -86,6 +88,7 @@ class TelemetryReader:
         self.on_batch = on_batch  # (time_boot_s, arrival_s): SYSTEM_TIME (a lockstep batch ends)
         self.on_log = on_log  # (LogEntry | LogData, arrival_s): the log protocol's replies
         self.on_timesync = on_timesync  # (ts1_ns, arrival_s): an answer to a TIMESYNC request (the round trip)
+        self.on_text = on_text  # (StatusText, arrival_s): the autopilot's own message to its operator
 
     def on_message(self, msg, arrival_s: float) -> None:
         tm = self.tm
@@ -150,6 +153,8 @@ class TelemetryReader:
     def _text(self, value: codec.StatusText, arrival_s: float) -> None:
         self.tm.statustext.append(value.text)
         del self.tm.statustext[:-20]
+        if self.on_text is not None:
+            self.on_text(value, arrival_s)
 
     def _param(self, value: codec.ParamValue, arrival_s: float) -> None:
         self.tm.params[value.name] = value.value

@@ -46,6 +46,7 @@ from flightctl.runtime.streams import StreamRates
 from flightctl.runtime.supervisor import SetpointCount, State, Supervisor
 from flightctl.runtime.targets import MissionTargets
 from flightctl.runtime.vehicle_setup import VehicleSetup, flight_control
+from flightctl.runtime.vehicle_text import VehicleMessages
 
 __all__ = ["FlightApp", "FlyOptions"]
 LOG = eventlog.get("flight")
@@ -110,7 +111,8 @@ class FlightApp:
                                    signing_key=opt.signing_key, link_id=GCS_LINK_ID, reply_to="any")
         self.reader = TelemetryReader(self.tm, self._us, opt.target_system, on_vehicle=self._found_vehicle,
                                       on_attitude=getattr(self.pacer, "on_attitude", None),
-                                      on_batch=self._on_batch, on_timesync=loop.on_timesync)
+                                      on_batch=self._on_batch, on_timesync=loop.on_timesync,
+                                      on_text=VehicleMessages(self.say).on_text)
         # services beside the flight (MQTT), built last, on the flight's port: ``make(port)`` gives an
         # object with async run() and async close()
         self.companions = [make(self.port()) for make in companions]
