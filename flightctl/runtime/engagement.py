@@ -11,7 +11,8 @@ supervisor asks; nothing here sends or waits.
   on the ground. After a take-over the pilot must select OFFBOARD again.
 * ``auto``: flightctl arms, takes off and switches to OFFBOARD itself, but only when asked to
   take off (``--takeoff``) or on a vehicle that is armed and airborne already; otherwise it
-  flies nothing and touches neither the mode nor the arming.
+  flies nothing and touches neither the mode nor the arming. A take-off that the autopilot
+  or the pilot takes over (:class:`TakeoffWatch`) is theirs: flightctl ends without OFFBOARD.
 """
 
 from __future__ import annotations
@@ -103,3 +104,37 @@ class PilotEngagement:
             return None
         self._last_note = note
         return note
+
+
+# PX4 climbs in AUTO.TAKEOFF and ends the take-off in AUTO.LOITER (Hold)
+TAKEOFF_MODES = ("AUTO.TAKEOFF", "AUTO.LOITER")
+# PX4's heartbeat is 1 Hz: one built before the take-off was accepted may arrive after the ACK
+STALE_HEARTBEAT_S = 2.5
+
+
+class TakeoffWatch:
+    """Whether a take-off flightctl commanded is still flightctl's to take over.
+
+    ``reason(mode, armed, now_s)``: None while the vehicle climbs (or holds) armed; otherwise why
+    it is someone else's now: a failsafe of the autopilot (PX4 lands at once when its sensors
+    time out, "Failsafe: blind land"), or the pilot or a ground station selecting another mode.
+    Then flightctl takes nothing and commands nothing. For up to :data:`STALE_HEARTBEAT_S` after
+    the take-off was accepted (``now_s`` on the same clock), and until the heartbeat first shows
+    AUTO.TAKEOFF, the mode of before the take-off is not a change.
+    """
+
+    def __init__(self, mode_before: str, accepted_s: float):
+        self.mode_before = mode_before
+        self.accepted_s = accepted_s
+        self._seen_takeoff = False
+
+    def reason(self, mode: str, armed: bool, now_s: float) -> str | None:
+        if not armed:
+            return "the vehicle disarmed during the take-off"
+        if mode == "AUTO.TAKEOFF":
+            self._seen_takeoff = True
+        if mode in TAKEOFF_MODES:
+            return None
+        if mode == self.mode_before and not self._seen_takeoff and now_s - self.accepted_s < STALE_HEARTBEAT_S:
+            return None
+        return f"the vehicle left the take-off for {mode or 'an unknown mode'} (a failsafe, the pilot or a ground station)"

@@ -31,7 +31,7 @@ from flightctl.mavlink import codec
 from flightctl.mavlink.codec import MAV
 from flightctl.mavlink.offboard import CommandRefused, Offboard
 from flightctl.runtime import failsafes
-from flightctl.runtime.engagement import PilotEngagement, auto_refusal, vehicle_readiness
+from flightctl.runtime.engagement import PilotEngagement, TakeoffWatch, auto_refusal, vehicle_readiness
 
 
 class State(enum.Enum):
@@ -271,35 +271,54 @@ class Supervisor:
         self.took_off = True
         await self.offboard.arm(self.opt.arm_timeout_s)
         self._advance(S.TAKEOFF)
+        mode_before = self.offboard.mode()
         await self.offboard.take_off(self.opt.arm_timeout_s)
         # PX4's take-off altitude is over home; right after boot the estimator's z origin can sit
         # off the ground (seen: 0.8 m), so accept the height over where we armed as well
         z_armed = self.tm.position.z_m if self.tm.position is not None else 0.0
+        taken_over = TakeoffWatch(mode_before, self.flight_clock.now())
 
         def climbed() -> bool:
             z = self.tm.position.z_m
             return max(-z, z_armed - z) > 0.9 * alt
 
-        await self.offboard.wait_for(lambda: climbed() and self.offboard.mode() == "AUTO.LOITER", 60.0,
-                                     lambda: f"takeoff to {alt:g} m (at {-self.tm.position.z_m:.1f} m, "
-                                             f"mode {self.offboard.mode()})", self.halt)
+        def over() -> bool:
+            return (climbed() and self.offboard.mode() == "AUTO.LOITER") or taken_over.reason(
+                self.offboard.mode(), self.tm.heartbeat.armed, self.flight_clock.now()) is not None
+
+        await self.offboard.wait_for(over, 60.0, lambda: f"takeoff to {alt:g} m (at {-self.tm.position.z_m:.1f} m, "
+                                                         f"mode {self.offboard.mode()})", self.halt)
+        reason = taken_over.reason(self.offboard.mode(), self.tm.heartbeat.armed, self.flight_clock.now())
+        if reason is not None:  # the autopilot (a failsafe) or a pilot has the vehicle now: leave it to them
+            raise CommandRefused(f"{reason} at {-self.tm.position.z_m:.1f} m: not taking OFFBOARD")
 
     async def _enter_offboard(self) -> None:
         self._advance(S.PRIMING)
+        # the mode flightctl takes over from; if it changes meanwhile (a failsafe, the pilot), the
+        # vehicle is someone else's and flightctl must not switch it to OFFBOARD behind their back
+        mode_before = self.offboard.mode()
+
+        def changed() -> bool:
+            return self.offboard.mode() != mode_before or not self.tm.heartbeat.armed
+
         # PX4 refuses OFFBOARD unless setpoints already stream; stream for prime_s first
         t0 = self.now()
-        await self.offboard.wait_for(lambda: self.sent.sent > 0 and self.now() - t0 >= self.opt.prime_s, 30.0,
-                                     "setpoints to stream", self.halt)
+        await self.offboard.wait_for(lambda: changed() or (self.sent.sent > 0 and self.now() - t0 >= self.opt.prime_s),
+                                     30.0, "setpoints to stream", self.halt)
         # like a pilot, take over a settled hover: the autopilot's hold may still be braking
         # after take-off (or fighting a gust); give it up to settle_timeout_s
         settled_since, t_end = None, self.now() + self.opt.settle_timeout_s
-        while self.now() < t_end and not self.halt.is_set():
+        while self.now() < t_end and not self.halt.is_set() and not changed():
             p = self.tm.position
             calm = p is not None and math.hypot(p.vn_mps, p.ve_mps) < self.opt.settle_speed_mps
             settled_since = (settled_since if settled_since is not None else self.now()) if calm else None
             if settled_since is not None and self.now() - settled_since >= 1.0:
                 break
             await self.flight_clock.pause()
+        if changed():
+            state = self.offboard.mode() if self.tm.heartbeat.armed else "disarmed"
+            raise CommandRefused(f"the vehicle went from {mode_before} to {state} before flightctl took over: "
+                                 "not taking OFFBOARD")
         p = self.tm.position
         problem = self.leash.altitude_problem(-p.z_m)
         if problem is not None:

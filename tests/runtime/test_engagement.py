@@ -91,6 +91,36 @@ def test_auto_on_a_disarmed_vehicle_flies_nothing_and_touches_neither_mode_nor_a
     assert read_record(tmp_path / "run" / "flight.csv")[-1]["state"] == "done"
 
 
+def test_a_take_off_taken_over_by_the_autopilot_or_the_pilot_is_left_to_them(sitl_factory, fly, tmp_path):
+    """During flightctl's take-off the vehicle is switched to Land (on PX4: a failsafe, e.g. "blind
+    land" when its sensors time out; here a ground station): flightctl ends at the heartbeat that
+    shows it, never asks for OFFBOARD and commands nothing more; the ground station's landing stands."""
+    log = tmp_path / "setpoints.jsonl"
+    sitl = sitl_factory(speed="1", extra_args=["--setpoint-log", str(log)])  # real time: the GCS acts mid-climb
+    with gcs_for(sitl) as gcs:
+        f = fly(sitl, tmp_path / "run", "--takeoff", "8", "--velocity", "2,0", "--duration", "10")
+        gcs.wait_until(lambda g: g.mode == "AUTO.TAKEOFF" and -g.tm.position.z_m > 1.0, 60, "flightctl's take-off")
+        assert gcs.set_mode("AUTO.LAND")
+        t_land_s = gcs.tm.vehicle_time_s
+        code = f.wait(60)
+        assert -gcs.tm.position.z_m > 0.5, "flightctl ended only after the landing"
+        gcs.wait_until(lambda g: not g.armed, 60, "the ground station's landing")
+    assert code == ExitCode.NOT_FLOWN, f.stderr[-3000:]
+    reason = f.summary["exit_reason"]
+    assert "the vehicle left the take-off for AUTO.LAND" in reason and "not taking OFFBOARD" in reason, reason
+    assert gcs.modes_seen[:3] == ["AUTO.LOITER", "AUTO.TAKEOFF", "AUTO.LAND"] and "OFFBOARD" not in gcs.modes_seen
+    # the autopilot's own word for it, in flightctl's log as a ground station shows it
+    assert "vehicle: Mode: AUTO.LAND" in f.stderr
+    rows = read_record(tmp_path / "run" / "flight.csv")
+    assert rows[-1]["state"] == "done" and "mission" not in {r["state"] for r in rows}
+    # it gave up at the first heartbeats that show Land (1 Hz), not at the take-off's 60 s time-out
+    assert rows[-1]["t_s"] - t_land_s < 2.5, (rows[-1]["t_s"], t_land_s)
+    # it armed and launched the vehicle, and did nothing after: no mode, no land
+    sent = _commands_sent(tmp_path / "run" / "flight.tlog")
+    assert MAV.MAV_CMD_NAV_TAKEOFF in sent and not sent & {MAV.MAV_CMD_DO_SET_MODE, MAV.MAV_CMD_NAV_LAND}
+    assert not [s for s in _setpoints(log) if s["src"][1] == FLIGHTCTL and s["mode"] == "OFFBOARD"]
+
+
 def test_after_a_tilt_saturation_every_setpoint_until_hold_is_level(sitl_factory, fly, tmp_path):
     log = tmp_path / "setpoints.jsonl"
     sitl = sitl_factory(extra_args=["--setpoint-log", str(log)])

@@ -16,7 +16,9 @@ from flightctl.mavlink import codec
 from flightctl.mavlink.codec import MAV
 from flightctl.mission import constant_velocity, mission_from_dict
 from flightctl.runtime import failsafes
-from flightctl.runtime.engagement import PilotEngagement, Vehicle, auto_refusal, vehicle_readiness
+from flightctl.mavlink.offboard import CommandRefused
+from flightctl.runtime.engagement import (STALE_HEARTBEAT_S, PilotEngagement, TakeoffWatch, Vehicle, auto_refusal,
+                                          vehicle_readiness)
 from flightctl.runtime.gcs_bridge import GcsBridge, forwards
 from flightctl.runtime.streams import StreamRates
 from flightctl.runtime.supervisor import State
@@ -78,6 +80,26 @@ def test_offboard_on_the_ground_idles(readiness):
 
 
 # -- the leash, pure -------------------------------------------------------------------------------
+def test_a_take_off_is_flightctls_while_the_vehicle_climbs_or_holds_armed():
+    w = TakeoffWatch("AUTO.LOITER", accepted_s=10.0)
+    assert w.reason("AUTO.LOITER", True, 10.1) is None  # the heartbeat of before the ACK
+    assert w.reason("AUTO.TAKEOFF", True, 11.0) is None
+    assert w.reason("AUTO.LOITER", True, 30.0) is None  # the take-off's end
+    for mode in ("AUTO.LAND", "AUTO.RTL", "POSCTL", "OFFBOARD"):  # a failsafe, the pilot, another program
+        assert w.reason(mode, True, 12.0) == (f"the vehicle left the take-off for {mode} "
+                                              "(a failsafe, the pilot or a ground station)")
+    assert w.reason("AUTO.TAKEOFF", False, 12.0) == "the vehicle disarmed during the take-off"
+
+
+def test_the_mode_of_before_the_take_off_is_no_change_only_while_a_heartbeat_may_be_stale():
+    w = TakeoffWatch("POSCTL", accepted_s=10.0)
+    assert w.reason("POSCTL", True, 10.0 + STALE_HEARTBEAT_S - 0.01) is None
+    assert "left the take-off for POSCTL" in w.reason("POSCTL", True, 10.0 + STALE_HEARTBEAT_S)
+    w = TakeoffWatch("POSCTL", accepted_s=10.0)
+    assert w.reason("AUTO.TAKEOFF", True, 10.5) is None
+    assert "left the take-off for POSCTL" in w.reason("POSCTL", True, 10.6)  # after TAKEOFF: the pilot's switch
+
+
 def test_mission_reach_integrates_the_targets_and_adds_the_stop():
     leg = mission_from_dict({"name": "leg", "segment": [
         {"kind": "velocity", "duration_s": 10, "velocity_ned_mps": [3.0, 4.0]},  # 50 m out
@@ -315,3 +337,73 @@ def test_a_vehicle_silent_while_waiting_ends_the_wait_when_asked(paper_design, t
             assert f.sup.exit.status is ExitStatus.NOT_FLOWN and "went silent for 3 s" in f.sup.exit.reason
         else:
             assert f.sup.exit is None and f.sup.state is State.WAITING
+
+
+class ScriptedClock:
+    """The supervisor's flight clock for a :class:`Flight`: each pause is one 20 ms step of the
+    stepped clock, after which ``script(flight)`` changes the vehicle and it speaks."""
+
+    def __init__(self, flight, script):
+        self.f, self.script = flight, script
+
+    def now(self) -> float:
+        return self.f.clock()
+
+    async def pause(self) -> None:
+        self.f.clock.t += 0.02
+        self.script(self.f)
+        self.f.hear()
+        await asyncio.sleep(0)
+
+    async def sleep(self, duration_s: float) -> None:
+        t_end = self.now() + duration_s
+        while self.now() < t_end:
+            await self.pause()
+
+    async def until(self, condition) -> None:
+        while not condition():
+            await self.pause()
+
+
+def _hovering_in_hold(paper_design, tmp_path, script) -> Flight:
+    f = Flight(paper_design, tmp_path, state=State.CONNECTING)
+    f.mode = "AUTO.LOITER"
+    f.hear()
+    f.count.sent = 1  # the control loop streams
+    f.sup.flight_clock = f.offboard.flight_clock = ScriptedClock(f, script)
+    return f
+
+
+def _mode_requests(f) -> list:
+    return [m for m in f.sent if m.get_type() == "COMMAND_LONG" and m.command == MAV.MAV_CMD_DO_SET_MODE]
+
+
+async def test_a_mode_change_before_the_take_over_leaves_the_vehicle_to_whoever_made_it(paper_design, tmp_path):
+    """After the take-off, while flightctl primes the stream and waits for a calm hover, the
+    autopilot lands (a failsafe) or the pilot switches: flightctl must not switch it to OFFBOARD."""
+    t0 = 100.0
+
+    def failsafe_land(f):
+        if f.clock.t - t0 >= 0.5:
+            f.mode = "AUTO.LAND"
+
+    f = _hovering_in_hold(paper_design, tmp_path / "land", failsafe_land)
+    with pytest.raises(CommandRefused, match="went from AUTO.LOITER to AUTO.LAND before flightctl took over"):
+        await f.sup._enter_offboard()
+    assert not _mode_requests(f) and not f.sup.engaged
+    assert f.clock.t - t0 < 0.6  # at the first heartbeat that shows it, not after the prime and settle
+
+    def disarmed(f):
+        if f.clock.t - t0 >= 0.5:
+            f.armed = False
+
+    f = _hovering_in_hold(paper_design, tmp_path / "disarm", disarmed)
+    with pytest.raises(CommandRefused, match="went from AUTO.LOITER to disarmed"):
+        await f.sup._enter_offboard()
+    assert not _mode_requests(f)
+
+    # unchanged, it asks for OFFBOARD (prime 1 s, calm 1 s); the ACK is left out: it gives up after the time-out
+    f = _hovering_in_hold(paper_design, tmp_path / "calm", lambda f: None)
+    with pytest.raises(CommandRefused, match="did not enter OFFBOARD"):
+        await f.sup._enter_offboard()
+    assert _mode_requests(f) and f.sup.engaged
