@@ -22,6 +22,8 @@ from pathlib import Path
 
 import pytest
 
+from flightctl.exits import ExitCode
+from flightctl.mavlink.gcs import GroundStation
 from flightctl.px4.sitl import ENV_VAR, Px4Error, Px4Sitl, free_instance, locate
 
 from ..conftest import csv_rows
@@ -113,6 +115,7 @@ def px4_factory(px4_source, tmp_path):
         started.append(sitl)
         return sitl
 
+    start.started = started
     yield start
     for s in started:
         s.stop()
@@ -126,7 +129,8 @@ def px4(px4_factory):
 
 
 class Fly:
-    """``python -m flightctl fly`` as a subprocess against a PX4."""
+    """``python -m flightctl fly`` as a subprocess against a PX4; its stderr goes to a file beside the
+    record (``<record>.stderr.txt``), so that a failed test can show it whenever it fails."""
 
     def __init__(self, px4: Px4Sitl, record: Path, *args: str, gains: Path = GAINS, takeoff: float | None = 5.0):
         self.record = record
@@ -135,16 +139,22 @@ class Fly:
         if takeoff is not None:
             cmd += ["--takeoff", f"{takeoff:g}"]
         self.cmd = cmd
-        self.proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO,
-                                     env=dict(os.environ, PYTHONUNBUFFERED="1"))
-        self.stdout = self.stderr = ""
+        self.stderr_path = record.with_name(record.name + ".stderr.txt")
+        with open(self.stderr_path, "x") as err:
+            self.proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=err, text=True, cwd=REPO,
+                                         env=dict(os.environ, PYTHONUNBUFFERED="1"))
+        self.stdout = ""
+
+    @property
+    def stderr(self) -> str:
+        return self.stderr_path.read_text(errors="replace")
 
     def wait(self, timeout_s: float = 120.0) -> int:
         try:
-            self.stdout, self.stderr = self.proc.communicate(timeout=timeout_s)
+            self.stdout, _ = self.proc.communicate(timeout=timeout_s)
         except subprocess.TimeoutExpired:
             self.proc.kill()
-            self.stdout, self.stderr = self.proc.communicate()
+            self.stdout, _ = self.proc.communicate()
             raise AssertionError(f"flightctl fly did not finish in {timeout_s:g} s:\n{self.stderr[-3000:]}")
         return self.proc.returncode
 
@@ -162,14 +172,81 @@ class Fly:
             if rows and float(rows[-1]["t_s"]) - float(rows[0]["t_s"]) >= seconds:
                 return
             if self.proc.poll() is not None:
-                out, err = self.proc.communicate()
-                raise AssertionError(f"flightctl exited early ({self.proc.returncode}):\n{err[-3000:]}")
+                self.wait()
+                raise AssertionError(f"flightctl exited early ({self.proc.returncode}):\n{self.stderr[-3000:]}")
             time.sleep(0.1)
-        raise AssertionError(f"no {seconds:g} s of OFFBOARD mission within {timeout_s:g} s:\n"
-                             f"{self.proc.stderr.read()[-2000:] if self.proc.poll() is not None else ''}")
+        raise AssertionError(f"no {seconds:g} s of OFFBOARD mission within {timeout_s:g} s:\n{self.stderr[-2000:]}")
 
     def signal(self, sig=signal.SIGTERM) -> None:
         self.proc.send_signal(sig)
+
+    def px4_took_the_takeoff(self) -> bool:
+        """flightctl ended without flying because PX4 itself (a failsafe) left the take-off flightctl
+        commanded, and flightctl left the vehicle to it, as it must."""
+        return self.proc.returncode == ExitCode.NOT_FLOWN and any(s in self.stderr for s in PX4_TOOK_OVER)
+
+
+# what flightctl says when the vehicle left its take-off (flightctl.runtime.engagement.TakeoffWatch) or
+# changed mode before flightctl took over (flightctl.runtime.supervisor)
+PX4_TOOK_OVER = ("left the take-off for", "disarmed during the take-off", "before flightctl took over")
+TAKEOFF_RETRIES = 1  # fresh PX4s after one that took the take-off itself
+
+
+def fly_to_offboard(px4_factory, fly, record: Path, *args: str, px4: dict | None = None, timeout_s: float = 90,
+                    **fly_kw) -> tuple[Px4Sitl, GroundStation, Fly]:
+    """A fresh PX4 (``px4_factory(**px4)``), a ground station on it and ``flightctl fly --takeoff``
+    until PX4 reports OFFBOARD; a take-off PX4 took is flown again (:func:`fly_again`)."""
+    for attempt in range(1, TAKEOFF_RETRIES + 2):
+        vehicle = px4_factory(**(px4 or {}))
+        gcs = GroundStation(vehicle.gcs_url, vehicle.system_id, quiet=True)
+        flight = fly(vehicle, record, *args, **fly_kw)
+        try:
+            gcs.wait_until(lambda g: g.mode == "OFFBOARD" or flight.proc.poll() is not None, timeout_s, "OFFBOARD")
+        except BaseException:
+            gcs.close()
+            raise
+        if gcs.mode == "OFFBOARD":
+            return vehicle, gcs, flight
+        gcs.close()
+        flight.wait(30)
+        fly_again(flight, vehicle, attempt, f"modes {gcs.modes_seen}")
+    raise AssertionError("unreachable")
+
+
+def fly_to_the_end(start_px4, fly, record: Path, *args: str, timeout_s: float = 120,
+                   **fly_kw) -> tuple[Px4Sitl, Fly, int]:
+    """``flightctl fly --takeoff`` on ``start_px4()`` until it exits; a take-off PX4 took is flown
+    again on the next ``start_px4()`` (:func:`fly_again`)."""
+    for attempt in range(1, TAKEOFF_RETRIES + 2):
+        vehicle = start_px4()
+        flight = fly(vehicle, record, *args, **fly_kw)
+        code = flight.wait(timeout_s)
+        if not flight.px4_took_the_takeoff():
+            return vehicle, flight, code
+        fly_again(flight, vehicle, attempt, f"exit {code}")
+    raise AssertionError("unreachable")
+
+
+def fly_again(flight: Fly, vehicle: Px4Sitl, attempt: int, seen: str) -> None:
+    """After a flight that ended before OFFBOARD: passes (to fly once more on a fresh PX4) only if
+    PX4 itself took the take-off and flightctl left the vehicle to it, at most
+    :data:`TAKEOFF_RETRIES` times; the attempt's record and stderr are kept as ``<record>-not-flown-N``.
+
+    On a starved machine PX4 may end a take-off itself: its baro and compass time out and it lands
+    blind ("Failsafe: blind land", seen on a fresh-clone CI). That is not the controller's doing;
+    ``compare --px4`` flies such a flight again too.
+    """
+    assert flight.px4_took_the_takeoff() and "OFFBOARD" not in {r["mode"] for r in flight.rows()}, (
+        f"flightctl exited ({flight.proc.returncode}) without flying ({seen}):\n{flight.stderr[-3000:]}\n"
+        f"PX4:\n{vehicle.log_tail(30)}")
+    reason = next(line for line in reversed(flight.stderr.splitlines()) if any(s in line for s in PX4_TOOK_OVER))
+    print(f"attempt {attempt}: PX4 took the take-off ({reason.strip()}; {seen})")
+    if attempt > TAKEOFF_RETRIES:
+        raise AssertionError(f"PX4 took the take-off on {attempt} fresh PX4s:\n{vehicle.log_tail(30)}")
+    kept = flight.record.with_name(f"{flight.record.name}-not-flown-{attempt}")
+    if flight.record.exists():
+        flight.record = flight.record.rename(kept)
+    flight.stderr_path = flight.stderr_path.rename(kept.with_name(kept.name + ".stderr.txt"))
 
 
 @pytest.fixture
@@ -181,8 +258,25 @@ def fly():
         flights.append(f)
         return f
 
+    start.flights = flights
     yield start
     for f in flights:
         if f.proc.poll() is None:
             f.proc.kill()
             f.proc.communicate()
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_makereport(item, call):
+    """A failed PX4 test shows the end of flightctl's stderr and of PX4's log (what PX4 said: a
+    failsafe, a sensor timeout), whatever step failed."""
+    outcome = yield
+    report = outcome.get_result()
+    if report.when != "call" or not report.failed:
+        return
+    funcargs = getattr(item, "funcargs", {})
+    for i, f in enumerate(getattr(funcargs.get("fly"), "flights", [])):
+        if f.stderr_path.exists():
+            report.sections.append((f"flightctl fly {i + 1} stderr (tail)", f.stderr[-4000:]))
+    for i, sitl in enumerate(getattr(funcargs.get("px4_factory"), "started", [])):
+        report.sections.append((f"PX4 {i + 1} log (tail)", sitl.log_tail(40)))

@@ -80,3 +80,30 @@ def test_the_pilot_engages_flightctl_on_px4_and_takes_it_back(px4, fly, tmp_path
     assert max(abs(float(r["z_m"]) - z0) for r in two_s) < 0.4
     # and it flew flightctl's target
     assert max(float(r["vn_mps"]) for r in mission) > 2.5
+
+
+def test_a_take_off_px4_or_the_pilot_ends_is_left_to_them(px4, fly, tmp_path):
+    """During flightctl's take-off PX4 is switched to Land (what PX4's own failsafe does when its
+    baro times out on a starved machine, "Failsafe: blind land"; here a ground station, since SIH
+    ignores injected sensor failures): flightctl ends without flying (exit NOT_FLOWN), never asks
+    PX4 for OFFBOARD or anything else, and PX4's landing stands."""
+    gcs = GroundStation(px4.gcs_url, px4.system_id, quiet=True)
+    try:
+        flight = fly(px4, tmp_path / "rec", "--velocity", "2,0", "--duration", "10", takeoff=8.0)
+        gcs.wait_until(lambda g: g.mode == "AUTO.TAKEOFF" and any(float(r["z_m"]) < -1.5 for r in _rows(flight, "takeoff")),
+                       90, "flightctl's take-off above 1.5 m")
+        assert gcs.set_mode("AUTO.LAND")
+        code = flight.wait(60)
+        gcs.wait_until(lambda g: not g.armed, 60, "PX4's landing")
+    finally:
+        gcs.close()
+    assert code == ExitCode.NOT_FLOWN, flight.stderr[-3000:]
+    assert flight.px4_took_the_takeoff(), flight.stderr[-3000:]  # what the PX4 tests' retry relies on
+    assert "the vehicle left the take-off for AUTO.LAND" in flight.stderr
+    # (PX4 sends STATUSTEXT only on a link a ground station's HEARTBEAT was heard on: flightctl's log
+    # has none of PX4's words here, the heartbeat's mode is what it goes by)
+    assert "OFFBOARD" not in gcs.modes_seen and "AUTO.LAND" in gcs.modes_seen, gcs.modes_seen
+    sent = _commands_sent(flight.record / "flight.tlog")
+    assert MAV.MAV_CMD_NAV_TAKEOFF in sent and not sent & {MAV.MAV_CMD_DO_SET_MODE, MAV.MAV_CMD_NAV_LAND}, sent
+    states = [r["state"] for r in flight.rows()]
+    assert states[-1] == "done" and "mission" not in states

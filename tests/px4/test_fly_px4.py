@@ -15,23 +15,20 @@ import time
 import pytest
 
 from flightctl.px4 import missions
-from flightctl.mavlink.gcs import GroundStation
 from flightctl.run_metrics import flight_metrics
 from flightctl.runtime.record import COLUMNS
 
-from .conftest import MAX_TILT_RAD
+from .conftest import MAX_TILT_RAD, fly_to_offboard
 
 
 def _mission_rows(rows):
     return [r for r in rows if r["state"] == "mission" and r["mode"] == "OFFBOARD" and r["sent"] == "1"]
 
 
-def test_rmismc_steps_then_sigterm_hands_back(px4, fly, tmp_path):
+def test_rmismc_steps_then_sigterm_hands_back(px4_factory, fly, tmp_path):
     mission = missions.write(missions.STEPS, tmp_path / "steps.toml")
-    gcs = GroundStation(px4.gcs_url, px4.system_id, quiet=True)
+    _, gcs, flight = fly_to_offboard(px4_factory, fly, tmp_path / "rec", "--mission", str(mission))
     try:
-        flight = fly(px4, tmp_path / "rec", "--mission", str(mission))
-        gcs.wait_until(lambda g: g.mode == "OFFBOARD", 90, "OFFBOARD")
         flight.wait_mission_time(24.0, timeout_s=60)  # both steps flown, hovering
         assert gcs.mode == "OFFBOARD" and gcs.armed
         flight.signal(signal.SIGTERM)
@@ -103,13 +100,11 @@ def test_rmismc_steps_then_sigterm_hands_back(px4, fly, tmp_path):
     assert "vehicle" in flight.stderr and "type 2" in flight.stderr  # PX4 reports a quadrotor: fine
 
 
-def test_px4_offboard_loss_failsafe_when_flightctl_dies(px4, fly, tmp_path):
+def test_px4_offboard_loss_failsafe_when_flightctl_dies(px4_factory, fly, tmp_path):
     """SIGKILL flightctl in OFFBOARD: no hand-back, PX4's own COM_OF_LOSS_T failsafe must hold the vehicle."""
     mission = missions.write(missions.STEPS, tmp_path / "steps.toml")
-    gcs = GroundStation(px4.gcs_url, px4.system_id, quiet=True)
+    _, gcs, flight = fly_to_offboard(px4_factory, fly, tmp_path / "rec", "--mission", str(mission))
     try:
-        flight = fly(px4, tmp_path / "rec", "--mission", str(mission))
-        gcs.wait_until(lambda g: g.mode == "OFFBOARD", 90, "OFFBOARD")
         flight.wait_mission_time(3.0, timeout_s=30)
         flight.signal(signal.SIGKILL)
         flight.wait(10)

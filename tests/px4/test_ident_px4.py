@@ -15,13 +15,14 @@ import re
 from flightctl.px4 import missions, pipeline
 from flightctl.run_metrics import flight_metrics
 
-from .conftest import GAINS
+from .conftest import GAINS, fly_to_the_end
 
 PAPER_C = 1.6  # the paper's switching gain
+PARAMS = {"SIM_BAT_MIN_PCT": 100}
 
 
 def test_identify_px4_ulog_design_and_fly(px4_factory, fly, tmp_path):
-    px4 = px4_factory(params={"SIM_BAT_MIN_PCT": 100})
+    px4 = px4_factory(params=PARAMS)
     # base tunables: the vehicle's gains file (its law: feed-forward, hedged, tuned reference) with the
     # paper's c; the paper's law with the fitted dead time flew the steps at the edge of the bounds
     # (fresh-clone CI: t90 4.4-4.8 s, altitude 0.502 m), the vehicle's law is what it flies
@@ -57,8 +58,10 @@ def test_identify_px4_ulog_design_and_fly(px4_factory, fly, tmp_path):
     # the step test on the same PX4 with the designed gains
     mission = missions.write({"name": "steps", "segment": missions.STEPS["segment"][:3] + [
         {"kind": "hold", "duration_s": 4.0}]}, tmp_path / "steps.toml")
-    flight = fly(px4, tmp_path / "rec", "--mission", str(mission), gains=designed)
-    assert flight.wait(timeout_s=150) == 0, flight.stderr[-2000:]
+    on_px4 = iter([px4])  # then, if PX4 took the take-off, a fresh one
+    _, flight, code = fly_to_the_end(lambda: next(on_px4, None) or px4_factory(params=PARAMS), fly, tmp_path / "rec",
+                                     "--mission", str(mission), gains=designed, timeout_s=150)
+    assert code == 0, flight.stderr[-2000:]
     m = flight_metrics(flight.record / "flight.csv")
     north, east = m["steps"][0], m["steps"][2]
     print("designed gains on PX4:", [(s["target_ned_mps"], round(s["t90_s"], 2), round(s["steady_rms_mps"], 3))

@@ -14,7 +14,7 @@ import sys
 
 from pyulog import ULog
 
-from .conftest import REPO
+from .conftest import REPO, fly_to_the_end
 
 
 def _flightctl(*args: str, timeout_s: float = 300) -> subprocess.CompletedProcess:
@@ -28,9 +28,9 @@ ULOG_PARAMS = {"SDLOG_MODE": 0}
 
 
 def test_fly_fetch_ulog_then_logs_list_and_fetch_last(px4_factory, fly, tmp_path):
-    px4 = px4_factory(params=ULOG_PARAMS)
-    flight = fly(px4, tmp_path / "run", "--velocity", "2,0", "--duration", "5", "--fetch-ulog", "--json")
-    assert flight.wait(timeout_s=400) == 0, flight.stderr[-3000:]
+    px4, flight, code = fly_to_the_end(lambda: px4_factory(params=ULOG_PARAMS), fly, tmp_path / "run", "--velocity",
+                                       "2,0", "--duration", "5", "--fetch-ulog", "--json", timeout_s=400)
+    assert code == 0, flight.stderr[-3000:]
     summary = json.loads(flight.stdout)
     assert summary["exit_status"] == "MISSION_COMPLETE"
     states = [r["state"] for r in flight.rows()]
