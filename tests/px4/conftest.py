@@ -149,6 +149,11 @@ class Fly:
     def stderr(self) -> str:
         return self.stderr_path.read_text(errors="replace")
 
+    @property
+    def said(self) -> str:
+        """stderr as one line: the console wraps long lines (at 80 columns when not a terminal)."""
+        return " ".join(self.stderr.split())
+
     def wait(self, timeout_s: float = 120.0) -> int:
         try:
             self.stdout, _ = self.proc.communicate(timeout=timeout_s)
@@ -183,7 +188,7 @@ class Fly:
     def px4_took_the_takeoff(self) -> bool:
         """flightctl ended without flying because PX4 itself (a failsafe) left the take-off flightctl
         commanded, and flightctl left the vehicle to it, as it must."""
-        return self.proc.returncode == ExitCode.NOT_FLOWN and any(s in self.stderr for s in PX4_TOOK_OVER)
+        return self.proc.returncode == ExitCode.NOT_FLOWN and any(s in self.said for s in PX4_TOOK_OVER)
 
 
 # what flightctl says when the vehicle left its take-off (flightctl.runtime.engagement.TakeoffWatch) or
@@ -239,8 +244,8 @@ def fly_again(flight: Fly, vehicle: Px4Sitl, attempt: int, seen: str) -> None:
     assert flight.px4_took_the_takeoff() and "OFFBOARD" not in {r["mode"] for r in flight.rows()}, (
         f"flightctl exited ({flight.proc.returncode}) without flying ({seen}):\n{flight.stderr[-3000:]}\n"
         f"PX4:\n{vehicle.log_tail(30)}")
-    reason = next(line for line in reversed(flight.stderr.splitlines()) if any(s in line for s in PX4_TOOK_OVER))
-    print(f"attempt {attempt}: PX4 took the take-off ({reason.strip()}; {seen})")
+    reason = flight.said.rpartition("flight ended: ")[2]
+    print(f"attempt {attempt}: PX4 took the take-off ({reason}; {seen})")
     if attempt > TAKEOFF_RETRIES:
         raise AssertionError(f"PX4 took the take-off on {attempt} fresh PX4s:\n{vehicle.log_tail(30)}")
     kept = flight.record.with_name(f"{flight.record.name}-not-flown-{attempt}")

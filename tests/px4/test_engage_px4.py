@@ -12,7 +12,7 @@ from flightctl.mavlink import codec
 from flightctl.mavlink.codec import MAV
 from flightctl.mavlink.gcs import GroundStation
 
-from .conftest import Fly
+from .conftest import Fly, fly_again
 
 
 def _rows(flight: Fly, state: str) -> list[dict]:
@@ -99,7 +99,7 @@ def test_a_take_off_px4_or_the_pilot_ends_is_left_to_them(px4, fly, tmp_path):
         gcs.close()
     assert code == ExitCode.NOT_FLOWN, flight.stderr[-3000:]
     assert flight.px4_took_the_takeoff(), flight.stderr[-3000:]  # what the PX4 tests' retry relies on
-    assert "the vehicle left the take-off for AUTO.LAND" in flight.stderr
+    assert "the vehicle left the take-off for AUTO.LAND" in flight.said
     # (PX4 sends STATUSTEXT only on a link a ground station's HEARTBEAT was heard on: flightctl's log
     # has none of PX4's words here, the heartbeat's mode is what it goes by)
     assert "OFFBOARD" not in gcs.modes_seen and "AUTO.LAND" in gcs.modes_seen, gcs.modes_seen
@@ -107,3 +107,7 @@ def test_a_take_off_px4_or_the_pilot_ends_is_left_to_them(px4, fly, tmp_path):
     assert MAV.MAV_CMD_NAV_TAKEOFF in sent and not sent & {MAV.MAV_CMD_DO_SET_MODE, MAV.MAV_CMD_NAV_LAND}, sent
     states = [r["state"] for r in flight.rows()]
     assert states[-1] == "done" and "mission" not in states
+    # what the PX4 tests' retry then does with such an attempt: keeps it beside the record, to fly again
+    fly_again(flight, px4, 1, f"modes {gcs.modes_seen}")
+    assert flight.record == tmp_path / "rec-not-flown-1" and (flight.record / "flight.csv").exists()
+    assert flight.stderr_path == tmp_path / "rec-not-flown-1.stderr.txt" and not (tmp_path / "rec").exists()
