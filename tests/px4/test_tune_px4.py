@@ -13,13 +13,14 @@ import subprocess
 import sys
 from pathlib import Path
 
-from flightctl.mission import mission_from_dict
+from flightctl.exits import ExitCode
 from flightctl.px4 import missions
 from flightctl.px4.compare_metrics import summarize
+from flightctl.px4.sitl import Px4Sitl
 from flightctl.runs import RunSpec, fly_run
 
 from ..conftest import csv_rows
-from .conftest import GAINS, REPO
+from .conftest import GAINS, PX4_TOOK_OVER, REPO, TAKEOFF_RETRIES
 
 TUNE_FLIGHT_LIMIT_S = 300.0  # the issue: the whole tune in under 5 minutes of flight time
 
@@ -41,27 +42,38 @@ def _last_seconds(doc: dict, seconds: float = 4.0) -> str:
     return "\n".join([" ".join(cols)] + [" ".join(r.get(c, "") for c in cols) for r in tail])
 
 
-def _tune(px4, tmp_path: Path, name: str, mass_kg: float = 1.0, max_tilt_rad: float = 0.6, *extra: str) -> dict:
+def _tune(start_px4, tmp_path: Path, name: str, mass_kg: float = 1.0, max_tilt_rad: float = 0.6,
+          *extra: str) -> tuple[Px4Sitl, dict]:
+    """``flightctl tune --takeoff`` on ``start_px4()``; a take-off PX4 itself ended (its blind-land
+    failsafe on a starved machine: tune exits NOT_FLOWN with the take-off's reason) is flown once
+    more on a fresh PX4, as the other PX4 tests do (conftest.fly_again)."""
     base = tmp_path / f"{name}_base.toml"
     r = _flightctl("gains", "new", "--mass", f"{mass_kg:g}", "--max-speed", "5", "--max-tilt", f"{max_tilt_rad:g}",
                    "--payload", f"{0.815 * mass_kg:g}", "--max-distance", "200", "--out", str(base))
     assert r.returncode == 0, r.stderr
     out = tmp_path / name
-    r = _flightctl("tune", "--connect", px4.offboard_url, "--clock", "vehicle", "--takeoff", "5", "--mass",
-                   f"{mass_kg:g}", "--base", str(base), "--out", str(out), "--json", *extra)
-    assert r.stdout, r.stderr[-3000:]
-    doc = json.loads(r.stdout)
+    for attempt in range(1, TAKEOFF_RETRIES + 2):
+        px4 = start_px4()
+        r = _flightctl("tune", "--connect", px4.offboard_url, "--clock", "vehicle", "--takeoff", "5", "--mass",
+                       f"{mass_kg:g}", "--base", str(base), "--out", str(out), "--json", *extra)
+        assert r.stdout, r.stderr[-3000:]
+        doc = json.loads(r.stdout)
+        taken = r.returncode == ExitCode.NOT_FLOWN and any(t in doc["reason"] for t in PX4_TOOK_OVER)
+        if not taken or attempt > TAKEOFF_RETRIES:
+            break
+        print(f"attempt {attempt}: PX4 took the take-off ({doc['reason']}): once more on a fresh PX4")
+        out.rename(out.with_name(f"{name}-not-flown-{attempt}"))
     assert r.returncode == 0 and doc["verified"], (r.returncode, doc["reason"], r.stderr[-2000:], _last_seconds(doc))
     assert doc["flight_time_s"] < TUNE_FLIGHT_LIMIT_S, doc["flight_time_s"]
     header = (out / "gains.toml").read_text().splitlines()[0]
     assert header.startswith("# VERIFIED by flightctl tune"), header
     for name_ in ("report.md", "report.html", "tune.json", "verification.png"):
         assert (out / name_).stat().st_size > 0, name_
-    return doc
+    return px4, doc
 
 
-def test_tune_px4_hex_flies_the_profile_as_well_as_pid_and_hand_tuning(px4, tmp_path):
-    doc = _tune(px4, tmp_path, "hex", 1.0, 0.6, "--no-land")  # the profiles fly on from where the tune ends
+def test_tune_px4_hex_flies_the_profile_as_well_as_pid_and_hand_tuning(px4_factory, tmp_path):
+    px4, doc = _tune(px4_factory, tmp_path, "hex", 1.0, 0.6, "--no-land")  # the profiles fly on from where the tune ends
     profile = missions.mission(missions.COMPARE)
     figures = {}
     for label, gains, px4_velocity in (("tuned", Path(doc["gains"]), False), ("px4", GAINS, True),
@@ -86,6 +98,5 @@ def test_tune_px4_quad(px4_factory, tmp_path):
     # a quadrotor's envelope: 0.4 rad of tilt (with 0.6 the verification's step, flown in 0.6 rad
     # swings, rose 0.8 s behind the prediction: the attitude loop lags more there than the linear
     # model says, and the tune refused to call those gains verified)
-    px4 = px4_factory(model="sihsim_quadx")
-    doc = _tune(px4, tmp_path, "quad", max_tilt_rad=0.4)
+    _, doc = _tune(lambda: px4_factory(model="sihsim_quadx"), tmp_path, "quad", max_tilt_rad=0.4)
     assert doc["fit"]["model"]["k_att"] > 0.5
