@@ -14,9 +14,9 @@ from flightctl.leash import (Leash, mission_path_extremes, mission_problem, miss
                              velocity_reach_m)
 from flightctl.mavlink import codec
 from flightctl.mavlink.codec import MAV
+from flightctl.mavlink.offboard import CommandRefused
 from flightctl.mission import constant_velocity, mission_from_dict
 from flightctl.runtime import failsafes
-from flightctl.mavlink.offboard import CommandRefused
 from flightctl.runtime.engagement import (STALE_HEARTBEAT_S, PilotEngagement, TakeoffWatch, Vehicle, auto_refusal,
                                           vehicle_readiness)
 from flightctl.runtime.gcs_bridge import GcsBridge, forwards
@@ -79,7 +79,7 @@ def test_offboard_on_the_ground_idles(readiness):
     assert (d.engage, d.stream, d.idle) == (False, True, True) and "idle until it is armed and airborne" in d.note
 
 
-# -- the leash, pure -------------------------------------------------------------------------------
+# -- the take-off, pure ----------------------------------------------------------------------------
 def test_a_take_off_is_flightctls_while_the_vehicle_climbs_or_holds_armed():
     w = TakeoffWatch("AUTO.LOITER", accepted_s=10.0)
     assert w.reason("AUTO.LOITER", True, 10.1) is None  # the heartbeat of before the ACK
@@ -100,6 +100,7 @@ def test_the_mode_of_before_the_take_off_is_no_change_only_while_a_heartbeat_may
     assert "left the take-off for POSCTL" in w.reason("POSCTL", True, 10.6)  # after TAKEOFF: the pilot's switch
 
 
+# -- the leash, pure -------------------------------------------------------------------------------
 def test_mission_reach_integrates_the_targets_and_adds_the_stop():
     leg = mission_from_dict({"name": "leg", "segment": [
         {"kind": "velocity", "duration_s": 10, "velocity_ned_mps": [3.0, 4.0]},  # 50 m out
