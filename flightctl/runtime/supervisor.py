@@ -282,13 +282,15 @@ class Supervisor:
             z = self.tm.position.z_m
             return max(-z, z_armed - z) > 0.9 * alt
 
+        def taken() -> str | None:
+            return taken_over.reason(self.offboard.mode(), self.tm.heartbeat.armed, self.flight_clock.now())
+
         def over() -> bool:
-            return (climbed() and self.offboard.mode() == "AUTO.LOITER") or taken_over.reason(
-                self.offboard.mode(), self.tm.heartbeat.armed, self.flight_clock.now()) is not None
+            return (climbed() and self.offboard.mode() == "AUTO.LOITER") or taken() is not None
 
         await self.offboard.wait_for(over, 60.0, lambda: f"takeoff to {alt:g} m (at {-self.tm.position.z_m:.1f} m, "
                                                          f"mode {self.offboard.mode()})", self.halt)
-        reason = taken_over.reason(self.offboard.mode(), self.tm.heartbeat.armed, self.flight_clock.now())
+        reason = taken()
         if reason is not None:  # the autopilot (a failsafe) or a pilot has the vehicle now: leave it to them
             raise CommandRefused(f"{reason} at {-self.tm.position.z_m:.1f} m: not taking OFFBOARD")
 
