@@ -188,13 +188,19 @@ class Fly:
     def px4_took_the_takeoff(self) -> bool:
         """flightctl ended without flying because PX4 itself (a failsafe) left the take-off flightctl
         commanded, and flightctl left the vehicle to it, as it must."""
-        return self.proc.returncode == ExitCode.NOT_FLOWN and any(s in self.said for s in PX4_TOOK_OVER)
+        return px4_took_the_takeoff(self.proc.returncode, self.said)
 
 
 # what flightctl says when the vehicle left its take-off (flightctl.runtime.engagement.TakeoffWatch) or
 # changed mode before flightctl took over (flightctl.runtime.supervisor)
 PX4_TOOK_OVER = ("left the take-off for", "disarmed during the take-off", "before flightctl took over")
 TAKEOFF_RETRIES = 1  # fresh PX4s after one that took the take-off itself
+
+
+def px4_took_the_takeoff(exit_code: int, said: str) -> bool:
+    """A flightctl command (fly, tune) that exited ``exit_code`` having said ``said`` (its stderr or
+    its JSON reason, as one line) ended without flying because the vehicle left its take-off."""
+    return exit_code == ExitCode.NOT_FLOWN and any(s in said for s in PX4_TOOK_OVER)
 
 
 def fly_to_offboard(px4_factory, fly, record: Path, *args: str, px4: dict | None = None, timeout_s: float = 90,

@@ -13,14 +13,13 @@ import subprocess
 import sys
 from pathlib import Path
 
-from flightctl.exits import ExitCode
 from flightctl.px4 import missions
 from flightctl.px4.compare_metrics import summarize
 from flightctl.px4.sitl import Px4Sitl
 from flightctl.runs import RunSpec, fly_run
 
 from ..conftest import csv_rows
-from .conftest import GAINS, PX4_TOOK_OVER, REPO, TAKEOFF_RETRIES
+from .conftest import GAINS, REPO, TAKEOFF_RETRIES, px4_took_the_takeoff
 
 TUNE_FLIGHT_LIMIT_S = 300.0  # the issue: the whole tune in under 5 minutes of flight time
 
@@ -58,8 +57,7 @@ def _tune(start_px4, tmp_path: Path, name: str, mass_kg: float = 1.0, max_tilt_r
                        f"{mass_kg:g}", "--base", str(base), "--out", str(out), "--json", *extra)
         assert r.stdout, r.stderr[-3000:]
         doc = json.loads(r.stdout)
-        taken = r.returncode == ExitCode.NOT_FLOWN and any(t in doc["reason"] for t in PX4_TOOK_OVER)
-        if not taken or attempt > TAKEOFF_RETRIES:
+        if not px4_took_the_takeoff(r.returncode, doc["reason"]) or attempt > TAKEOFF_RETRIES:
             break
         print(f"attempt {attempt}: PX4 took the take-off ({doc['reason']}): once more on a fresh PX4")
         out.rename(out.with_name(f"{name}-not-flown-{attempt}"))
